@@ -1,0 +1,60 @@
+"""``gvio`` command line: one sub-command per module, each exposing ``add_arguments`` and ``main``."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+#: sub-command -> module implementing it (``HELP``, ``add_arguments(parser)``, ``main(args) -> int``)
+COMMANDS: dict[str, str] = {
+    "simulate": "app.sim.cli",
+    "info": "app.info",
+    "import": "app.importer",
+    "run": "app.run",
+    "eval": "app.evaluate",
+    "serve": "app.viewer.serve",
+    "bench": "app.bench",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gvio", description=__doc__.splitlines()[0].strip("`"))
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name in COMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as e:
+            if e.name and module_name.startswith(e.name):  # not built (yet): leave it out of the menu
+                continue
+            raise
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_module=module)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    if not getattr(args, "_module", None):
+        parser.print_help()
+        return 2
+    from app.errors import UserError
+
+    try:
+        return int(args._module.main(args) or 0)
+    except UserError as e:
+        print(f"gvio {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

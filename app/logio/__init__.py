@@ -1,0 +1,9 @@
+"""Reading and writing gvio logs (MCAP, ROS 2 profile, CDR, standard ROS 2 message types).
+
+The format is specified in docs/log-format.md. ``LogWriter`` writes it, ``open_log`` /
+``LogReader`` read it (and ROS 2 bag directories) into ``estimator.types`` measurements.
+"""
+from app.logio.reader import LogReader, LogSummary, open_log
+from app.logio.writer import LogWriter
+
+__all__ = ["LogReader", "LogSummary", "LogWriter", "open_log"]

@@ -1,0 +1,557 @@
+"""Reading gvio logs: an MCAP file (ROS 2 profile, CDR) or a ROS 2 bag directory.
+
+``open_log(path)`` validates the file and returns a ``LogReader``. ``measurements()`` yields
+``estimator.types`` measurements in log-time order. Bad messages (undecodable, NaN/inf,
+duplicate or backwards stamps, unsupported encodings) are skipped and counted in
+``problems``; each first occurrence is logged with file, topic and message index. A log that
+cannot be used at all raises ``LogError`` naming the file and what is wrong.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import re
+from collections import Counter
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import yaml
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader, SeekingReader
+from mcap_ros2.decoder import DecoderFactory
+
+from app.config import GvioConfig, TopicsConfig
+from app.errors import LogError
+from app.logio import schema as S
+from estimator.types import (
+    Calibration,
+    CameraFrame,
+    CameraIntrinsics,
+    GnssFix,
+    GroundTruthPose,
+    ImuNoise,
+    ImuSample,
+    Measurement,
+    OdometrySample,
+)
+
+log = logging.getLogger(__name__)
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+METADATA_NAME = "gvio"
+
+#: kind -> (TopicsConfig field, accepted message types)
+KINDS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "imu": ("imu", (S.IMU,)),
+    "image": ("image_compressed", (S.COMPRESSED_IMAGE,)),
+    "image_raw": ("image_raw", (S.IMAGE,)),
+    "camera_info": ("camera_info", (S.CAMERA_INFO,)),
+    "gnss": ("gnss", (S.NAV_SAT_FIX,)),
+    "tf_static": ("tf_static", (S.TF_MESSAGE,)),
+    "odom": ("odom", (S.ODOMETRY,)),
+    "ground_truth": ("ground_truth", (S.ODOMETRY,)),
+}
+MEASUREMENT_KINDS = ("imu", "image", "gnss", "odom", "ground_truth")
+_ODOM_SEGMENT = re.compile(r"^(.*?)_(\d+)$")
+MAX_EXAMPLES = 50
+
+
+@dataclass
+class TopicSummary:
+    topic: str
+    msgtype: str
+    count: int
+    first_t_ns: int | None
+    last_t_ns: int | None
+
+
+@dataclass
+class LogSummary:
+    path: Path
+    topics: list[TopicSummary]
+    metadata: dict[str, dict[str, str]]
+    start_t_ns: int | None
+    end_t_ns: int | None
+    indexed: bool
+
+    @property
+    def duration_s(self) -> float:
+        if self.start_t_ns is None or self.end_t_ns is None:
+            return 0.0
+        return (self.end_t_ns - self.start_t_ns) * 1e-9
+
+
+@dataclass
+class RawMessage:
+    """One decoded ROS message with where it came from (for tools such as ``gvio info``)."""
+
+    topic: str
+    msgtype: str
+    index: int  # index of the message within its topic, from 0
+    log_time_ns: int
+    msg: Any
+
+
+def _mcap_files(path: Path) -> list[Path]:
+    if path.is_dir():
+        meta = path / "metadata.yaml"
+        files: list[Path] = []
+        if meta.exists():
+            try:
+                info = yaml.safe_load(meta.read_text()) or {}
+                rel = info.get("rosbag2_bagfile_information", {}).get("relative_file_paths", [])
+                files = [path / r for r in rel if str(r).endswith(".mcap")]
+            except yaml.YAMLError as e:
+                raise LogError(f"{meta}: not valid YAML: {e}") from None
+        if not files:
+            files = sorted(path.glob("*.mcap"))
+        if not files:
+            raise LogError(f"{path}: a directory without .mcap files (expected a ROS 2 bag with MCAP storage)")
+        missing = [f for f in files if not f.exists()]
+        if missing:
+            raise LogError(f"{path}: metadata.yaml lists {missing[0].name}, which does not exist")
+        return files
+    if not path.exists():
+        raise LogError(f"{path}: no such file")
+    return [path]
+
+
+def _check_magic(path: Path) -> None:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as e:
+        raise LogError(f"{path}: cannot open: {e.strerror}") from None
+    if len(head) == 0:
+        raise LogError(f"{path}: empty file")
+    if head != MCAP_MAGIC:
+        hint = " (a ROS 1 bag: convert it with `gvio import`)" if head.startswith(b"#ROSBAG") else ""
+        raise LogError(f"{path}: not an MCAP file (bad magic bytes){hint}")
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _vec(v) -> np.ndarray:
+    return np.array([v.x, v.y, v.z], dtype=float)
+
+
+def _pose_T(pose) -> np.ndarray:
+    T = np.eye(4)
+    q = pose.orientation
+    T[:3, :3] = S.R_from_quat_xyzw((q.x, q.y, q.z, q.w))
+    T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
+    return T
+
+
+def _transform_T(tr) -> np.ndarray:
+    T = np.eye(4)
+    q = tr.rotation
+    T[:3, :3] = S.R_from_quat_xyzw((q.x, q.y, q.z, q.w))
+    T[:3, 3] = [tr.translation.x, tr.translation.y, tr.translation.z]
+    return T
+
+
+class _Skip(Exception):
+    """A message that is skipped; the text is the counted reason."""
+
+
+class LogReader:
+    """A validated log. Construct with ``open_log``."""
+
+    def __init__(self, path: str | Path, config: GvioConfig | None = None, topics: TopicsConfig | None = None) -> None:
+        self.path = Path(path)
+        self.config = config or GvioConfig()
+        self.topics = topics or self.config.topics
+        self.files = _mcap_files(self.path)
+        for f in self.files:
+            _check_magic(f)
+        self.problems: Counter[tuple[str, str]] = Counter()
+        self.problem_examples: list[str] = []
+        self._channels: dict[str, str] = {}  # topic -> message type
+        self.metadata_records: dict[str, dict[str, str]] = {}
+        self.indexed = True
+        self._topic_counts: dict[str, int] = {}
+        self._topic_span: dict[str, tuple[int, int]] = {}
+        for f in self.files:
+            self._read_summary(f)
+        if not self._channels:
+            raise LogError(f"{self.path}: contains no channels (no messages)")
+        self._check_topics()
+        self.calibration_problems: list[str] = []
+        self._calibration: Calibration | None = None
+
+    # ------------------------------------------------------------------ opening
+    def _read_summary(self, f: Path) -> None:
+        with open(f, "rb") as stream:
+            summary = None
+            try:
+                summary = SeekingReader(stream).get_summary()
+            except (McapError, ValueError, EOFError, OSError, KeyError) as e:  # truncated or corrupt footer
+                log.debug("%s: no usable summary: %s", f, e)
+            if summary is not None:
+                for ch in summary.channels.values():
+                    sch = summary.schemas.get(ch.schema_id)
+                    self._channels[ch.topic] = sch.name if sch else ""
+                if summary.statistics is not None:
+                    for cid, n in summary.statistics.channel_message_counts.items():
+                        topic = summary.channels[cid].topic
+                        self._topic_counts[topic] = self._topic_counts.get(topic, 0) + n
+                try:
+                    stream.seek(0)
+                    for md in SeekingReader(stream).iter_metadata():
+                        self.metadata_records[md.name] = dict(md.metadata)
+                except (McapError, ValueError, EOFError, OSError) as e:
+                    self._problem(self.path.name, "", f"metadata unreadable: {e}")
+                return
+            # No summary: stream the file once to learn channels and metadata.
+            self.indexed = False
+            self._problem(str(f), "", "no summary section (truncated or not finalised): reading sequentially")
+            stream.seek(0)
+            try:
+                for rec in NonSeekingReader(stream, validate_crcs=False).iter_messages():
+                    schema, channel, _msg = rec
+                    if channel.topic not in self._channels:
+                        self._channels[channel.topic] = schema.name if schema else ""
+                    self._topic_counts[channel.topic] = self._topic_counts.get(channel.topic, 0) + 1
+            except (McapError, ValueError, EOFError, OSError, KeyError, Exception) as e:  # noqa: BLE001 - record and keep what was read
+                self._problem(str(f), "", f"file ends in a broken record after the readable part ({type(e).__name__}): the rest is lost")
+            try:
+                stream.seek(0)
+                from mcap.records import Metadata
+
+                for rec in NonSeekingReader(stream, validate_crcs=False).iter_records():
+                    if isinstance(rec, Metadata):
+                        self.metadata_records[rec.name] = dict(rec.metadata)
+            except Exception:  # noqa: BLE001 - already reported above
+                pass
+
+    def _check_topics(self) -> None:
+        expected = {getattr(self.topics, field_name): (kind, types) for kind, (field_name, types) in KINDS.items()}
+        self._usable: dict[str, str] = {}  # kind -> topic
+        for topic, (kind, types) in expected.items():
+            if topic not in self._channels:
+                continue
+            got = self._channels[topic]
+            if got not in types:
+                self._problem(topic, "", f"has type {got!r}, expected {' or '.join(types)}: topic ignored")
+                continue
+            self._usable[kind] = topic
+        if not any(k in self._usable for k in MEASUREMENT_KINDS + ("image_raw",)):
+            have = ", ".join(f"{t} ({ty})" for t, ty in sorted(self._channels.items()))
+            want = ", ".join(f"{getattr(self.topics, KINDS[k][0])}" for k in MEASUREMENT_KINDS)
+            raise LogError(f"{self.path}: none of the expected topics ({want}) with the expected types; the log has: {have}")
+
+    def _problem(self, topic: str, index: int | str, reason: str) -> None:
+        key = (topic, reason)
+        first = key not in self.problems
+        self.problems[key] += 1
+        if first:
+            where = f"{self.path}: {topic}" + (f" message {index}" if index != "" else "")
+            text = f"{where}: {reason}"
+            if len(self.problem_examples) < MAX_EXAMPLES:
+                self.problem_examples.append(text)
+            log.warning("%s (further ones counted)", text)
+
+    # ------------------------------------------------------------------ metadata
+    @property
+    def metadata(self) -> dict[str, str]:
+        """The ``gvio`` metadata record (empty when the log has none)."""
+        return self.metadata_records.get(METADATA_NAME, {})
+
+    def metadata_float(self, key: str) -> float | None:
+        v = self.metadata.get(key)
+        if v is None:
+            return None
+        try:
+            x = float(v)
+        except ValueError:
+            self._problem("metadata", "", f"key {key!r} is not a number: {v!r}")
+            return None
+        return x if math.isfinite(x) else None
+
+    @property
+    def enu_origin(self) -> tuple[float, float, float] | None:
+        vals = [self.metadata_float(k) for k in ("enu_origin_lat_deg", "enu_origin_lon_deg", "enu_origin_alt_m")]
+        if any(v is None for v in vals):
+            return None
+        return (vals[0], vals[1], vals[2])  # type: ignore[return-value]
+
+    def has(self, kind: str) -> bool:
+        """Whether the log has a usable topic of this kind (imu, image, gnss, odom, ...)."""
+        if kind == "image":
+            return "image" in self._usable or "image_raw" in self._usable
+        return kind in self._usable
+
+    def summary(self) -> LogSummary:
+        topics = []
+        for topic, ty in sorted(self._channels.items()):
+            topics.append(TopicSummary(topic, ty, self._topic_counts.get(topic, 0), None, None))
+        return LogSummary(self.path, topics, dict(self.metadata_records), None, None, self.indexed)
+
+    # ------------------------------------------------------------------ raw iteration
+    def iter_raw(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
+        """Decoded ROS messages in log-time order (file order when the log has no index).
+
+        Messages that cannot be decoded are skipped and counted.
+        """
+        wanted = set(topics) if topics is not None else None
+        index: Counter[str] = Counter()
+        factory = DecoderFactory()
+        decoders: dict[int, Any] = {}
+        for f in self.files:
+            with open(f, "rb") as stream:
+                try:
+                    if self.indexed:
+                        reader = SeekingReader(stream, validate_crcs=False)
+                        it = reader.iter_messages(topics=list(wanted) if wanted is not None else None, log_time_order=True)
+                    else:
+                        it = NonSeekingReader(stream, validate_crcs=False).iter_messages()
+                    for schema, channel, message in it:
+                        topic = channel.topic
+                        if wanted is not None and topic not in wanted:
+                            continue
+                        i = index[topic]
+                        index[topic] += 1
+                        dec = decoders.get(channel.schema_id)
+                        if dec is None:
+                            if schema is None or channel.message_encoding != "cdr":
+                                self._problem(topic, i, f"message encoding {channel.message_encoding!r} is not cdr: skipped")
+                                continue
+                            try:
+                                dec = factory.decoder_for(channel.message_encoding, schema)
+                            except Exception as e:  # noqa: BLE001 - a broken schema is a counted skip
+                                self._problem(topic, i, f"schema {schema.name!r} cannot be parsed ({e}): skipped")
+                                continue
+                            if dec is None:
+                                self._problem(topic, i, f"no decoder for schema {schema.name!r}: skipped")
+                                continue
+                            decoders[channel.schema_id] = dec
+                        try:
+                            msg = dec(message.data)
+                        except Exception as e:  # noqa: BLE001 - corrupt payload is a counted skip
+                            self._problem(topic, i, f"cannot be decoded as {schema.name} ({type(e).__name__}): skipped")
+                            continue
+                        yield RawMessage(topic, schema.name, i, int(message.log_time), msg)
+                except (McapError, ValueError, EOFError, OSError, KeyError) as e:
+                    self._problem(str(f), "", f"reading stopped at a broken record ({type(e).__name__}: {e}); the rest is lost")
+                except Exception as e:  # noqa: BLE001 - e.g. zstd errors inside a damaged chunk
+                    self._problem(str(f), "", f"reading stopped at a damaged chunk ({type(e).__name__}: {e}); the rest is lost")
+
+    # ------------------------------------------------------------------ calibration
+    @property
+    def calibration(self) -> Calibration:
+        """Calibration from /tf_static, camera info, the Imu covariances, metadata and config defaults."""
+        if self._calibration is None:
+            self._calibration = self._read_calibration()
+        return self._calibration
+
+    def _read_calibration(self) -> Calibration:
+        cfg = self.config.calibration
+        fr = self.config.frames
+        T_body_camera: np.ndarray | None = None
+        p_body_gnss = np.array(cfg.p_body_gnss_m, dtype=float)
+        have_gnss_tf = False
+        camera: CameraIntrinsics | None = None
+        imu_msgs: list[Any] = []
+        imu_t: list[int] = []
+        topics = [self._usable[k] for k in ("tf_static", "camera_info", "imu") if k in self._usable]
+        for raw in self.iter_raw(topics):
+            if raw.topic == self._usable.get("tf_static"):
+                for tr in raw.msg.transforms:
+                    if tr.header.frame_id != fr.body:
+                        continue
+                    try:
+                        T = _transform_T(tr.transform)
+                    except ValueError as e:
+                        self._problem(raw.topic, raw.index, f"transform {fr.body}->{tr.child_frame_id}: {e}")
+                        continue
+                    if not np.all(np.isfinite(T)):
+                        self._problem(raw.topic, raw.index, f"transform {fr.body}->{tr.child_frame_id} has NaN/inf")
+                        continue
+                    if tr.child_frame_id == fr.camera:
+                        T_body_camera = T
+                    elif tr.child_frame_id == fr.gnss:
+                        p_body_gnss = T[:3, 3].copy()
+                        have_gnss_tf = True
+            elif raw.topic == self._usable.get("camera_info") and camera is None:
+                camera = self._camera_info(raw)
+            elif raw.topic == self._usable.get("imu") and len(imu_msgs) < 200:
+                imu_msgs.append(raw.msg)
+                imu_t.append(S.stamp_ns(raw.msg.header.stamp))
+            if camera is not None and len(imu_msgs) >= 200 and T_body_camera is not None and have_gnss_tf:
+                break
+        if "tf_static" not in self._usable:
+            self.calibration_problems.append(
+                f"{self.path}: no {self.topics.tf_static}: lever arm from the config {tuple(p_body_gnss)}, camera extrinsics unknown"
+            )
+        elif not have_gnss_tf:
+            self.calibration_problems.append(f"{self.path}: {self.topics.tf_static} lacks {fr.body}->{fr.gnss}: lever arm from the config")
+        if self.has("image") and T_body_camera is None:
+            self.calibration_problems.append(f"{self.path}: images but no {fr.body}->{fr.camera} transform in {self.topics.tf_static}")
+        if self.has("image") and camera is None:
+            self.calibration_problems.append(f"{self.path}: images but no usable {self.topics.camera_info}")
+        for p in self.calibration_problems:
+            self._problem("calibration", "", p.split(": ", 1)[-1])
+        rate = None
+        if len(imu_t) >= 3:
+            dt = np.diff(np.asarray(imu_t, dtype=np.int64))
+            dt = dt[dt > 0]
+            if dt.size:
+                rate = 1e9 / float(np.median(dt))
+        noise = self._imu_noise(imu_msgs, rate)
+        g = self.metadata_float("gravity_mps2") or cfg.gravity_mps2
+        return Calibration(
+            T_body_camera=T_body_camera if T_body_camera is not None else np.eye(4),
+            p_body_gnss_m=p_body_gnss,
+            camera=camera,
+            imu_noise=noise,
+            imu_rate_hz=rate,
+            gravity_mps2=g,
+        )
+
+    def _camera_info(self, raw: RawMessage) -> CameraIntrinsics | None:
+        m = raw.msg
+        k = list(m.k)
+        if len(k) != 9 or not _finite(*k) or k[0] <= 0 or k[4] <= 0 or m.width <= 0 or m.height <= 0:
+            self._problem(raw.topic, raw.index, "camera info with invalid K or size: ignored")
+            return None
+        d = tuple(float(x) for x in m.d)
+        model = m.distortion_model or "plumb_bob"
+        if model not in ("plumb_bob", "rational_polynomial") and any(d):
+            self._problem(raw.topic, raw.index, f"distortion model {model!r} not supported: treated as undistorted")
+            d = ()
+        d = (d + (0.0,) * 5)[: max(5, len(d))]
+        return CameraIntrinsics(int(m.width), int(m.height), k[0], k[4], k[2], k[5], "plumb_bob", d)
+
+    def _imu_noise(self, msgs: list[Any], rate_hz: float | None) -> ImuNoise:
+        cfg = self.config.calibration
+        gyro_nd = self.metadata_float("imu_gyro_noise_density_radps_rthz")
+        accel_nd = self.metadata_float("imu_accel_noise_density_mps2_rthz")
+        if (gyro_nd is None or accel_nd is None) and msgs and rate_hz:
+            g_var = float(msgs[0].angular_velocity_covariance[0])
+            a_var = float(msgs[0].linear_acceleration_covariance[0])
+            if gyro_nd is None and math.isfinite(g_var) and g_var > 0:
+                gyro_nd = math.sqrt(g_var / rate_hz)
+            if accel_nd is None and math.isfinite(a_var) and a_var > 0:
+                accel_nd = math.sqrt(a_var / rate_hz)
+        return ImuNoise(
+            gyro_noise_density_radps_rthz=gyro_nd or cfg.gyro_noise_density_radps_rthz,
+            accel_noise_density_mps2_rthz=accel_nd or cfg.accel_noise_density_mps2_rthz,
+            gyro_random_walk_radps2_rthz=self.metadata_float("imu_gyro_random_walk_radps2_rthz") or cfg.gyro_random_walk_radps2_rthz,
+            accel_random_walk_mps3_rthz=self.metadata_float("imu_accel_random_walk_mps3_rthz") or cfg.accel_random_walk_mps3_rthz,
+        )
+
+    # ------------------------------------------------------------------ measurements
+    def measurements(self, kinds: Iterable[str] = MEASUREMENT_KINDS) -> Iterator[Measurement]:
+        """Typed measurements of the given kinds, in log-time order.
+
+        ``image`` covers both the compressed and the raw image topic. Invalid messages are
+        skipped and counted in ``problems``.
+        """
+        kinds = set(kinds)
+        if "image" in kinds:
+            kinds.add("image_raw")
+        topic_kind = {self._usable[k]: k for k in kinds if k in self._usable}
+        last_t: dict[str, int] = {}
+        odom_frames: dict[str, int] = {}
+        for raw in self.iter_raw(topic_kind):
+            kind = topic_kind[raw.topic]
+            try:
+                m = self._convert(kind, raw, odom_frames)
+            except _Skip as e:
+                self._problem(raw.topic, raw.index, f"{e}: skipped")
+                continue
+            except (AttributeError, TypeError, ValueError, IndexError) as e:
+                self._problem(raw.topic, raw.index, f"malformed {raw.msgtype} ({type(e).__name__}: {_short(e)}): skipped")
+                continue
+            prev = last_t.get(raw.topic)
+            if prev is not None and m.t_ns <= prev:
+                what = "duplicate" if m.t_ns == prev else "backwards"
+                self._problem(raw.topic, raw.index, f"{what} header stamp: skipped")
+                continue
+            last_t[raw.topic] = m.t_ns
+            yield m
+
+    def _convert(self, kind: str, raw: RawMessage, odom_frames: dict[str, int]) -> Measurement:
+        m = raw.msg
+        t_ns = S.stamp_ns(m.header.stamp)
+        if kind == "imu":
+            w = _vec(m.angular_velocity)
+            a = _vec(m.linear_acceleration)
+            if not (np.all(np.isfinite(w)) and np.all(np.isfinite(a))):
+                raise _Skip("NaN or infinite angular_velocity/linear_acceleration")
+            return ImuSample(t_ns, w, a)
+        if kind == "gnss":
+            cov = np.asarray(m.position_covariance, dtype=float).reshape(3, 3)
+            # Status and covariance validity are judged by the estimator's gating (counted there);
+            # here only values that no consumer could use are dropped.
+            if not _finite(m.latitude, m.longitude, m.altitude):
+                raise _Skip("NaN or infinite latitude/longitude/altitude")
+            if not (-90.0 <= m.latitude <= 90.0 and -180.0 <= m.longitude <= 360.0):
+                raise _Skip(f"latitude/longitude out of range ({m.latitude}, {m.longitude})")
+            return GnssFix(t_ns, float(m.latitude), float(m.longitude), float(m.altitude), cov,
+                           int(m.status.status), int(m.position_covariance_type))
+        if kind in ("odom", "ground_truth"):
+            T = _pose_T(m.pose.pose)
+            if not np.all(np.isfinite(T)):
+                raise _Skip("NaN or infinite pose")
+            v_child = _vec(m.twist.twist.linear)
+            w_child = _vec(m.twist.twist.angular)
+            v_parent = T[:3, :3] @ v_child if np.all(np.isfinite(v_child)) else None
+            if kind == "ground_truth":
+                return GroundTruthPose(t_ns, T, v_parent, w_child if np.all(np.isfinite(w_child)) else None)
+            cov = np.asarray(m.pose.covariance, dtype=float).reshape(6, 6)
+            if not np.all(np.isfinite(cov)) or not np.any(cov):
+                cov = None
+            frame = m.header.frame_id
+            mt = _ODOM_SEGMENT.match(frame)
+            if mt:
+                seg = int(mt.group(2))
+            else:
+                seg = odom_frames.setdefault(frame, len(odom_frames))
+            failed = m.child_frame_id.endswith("_failed")
+            return OdometrySample(t_ns, T, seg, cov, v_parent, failed)
+        if kind == "image":
+            if m.format and "jpeg" not in m.format.lower() and "jpg" not in m.format.lower() and "png" not in m.format.lower():
+                raise _Skip(f"compressed format {m.format!r} not supported (jpeg, png)")
+            buf = np.frombuffer(bytes(m.data) if not isinstance(m.data, np.ndarray) else m.data, dtype=np.uint8)
+            img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) if buf.size else None
+            if img is None:
+                raise _Skip("image data cannot be decoded")
+            return CameraFrame(t_ns, img)
+        if kind == "image_raw":
+            return CameraFrame(t_ns, _raw_image_gray(m))
+        raise _Skip(f"unhandled kind {kind}")
+
+
+def _short(e: Exception, n: int = 120) -> str:
+    text = str(e)
+    return text if len(text) <= n else text[:n] + "..."
+
+
+def _raw_image_gray(m) -> np.ndarray:
+    enc = m.encoding.lower()
+    h, w, step = int(m.height), int(m.width), int(m.step)
+    data = np.frombuffer(m.data, dtype=np.uint8) if isinstance(m.data, (bytes, bytearray, memoryview)) else np.asarray(m.data, dtype=np.uint8)
+    channels = {"mono8": 1, "rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4}.get(enc)
+    if channels is None:
+        raise _Skip(f"image encoding {m.encoding!r} not supported (mono8, rgb8, bgr8)")
+    if h <= 0 or w <= 0 or step < w * channels or data.size < h * step:
+        raise _Skip(f"image size {w}x{h} step {step} does not match {data.size} bytes of data")
+    rows = data[: h * step].reshape(h, step)[:, : w * channels]
+    if channels == 1:
+        return np.ascontiguousarray(rows)
+    img = rows.reshape(h, w, channels)
+    code = {"rgb8": cv2.COLOR_RGB2GRAY, "bgr8": cv2.COLOR_BGR2GRAY, "rgba8": cv2.COLOR_RGBA2GRAY, "bgra8": cv2.COLOR_BGRA2GRAY}[enc]
+    return cv2.cvtColor(img, code)
+
+
+def open_log(path: str | Path, config: GvioConfig | None = None, topics: TopicsConfig | None = None) -> LogReader:
+    """Open and validate a log (MCAP file or ROS 2 bag directory); raises ``LogError``."""
+    return LogReader(path, config=config, topics=topics)
