@@ -32,8 +32,11 @@ class GnssGatingConfig(_Section):
     min_status: int = 0  # NavSatFix status >= this is a valid fix (paper's "status > 0")
     sigma_rms_threshold_m: float = Field(5.0, gt=0)
     chi2_confidence: float = Field(0.95, gt=0, lt=1)
-    chi2_window: int = Field(1, ge=1)  # p fixes -> 3p degrees of freedom
+    chi2_window: int = Field(5, ge=1)  # p fixes -> 3p degrees of freedom
     default_sigma_m: float = Field(2.0, gt=0)  # for zero/negative/unknown covariance
+    # chi-square on the innovation: S = R_fix + H P_pred H^T (True) or R_fix alone (paper, False)
+    use_prediction_covariance: bool = True
+    max_fix_to_odom_gap_s: float = Field(0.5, gt=0)  # a fix farther than this from odometry is dropped
 
 
 class FailureDetectionConfig(_Section):
@@ -42,6 +45,8 @@ class FailureDetectionConfig(_Section):
     max_translation_jump_m: float = Field(5.0, gt=0)
     max_vertical_jump_m: float = Field(1.0, gt=0)
     max_rotation_jump_deg: float = Field(50.0, gt=0)
+    max_speed_mps: float = Field(70.0, gt=0)  # implied speed between consecutive samples
+    recovery_s: float = Field(1.0, ge=0)  # healthy odometry needed before Phi returns to 1
 
 
 class GlobalFusionConfig(_Section):
@@ -49,6 +54,37 @@ class GlobalFusionConfig(_Section):
     huber_k: float = Field(1.345, gt=0)
     odom_sigma_translation_m: float = Field(0.1, gt=0)
     odom_sigma_rotation_rad: float = Field(0.01, gt=0)
+    # relative-factor sigmas grow with the distance between keyframes (drift per metre)
+    odom_sigma_translation_per_m: float = Field(0.01, ge=0)
+    odom_sigma_rotation_rad_per_m: float = Field(0.0005, ge=0)
+    # floors added to a source covariance (keeps a standing vehicle's factors well conditioned)
+    odom_min_sigma_translation_m: float = Field(0.005, ge=0)
+    odom_min_sigma_rotation_rad: float = Field(0.0005, ge=0)
+    # how to read the odometry's pose covariance: "absolute" (growing, dead-reckoning: the
+    # increment's covariance is the difference), "per-step" (each pose relative to the previous:
+    # they add up), "auto" (absolute when the difference is positive definite, else per-step),
+    # "ignore" (the sigmas below)
+    odom_covariance: Literal["auto", "absolute", "per-step", "ignore"] = "auto"
+    keyframe_interval_s: float = Field(0.2, gt=0)
+    keyframe_distance_m: float = Field(3.0, gt=0)
+    keyframe_rotation_deg: float = Field(10.0, gt=0)
+    smoother_lag_s: float = Field(30.0, gt=0)  # fixed-lag window; older keyframes are marginalised
+    relinearize_threshold: float = Field(0.05, gt=0)
+    relinearize_skip: int = Field(1, ge=1)  # ISAM2 relinearisation check every n updates
+    # ISAM2 linear solver: Cholesky threw IndeterminantLinearSystem ~7 times on urban_loop (stops)
+    factorization: Literal["CHOLESKY", "QR"] = "QR"
+    align_min_distance_m: float = Field(20.0, gt=0)  # travel before the first yaw estimate
+    align_min_fixes: int = Field(5, ge=3)
+    gnss_timeout_s: float = Field(2.0, gt=0)  # Psi -> 0 without an accepted fix for this long
+    psi_recover_fixes: int = Field(3, ge=1)  # consecutive accepted fixes before Psi -> 1
+    max_extrapolation_s: float = Field(0.3, ge=0)  # a fix may lie this far past the last odometry
+    min_course_speed_mps: float = Field(1.5, ge=0)  # GNSS course used for heading above this
+    reanchor_after_s: float = Field(12.0, gt=0)  # consistent chi2 rejections this long: we are wrong, re-anchor
+    reanchor_sigma_m: float = Field(3.0, gt=0)  # prior on the first keyframe of a new segment
+    reanchor_sigma_yaw_rad: float = Field(0.2, gt=0)
+    reanchor_sigma_tilt_rad: float = Field(0.05, gt=0)
+    use_imu_gravity: bool = True  # roll/pitch of the odometry frame from static accelerometer data
+    covariance_every_n_keyframes: int = Field(1, ge=1)
     gating: GnssGatingConfig = Field(default_factory=GnssGatingConfig)
     failure: FailureDetectionConfig = Field(default_factory=FailureDetectionConfig)
 
@@ -67,11 +103,13 @@ class VioConfig(_Section):
     klt_max_iterations: int = Field(30, ge=1)
     klt_epsilon: float = Field(0.01, gt=0)
     fb_max_error_px: float = Field(0.5, gt=0)  # forward-backward KLT round-trip error
+    fb_pyramid_levels: int = Field(1, ge=0, le=6)  # backward pass starts at the true answer
+    detect_max_width_px: int = Field(640, ge=64)  # corners detected on a pyrDown image this wide
     ransac_confidence: float = Field(0.99, gt=0, lt=1)
     virtual_focal_px: float = Field(460.0, gt=0)  # VINS-Mono virtual pinhole for RANSAC/parallax
     keyframe_min_tracked: int = Field(40, ge=0)  # fewer tracked features -> keyframe
     min_features_ok: int = Field(10, ge=0)  # fewer -> status "too_few_features"
-    use_clahe: bool = True
+    use_clahe: bool = False  # CLAHE as VINS-Mono; off: measured better tracks, -3 ms (docs)
     clahe_clip_limit: float = Field(3.0, gt=0)
     clahe_tile_grid: int = Field(8, ge=1)
     min_image_size_px: int = Field(32, ge=8)
@@ -97,6 +135,61 @@ class VioConfig(_Section):
     static_accel_bias_prior_mps2: float = Field(0.1, gt=0)  # horizontal (unobservable) part
     static_gyro_bias_prior_radps: float = Field(1.0e-3, gt=0)  # turn-on bias, for gyrocompassing
     static_max_yaw_sigma_deg: float = Field(10.0, gt=0)
+    static_max_gravity_mismatch_mps2: float = Field(0.5, gt=0)  # | |mean accel| - g | above: flagged
+    static_max_duration_s: float = Field(60.0, gt=0)  # keep at most the newest this long
+
+    # --- back-end: SfM, alignment, sliding window, failure handling (estimator/vio/{sfm,alignment,window,vio}.py) ---
+    pixel_sigma_px: float = Field(1.0, gt=0)  # reprojection noise of the projection factors
+    huber_k: float = Field(1.345, gt=0)  # Huber threshold on whitened reprojection residuals
+    init_window_keyframes: int = Field(10, ge=4)  # keyframes in the SfM + alignment window
+    init_min_correspondences: int = Field(20, ge=8)
+    init_min_span_s: float = Field(0.8, ge=0)  # the init window must span at least this long
+    init_estimate_accel_bias: bool = False  # solve delta b_a in Eq. 16 (prior toward the seed)
+    init_accel_bias_prior_weight: float = Field(1.0, gt=0)
+    init_gyro_rotation_sigma_rad: float = Field(2.0e-3, gt=0)  # gyro rotation priors in the SfM BA
+    sfm_ba_iterations: int = Field(10, ge=1)
+    init_position_sigma_m: float = Field(0.02, gt=0)  # weights of the alignment rows (Eq. 16)
+    init_velocity_sigma_mps: float = Field(0.02, gt=0)
+    gravity_prior_min_sigma_rad: float = Field(0.005, gt=0)  # floor on the stage-1 tilt sigma
+    gravity_prior_vio_sigma_rad: float = Field(0.02, gt=0)  # tilt from the previous segment
+    gravity_prior_max_age_s: float = Field(30.0, gt=0)  # older gravity references are not used
+    init_ba_iterations: int = Field(10, ge=0)  # LM visual-inertial BA of the first window (0: ISAM2 only)
+    init_smoother_iterations: int = Field(3, ge=0)  # ISAM2 iterations instead, when the LM is off
+    init_prior_rot_sigma_rad: float = Field(1.0e-3, gt=0)
+    init_prior_pos_sigma_m: float = Field(1.0e-3, gt=0)
+    init_prior_vel_sigma_mps: float = Field(1.0, gt=0)
+    init_prior_accel_bias_sigma_mps2: float = Field(0.1, gt=0)
+    init_prior_gyro_bias_sigma_radps: float = Field(0.01, gt=0)
+    smoother_type: Literal["incremental", "batch"] = "incremental"  # gtsam fixed-lag smoother
+    batch_smoother_iterations: int = Field(5, ge=1)
+    smoother_relinearize_threshold: float = Field(0.01, gt=0)
+    smoother_factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
+    smoother_extra_iterations: int = Field(1, ge=0)  # extra ISAM2 iterations per keyframe
+    landmark_prior_sigma_m: float = Field(1.0, gt=0)  # weak prior on insertion (floor) ...
+    landmark_prior_depth_fraction: float = Field(0.5, gt=0)  # ... or this fraction of the depth
+    min_landmark_observations: int = Field(3, ge=2)
+    max_window_landmarks: int = Field(120, ge=10)  # cap on landmarks in the window (cost)
+    min_triangulation_angle_deg: float = Field(1.0, gt=0)
+    min_landmark_depth_m: float = Field(0.5, gt=0)
+    max_landmark_depth_m: float = Field(150.0, gt=0)
+    max_triangulation_error_px: float = Field(3.0, gt=0)
+    outlier_gate_px: float = Field(8.0, gt=0)  # observation vs IMU-predicted reprojection: not used
+    outlier_reprojection_px: float = Field(3.0, gt=0)  # after the update: landmark rejected
+    max_keyframe_interval_s: float = Field(0.5, gt=0)  # force a keyframe after this long
+    keyframe_min_common_tracks: int = Field(20, ge=0)  # fewer tracks shared with the last keyframe
+    keyframe_min_interval_s: float = Field(0.15, ge=0)  # back-end keyframes at most this often
+    covariance_every_n_keyframes: int = Field(10, ge=1)  # marginal covariance refresh (cost)
+    # failure detection (VINS-Mono's live thresholds as defaults)
+    fail_max_accel_bias_mps2: float = Field(2.5, gt=0)
+    fail_max_gyro_bias_radps: float = Field(1.0, gt=0)
+    fail_translation_jump_m: float = Field(5.0, gt=0)  # solved pose vs IMU prediction
+    fail_vertical_jump_m: float = Field(1.0, gt=0)
+    fail_rotation_jump_deg: float = Field(50.0, gt=0)
+    fail_max_speed_mps: float = Field(70.0, gt=0)
+    fail_min_tracked_landmarks: int = Field(8, ge=0)  # fewer in a keyframe counts as "too few"
+    fail_too_few_keyframes: int = Field(2, ge=1)  # consecutive keyframes with too few -> failure
+    fail_max_imu_gap_s: float = Field(0.5, gt=0)  # a longer IMU gap while tracking -> failure
+    fail_max_propagation_s: float = Field(1.0, gt=0)  # IMU-only output longer than this -> failure
 
 
 class EstimatorConfig(_Section):

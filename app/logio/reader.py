@@ -8,9 +8,13 @@ cannot be used at all raises ``LogError`` naming the file and what is wrong.
 """
 from __future__ import annotations
 
+import contextlib
+import heapq
+import io
 import logging
 import math
 import re
+import struct
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -20,8 +24,11 @@ from typing import Any
 import cv2
 import numpy as np
 import yaml
-from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, SeekingReader
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Message, MessageIndex, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, breakup_chunk
 from mcap_ros2.decoder import DecoderFactory
 
 from app.config import GvioConfig, TopicsConfig
@@ -110,7 +117,8 @@ def _mcap_files(path: Path) -> list[Path]:
         if not files:
             files = sorted(path.glob("*.mcap"))
         if not files:
-            raise LogError(f"{path}: a directory without .mcap files (expected a ROS 2 bag with MCAP storage)")
+            hint = ": it is a sqlite3 bag, convert it with `gvio import`" if list(path.glob("*.db3")) else ""
+            raise LogError(f"{path}: a directory without .mcap files (expected a ROS 2 bag with MCAP storage){hint}")
         missing = [f for f in files if not f.exists()]
         if missing:
             raise LogError(f"{path}: metadata.yaml lists {missing[0].name}, which does not exist")
@@ -157,6 +165,138 @@ def _transform_T(tr) -> np.ndarray:
     return T
 
 
+# ---------------------------------------------------------------------- damage-tolerant MCAP access
+# The mcap library stops at the first broken record and, for an unindexed file, sorts all
+# messages before yielding any, so a truncated file yields nothing. These two readers keep
+# every intact chunk: a damaged chunk (CRC mismatch, undecompressable, bad record) is skipped
+# and recorded in ``damage`` with its byte offset; a truncated end is recorded and reading stops.
+_HEAD = struct.Struct("<BQ")
+
+
+def _chunk_records(body: bytes) -> list[Any]:
+    chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+    return breakup_chunk(chunk, validate_crc=True)
+
+
+def _damage_text(what: Exception) -> str:
+    if isinstance(what, CRCValidationError):
+        return "CRC mismatch (corrupt data)"
+    return f"{type(what).__name__}: {what}" if str(what) else type(what).__name__
+
+
+def _scan_records(f: Path, stream, damage: dict[tuple[str, int], str]) -> Iterator[Any]:
+    """Linear scan: yields Metadata records and ``(schema, channel, message)`` in file order."""
+    size = f.stat().st_size
+    schemas: dict[int, Any] = {}
+    channels: dict[int, Any] = {}
+    stream.seek(len(MCAP_MAGIC))
+    pos = len(MCAP_MAGIC)
+    while True:
+        head = stream.read(_HEAD.size)
+        if len(head) < _HEAD.size:
+            damage[(str(f), pos)] = f"truncated at byte {pos} of {size} (no footer): the data after it is lost"
+            return
+        opcode, length = _HEAD.unpack(head)
+        if length > size - pos - _HEAD.size:
+            damage[(str(f), pos)] = (f"truncated: the record at byte {pos} (opcode 0x{opcode:02x}, {length} bytes) "
+                                     f"runs past the end of the file ({size} bytes): it and the rest are lost")
+            return
+        body = stream.read(length)
+        here = pos
+        pos += _HEAD.size + length
+        try:
+            if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                return
+            if opcode == Opcode.CHUNK:
+                try:
+                    records = _chunk_records(body)
+                except Exception as e:  # noqa: BLE001 - skip the damaged chunk, keep the others
+                    damage[(str(f), here)] = f"chunk at byte {here}: {_damage_text(e)}: its messages are skipped"
+                    continue
+            else:
+                rs = ReadDataStream(io.BytesIO(body))
+                if opcode == Opcode.SCHEMA:
+                    records = [Schema.read(rs)]
+                elif opcode == Opcode.CHANNEL:
+                    records = [Channel.read(rs)]
+                elif opcode == Opcode.MESSAGE:
+                    records = [Message.read(rs, length)]
+                elif opcode == Opcode.METADATA:
+                    records = [Metadata.read(rs)]
+                else:
+                    continue
+        except Exception as e:  # noqa: BLE001 - one unreadable record is skipped
+            damage[(str(f), here)] = f"record at byte {here} (opcode 0x{opcode:02x}) unreadable ({_damage_text(e)}): skipped"
+            continue
+        for rec in records:
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Metadata):
+                yield rec
+            elif isinstance(rec, Message):
+                ch = channels.get(rec.channel_id)
+                if ch is None:
+                    damage[(str(f), here)] = f"message at byte {here} refers to unknown channel {rec.channel_id}: skipped"
+                    continue
+                yield schemas.get(ch.schema_id), ch, rec
+
+
+def _message_index_count(stream, offset: int) -> int:
+    try:
+        stream.seek(offset)
+        head = stream.read(_HEAD.size)
+        opcode, length = _HEAD.unpack(head)
+        if opcode != Opcode.MESSAGE_INDEX:
+            return 0
+        return len(MessageIndex.read(ReadDataStream(io.BytesIO(stream.read(length)))).records)
+    except Exception:  # noqa: BLE001 - the count is only for message numbering
+        return 0
+
+
+def _iter_indexed(f: Path, stream, summary, wanted: set[str] | None,
+                  damage: dict[tuple[str, int], str]) -> Iterator[tuple[Any, Any, Any, int]]:
+    """Messages of an indexed file in log-time order (ties in file order), chunk by chunk."""
+    chans = summary.channels
+    heap: list[tuple[int, int, int, Any]] = []
+    for ci in summary.chunk_indexes:
+        ids = list(ci.message_index_offsets)
+        if wanted is not None and ids and not any(c in chans and chans[c].topic in wanted for c in ids):
+            continue
+        heap.append((ci.message_start_time, ci.chunk_start_offset, -1, ci))
+    heapq.heapify(heap)
+    while heap:
+        _t, _off, idx, item = heapq.heappop(heap)
+        if idx >= 0:
+            ch = chans[item.channel_id]
+            yield summary.schemas.get(ch.schema_id), ch, item, 0
+            continue
+        ci = item
+        try:
+            stream.seek(ci.chunk_start_offset)
+            head = stream.read(_HEAD.size)
+            opcode, length = _HEAD.unpack(head)
+            if opcode != Opcode.CHUNK or length != ci.chunk_length - _HEAD.size:
+                raise ValueError(f"no chunk record where the index points (opcode 0x{opcode:02x})")
+            records = _chunk_records(stream.read(length))
+        except Exception as e:  # noqa: BLE001 - skip the damaged chunk, keep the others
+            damage[(str(f), ci.chunk_start_offset)] = (
+                f"chunk at byte {ci.chunk_start_offset} (log time {ci.message_start_time * 1e-9:.3f}-"
+                f"{ci.message_end_time * 1e-9:.3f} s): {_damage_text(e)}: its messages are skipped")
+            for cid, moff in ci.message_index_offsets.items():
+                if cid in chans and (wanted is None or chans[cid].topic in wanted):
+                    n = _message_index_count(stream, moff)
+                    if n:
+                        yield None, chans[cid], None, n
+            continue
+        for i, rec in enumerate(records):
+            if isinstance(rec, Message) and rec.channel_id in chans:
+                if wanted is not None and chans[rec.channel_id].topic not in wanted:
+                    continue
+                heapq.heappush(heap, (rec.log_time, ci.chunk_start_offset, i, rec))
+
+
 class _Skip(Exception):
     """A message that is skipped; the text is the counted reason."""
 
@@ -178,9 +318,16 @@ class LogReader:
         self.indexed = True
         self._topic_counts: dict[str, int] = {}
         self._topic_span: dict[str, tuple[int, int]] = {}
+        self._summaries: dict[Path, Any] = {}
+        self._damage: dict[tuple[str, int], str] = {}  # (file, byte offset) -> what is wrong there
+        self._damage_reported: set[tuple[str, int]] = set()
         for f in self.files:
             self._read_summary(f)
+        self._report_damage()
         if not self._channels:
+            if self._damage:
+                first = next(iter(self._damage.values()))
+                raise LogError(f"{self.path}: no readable message: {first}")
             raise LogError(f"{self.path}: contains no channels (no messages)")
         self._check_topics()
         self.calibration_problems: list[str] = []
@@ -192,44 +339,43 @@ class LogReader:
             summary = None
             try:
                 summary = SeekingReader(stream).get_summary()
-            except (McapError, ValueError, EOFError, OSError, KeyError) as e:  # truncated or corrupt footer
+            except Exception as e:  # noqa: BLE001 - truncated or corrupt footer/summary: read sequentially
                 log.debug("%s: no usable summary: %s", f, e)
-            if summary is not None:
+            if summary is not None and summary.chunk_indexes:
+                self._summaries[f] = summary
                 for ch in summary.channels.values():
                     sch = summary.schemas.get(ch.schema_id)
                     self._channels[ch.topic] = sch.name if sch else ""
                 if summary.statistics is not None:
                     for cid, n in summary.statistics.channel_message_counts.items():
-                        topic = summary.channels[cid].topic
-                        self._topic_counts[topic] = self._topic_counts.get(topic, 0) + n
+                        if cid in summary.channels:
+                            topic = summary.channels[cid].topic
+                            self._topic_counts[topic] = self._topic_counts.get(topic, 0) + n
                 try:
                     stream.seek(0)
                     for md in SeekingReader(stream).iter_metadata():
                         self.metadata_records[md.name] = dict(md.metadata)
-                except (McapError, ValueError, EOFError, OSError) as e:
-                    self._problem(self.path.name, "", f"metadata unreadable: {e}")
+                except Exception as e:  # noqa: BLE001 - a damaged metadata record is a counted problem
+                    self._problem(str(f), "", f"metadata record unreadable ({type(e).__name__}: {e})")
                 return
-            # No summary: stream the file once to learn channels and metadata.
+            # No summary (or no chunk index): scan the file once to learn channels and metadata.
             self.indexed = False
-            self._problem(str(f), "", "no summary section (truncated or not finalised): reading sequentially")
-            stream.seek(0)
-            try:
-                for rec in NonSeekingReader(stream, validate_crcs=False).iter_messages():
+            if summary is None:
+                self._problem(str(f), "", "no summary section (truncated or not finalised): reading sequentially")
+            for rec in _scan_records(f, stream, self._damage):
+                if isinstance(rec, Metadata):
+                    self.metadata_records[rec.name] = dict(rec.metadata)
+                elif isinstance(rec, tuple):
                     schema, channel, _msg = rec
                     if channel.topic not in self._channels:
                         self._channels[channel.topic] = schema.name if schema else ""
                     self._topic_counts[channel.topic] = self._topic_counts.get(channel.topic, 0) + 1
-            except (McapError, ValueError, EOFError, OSError, KeyError, Exception) as e:  # noqa: BLE001 - record and keep what was read
-                self._problem(str(f), "", f"file ends in a broken record after the readable part ({type(e).__name__}): the rest is lost")
-            try:
-                stream.seek(0)
-                from mcap.records import Metadata
 
-                for rec in NonSeekingReader(stream, validate_crcs=False).iter_records():
-                    if isinstance(rec, Metadata):
-                        self.metadata_records[rec.name] = dict(rec.metadata)
-            except Exception:  # noqa: BLE001 - already reported above
-                pass
+    def _report_damage(self) -> None:
+        for key, text in self._damage.items():
+            if key not in self._damage_reported:
+                self._damage_reported.add(key)
+                self._problem(key[0], "", text)
 
     def _check_topics(self) -> None:
         expected = {getattr(self.topics, field_name): (kind, types) for kind, (field_name, types) in KINDS.items()}
@@ -252,7 +398,8 @@ class LogReader:
         first = key not in self.problems
         self.problems[key] += 1
         if first:
-            where = f"{self.path}: {topic}" + (f" message {index}" if index != "" else "")
+            where = str(self.path) if topic in ("", str(self.path)) else f"{self.path}: {topic}"
+            where += f" message {index}" if index != "" else ""
             text = f"{where}: {reason}"
             if len(self.problem_examples) < MAX_EXAMPLES:
                 self.problem_examples.append(text)
@@ -295,53 +442,87 @@ class LogReader:
         return LogSummary(self.path, topics, dict(self.metadata_records), None, None, self.indexed)
 
     # ------------------------------------------------------------------ raw iteration
+    def iter_raw_undecoded(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, str, int, int, bytes]]:
+        """``(topic, msgtype, index, log_time_ns, cdr_bytes)`` without decoding, in log-time order.
+
+        Cheap: for counting, rates and gaps on image topics. Damaged chunks are skipped and counted.
+        """
+        wanted = set(topics) if topics is not None else None
+        index: Counter[str] = Counter()
+        for f in self.files:
+            for schema, channel, message, lost in self._iter_file(f, wanted):
+                if message is None:  # messages lost in a damaged chunk keep their index numbers
+                    index[channel.topic] += lost
+                    continue
+                i = index[channel.topic]
+                index[channel.topic] += 1
+                yield channel.topic, (schema.name if schema else ""), i, int(message.log_time), message.data
+        self._report_damage()
+
     def iter_raw(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
         """Decoded ROS messages in log-time order (file order when the log has no index).
 
-        Messages that cannot be decoded are skipped and counted.
+        Messages that cannot be decoded are skipped and counted; so are damaged chunks (CRC
+        mismatch, undecompressable) and a truncated end of file.
         """
         wanted = set(topics) if topics is not None else None
         index: Counter[str] = Counter()
         factory = DecoderFactory()
-        decoders: dict[int, Any] = {}
-        for f in self.files:
-            with open(f, "rb") as stream:
-                try:
-                    if self.indexed:
-                        reader = SeekingReader(stream, validate_crcs=False)
-                        it = reader.iter_messages(topics=list(wanted) if wanted is not None else None, log_time_order=True)
+        decoders: dict[tuple[int, int], Any] = {}
+        bad_channels: dict[tuple[int, int], str] = {}
+        for fi, f in enumerate(self.files):
+            for schema, channel, message, lost in self._iter_file(f, wanted):
+                topic = channel.topic
+                if message is None:
+                    index[topic] += lost
+                    continue
+                i = index[topic]
+                index[topic] += 1
+                key = (fi, channel.id)
+                if key in bad_channels:
+                    self._problem(topic, i, bad_channels[key])
+                    continue
+                dec = decoders.get(key)
+                if dec is None:
+                    reason = None
+                    if schema is None or channel.message_encoding != "cdr":
+                        reason = f"message encoding {channel.message_encoding!r} is not cdr: skipped"
                     else:
-                        it = NonSeekingReader(stream, validate_crcs=False).iter_messages()
-                    for schema, channel, message in it:
-                        topic = channel.topic
-                        if wanted is not None and topic not in wanted:
-                            continue
-                        i = index[topic]
-                        index[topic] += 1
-                        dec = decoders.get(channel.schema_id)
-                        if dec is None:
-                            if schema is None or channel.message_encoding != "cdr":
-                                self._problem(topic, i, f"message encoding {channel.message_encoding!r} is not cdr: skipped")
-                                continue
-                            try:
-                                dec = factory.decoder_for(channel.message_encoding, schema)
-                            except Exception as e:  # noqa: BLE001 - a broken schema is a counted skip
-                                self._problem(topic, i, f"schema {schema.name!r} cannot be parsed ({e}): skipped")
-                                continue
-                            if dec is None:
-                                self._problem(topic, i, f"no decoder for schema {schema.name!r}: skipped")
-                                continue
-                            decoders[channel.schema_id] = dec
                         try:
-                            msg = dec(message.data)
-                        except Exception as e:  # noqa: BLE001 - corrupt payload is a counted skip
-                            self._problem(topic, i, f"cannot be decoded as {schema.name} ({type(e).__name__}): skipped")
-                            continue
-                        yield RawMessage(topic, schema.name, i, int(message.log_time), msg)
-                except (McapError, ValueError, EOFError, OSError, KeyError) as e:
-                    self._problem(str(f), "", f"reading stopped at a broken record ({type(e).__name__}: {e}); the rest is lost")
-                except Exception as e:  # noqa: BLE001 - e.g. zstd errors inside a damaged chunk
-                    self._problem(str(f), "", f"reading stopped at a damaged chunk ({type(e).__name__}: {e}); the rest is lost")
+                            with contextlib.redirect_stderr(io.StringIO()):  # mcap_ros2 prints parse errors
+                                dec = factory.decoder_for(channel.message_encoding, schema)
+                        except Exception as e:  # noqa: BLE001 - a broken schema is a counted skip
+                            reason = f"schema {schema.name!r} cannot be parsed ({type(e).__name__}: {str(e)[:120]}): skipped"
+                        if dec is None and reason is None:
+                            reason = f"no decoder for schema {schema.name!r}: skipped"
+                    if reason is not None:
+                        bad_channels[key] = reason
+                        self._problem(topic, i, reason)
+                        continue
+                    decoders[key] = dec
+                try:
+                    msg = dec(message.data)
+                except Exception as e:  # noqa: BLE001 - corrupt payload is a counted skip
+                    self._problem(topic, i, f"cannot be decoded as {schema.name} ({type(e).__name__}): skipped")
+                    continue
+                yield RawMessage(topic, schema.name, i, int(message.log_time), msg)
+            self._report_damage()
+
+    def _iter_file(self, f: Path, wanted: set[str] | None) -> Iterator[tuple[Any, Any, Any, int]]:
+        """``(schema, channel, message, 0)`` per message; ``(None, channel, None, n)`` for n lost ones."""
+        try:
+            stream = open(f, "rb")
+        except OSError as e:
+            self._damage[(str(f), -1)] = f"cannot open: {e.strerror}"
+            return
+        with stream:
+            summary = self._summaries.get(f)
+            if summary is None:
+                for rec in _scan_records(f, stream, self._damage):
+                    if isinstance(rec, tuple) and (wanted is None or rec[1].topic in wanted):
+                        yield rec[0], rec[1], rec[2], 0
+                return
+            yield from _iter_indexed(f, stream, summary, wanted, self._damage)
 
     # ------------------------------------------------------------------ calibration
     @property
@@ -362,28 +543,32 @@ class LogReader:
         imu_t: list[int] = []
         topics = [self._usable[k] for k in ("tf_static", "camera_info", "imu") if k in self._usable]
         for raw in self.iter_raw(topics):
-            if raw.topic == self._usable.get("tf_static"):
-                for tr in raw.msg.transforms:
-                    if tr.header.frame_id != fr.body:
-                        continue
-                    try:
-                        T = _transform_T(tr.transform)
-                    except ValueError as e:
-                        self._problem(raw.topic, raw.index, f"transform {fr.body}->{tr.child_frame_id}: {e}")
-                        continue
-                    if not np.all(np.isfinite(T)):
-                        self._problem(raw.topic, raw.index, f"transform {fr.body}->{tr.child_frame_id} has NaN/inf")
-                        continue
-                    if tr.child_frame_id == fr.camera:
-                        T_body_camera = T
-                    elif tr.child_frame_id == fr.gnss:
-                        p_body_gnss = T[:3, 3].copy()
-                        have_gnss_tf = True
-            elif raw.topic == self._usable.get("camera_info") and camera is None:
-                camera = self._camera_info(raw)
-            elif raw.topic == self._usable.get("imu") and len(imu_msgs) < 200:
-                imu_msgs.append(raw.msg)
-                imu_t.append(S.stamp_ns(raw.msg.header.stamp))
+            try:
+                if raw.topic == self._usable.get("tf_static"):
+                    for tr in raw.msg.transforms:
+                        if tr.header.frame_id != fr.body:
+                            continue
+                        try:
+                            T = _transform_T(tr.transform)
+                        except ValueError as e:
+                            self._problem(raw.topic, raw.index, f"transform {fr.body}->{tr.child_frame_id}: {e}")
+                            continue
+                        if not np.all(np.isfinite(T)):
+                            self._problem(raw.topic, raw.index, f"transform {fr.body}->{tr.child_frame_id} has NaN/inf")
+                            continue
+                        if tr.child_frame_id == fr.camera:
+                            T_body_camera = T
+                        elif tr.child_frame_id == fr.gnss:
+                            p_body_gnss = T[:3, 3].copy()
+                            have_gnss_tf = True
+                elif raw.topic == self._usable.get("camera_info") and camera is None:
+                    camera = self._camera_info(raw)
+                elif raw.topic == self._usable.get("imu") and len(imu_msgs) < 200:
+                    imu_msgs.append(raw.msg)
+                    imu_t.append(S.stamp_ns(raw.msg.header.stamp))
+            except (AttributeError, TypeError, ValueError, IndexError) as e:  # a schema without the expected fields
+                self._problem(raw.topic, raw.index, f"malformed {raw.msgtype} ({type(e).__name__}: {e}): ignored")
+                continue
             if camera is not None and len(imu_msgs) >= 200 and T_body_camera is not None and have_gnss_tf:
                 break
         if "tf_static" not in self._usable:
@@ -429,13 +614,21 @@ class LogReader:
         d = (d + (0.0,) * 5)[: max(5, len(d))]
         return CameraIntrinsics(int(m.width), int(m.height), k[0], k[4], k[2], k[5], "plumb_bob", d)
 
+    def _imu_meta(self, name: str) -> float | None:
+        """An IMU noise figure from the metadata, under ``imu_<name>`` or ``<name>``."""
+        v = self.metadata_float("imu_" + name)
+        return v if v is not None else self.metadata_float(name)
+
     def _imu_noise(self, msgs: list[Any], rate_hz: float | None) -> ImuNoise:
         cfg = self.config.calibration
-        gyro_nd = self.metadata_float("imu_gyro_noise_density_radps_rthz")
-        accel_nd = self.metadata_float("imu_accel_noise_density_mps2_rthz")
+        gyro_nd = self._imu_meta("gyro_noise_density_radps_rthz")
+        accel_nd = self._imu_meta("accel_noise_density_mps2_rthz")
         if (gyro_nd is None or accel_nd is None) and msgs and rate_hz:
-            g_var = float(msgs[0].angular_velocity_covariance[0])
-            a_var = float(msgs[0].linear_acceleration_covariance[0])
+            try:
+                g_var = float(msgs[0].angular_velocity_covariance[0])
+                a_var = float(msgs[0].linear_acceleration_covariance[0])
+            except (AttributeError, TypeError, ValueError, IndexError):
+                g_var = a_var = float("nan")
             if gyro_nd is None and math.isfinite(g_var) and g_var > 0:
                 gyro_nd = math.sqrt(g_var / rate_hz)
             if accel_nd is None and math.isfinite(a_var) and a_var > 0:
@@ -443,8 +636,8 @@ class LogReader:
         return ImuNoise(
             gyro_noise_density_radps_rthz=gyro_nd or cfg.gyro_noise_density_radps_rthz,
             accel_noise_density_mps2_rthz=accel_nd or cfg.accel_noise_density_mps2_rthz,
-            gyro_random_walk_radps2_rthz=self.metadata_float("imu_gyro_random_walk_radps2_rthz") or cfg.gyro_random_walk_radps2_rthz,
-            accel_random_walk_mps3_rthz=self.metadata_float("imu_accel_random_walk_mps3_rthz") or cfg.accel_random_walk_mps3_rthz,
+            gyro_random_walk_radps2_rthz=self._imu_meta("gyro_random_walk_radps2_rthz") or cfg.gyro_random_walk_radps2_rthz,
+            accel_random_walk_mps3_rthz=self._imu_meta("accel_random_walk_mps3_rthz") or cfg.accel_random_walk_mps3_rthz,
         )
 
     # ------------------------------------------------------------------ measurements
