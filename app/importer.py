@@ -155,9 +155,26 @@ def detect_format(src: Path) -> str:
     raise UserError(f"{src}: cannot tell the format (not a .bag, ROS 2 bag, comma2k19 segment or KITTI clip): use --format")
 
 
-def command_line(argv: list[str] | None = None) -> str:
-    """The import command as typed (for the metadata record)."""
-    return "gvio " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+def command_line(args: argparse.Namespace) -> str:
+    """The import command, rebuilt from the parsed arguments (for the metadata record).
+
+    Built from ``args`` rather than ``sys.argv`` so that it is the same however the command is
+    invoked (console script, ``app.cli.main([...])``, tests).
+    """
+    parts = ["gvio", "import", str(args.source), str(args.out)]
+    for key, value in sorted(vars(args).items()):
+        if key in ("source", "out", "command", "verbose", "no_progress") or key.startswith("_"):
+            continue
+        if value is None or value is False or value == []:
+            continue
+        flag = "--" + key.replace("_", "-")
+        if value is True:
+            parts.append(flag)
+        elif isinstance(value, list):
+            parts += [x for v in value for x in (flag, str(v))]
+        else:
+            parts += [flag, str(value)]
+    return " ".join(shlex.quote(p) for p in parts)
 
 
 def file_digest(path: Path) -> str:
@@ -183,7 +200,7 @@ def main(args: argparse.Namespace) -> int:
     if not out.parent.exists():
         raise UserError(f"{out.parent}: output directory does not exist")
     fmt = detect_format(src) if args.format == "auto" else args.format
-    cmd = command_line()
+    cmd = command_line(args)
     progress = not args.no_progress
     if fmt == "rosbag":
         report = import_rosbag(

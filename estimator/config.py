@@ -65,10 +65,10 @@ class GlobalFusionConfig(_Section):
     # they add up), "auto" (absolute when the difference is positive definite, else per-step),
     # "ignore" (the sigmas below)
     odom_covariance: Literal["auto", "absolute", "per-step", "ignore"] = "auto"
-    keyframe_interval_s: float = Field(0.2, gt=0)
+    keyframe_interval_s: float = Field(0.3, gt=0)
     keyframe_distance_m: float = Field(3.0, gt=0)
     keyframe_rotation_deg: float = Field(10.0, gt=0)
-    smoother_lag_s: float = Field(30.0, gt=0)  # fixed-lag window; older keyframes are marginalised
+    smoother_lag_s: float = Field(20.0, gt=0)  # fixed-lag window; older keyframes are marginalised
     relinearize_threshold: float = Field(0.05, gt=0)
     relinearize_skip: int = Field(1, ge=1)  # ISAM2 relinearisation check every n updates
     # ISAM2 linear solver: Cholesky threw IndeterminantLinearSystem ~7 times on urban_loop (stops)
@@ -83,6 +83,9 @@ class GlobalFusionConfig(_Section):
     reanchor_sigma_m: float = Field(3.0, gt=0)  # prior on the first keyframe of a new segment
     reanchor_sigma_yaw_rad: float = Field(0.2, gt=0)
     reanchor_sigma_tilt_rad: float = Field(0.05, gt=0)
+    estimate_odom_scale: bool = True  # correct the odometry's scale from the GNSS track (not in 'always')
+    scale_window_s: float = Field(60.0, gt=0)
+    scale_min_distance_m: float = Field(100.0, gt=0)
     use_imu_gravity: bool = True  # roll/pitch of the odometry frame from static accelerometer data
     covariance_every_n_keyframes: int = Field(1, ge=1)
     gating: GnssGatingConfig = Field(default_factory=GnssGatingConfig)
@@ -143,13 +146,14 @@ class VioConfig(_Section):
     huber_k: float = Field(1.345, gt=0)  # Huber threshold on whitened reprojection residuals
     init_window_keyframes: int = Field(10, ge=4)  # keyframes in the SfM + alignment window
     init_min_correspondences: int = Field(20, ge=8)
-    init_min_span_s: float = Field(0.8, ge=0)  # the init window must span at least this long
+    init_min_span_s: float = Field(1.5, ge=0)  # the init window must span at least this long
     init_estimate_accel_bias: bool = False  # solve delta b_a in Eq. 16 (prior toward the seed)
     init_accel_bias_prior_weight: float = Field(1.0, gt=0)
     init_gyro_rotation_sigma_rad: float = Field(2.0e-3, gt=0)  # gyro rotation priors in the SfM BA
     sfm_ba_iterations: int = Field(10, ge=1)
-    init_position_sigma_m: float = Field(0.02, gt=0)  # weights of the alignment rows (Eq. 16)
-    init_velocity_sigma_mps: float = Field(0.02, gt=0)
+    init_position_sigma_m: float = Field(0.005, gt=0)  # weights of the alignment rows (Eq. 16)
+    init_velocity_sigma_mps: float = Field(0.005, gt=0)
+    init_max_scale_sigma_rel: float = Field(0.08, gt=0)  # reject an alignment whose scale is this uncertain
     gravity_prior_min_sigma_rad: float = Field(0.005, gt=0)  # floor on the stage-1 tilt sigma
     gravity_prior_vio_sigma_rad: float = Field(0.02, gt=0)  # tilt from the previous segment
     gravity_prior_max_age_s: float = Field(30.0, gt=0)  # older gravity references are not used
@@ -165,10 +169,10 @@ class VioConfig(_Section):
     smoother_relinearize_threshold: float = Field(0.01, gt=0)
     smoother_factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
     smoother_extra_iterations: int = Field(1, ge=0)  # extra ISAM2 iterations per keyframe
-    landmark_prior_sigma_m: float = Field(1.0, gt=0)  # weak prior on insertion (floor) ...
-    landmark_prior_depth_fraction: float = Field(0.5, gt=0)  # ... or this fraction of the depth
+    landmark_prior_sigma_m: float = Field(5.0, gt=0)  # weak prior on insertion (floor) ...
+    landmark_prior_depth_fraction: float = Field(3.0, gt=0)  # ... or this fraction of the depth
     min_landmark_observations: int = Field(3, ge=2)
-    max_window_landmarks: int = Field(120, ge=10)  # cap on landmarks in the window (cost)
+    max_keyframe_landmarks: int = Field(70, ge=10)  # new landmarks only while a keyframe sees fewer (cost)
     min_triangulation_angle_deg: float = Field(1.0, gt=0)
     min_landmark_depth_m: float = Field(0.5, gt=0)
     max_landmark_depth_m: float = Field(150.0, gt=0)
@@ -177,8 +181,13 @@ class VioConfig(_Section):
     outlier_reprojection_px: float = Field(3.0, gt=0)  # after the update: landmark rejected
     max_keyframe_interval_s: float = Field(0.5, gt=0)  # force a keyframe after this long
     keyframe_min_common_tracks: int = Field(20, ge=0)  # fewer tracks shared with the last keyframe
-    keyframe_min_interval_s: float = Field(0.15, ge=0)  # back-end keyframes at most this often
+    keyframe_min_interval_s: float = Field(0.25, ge=0)  # back-end keyframes at most this often
     covariance_every_n_keyframes: int = Field(10, ge=1)  # marginal covariance refresh (cost)
+    # warm restart of the smoother after a solver exception (same segment)
+    restart_rot_sigma_rad: float = Field(0.005, gt=0)
+    restart_pos_sigma_m: float = Field(0.05, gt=0)
+    restart_vel_sigma_mps: float = Field(0.1, gt=0)
+    restart_landmark_sigma_m: float = Field(0.3, gt=0)
     # failure detection (VINS-Mono's live thresholds as defaults)
     fail_max_accel_bias_mps2: float = Field(2.5, gt=0)
     fail_max_gyro_bias_radps: float = Field(1.0, gt=0)

@@ -1,0 +1,73 @@
+"""``gvio eval DIR...``: the paper's Table 1 and Table 2 layout for one or more ``gvio run`` outputs."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from app.errors import UserError
+
+HELP = "print the paper's Table 1 / Table 2 for one or more gvio run output directories"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dirs", nargs="+", help="output directories of gvio run")
+    p.add_argument("--json", action="store_true", help="print the rows as JSON instead of tables")
+
+
+def load_metrics(d: str | Path) -> dict:
+    """metrics.json of one run directory (UserError naming the file when missing or invalid)."""
+    p = Path(d) / "metrics.json"
+    try:
+        return json.loads(p.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{p}: not found (is {d} a gvio run output?)") from None
+    except json.JSONDecodeError as e:
+        raise UserError(f"{p}: not valid JSON: {e}") from None
+
+
+def _f(v, fmt="{:.3f}") -> str:
+    return "NA" if v is None else fmt.format(v)
+
+
+def tables(runs: list[tuple[str, dict]]) -> tuple[list[list[str]], list[list[str]]]:
+    """Rows of Table 1 (RMSE, init time, scale error) and Table 2 (duration, length, collapses, rate, RMSE)."""
+    t1 = [["", "RMSE (m)", "Average Initialization Time (ms)", "Average Scale Error (%)"]]
+    t2 = [["", "Time Duration (s)", "Length (m)", "VI Collapse Times", "GNSS Available Rate (%)", "RMSE (m)"]]
+    truth_done = False
+    for name, m in runs:
+        loc = m.get("ape_local") or {}
+        g = m.get("ape_global") or {}
+        gs = m.get("ape_global_smoothed") or {}
+        ttfp = m.get("time_to_first_global_pose_s")
+        t1.append([f"{name} relative", _f((loc.get("se3") or {}).get("rmse_m")), "NA",
+                   _f(loc.get("scale_error_pct"), "{:.2f}%")])
+        t1.append([f"{name} absolute", _f(g.get("rmse_m")), _f(ttfp * 1e3 if ttfp is not None else None, "{:.1f}"), "NA"])
+        t1.append([f"{name} absolute (smoothed)", _f(gs.get("rmse_m")), "NA", "NA"])
+        if not truth_done and "ground_truth" in m.get("length_m", {}):
+            t2.append(["truth_traj", _f(m.get("ground_truth_duration_s"), "{:.2f}"), _f(m["length_m"]["ground_truth"], "{:.2f}"),
+                       "NA", "NA", "NA"])
+            truth_done = True
+        rate = m.get("gnss_available_rate_pct")
+        t2.append([f"{name} ({m.get('fusion')})", _f(m.get("duration_s"), "{:.2f}"), _f(m["length_m"].get("global"), "{:.2f}"),
+                   str(m.get("vio_collapses_detected", "NA")), _f(rate, "{:.2f}"), _f(g.get("rmse_m"))])
+    return t1, t2
+
+
+def _print_table(title: str, rows: list[list[str]]) -> None:
+    w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    print(title)
+    for r in rows:
+        print("  ".join(c.ljust(w[i]) if i == 0 else c.rjust(w[i]) for i, c in enumerate(r)))
+    print()
+
+
+def main(args: argparse.Namespace) -> int:
+    runs = [(Path(d).name or str(d), load_metrics(d)) for d in args.dirs]
+    t1, t2 = tables(runs)
+    if args.json:
+        print(json.dumps({"table1": t1, "table2": t2}, indent=2))
+        return 0
+    _print_table("Table 1. RMSE of the APE per trajectory, initialisation time and scale error", t1)
+    _print_table("Table 2. Trajectory quantitative analysis", t2)
+    return 0

@@ -1,0 +1,76 @@
+"""Trajectory metrics with evo (APE, alignment, lengths) for ``gvio run`` / ``gvio eval``."""
+from __future__ import annotations
+
+import copy
+import logging
+import os
+from typing import Sequence
+
+import numpy as np
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+logging.getLogger("evo").setLevel(logging.WARNING)
+
+from evo.core import sync  # noqa: E402
+from evo.core.metrics import PoseRelation  # noqa: E402
+from evo.core.trajectory import Plane, PoseTrajectory3D  # noqa: E402
+from evo.main_ape import ape  # noqa: E402
+
+from app.logio.schema import quat_xyzw_from_R  # noqa: E402
+
+
+def to_evo(poses: Sequence[tuple[int, np.ndarray]]) -> PoseTrajectory3D:
+    """(t_ns, T) list -> evo trajectory (quaternions w, x, y, z as evo wants)."""
+    t = np.array([p[0] for p in poses], dtype=float) * 1e-9
+    xyz = np.array([p[1][:3, 3] for p in poses], dtype=float).reshape(-1, 3)
+    q = np.array([quat_xyzw_from_R(p[1][:3, :3]) for p in poses], dtype=float).reshape(-1, 4)
+    return PoseTrajectory3D(xyz, q[:, [3, 0, 1, 2]], t)
+
+
+def _stats(res) -> dict[str, float]:
+    s = res.stats
+    return {"rmse_m": float(s["rmse"]), "mean_m": float(s["mean"]), "max_m": float(s["max"]), "median_m": float(s["median"])}
+
+
+def ape_metrics(gt: Sequence[tuple[int, np.ndarray]], est: Sequence[tuple[int, np.ndarray]],
+                max_diff_s: float = 0.02) -> dict | None:
+    """APE (translation) without alignment: 3D and horizontal (evo's XY projection)."""
+    if len(gt) < 2 or len(est) < 2:
+        return None
+    ref, e = sync.associate_trajectories(to_evo(gt), to_evo(est), max_diff=max_diff_s)
+    if ref.num_poses < 2:
+        return None
+    out = _stats(ape(copy.deepcopy(ref), copy.deepcopy(e), PoseRelation.translation_part))
+    h = _stats(ape(copy.deepcopy(ref), copy.deepcopy(e), PoseRelation.translation_part, project_to_plane=Plane.XY))
+    out.update({f"horizontal_{k}": v for k, v in h.items()})
+    out["n_poses"] = int(ref.num_poses)
+    return out
+
+
+def aligned_ape_metrics(gt: Sequence[tuple[int, np.ndarray]], est: Sequence[tuple[int, np.ndarray]],
+                        max_diff_s: float = 0.02) -> dict | None:
+    """APE after SE(3) and after Sim(3) Umeyama alignment, with the Sim(3) scale error (%)."""
+    if len(gt) < 3 or len(est) < 3:
+        return None
+    ref, e = sync.associate_trajectories(to_evo(gt), to_evo(est), max_diff=max_diff_s)
+    if ref.num_poses < 3:
+        return None
+    se3 = _stats(ape(copy.deepcopy(ref), copy.deepcopy(e), PoseRelation.translation_part, align=True))
+    e_sim = copy.deepcopy(e)
+    _, _, s = e_sim.align(ref, correct_scale=True)
+    sim3 = _stats(ape(copy.deepcopy(ref), e_sim, PoseRelation.translation_part))
+    return {"se3": se3, "sim3": sim3, "sim3_scale": float(s), "scale_error_pct": float(abs(1.0 - s) * 100.0),
+            "n_poses": int(ref.num_poses)}
+
+
+def path_length_m(poses: Sequence[tuple[int, np.ndarray]]) -> float:
+    """Path length via evo."""
+    if len(poses) < 2:
+        return 0.0
+    return float(to_evo(poses).path_length)
+
+
+def duration_s(poses: Sequence[tuple[int, np.ndarray]]) -> float:
+    if len(poses) < 2:
+        return 0.0
+    return (poses[-1][0] - poses[0][0]) * 1e-9

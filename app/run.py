@@ -1,0 +1,213 @@
+"""``gvio run LOG --out DIR``: fuse a log headless and write trajectories, decisions and metrics."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import pymap3d
+from tqdm import tqdm
+
+from app.config import load_config, save_config
+from app.errors import UserError
+
+HELP = "fuse a log (odometry + GNSS) and write global trajectories, GNSS decisions, modes and metrics"
+FUSION_MODES = ("adaptive", "always", "odom-only", "gnss-only", "batch")
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", help="MCAP log (or ROS 2 bag directory)")
+    p.add_argument("--out", required=True, help="output directory (created)")
+    p.add_argument("--config", help="YAML configuration overriding the defaults")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one setting, e.g. --set global_fusion.gating.chi2_confidence=0.99")
+    p.add_argument("--fusion", choices=FUSION_MODES, help="fusion mode (default from the config: adaptive)")
+    p.add_argument("--odom-source", choices=("log", "vio"), default="log",
+                   help="local odometry: the log's /odom or our VIO on the IMU and camera")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def reexpress_enu(poses, from_origin, to_origin):
+    """(t_ns, T_enuA_body) in the ENU frame at ``from_origin`` -> ENU at ``to_origin`` (pymap3d)."""
+    if not poses:
+        return []
+    if tuple(from_origin) == tuple(to_origin):
+        return list(poses)
+    P = np.array([T[:3, 3] for _, T in poses])
+    lat, lon, alt = pymap3d.enu2geodetic(P[:, 0], P[:, 1], P[:, 2], *from_origin)
+    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *to_origin)
+    cols = []
+    for axis in np.eye(3):  # rotation between the two tangent frames, through ECEF
+        x, y, z = pymap3d.enu2uvw(axis[0], axis[1], axis[2], from_origin[0], from_origin[1])
+        cols.append(pymap3d.uvw2enu(x, y, z, to_origin[0], to_origin[1]))
+    R_to_from = np.array(cols, dtype=float).T
+    out = []
+    for i, (t_ns, T) in enumerate(poses):
+        T2 = np.eye(4)
+        T2[:3, :3] = R_to_from @ T[:3, :3]
+        T2[:3, 3] = (e[i], n[i], u[i])
+        out.append((t_ns, T2))
+    return out
+
+
+def main(args: argparse.Namespace) -> int:
+    from app.logio.reader import open_log
+    from app import export, metrics
+    from estimator.pipeline import OdometrySourceUnavailable, Pipeline
+    from estimator.types import GnssFix, GroundTruthPose, OdometrySample
+
+    cfg = load_config(args.config, args.set)
+    if args.fusion:
+        cfg.global_fusion.fusion = args.fusion
+    out_dir = Path(args.out)
+    reader = open_log(args.log, config=cfg)
+    if args.odom_source == "log" and not reader.has("odom"):
+        raise UserError(f"{args.log}: no usable odometry topic {cfg.topics.odom}; try --odom-source vio")
+    if not reader.has("gnss"):
+        log.warning("%s: no GNSS topic %s: no global output possible", args.log, cfg.topics.gnss)
+    calib = reader.calibration
+    _odom_covariance_from_metadata(cfg, reader.metadata)
+    try:
+        pipe = Pipeline(cfg, calib, odom_source=args.odom_source)
+    except OdometrySourceUnavailable as e:
+        raise UserError(str(e)) from None
+    kinds = ["imu", "gnss", "ground_truth"] + (["odom"] if args.odom_source == "log" else ["image"])
+    counts = {t.topic: t.count for t in reader.summary().topics}
+    topics = {"imu": cfg.topics.imu, "gnss": cfg.topics.gnss, "ground_truth": cfg.topics.ground_truth,
+              "odom": cfg.topics.odom, "image": cfg.topics.image_compressed}
+    total = sum(counts.get(topics[k], 0) for k in kinds) or None
+
+    poses, local, gt, fixes_seen = [], [], [], 0
+    t_wall = time.perf_counter()
+    t_first = t_last = None
+    with tqdm(total=total, unit="msg", desc="gvio run", disable=args.no_progress, mininterval=0.5) as bar:
+        for m in reader.measurements(kinds):
+            bar.update(1)
+            t_first = m.t_ns if t_first is None else t_first
+            t_last = m.t_ns
+            if isinstance(m, GroundTruthPose):
+                gt.append((m.t_ns, m.T_enu_body))
+                continue
+            step = pipe.feed(m)
+            if isinstance(m, GnssFix):
+                fixes_seen += 1
+            if step.odom is not None:
+                local.append(step.odom)
+            if step.global_pose is not None:
+                poses.append(step.global_pose)
+    ge = pipe.global_estimator
+    ge.finish()
+    smoothed = ge.smoothed_trajectory()
+    run_time_s = time.perf_counter() - t_wall
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    origin = ge.enu_origin_lla
+    causal = [(p.t_ns, p.T_enu_body) for p in poses]
+    export.write_tum(out_dir / "global.tum", causal)
+    export.write_tum(out_dir / "global_smoothed.tum", smoothed)
+    export.write_tum(out_dir / "local.tum", [(o.t_ns, o.T_odom_body) for o in local])
+    export.write_gnss_csv(out_dir / "gnss.csv", ge.decisions)
+    export.write_modes_csv(out_dir / "modes.csv", ge.mode_history)
+    if origin is not None:
+        export.write_lla_csv(out_dir / "global_lla.csv", causal, [export.position_cov_enu(p) for p in poses], origin)
+        export.write_lla_csv(out_dir / "global_smoothed_lla.csv", smoothed, None, origin)
+    save_config(cfg, out_dir / "config.yaml")
+
+    log_duration_s = (t_last - t_first) * 1e-9 if t_first is not None else 0.0
+    n_acc = sum(d.accepted for d in ge.decisions)
+    m: dict = {
+        "log": str(args.log),
+        "fusion": cfg.global_fusion.fusion,
+        "odom_source": args.odom_source,
+        "enu_origin_lla": list(origin) if origin else None,
+        "duration_s": metrics.duration_s(causal),
+        "log_duration_s": log_duration_s,
+        "length_m": {"global": metrics.path_length_m(causal), "global_smoothed": metrics.path_length_m(smoothed),
+                     "local": metrics.path_length_m([(o.t_ns, o.T_odom_body) for o in local])},
+        "gnss_fixes": fixes_seen,
+        "gnss_accepted": n_acc,
+        "gnss_available_rate_pct": 100.0 * n_acc / fixes_seen if fixes_seen else None,
+        "vio_collapses_detected": ge.collapses,
+        "mode_changes": len(ge.mode_history),
+        "time_to_first_global_pose_s": ge.time_to_first_pose_ns * 1e-9 if ge.time_to_first_pose_ns is not None else None,
+        "run_time_s": run_time_s,
+        "real_time_factor": log_duration_s / run_time_s if run_time_s > 0 else None,
+        "update_time_ms": _percentiles(ge.update_times_s),
+        "skipped": {k: int(v) for k, v in sorted(ge.skipped.items())},
+        "log_problems": {f"{t}: {r}": int(n) for (t, r), n in sorted(reader.problems.items())},
+    }
+    gt_origin = reader.enu_origin
+    if gt and origin is not None and gt_origin is None:
+        log.warning("%s: ground truth present but no ENU origin in the metadata: no metrics", args.log)
+    if gt and origin is not None and gt_origin is not None:
+        gt_enu = reexpress_enu(gt, gt_origin, origin)
+        export.write_tum(out_dir / "ground_truth.tum", gt_enu)
+        m["length_m"]["ground_truth"] = metrics.path_length_m(gt_enu)
+        m["ground_truth_duration_s"] = metrics.duration_s(gt_enu)
+        m["ape_global"] = metrics.ape_metrics(gt_enu, causal)
+        m["ape_global_smoothed"] = metrics.ape_metrics(gt_enu, smoothed)
+        seg_ids = [o.segment_id for o in local]
+        if local:
+            best = max(set(seg_ids), key=seg_ids.count)
+            seg = [(o.t_ns, o.T_odom_body) for o in local if o.segment_id == best]
+            m["ape_local"] = metrics.aligned_ape_metrics(gt_enu, seg)
+            if m["ape_local"] is not None:
+                m["ape_local"]["segment_id"] = best
+                m["ape_local"]["segments"] = len(set(seg_ids))
+    (out_dir / "metrics.json").write_text(json.dumps(m, indent=2, sort_keys=False) + "\n")
+    _print_summary(out_dir, m)
+    return 0
+
+
+def _odom_covariance_from_metadata(cfg, metadata: dict) -> None:
+    """With ``odom_covariance: auto``, follow what the log says its odometry covariance means."""
+    if cfg.global_fusion.odom_covariance != "auto":
+        return
+    note = str(metadata.get("odom_covariance", "")).lower()
+    if note.startswith("per-step"):
+        cfg.global_fusion.odom_covariance = "per-step"
+    elif "odometry frame" in note or "absolute" in note:
+        cfg.global_fusion.odom_covariance = "absolute"
+
+
+def _percentiles(xs) -> dict | None:
+    if not xs:
+        return None
+    a = np.asarray(xs) * 1e3
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max()), "n": int(a.size)}
+
+
+def _print_summary(out_dir: Path, m: dict) -> None:
+    def rm(key):
+        v = m.get(key)
+        return f"{v['rmse_m']:.3f} m" if v else "n/a"
+    rate = m["gnss_available_rate_pct"]
+    print(f"gvio run: {m['fusion']} -> {out_dir}")
+    print(f"  APE RMSE causal {rm('ape_global')}, smoothed {rm('ape_global_smoothed')}; "
+          f"GNSS available {rate:.1f} %" if rate is not None else "  no GNSS fixes")
+    print(f"  collapses detected {m['vio_collapses_detected']}, mode changes {m['mode_changes']}, "
+          f"run time {m['run_time_s']:.2f} s (x{m['real_time_factor'] or 0:.1f} real time)")
+
+
+def load_streams(path, config=None):
+    """Read a log into lists: (odometry, fixes, imu, ground truth (t_ns, T) in the log's ENU, reader)."""
+    from app.logio.reader import open_log
+    from estimator.types import GnssFix, GroundTruthPose, ImuSample, OdometrySample
+
+    reader = open_log(path, config=config)
+    odo, fixes, imu, gt = [], [], [], []
+    for m in reader.measurements(("imu", "gnss", "odom", "ground_truth")):
+        if isinstance(m, OdometrySample):
+            odo.append(m)
+        elif isinstance(m, GnssFix):
+            fixes.append(m)
+        elif isinstance(m, ImuSample):
+            imu.append(m)
+        elif isinstance(m, GroundTruthPose):
+            gt.append((m.t_ns, m.T_enu_body))
+    return odo, fixes, imu, gt, reader

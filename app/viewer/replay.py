@@ -1,0 +1,910 @@
+"""Replay of a log through the estimator: a replay clock, a deterministic engine and its worker.
+
+* ``ReplayClock`` maps wall time to log time (pause, play, speed 0.25x .. max, seek).
+* ``LogData`` is what is read once per log: info, calibration, ground truth, and the cached
+  odometry and GNSS fixes that "re-fuse from start" needs.
+* ``ReplayEngine`` feeds the log's measurements, in log-time order, to the real
+  ``estimator.pipeline.Pipeline`` and records its outputs in the shared ``ViewerState``.
+  Same log + same parameter schedule + same outages = same results: a backwards seek simply
+  restarts it from the first measurement.
+* ``ReplaySession`` is the controller the GUI and the API share: every control is a method;
+  the work happens on one worker thread, so a browser that disconnects changes nothing.
+"""
+from __future__ import annotations
+
+import collections
+import itertools
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pymap3d
+
+from app.config import GvioConfig
+from app.errors import LogError, UserError
+from app.viewer.state import (
+    MODE_STYLE,
+    GatingParams,
+    GnssRecord,
+    LogInfo,
+    RefuseReport,
+    RunResults,
+    ViewerState,
+    mode_code,
+    wxyz_from_R,
+)
+from estimator.types import (
+    NS_PER_S,
+    CameraFrame,
+    FusionMode,
+    GnssFix,
+    GroundTruthPose,
+    OdometrySample,
+)
+
+log = logging.getLogger(__name__)
+
+_LOG_SERIAL = itertools.count(1)
+MIN_SPEED = 0.25
+MAX_SPEED = 64.0  # above this the replay runs "as fast as possible" (math.inf)
+SLICE_WALL_S = 0.03  # longest stretch of estimator work between two looks at the controls
+LOCAL_METRICS_PERIOD_S = 1.0
+
+
+# ----------------------------------------------------------------------------------------------
+# Replay clock
+# ----------------------------------------------------------------------------------------------
+class ReplayClock:
+    """Log time as a function of wall time: ``t_log = anchor_log + (now - anchor_wall) * speed``.
+
+    ``speed`` is math.inf for "as fast as possible". Not thread-safe by itself: the session
+    calls it under the state lock.
+    """
+
+    def __init__(self, start_ns: int = 0, speed: float = 1.0, now: Callable[[], float] = time.monotonic) -> None:
+        self._now = now
+        self.playing = False
+        self.speed = self.check_speed(speed)
+        self._anchor_log_ns = int(start_ns)
+        self._anchor_wall = now()
+
+    @staticmethod
+    def check_speed(speed: float) -> float:
+        s = float(speed)
+        if math.isnan(s) or s < MIN_SPEED:
+            raise UserError(f"speed {speed!r}: must be at least {MIN_SPEED} (or 'max')")
+        return math.inf if s > MAX_SPEED else s
+
+    def target_ns(self) -> float:
+        """Log time the replay should have reached now (float: may be inf)."""
+        if not self.playing:
+            return float(self._anchor_log_ns)
+        if math.isinf(self.speed):
+            return math.inf
+        return self._anchor_log_ns + (self._now() - self._anchor_wall) * self.speed * NS_PER_S
+
+    def _reanchor(self, log_ns: float) -> None:
+        self._anchor_log_ns = int(log_ns) if math.isfinite(log_ns) else self._anchor_log_ns
+        self._anchor_wall = self._now()
+
+    def play(self, at_ns: int) -> None:
+        self._reanchor(at_ns)
+        self.playing = True
+
+    def pause(self, at_ns: int) -> None:
+        self.playing = False
+        self._reanchor(at_ns)
+
+    def set_speed(self, speed: float, at_ns: int) -> None:
+        self.speed = self.check_speed(speed)
+        self._reanchor(at_ns)
+
+    def seek(self, t_ns: int) -> None:
+        self._reanchor(t_ns)
+
+
+# ----------------------------------------------------------------------------------------------
+# Data read once per log
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class GroundTruthTrack:
+    """Ground-truth poses as arrays, with the distance travelled (for error-vs-distance)."""
+
+    t_ns: np.ndarray
+    p_enu_m: np.ndarray
+    wxyz: np.ndarray
+    dist_m: np.ndarray
+
+    @classmethod
+    def from_poses(cls, poses: list[GroundTruthPose]) -> GroundTruthTrack:
+        if not poses:
+            z = np.zeros(0)
+            return cls(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 4)), z)
+        t = np.array([g.t_ns for g in poses], dtype=np.int64)
+        p = np.array([g.T_enu_body[:3, 3] for g in poses])
+        q = np.array([wxyz_from_R(g.T_enu_body[:3, :3]) for g in poses])
+        d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        return cls(t, p, q, d)
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def covers(self, t_ns: int) -> bool:
+        return len(self.t_ns) > 1 and self.t_ns[0] <= t_ns <= self.t_ns[-1]
+
+    def position_at(self, t_ns) -> np.ndarray:
+        """Linearly interpolated ENU position(s) at ``t_ns`` (scalar or array)."""
+        x = (np.asarray(t_ns, dtype=np.int64) - self.t_ns[0]).astype(float)
+        xp = (self.t_ns - self.t_ns[0]).astype(float)
+        return np.stack([np.interp(x, xp, self.p_enu_m[:, k]) for k in range(3)], axis=-1)
+
+    def distance_at(self, t_ns) -> np.ndarray:
+        x = (np.asarray(t_ns, dtype=np.int64) - self.t_ns[0]).astype(float)
+        xp = (self.t_ns - self.t_ns[0]).astype(float)
+        return np.interp(x, xp, self.dist_m)
+
+
+@dataclass
+class LogData:
+    """Everything of a log except the IMU and image streams (which are streamed each run)."""
+
+    path: Path
+    info: LogInfo
+    calibration: Any
+    ground_truth: GroundTruthTrack
+    odometry: list[OdometrySample]
+    fixes: list[GnssFix]
+    enu_origin_lla: tuple[float, float, float] | None
+    kinds: tuple[str, ...]  # what the replay streams into the pipeline
+    odom_source: str
+    serial: int = field(default_factory=lambda: next(_LOG_SERIAL))  # unique per load (export cache key)
+
+    def fix_enu(self, fix: GnssFix) -> np.ndarray:
+        if self.enu_origin_lla is None:
+            return np.full(3, np.nan)
+        lat0, lon0, h0 = self.enu_origin_lla
+        return np.array(pymap3d.geodetic2enu(fix.lat_deg, fix.lon_deg, fix.alt_m, lat0, lon0, h0))
+
+
+def _mcap_time_span(path: Path) -> tuple[int, int] | None:
+    """Message time span from the MCAP statistics record, if the file has one."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        st = summary.statistics if summary is not None else None
+        if st is not None and st.message_count > 0:
+            return int(st.message_start_time), int(st.message_end_time)
+    except Exception:  # noqa: BLE001 - statistics are an optimisation; fall back to the data
+        return None
+    return None
+
+
+ODOM_SOURCES = ("auto", "log", "vio")
+
+
+def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom_source: str = "auto") -> LogData:
+    """Open and validate a log and cache what every run needs; raises ``LogError``.
+
+    ``odom_source``: ``log`` fuses the log's /odom, ``vio`` runs our VIO on the IMU and images,
+    ``auto`` takes /odom when the log has it and the VIO otherwise.
+    """
+    if odom_source not in ODOM_SOURCES:
+        raise UserError(f"odometry source {odom_source!r}: expected one of {', '.join(ODOM_SOURCES)}")
+    from app.logio import open_log
+
+    path = Path(path)
+    reader = open_log(path, config=config)
+    calibration = reader.calibration
+    odometry: list[OdometrySample] = []
+    fixes: list[GnssFix] = []
+    gt: list[GroundTruthPose] = []
+    for m in reader.measurements(kinds=("gnss", "odom", "ground_truth")):
+        if isinstance(m, OdometrySample):
+            odometry.append(m)
+        elif isinstance(m, GnssFix):
+            fixes.append(m)
+        elif isinstance(m, GroundTruthPose):
+            gt.append(m)
+    has_images = reader.has("image")
+    if odom_source == "auto":
+        if not odometry and not (has_images and reader.has("imu")):
+            raise LogError(f"{path}: no {config.topics.odom} odometry, and no camera images with {config.topics.imu} "
+                           "for the VIO: nothing to replay")
+        odom_source = "log" if odometry else "vio"
+    if odom_source == "log" and not odometry:
+        raise LogError(f"{path}: no usable {config.topics.odom} odometry" + (" (try the VIO: --odom-source vio)" if has_images else ""))
+    if odom_source == "vio" and not (has_images and reader.has("imu")):
+        raise LogError(f"{path}: the VIO needs camera images and {config.topics.imu}; this log lacks them")
+    span = _mcap_time_span(path) if path.is_file() else None
+    times = [x.t_ns for x in (odometry[:1] + odometry[-1:] + fixes[:1] + fixes[-1:] + gt[:1] + gt[-1:])]
+    if span is None:
+        if not times:
+            raise LogError(f"{path}: no odometry, GNSS or ground truth messages")
+        span = (min(times), max(times))
+    kinds = ("imu", "gnss") + (("odom",) if odom_source == "log" else ()) + (("image",) if has_images else ())
+    origin = reader.enu_origin
+    if origin is None and fixes:
+        origin = (fixes[0].lat_deg, fixes[0].lon_deg, fixes[0].alt_m)
+    s = reader.summary()
+    summary = {
+        "topics": {t.topic: {"type": t.msgtype, "count": t.count} for t in s.topics},
+        "problems": {f"{k[0]}: {k[1]}": n for k, n in reader.problems.items()},
+        "metadata": reader.metadata,
+    }
+    info = LogInfo(
+        path=path,
+        name=name or path.name,
+        start_ns=span[0],
+        end_ns=span[1],
+        has_images=has_images,
+        has_ground_truth=bool(gt),
+        enu_origin_lla=origin,
+        summary=summary,
+    )
+    return LogData(path, info, calibration, GroundTruthTrack.from_poses(gt), odometry, fixes, origin, kinds, odom_source)
+
+
+# ----------------------------------------------------------------------------------------------
+# Engine: one deterministic run
+# ----------------------------------------------------------------------------------------------
+def default_pipeline_factory(config: GvioConfig, calibration, odom_source: str):
+    """The real estimator pipeline."""
+    from estimator.pipeline import Pipeline
+
+    return Pipeline(config, calibration, odom_source=odom_source)
+
+
+def set_pipeline_config(pipeline, config: GvioConfig) -> None:
+    """Apply live thresholds to a running pipeline (``Pipeline.set_config``)."""
+    pipeline.set_config(config)
+
+
+def enu_frame_transform(origin_from: tuple[float, float, float], origin_to: tuple[float, float, float]) -> np.ndarray:
+    """4x4 ``T_to_from`` between two local ENU frames at different WGS84 origins (pymap3d).
+
+    The estimator puts its ENU origin at its first valid fix; the viewer shows everything in
+    the log's ENU frame (where the ground truth lives), so estimator outputs go through this.
+    """
+    if tuple(origin_from) == tuple(origin_to):
+        return np.eye(4)
+    probe = np.array([[0.0, 0, 0], [1000.0, 0, 0], [0, 1000.0, 0], [0, 0, 1000.0]])
+    lat, lon, alt = pymap3d.enu2geodetic(probe[:, 0], probe[:, 1], probe[:, 2], *origin_from)
+    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *origin_to)
+    q = np.column_stack([e, n, u])
+    H = (probe[1:] - probe[0]).T @ (q[1:] - q[0])
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    T = np.eye(4)
+    T[:3, :3] = Vt.T @ D @ U.T
+    T[:3, 3] = q[0]
+    return T
+
+
+def align_se3_rmse(est_p: np.ndarray, ref_p: np.ndarray) -> tuple[np.ndarray, float]:
+    """Per-point errors after the least-squares SE(3) (Umeyama, evo) alignment of est to ref."""
+    from evo.core.geometry import umeyama_alignment
+
+    if len(est_p) < 3:
+        e = np.linalg.norm(est_p - ref_p + (ref_p.mean(0) - est_p.mean(0)), axis=1) if len(est_p) else np.zeros(0)
+        return e, float(np.sqrt(np.mean(e**2))) if len(e) else math.nan
+    try:
+        r, t, _ = umeyama_alignment(est_p.T, ref_p.T, with_scale=False)
+    except Exception:  # noqa: BLE001 - degenerate (e.g. a standing vehicle): translation only
+        r, t = np.eye(3), ref_p.mean(0) - est_p.mean(0)
+    e = np.linalg.norm((r @ est_p.T).T + t - ref_p, axis=1)
+    return e, float(np.sqrt(np.mean(e**2)))
+
+
+class ReplayEngine:
+    """Feeds one log through a fresh pipeline and records every output in ``state.results``."""
+
+    def __init__(self, state: ViewerState, data: LogData, config: GvioConfig,
+                 pipeline_factory: Callable[..., Any] = default_pipeline_factory) -> None:
+        self.state = state
+        self.data = data
+        self.config = config
+        self.pipeline_factory = pipeline_factory
+        self.pipeline_lock = threading.Lock()  # feed() vs smoothed_trajectory() from API threads
+        self.pipeline = None
+        self._it: Iterator | None = None
+        self._next = None
+        self._applied: GatingParams | None = None
+        self._schedule_rev = -1
+        self._local_odom: list[OdometrySample] = []  # odometry as the pipeline used it (VIO logs)
+        self.generation = 0
+        self.T_disp_est: np.ndarray | None = None  # log ENU <- estimator ENU, once it has an origin
+
+    # ---- run control ---------------------------------------------------------------------
+    def restart(self) -> None:
+        """Start again from the first measurement (new results generation)."""
+        from app.logio import open_log
+
+        st = self.state
+        p0 = st.params_at(self.data.info.start_ns)
+        cfg = self.config.model_copy(update={"global_fusion": st.config_for(p0)}, deep=True)
+        with self.pipeline_lock:
+            try:
+                self.pipeline = self.pipeline_factory(cfg, self.data.calibration, self.data.odom_source)
+            except Exception as e:
+                raise UserError(f"{self.data.path}: cannot start the estimator with odometry source "
+                                f"{self.data.odom_source!r}: {type(e).__name__}: {e}") from e
+        self._applied = p0
+        reader = open_log(self.data.path, config=self.config)
+        self._it = reader.measurements(kinds=self.data.kinds)
+        self._next = next(self._it, None)
+        self._local_odom = []
+        self.T_disp_est = None
+        self.generation += 1
+        with st.lock:
+            st.results = RunResults(generation=self.generation)
+            st.results.processed_t_ns = self.data.info.start_ns
+            st.revision += 1
+            st.changed.notify_all()
+
+    def next_t_ns(self) -> int | None:
+        return None if self._next is None else self._next.t_ns
+
+    @property
+    def results(self) -> RunResults:
+        return self.state.results
+
+    def feed_next(self) -> bool:
+        """Feed one measurement; False when the log is exhausted."""
+        m = self._next
+        if m is None:
+            return False
+        self._next = next(self._it, None)
+        st = self.state
+        self._apply_params(m.t_ns)
+        if isinstance(m, GnssFix) and st.gnss_cut_at(m.t_ns):
+            with st.lock:
+                res = st.results
+                res.gnss.append(GnssRecord(m.t_ns, self.data.fix_enu(m), m.cov_enu_m2, False, True, reason="GNSS outage (cut)"))
+                res.fixes_cut += 1
+                res.processed_t_ns = m.t_ns
+            return True
+        with self.pipeline_lock:
+            out = self.pipeline.feed(m)
+            if self.T_disp_est is None:
+                origin = self.pipeline.global_estimator.enu_origin_lla
+                if origin is not None:
+                    self.T_disp_est = enu_frame_transform(origin, self.data.enu_origin_lla or origin)
+        self._record(m, out)
+        return True
+
+    def _apply_params(self, t_ns: int) -> None:
+        st = self.state
+        with st.lock:
+            rev = st.revision
+            if rev == self._schedule_rev:
+                return
+            self._schedule_rev = rev
+            p = st.params_at(t_ns)
+        if p != self._applied:
+            cfg = self.config.model_copy(update={"global_fusion": st.config_for(p)}, deep=True)
+            with self.pipeline_lock:
+                set_pipeline_config(self.pipeline, cfg)
+            self._applied = p
+            log.info("gating parameters applied at t=%.2f s", (t_ns - self.data.info.start_ns) / NS_PER_S)
+
+    # ---- recording -----------------------------------------------------------------------
+    def _record(self, m, out) -> None:
+        st = self.state
+        gt = self.data.ground_truth
+        with st.lock:
+            res = st.results
+            res.processed_t_ns = m.t_ns
+            if isinstance(m, CameraFrame):
+                res.image_gray = m.image_gray
+                res.image_t_ns = m.t_ns
+            if out is None:
+                return
+            tracks = getattr(out, "tracks", None)
+            if tracks is not None:
+                res.tracks_px = _tracks_px(tracks)
+            vs = getattr(out, "vio_status", None)
+            if vs is not None:
+                res.vio_status = str(getattr(vs, "value", vs))
+            odom = getattr(out, "odom", None)
+            if odom is not None:
+                res.local_poses.append(odom.t_ns, odom.T_odom_body, odom.segment_id)
+                if self.data.odom_source != "log":
+                    self._local_odom.append(odom)
+            ge = getattr(self.pipeline, "global_estimator", None)
+            if ge is not None:
+                res.vio_collapses = int(ge.collapses)
+            for mc in getattr(out, "mode_changes", None) or ():
+                res.mode_changes.append(mc)
+                res.mode = FusionMode(mc.mode)
+                res.last_reason = mc.reason
+            d = getattr(out, "gnss_decision", None)
+            if d is not None and isinstance(m, GnssFix):
+                res.fixes_received += 1
+                res.fixes_accepted += int(bool(d.accepted))
+                res.gnss.append(GnssRecord(m.t_ns, self.data.fix_enu(m), m.cov_enu_m2, bool(d.accepted), False,
+                                           float(d.sigma_rms_m), float(d.chi2_stat), float(d.chi2_threshold), d.reason))
+            gp = getattr(out, "global_pose", None)
+            if gp is not None:
+                T_gp = self.T_disp_est @ gp.T_enu_body if self.T_disp_est is not None else gp.T_enu_body
+                res.global_poses.append(gp.t_ns, T_gp, mode_code(gp.mode))
+                if (odom is not None and odom.t_ns == gp.t_ns and not odom.failed
+                        and FusionMode(gp.mode) in (FusionMode.FUSED, FusionMode.VIO_ONLY)):
+                    res.seg_T_enu_odom[odom.segment_id] = T_gp @ np.linalg.inv(odom.T_odom_body)
+                if not getattr(out, "mode_changes", None) and res.mode != gp.mode and not res.mode_changes:
+                    res.mode = FusionMode(gp.mode)
+                if gt.covers(gp.t_ns):
+                    err = float(np.linalg.norm(T_gp[:3, 3] - gt.position_at(gp.t_ns)))
+                    res.err_t_ns.append(gp.t_ns)
+                    res.err_global_m.append(err)
+                    res.err_dist_m.append(float(gt.distance_at(gp.t_ns)))
+                    res.sq_err_sum += err * err
+                    res.sq_err_n += 1
+
+    def update_local_metrics(self) -> None:
+        """RMSE of the local trajectory against ground truth after per-segment SE(3) alignment."""
+        st = self.state
+        gt = self.data.ground_truth
+        if len(gt) < 2:
+            return
+        with st.lock:
+            t, p, _, seg = st.results.local_poses.view()
+            gen = st.results.generation
+        ok = (t >= gt.t_ns[0]) & (t <= gt.t_ns[-1])
+        t, p, seg = t[ok], p[ok], seg[ok]
+        if len(t) == 0:
+            return
+        ref = gt.position_at(t)
+        sq, n, last_err = 0.0, 0, math.nan
+        for s in np.unique(seg):
+            sel = seg == s
+            e, _ = align_se3_rmse(p[sel], ref[sel])
+            sq += float(np.sum(e**2))
+            n += len(e)
+            if sel[-1]:
+                last_err = float(e[-1])
+        with st.lock:
+            if st.results.generation == gen:
+                st.results.local_rmse_m = math.sqrt(sq / n) if n else math.nan
+                st.results.local_err_now_m = last_err
+
+    # ---- exports needing the pipeline ---------------------------------------------------
+    def smoothed_trajectory(self) -> list[tuple[int, np.ndarray]]:
+        with self.pipeline_lock:
+            if self.pipeline is None:
+                return []
+            traj = list(self.pipeline.global_estimator.smoothed_trajectory())
+            T = self.T_disp_est
+        return traj if T is None else [(t, T @ X) for t, X in traj]
+
+    def odometry_for_refuse(self) -> list[OdometrySample]:
+        return self.data.odometry if self.data.odom_source == "log" else list(self._local_odom)
+
+
+def _tracks_px(tracks) -> np.ndarray | None:
+    """(N, 2) pixel positions of tracked features from what the pipeline reports: a dict or an
+    object with ``uv_px`` / ``track_uv_px`` (StepOutput.tracks, VioOutput, TrackedFrame), an
+    (N, 2) array, or objects with ``uv_px``."""
+    for name in ("track_uv_px", "uv_px"):
+        arr = tracks.get(name) if isinstance(tracks, dict) else getattr(tracks, name, None)
+        if arr is not None:
+            arr = np.asarray(arr, dtype=float)
+            return arr.reshape(-1, 2) if arr.size else np.zeros((0, 2))
+    try:
+        arr = np.asarray(tracks, dtype=float)
+        if arr.ndim == 2 and arr.shape[1] >= 2:
+            return arr[:, :2]
+    except (TypeError, ValueError):
+        pass
+    pts = [np.asarray(tr.uv_px, float).reshape(-1)[:2] for tr in tracks if getattr(tr, "uv_px", None) is not None]
+    return np.array(pts) if pts else np.zeros((0, 2))
+
+
+# ----------------------------------------------------------------------------------------------
+# Session: the controller shared by the GUI and the API, and its worker thread
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class _Command:
+    kind: str
+    arg: Any = None
+    done: threading.Event = field(default_factory=threading.Event)
+    error: str | None = None
+
+
+class ReplaySession:
+    """One replay that every browser tab and API client shares."""
+
+    def __init__(self, log_path: str | Path, config: GvioConfig | None = None, speed: float = 1.0,
+                 pipeline_factory: Callable[..., Any] = default_pipeline_factory, autoplay: bool = False,
+                 odom_source: str = "auto") -> None:
+        self.config = config or GvioConfig()
+        self.odom_source = odom_source
+        self.state = ViewerState(self.config.global_fusion, speed=ReplayClock.check_speed(speed))
+        self.pipeline_factory = pipeline_factory
+        data = load_log(log_path, self.config, odom_source=odom_source)
+        self.clock = ReplayClock(data.info.start_ns, self.state.speed)
+        self.engine = ReplayEngine(self.state, data, self.config, pipeline_factory)
+        with self.state.lock:
+            self.state.log = data.info
+        self.engine.restart()
+        self._commands: collections.deque[_Command] = collections.deque()
+        self._stop = threading.Event()
+        self._rtf_window: collections.deque[tuple[float, int]] = collections.deque(maxlen=200)
+        self._last_local_metrics = 0.0
+        self._refuse_lock = threading.Lock()
+        self.refused_trajectory: list[tuple[int, np.ndarray]] = []
+        self._thread = threading.Thread(target=self._run, name="gvio-replay", daemon=True)
+        self._thread.start()
+        if autoplay:
+            self.play()
+
+    # ---- public controls (thread-safe; called by the GUI and the API) --------------------
+    @property
+    def data(self) -> LogData:
+        return self.engine.data
+
+    def now_ns(self) -> int:
+        with self.state.lock:
+            t = self.state.results.processed_t_ns
+        return int(t if t is not None else self.data.info.start_ns)
+
+    def play(self) -> None:
+        with self.state.lock:
+            if self.state.results.finished:
+                self._submit(_Command("seek", self.data.info.start_ns), wait=False)
+            self.clock.play(self.now_ns())
+            self.state.playing = True
+            self.state.revision += 1
+            self.state.changed.notify_all()
+
+    def pause(self) -> None:
+        with self.state.lock:
+            self.clock.pause(self.now_ns())
+            self.state.playing = False
+            self.state.revision += 1
+            self.state.changed.notify_all()
+
+    def set_speed(self, speed: float) -> float:
+        with self.state.lock:
+            self.clock.set_speed(speed, self.now_ns())
+            self.state.speed = self.clock.speed
+            self.state.revision += 1
+            self.state.changed.notify_all()
+            return self.state.speed
+
+    def step(self, timeout: float = 10.0) -> None:
+        """Advance to the next global pose (pauses first)."""
+        self.pause()
+        self._submit(_Command("step"), wait=True, timeout=timeout)
+
+    def seek(self, t_s: float, wait: bool = True, timeout: float = 120.0) -> None:
+        """Go to ``t_s`` seconds after the start; backwards re-runs from the start."""
+        info = self.data.info
+        if not math.isfinite(t_s) or t_s < 0 or t_s > info.duration_s + 1e-9:
+            raise UserError(f"seek to {t_s} s: outside the log (0 .. {info.duration_s:.3f} s)")
+        self._submit(_Command("seek", info.start_ns + round(t_s * NS_PER_S)), wait=wait, timeout=timeout)
+
+    def restart(self, wait: bool = True) -> None:
+        self._submit(_Command("seek", self.data.info.start_ns), wait=wait)
+
+    def set_params(self, params: GatingParams) -> GatingParams:
+        """Apply new gating thresholds from the current log time on."""
+        self.state.schedule_params(self.now_ns(), params)
+        return params
+
+    def update_params(self, **changes) -> GatingParams:
+        with self.state.lock:
+            merged = self.state.params.model_dump()
+            merged.update(changes)
+            p = GatingParams.model_validate(merged)
+            self.state.schedule_params(self.now_ns(), p)
+            return p
+
+    def cut_gnss(self):
+        """Cut GNSS from now on (an open-ended outage), until ``restore_gnss``."""
+        with self.state.lock:
+            o = self.state.live_cut()
+            return o if o is not None else self.state.add_outage(self.now_ns(), None, source="live")
+
+    def restore_gnss(self):
+        with self.state.lock:
+            o = self.state.live_cut()
+            if o is None:
+                return None
+            o.end_ns = max(self.now_ns(), o.start_ns + 1)
+            self.state.revision += 1
+            self.state.changed.notify_all()
+            return o
+
+    def add_outage(self, start_s: float, end_s: float):
+        info = self.data.info
+        if not (math.isfinite(start_s) and math.isfinite(end_s)) or start_s < 0 or end_s <= start_s:
+            raise UserError(f"outage {start_s}..{end_s} s: need 0 <= start < end")
+        return self.state.add_outage(info.start_ns + int(start_s * NS_PER_S), info.start_ns + int(end_s * NS_PER_S))
+
+    def remove_outage(self, outage_id: int) -> bool:
+        return self.state.remove_outage(outage_id)
+
+    def open_log(self, path: str | Path, name: str | None = None, timeout: float = 300.0) -> LogInfo:
+        """Validate and cache a new log, then switch the replay to it (paused at its start)."""
+        data = load_log(path, self.config, name=name, odom_source=self.odom_source)  # LogError -> caller
+        try:  # the estimator must start on it before the replay switches
+            self.pipeline_factory(self.config, data.calibration, data.odom_source)
+        except Exception as e:
+            raise UserError(f"{path}: cannot start the estimator with odometry source {data.odom_source!r}: "
+                            f"{type(e).__name__}: {e}") from e
+        self._submit(_Command("open", data), wait=True, timeout=timeout)
+        return data.info
+
+    def close(self) -> None:
+        self._stop.set()
+        with self.state.lock:
+            self.state.changed.notify_all()
+        self._thread.join(timeout=5)
+
+    def status(self) -> dict:
+        """Time, mode and live figures as plain values (the API, the badge and the figures)."""
+        st = self.state
+        with st.lock:
+            info = st.log
+            res = st.results
+            t_ns = res.processed_t_ns if res.processed_t_ns is not None else info.start_ns
+            live = st.live_cut()
+            n_err = len(res.err_global_m)
+            rate = res.fixes_accepted / res.fixes_received if res.fixes_received else math.nan
+            return {
+                "log": info.name,
+                "t_s": (t_ns - info.start_ns) / NS_PER_S,
+                "t_ns": int(t_ns),
+                "duration_s": info.duration_s,
+                "playing": st.playing,
+                "speed": st.speed,
+                "finished": res.finished,
+                "generation": res.generation,
+                "mode": res.mode.value,
+                "mode_label": MODE_STYLE[res.mode][0],
+                "last_reason": res.last_reason,
+                "gnss_cut": live is not None or any(o.contains(t_ns) for o in st.outages),
+                "vio_status": res.vio_status,
+                "figures": {
+                    "global_error_now_m": res.err_global_m[-1] if n_err else math.nan,
+                    "global_rmse_m": res.global_rmse_m,
+                    "local_error_now_m": res.local_err_now_m,
+                    "local_rmse_m": res.local_rmse_m,
+                    "gnss_available_rate": rate,
+                    "fixes_received": res.fixes_received,
+                    "fixes_accepted": res.fixes_accepted,
+                    "fixes_cut": res.fixes_cut,
+                    "vio_collapses": res.vio_collapses,
+                    "real_time_factor": st.real_time_factor if st.playing else math.nan,
+                    "global_poses": res.global_poses.n,
+                    "distance_m": res.err_dist_m[-1] if n_err else math.nan,
+                },
+            }
+
+    def mode_timeline(self) -> list[dict]:
+        st = self.state
+        with st.lock:
+            start = st.log.start_ns
+            return [{"t_s": (m.t_ns - start) / NS_PER_S, "mode": FusionMode(m.mode).value, "phi": m.phi, "psi": m.psi,
+                     "reason": m.reason} for m in st.results.mode_changes]
+
+    # ---- re-fuse -------------------------------------------------------------------------
+    def refuse(self) -> RefuseReport:
+        """Re-run the global fusion over the whole log from cached odometry and fixes, with the
+        current thresholds and outages; report the new RMSE beside the previous one."""
+        if not self._refuse_lock.acquire(blocking=False):
+            raise UserError("a re-fuse is already running")
+        try:
+            with self.state.lock:
+                self.state.refuse_running = True
+                params = self.state.params
+                outages = self.state.outage_intervals()
+                previous = self.state.refuse
+            data = self.data
+            odometry = self.engine.odometry_for_refuse()
+            if not odometry:
+                raise UserError("nothing to re-fuse yet: no odometry (play the replay first)")
+            fixes = [f for f in data.fixes if not any(a <= f.t_ns and (b is None or f.t_ns < b) for a, b in outages)]
+            new = self._run_refuse(params, odometry, fixes)
+            if previous is not None:
+                old = (previous.new_rmse_m, previous.new_smoothed_rmse_m, previous.params)
+            else:
+                p0 = GatingParams.from_config(self.state.base_config)
+                base = self._run_refuse(p0, odometry, fixes)
+                old = (base["rmse"], base["smoothed_rmse"], p0.model_dump())
+            start = data.info.start_ns
+            rep = RefuseReport(
+                params=params.model_dump(), new_rmse_m=new["rmse"], old_rmse_m=old[0],
+                new_smoothed_rmse_m=new["smoothed_rmse"], old_smoothed_rmse_m=old[1], old_params=old[2],
+                n_poses=len(new["result"].poses), wall_s=new["wall_s"], collapses=int(new["result"].collapses),
+                gnss_available_rate=new["rate"],
+                outages=[((a - start) / NS_PER_S, None if b is None else (b - start) / NS_PER_S) for a, b in outages])
+            with self.state.lock:
+                self.state.refuse = rep
+                self.state.refuse_serial += 1
+                self.refused_trajectory = new["smoothed"]
+                self.state.revision += 1
+            return rep
+        finally:
+            with self.state.lock:
+                self.state.refuse_running = False
+            self._refuse_lock.release()
+
+    def _run_refuse(self, params: GatingParams, odometry, fixes) -> dict:
+        from estimator.pipeline import refuse as batch_refuse
+
+        cfg = self.state.config_for(params)
+        t0 = time.perf_counter()
+        result = batch_refuse(cfg, odometry, fixes, self.data.calibration)
+        wall = time.perf_counter() - t0
+        gt = self.data.ground_truth
+        origin = result.enu_origin_lla
+        T = enu_frame_transform(origin, self.data.enu_origin_lla or origin) if origin is not None else np.eye(4)
+        causal = [(p.t_ns, T @ p.T_enu_body) for p in result.poses]
+        smoothed = [(t, T @ X) for t, X in result.smoothed]
+        n_acc = sum(1 for d in result.decisions if d.accepted)
+        return {
+            "result": result,
+            "wall_s": wall,
+            "rmse": trajectory_rmse(causal, gt),
+            "smoothed": smoothed,
+            "smoothed_rmse": trajectory_rmse(smoothed, gt),
+            "rate": n_acc / len(result.decisions) if result.decisions else math.nan,
+        }
+
+    # ---- worker --------------------------------------------------------------------------
+    def _submit(self, cmd: _Command, wait: bool, timeout: float = 30.0) -> None:
+        with self.state.lock:
+            self._commands.append(cmd)
+            self.state.changed.notify_all()
+        if wait and threading.current_thread() is not self._thread:
+            if not cmd.done.wait(timeout):
+                raise UserError(f"{cmd.kind}: the replay did not finish it within {timeout:.0f} s")
+            if cmd.error:
+                raise UserError(cmd.error)
+
+    def _run(self) -> None:
+        st = self.state
+        while not self._stop.is_set():
+            with st.lock:
+                while not self._stop.is_set() and not self._commands and not (st.playing and not st.results.finished):
+                    st.changed.wait(0.25)
+                cmds = list(self._commands)
+                self._commands.clear()
+            for cmd in cmds:
+                try:
+                    self._handle(cmd)
+                except Exception as e:
+                    log.exception("replay command %s failed", cmd.kind)
+                    cmd.error = f"{cmd.kind} failed: {type(e).__name__}: {e}"
+                finally:
+                    cmd.done.set()
+            if st.playing and not st.results.finished and not self._commands:
+                try:
+                    self._play_slice()
+                except Exception as e:
+                    log.exception("replay stopped by an estimator error")
+                    with st.lock:
+                        st.playing = False
+                        st.results.finished = True
+                        st.results.last_reason = f"replay stopped: {type(e).__name__}: {e}"
+
+    def _handle(self, cmd: _Command) -> None:
+        if cmd.kind == "seek":
+            self._seek(int(cmd.arg))
+        elif cmd.kind == "step":
+            self._step()
+        elif cmd.kind == "open":
+            data: LogData = cmd.arg
+            with self.state.lock:
+                self.state.playing = False
+                self.clock.pause(data.info.start_ns)
+                self.state.outages = []
+                self.state.param_schedule = []
+                self.state.params = GatingParams.from_config(self.state.base_config)
+                self.state.refuse = None
+                self.refused_trajectory = []
+                self.engine = ReplayEngine(self.state, data, self.config, self.pipeline_factory)
+                self.state.log = data.info
+            self.engine.restart()
+
+    def _feed_until(self, t_ns: float, wall_budget_s: float | None) -> bool:
+        """Feed measurements with t <= t_ns; stop early after the wall budget. True if all fed."""
+        eng = self.engine
+        t_end = time.perf_counter() + wall_budget_s if wall_budget_s is not None else math.inf
+        while True:
+            nt = eng.next_t_ns()
+            if nt is None:
+                with self.state.lock:
+                    self.state.results.finished = True
+                    self.state.playing = False
+                    self.clock.pause(self.now_ns())
+                eng.update_local_metrics()
+                return True
+            if nt > t_ns:
+                return True
+            eng.feed_next()
+            if time.perf_counter() > t_end:
+                return False
+
+    def _seek(self, t_ns: int) -> None:
+        if t_ns < self.now_ns() or (self.state.results.finished and t_ns <= self.data.info.start_ns):
+            self.engine.restart()
+        while not self._stop.is_set():
+            if self._feed_until(t_ns, SLICE_WALL_S):
+                break
+            if self._commands:  # a newer control wins; this seek is abandoned where it is
+                break
+        self.engine.update_local_metrics()
+        with self.state.lock:
+            self.clock.seek(self.now_ns())
+
+    def _step(self) -> None:
+        eng = self.engine
+        with self.state.lock:
+            n0 = self.state.results.global_poses.n
+        while eng.next_t_ns() is not None:
+            eng.feed_next()
+            with self.state.lock:
+                if self.state.results.global_poses.n > n0:
+                    break
+        if eng.next_t_ns() is None:
+            with self.state.lock:
+                self.state.results.finished = True
+        with self.state.lock:
+            self.clock.seek(self.now_ns())
+
+    def _play_slice(self) -> None:
+        st = self.state
+        with st.lock:
+            target = self.clock.target_ns()
+            speed = self.clock.speed
+        self._feed_until(target, SLICE_WALL_S)
+        now = time.monotonic()
+        proc = self.now_ns()
+        self._rtf_window.append((now, proc))
+        while len(self._rtf_window) > 2 and now - self._rtf_window[0][0] > 2.0:
+            self._rtf_window.popleft()
+        if len(self._rtf_window) >= 2:
+            (w0, l0), (w1, l1) = self._rtf_window[0], self._rtf_window[-1]
+            if w1 - w0 > 0.2:
+                with st.lock:
+                    st.real_time_factor = (l1 - l0) / NS_PER_S / (w1 - w0)
+        if now - self._last_local_metrics > LOCAL_METRICS_PERIOD_S:
+            self._last_local_metrics = now
+            self.engine.update_local_metrics()
+        if math.isinf(speed):
+            return
+        nt = self.engine.next_t_ns()
+        with st.lock:
+            target = self.clock.target_ns()
+            if nt is not None and target - proc > 0.5 * NS_PER_S * max(speed, 1.0) and nt <= target:
+                # The estimator cannot keep up: let the clock follow it instead of piling up lag.
+                self.clock.seek(proc)
+            elif nt is not None and nt > target:
+                wait_s = min((nt - target) / NS_PER_S / speed, 0.02)
+                st.changed.wait(wait_s)
+
+
+# ----------------------------------------------------------------------------------------------
+# Metrics of a re-fuse
+# ----------------------------------------------------------------------------------------------
+def trajectory_rmse(poses: list[tuple[int, np.ndarray]], gt: GroundTruthTrack) -> float:
+    """Position RMSE (m) against ground truth at the poses' times (ENU, no alignment)."""
+    if len(gt) < 2 or not poses:
+        return math.nan
+    t = np.array([p[0] for p in poses], dtype=np.int64)
+    p = np.array([T[:3, 3] for _, T in poses])
+    ok = (t >= gt.t_ns[0]) & (t <= gt.t_ns[-1])
+    if not ok.any():
+        return math.nan
+    e = np.linalg.norm(p[ok] - gt.position_at(t[ok]), axis=1)
+    return float(np.sqrt(np.mean(e**2)))

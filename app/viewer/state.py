@@ -1,0 +1,357 @@
+"""Shared state of one viewer session: the replay's results, playback, parameters and outages.
+
+Everything here is touched by several threads (the replay worker, the scene updater, viser's
+callback pool, FastAPI's worker threads), so every mutable piece lives behind ``ViewerState.lock``
+(one re-entrant lock: short critical sections, no I/O or solver work while holding it, so
+concurrent slider changes cannot deadlock). Readers take copies (``snapshot``/``since``).
+
+Times are integer nanoseconds of log time (``t_ns``); the API shows seconds since the start
+of the log (``t_s``).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from estimator.config import GlobalFusionConfig
+from estimator.types import NS_PER_S, FusionMode, ModeChange
+
+log = logging.getLogger(__name__)
+
+#: Display name and colour (hex) of each fusion mode; the badge, the timeline and the
+#: trajectory colours all use this table.
+MODE_STYLE: dict[FusionMode, tuple[str, str]] = {
+    FusionMode.INITIALIZING: ("Initialising", "#8c8c8c"),
+    FusionMode.FUSED: ("Fused", "#1e9e4a"),
+    FusionMode.VIO_ONLY: ("VIO-only", "#e8740c"),
+    FusionMode.GNSS_ONLY: ("GNSS-only", "#2b6fd6"),
+}
+MODE_CODES: list[FusionMode] = list(MODE_STYLE)  # int code <-> mode, for compact arrays
+
+
+def mode_code(mode: FusionMode) -> int:
+    return MODE_CODES.index(FusionMode(mode))
+
+
+def mode_rgb(mode: FusionMode) -> tuple[int, int, int]:
+    h = MODE_STYLE[FusionMode(mode)][1]
+    return int(h[1:3], 16), int(h[3:5], 16), int(h[5:7], 16)
+
+
+# ----------------------------------------------------------------------------------------------
+# Parameters the user can change live
+# ----------------------------------------------------------------------------------------------
+class GatingParams(BaseModel):
+    """The gating thresholds exposed as sliders and at ``/api/params`` (bounds = slider range).
+
+    No defaults here: the values always come from the configuration (``from_config``).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    sigma_rms_threshold_m: float = Field(..., ge=0.1, le=50.0, description="sigma_RMS gate (m), Eq. 21")
+    chi2_confidence: float = Field(..., ge=0.5, le=0.9999, description="chi-square test confidence, Eq. 23")
+    chi2_window: int = Field(..., ge=1, le=20, description="fixes in the chi-square window (3p DOF)")
+    max_translation_jump_m: float = Field(..., ge=0.1, le=50.0, description="VIO translation jump (m)")
+    max_vertical_jump_m: float = Field(..., ge=0.05, le=20.0, description="VIO vertical jump (m)")
+    max_rotation_jump_deg: float = Field(..., ge=1.0, le=180.0, description="VIO rotation jump (deg)")
+    huber_k: float = Field(..., ge=0.1, le=10.0, description="Huber kernel parameter")
+
+    @classmethod
+    def bounds(cls) -> dict[str, tuple[float, float]]:
+        """name -> (min, max): the slider ranges and the API's validation."""
+        out = {}
+        for name, f in cls.model_fields.items():
+            lo = next(m.ge for m in f.metadata if hasattr(m, "ge"))
+            hi = next(m.le for m in f.metadata if hasattr(m, "le"))
+            out[name] = (float(lo), float(hi))
+        return out
+
+    @classmethod
+    def from_config(cls, cfg: GlobalFusionConfig) -> GatingParams:
+        """The thresholds of a configuration (clamped into the slider ranges, with a warning)."""
+        values = {
+            "sigma_rms_threshold_m": cfg.gating.sigma_rms_threshold_m,
+            "chi2_confidence": cfg.gating.chi2_confidence,
+            "chi2_window": cfg.gating.chi2_window,
+            "max_translation_jump_m": cfg.failure.max_translation_jump_m,
+            "max_vertical_jump_m": cfg.failure.max_vertical_jump_m,
+            "max_rotation_jump_deg": cfg.failure.max_rotation_jump_deg,
+            "huber_k": cfg.huber_k,
+        }
+        for name, (lo, hi) in cls.bounds().items():
+            v = values[name]
+            if not lo <= v <= hi:
+                values[name] = type(v)(min(max(v, lo), hi))
+                log.warning("config %s = %s is outside the viewer's range [%s, %s]: using %s", name, v, lo, hi, values[name])
+        return cls(**values)
+
+    def apply_to(self, cfg: GlobalFusionConfig) -> GlobalFusionConfig:
+        """A copy of ``cfg`` with these thresholds (other fields kept)."""
+        return cfg.model_copy(
+            update={
+                "huber_k": self.huber_k,
+                "gating": cfg.gating.model_copy(
+                    update={
+                        "sigma_rms_threshold_m": self.sigma_rms_threshold_m,
+                        "chi2_confidence": self.chi2_confidence,
+                        "chi2_window": self.chi2_window,
+                    }
+                ),
+                "failure": cfg.failure.model_copy(
+                    update={
+                        "max_translation_jump_m": self.max_translation_jump_m,
+                        "max_vertical_jump_m": self.max_vertical_jump_m,
+                        "max_rotation_jump_deg": self.max_rotation_jump_deg,
+                    }
+                ),
+            },
+            deep=True,
+        )
+
+
+@dataclass
+class Outage:
+    """A GNSS outage over log time [start_ns, end_ns); ``end_ns`` None = still cut."""
+
+    id: int
+    start_ns: int
+    end_ns: int | None
+    source: str = "user"  # "user" (interval list) or "live" (cut-now toggle)
+
+    def contains(self, t_ns: int) -> bool:
+        return t_ns >= self.start_ns and (self.end_ns is None or t_ns < self.end_ns)
+
+
+# ----------------------------------------------------------------------------------------------
+# Append-only result buffers
+# ----------------------------------------------------------------------------------------------
+class PoseBuffer:
+    """Append-only columnar pose store (times, positions, quaternions wxyz, an int tag)."""
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self.n = 0
+        self.t_ns = np.zeros(capacity, dtype=np.int64)
+        self.p = np.zeros((capacity, 3))
+        self.wxyz = np.zeros((capacity, 4))
+        self.tag = np.zeros(capacity, dtype=np.int32)
+
+    def _grow(self) -> None:
+        cap = 2 * len(self.t_ns)
+        for name in ("t_ns", "p", "wxyz", "tag"):
+            old = getattr(self, name)
+            new = np.zeros((cap,) + old.shape[1:], dtype=old.dtype)
+            new[: self.n] = old[: self.n]
+            setattr(self, name, new)
+
+    def append(self, t_ns: int, T: np.ndarray, tag: int = 0) -> None:
+        if self.n == len(self.t_ns):
+            self._grow()
+        i = self.n
+        self.t_ns[i] = t_ns
+        self.p[i] = T[:3, 3]
+        self.wxyz[i] = wxyz_from_R(T[:3, :3])
+        self.tag[i] = tag
+        self.n += 1
+
+    def view(self, start: int = 0, stop: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of rows [start, stop)."""
+        stop = self.n if stop is None else min(stop, self.n)
+        s = slice(start, stop)
+        return self.t_ns[s].copy(), self.p[s].copy(), self.wxyz[s].copy(), self.tag[s].copy()
+
+    def last_T(self) -> np.ndarray | None:
+        if self.n == 0:
+            return None
+        T = np.eye(4)
+        T[:3, :3] = R_from_wxyz(self.wxyz[self.n - 1])
+        T[:3, 3] = self.p[self.n - 1]
+        return T
+
+
+def wxyz_from_R(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return np.array([w, x, y, z])
+
+
+def R_from_wxyz(q: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    w, x, y, z = q
+    return Rotation.from_quat([x, y, z, w]).as_matrix()
+
+
+@dataclass
+class GnssRecord:
+    """One GNSS fix as the viewer shows it: the gate's decision or the outage that cut it."""
+
+    t_ns: int
+    p_enu_m: np.ndarray
+    cov_enu_m2: np.ndarray
+    accepted: bool
+    cut: bool  # dropped by an outage before reaching the estimator
+    sigma_rms_m: float = math.nan
+    chi2_stat: float = math.nan
+    chi2_threshold: float = math.nan
+    reason: str = ""
+
+
+@dataclass
+class RunResults:
+    """Everything one replay run has produced so far (replaced on a backwards seek)."""
+
+    generation: int
+    global_poses: PoseBuffer = field(default_factory=PoseBuffer)  # tag = mode code
+    local_poses: PoseBuffer = field(default_factory=PoseBuffer)  # tag = odometry segment id
+    #: latest T_enu_odom per odometry segment (global pose @ inverse(local pose) at one time)
+    seg_T_enu_odom: dict[int, np.ndarray] = field(default_factory=dict)
+    gnss: list[GnssRecord] = field(default_factory=list)
+    mode_changes: list[ModeChange] = field(default_factory=list)
+    # per global pose, against ground truth (NaN where there is none)
+    err_t_ns: list[int] = field(default_factory=list)
+    err_global_m: list[float] = field(default_factory=list)
+    err_dist_m: list[float] = field(default_factory=list)
+    sq_err_sum: float = 0.0
+    sq_err_n: int = 0
+    local_rmse_m: float = math.nan
+    local_err_now_m: float = math.nan
+    fixes_received: int = 0
+    fixes_accepted: int = 0
+    fixes_cut: int = 0
+    vio_collapses: int = 0
+    mode: FusionMode = FusionMode.INITIALIZING
+    last_reason: str = ""
+    image_gray: np.ndarray | None = None
+    image_t_ns: int = -1
+    tracks_px: np.ndarray | None = None  # (N, 2) pixel positions of tracked features
+    vio_status: str | None = None
+    processed_t_ns: int | None = None  # log time of the last measurement fed
+    finished: bool = False
+
+    @property
+    def global_rmse_m(self) -> float:
+        return math.sqrt(self.sq_err_sum / self.sq_err_n) if self.sq_err_n else math.nan
+
+
+@dataclass
+class LogInfo:
+    """What the viewer knows about the open log."""
+
+    path: Path
+    name: str
+    start_ns: int
+    end_ns: int
+    has_images: bool
+    has_ground_truth: bool
+    enu_origin_lla: tuple[float, float, float] | None
+    summary: dict = field(default_factory=dict)
+
+    @property
+    def duration_s(self) -> float:
+        return (self.end_ns - self.start_ns) / NS_PER_S
+
+
+@dataclass
+class RefuseReport:
+    """Outcome of the last "re-fuse from start" (RMSE vs ground truth, metres)."""
+
+    params: dict
+    new_rmse_m: float  # causal global poses of the re-fuse
+    old_rmse_m: float  # same, previous re-fuse (or the log's starting thresholds)
+    new_smoothed_rmse_m: float
+    old_smoothed_rmse_m: float
+    old_params: dict
+    n_poses: int
+    wall_s: float
+    collapses: int
+    gnss_available_rate: float
+    outages: list[tuple[float, float | None]]
+
+
+class ViewerState:
+    """The one shared state; the GUI, the API and the worker all go through it."""
+
+    def __init__(self, base_config: GlobalFusionConfig, speed: float = 1.0) -> None:
+        self.lock = threading.RLock()
+        self.changed = threading.Condition(self.lock)  # notified on any control change
+        self.base_config = base_config
+        self.params = GatingParams.from_config(base_config)
+        #: (t_ns, params) in log-time order: the live changes, re-applied on a re-run
+        self.param_schedule: list[tuple[int, GatingParams]] = []
+        self.outages: list[Outage] = []
+        self._next_outage_id = 1
+        self.playing = False
+        self.speed = speed
+        self.log: LogInfo | None = None
+        self.log_error: str | None = None
+        self.results = RunResults(generation=0)
+        self.refuse: RefuseReport | None = None
+        self.refuse_serial = 0
+        self.refuse_running = False
+        self.real_time_factor = math.nan
+        self.revision = 0  # bumped on every change the GUI should mirror (params, outages...)
+
+    # ---- outages -------------------------------------------------------------------------
+    def add_outage(self, start_ns: int, end_ns: int | None, source: str = "user") -> Outage:
+        with self.lock:
+            o = Outage(self._next_outage_id, int(start_ns), None if end_ns is None else int(end_ns), source)
+            self._next_outage_id += 1
+            self.outages.append(o)
+            self.outages.sort(key=lambda x: x.start_ns)
+            self.revision += 1
+            self.changed.notify_all()
+            return o
+
+    def remove_outage(self, outage_id: int) -> bool:
+        with self.lock:
+            before = len(self.outages)
+            self.outages = [o for o in self.outages if o.id != outage_id]
+            removed = len(self.outages) != before
+            if removed:
+                self.revision += 1
+                self.changed.notify_all()
+            return removed
+
+    def live_cut(self) -> Outage | None:
+        """The open-ended outage started by "cut GNSS now", if any."""
+        with self.lock:
+            return next((o for o in self.outages if o.end_ns is None), None)
+
+    def gnss_cut_at(self, t_ns: int) -> bool:
+        with self.lock:
+            return any(o.contains(t_ns) for o in self.outages)
+
+    def outage_intervals(self) -> list[tuple[int, int | None]]:
+        with self.lock:
+            return [(o.start_ns, o.end_ns) for o in self.outages]
+
+    # ---- parameters ----------------------------------------------------------------------
+    def params_at(self, t_ns: int) -> GatingParams:
+        """Parameters in force at log time ``t_ns``: the initial ones, then the schedule."""
+        with self.lock:
+            current = GatingParams.from_config(self.base_config)
+            for t, q in self.param_schedule:
+                if t <= t_ns:
+                    current = q
+            return current
+
+    def schedule_params(self, t_ns: int, params: GatingParams) -> None:
+        """Make ``params`` apply from ``t_ns`` on; later scheduled changes are dropped
+        (the future is rewritten from the moment of the change)."""
+        with self.lock:
+            self.param_schedule = [(t, q) for t, q in self.param_schedule if t < t_ns]
+            self.param_schedule.append((int(t_ns), params))
+            self.params = params
+            self.revision += 1
+            self.changed.notify_all()
+
+    def config_for(self, params: GatingParams) -> GlobalFusionConfig:
+        return params.apply_to(self.base_config)

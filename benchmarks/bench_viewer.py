@@ -1,0 +1,316 @@
+"""Viewer performance: first render, live update rate, message size on a long log, export time.
+
+    /work/venv/bin/python benchmarks/bench_viewer.py [--log LOG] [--skip-browser] [--hours 1]
+
+A. First render: Debian chromium (Playwright) opens the page N times; in-page
+   ``performance.now()`` from navigation start to (a) connected (no "Connecting...") and
+   (b) control panel + mode badge rendered. Target: <= 3 s.
+B. Live updates at 1x: a websocket client through the FastAPI proxy (as a browser) decodes
+   viser's frames for 10 s of 1x replay: vehicle pose updates per second (target >= 10) and
+   bytes per frame.
+C. Long log: one hour of global poses (10 Hz), local poses and GNSS fixes (5 Hz) is pushed
+   through the real scene at 60x while the same client measures bytes per frame in the first
+   and last five minutes of log time (frozen chunks: the ratio should stay ~1).
+D. Export of a 300 s drive (simulated, no images, replayed through the real estimator): wall
+   time of GET /api/trajectories/{name}?format=... for every trajectory and format (target < 1 s).
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+CHROMIUM = "/usr/bin/chromium"
+FLAGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def pct(xs, q):
+    return float(np.percentile(np.asarray(xs, float), q)) if len(xs) else float("nan")
+
+
+class Served:
+    """A ViewerApp behind uvicorn on a free port, in this process."""
+
+    def __init__(self, log: Path, speed: float = 1.0):
+        import uvicorn
+
+        from app.viewer.server import ViewerApp, free_port
+
+        self.viewer = ViewerApp(log, speed=speed)
+        self.port = free_port()
+        self.server = uvicorn.Server(uvicorn.Config(self.viewer.app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        while not self.server.started:
+            time.sleep(0.05)
+        self.base = f"http://127.0.0.1:{self.port}"
+
+    def close(self):
+        self.server.should_exit = True
+        self.thread.join(10)
+        self.viewer.close()
+
+
+def decode_frame(data: bytes) -> list[dict]:
+    """viser's wire format: sizes, zstd-compressed msgpack, then raw buffers."""
+    import msgspec
+    import zstandard
+
+    n_comp = int.from_bytes(data[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(data[16:16 + n_comp], max_output_size=int.from_bytes(data[:8], "little"))
+    return msgspec.msgpack.decode(inner)["messages"]
+
+
+async def record_ws(port: int, seconds: float, on_frame=None) -> list[tuple[float, int, int]]:
+    """(wall time, frame bytes, vehicle pose updates in the frame) for every frame received."""
+    import websockets
+
+    out = []
+    async with websockets.connect(f"ws://127.0.0.1:{port}/", subprotocols=["viser-v1.1.1"], max_size=None) as ws:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            try:
+                data = await asyncio.wait_for(ws.recv(), timeout=max(0.05, seconds - (time.monotonic() - t0)))
+            except TimeoutError:
+                break
+            msgs = decode_frame(data)
+            veh = sum(1 for m in msgs if m.get("type") == "SetPositionMessage" and m.get("name") == "/vehicle")
+            out.append((time.monotonic(), len(data), veh))
+            if on_frame is not None:
+                on_frame(len(data))
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+def bench_first_render(log: Path, n: int) -> dict:
+    from playwright.sync_api import sync_playwright
+
+    s = Served(log)
+    init = """
+      window.__t = {};
+      const obs = new MutationObserver(() => {
+        const txt = document.body ? document.body.innerText : '';
+        if (!window.__t.conn && txt.length > 0 && txt.indexOf('Connecting') < 0) window.__t.conn = performance.now();
+        if (!window.__t.panel && document.querySelector('#gvio-mode-badge') && document.querySelector('.mantine-Slider-root'))
+          window.__t.panel = performance.now();
+      });
+      obs.observe(document, {subtree: true, childList: true, characterData: true});
+    """
+    conn, panel = [], []
+    try:
+        with sync_playwright() as p:
+            ctx = p.chromium.launch_persistent_context(tempfile.mkdtemp(prefix="gvio-bench-"), executable_path=CHROMIUM,
+                                                       headless=True, args=FLAGS, viewport={"width": 1600, "height": 1000})
+            ctx.add_init_script(init)
+            for _ in range(n):
+                page = ctx.new_page()
+                page.goto(s.base + "/")
+                page.wait_for_function("() => window.__t && window.__t.panel", timeout=60000, polling=100)
+                t = page.evaluate("window.__t")
+                conn.append(t["conn"] / 1000)
+                panel.append(t["panel"] / 1000)
+                page.close()
+            ctx.close()
+    finally:
+        s.close()
+    return {"connected_s": conn, "panel_s": panel}
+
+
+def bench_live_updates(log: Path, seconds: float = 10.0) -> dict:
+    s = Served(log, speed=1.0)
+    try:
+        sess = s.viewer.session
+        dur = sess.data.info.duration_s
+        t = 0.0
+        while sess.status()["figures"]["global_poses"] == 0 and t < dur - seconds - 2:  # past initialisation
+            t += 5.0
+            sess.seek(t)
+        sess.play()
+        time.sleep(1.0)
+        frames = asyncio.run(record_ws(s.port, seconds + 1.0))
+        st = s.viewer.session.status()
+    finally:
+        s.close()
+    frames = [f for f in frames if f[0] - frames[0][0] >= 1.0]  # skip the initial scene replay
+    span = frames[-1][0] - frames[0][0] if len(frames) > 1 else float("nan")
+    veh = sum(f[2] for f in frames)
+    sizes = [f[1] for f in frames]
+    per_s = [0] * (int(span) + 1)
+    for f in frames:
+        if f[2]:
+            per_s[min(int(f[0] - frames[0][0]), len(per_s) - 1)] += f[2]
+    return {"frames_per_s": len(frames) / span, "vehicle_updates_per_s": veh / span, "min_updates_in_a_second": min(per_s[:-1] or per_s),
+            "bytes_median": pct(sizes, 50), "bytes_p99": pct(sizes, 99), "rtf": st["figures"]["real_time_factor"]}
+
+
+def bench_long_log(log: Path, hours: float, accel: float) -> dict:
+    """Push `hours` of synthetic results through the live scene at `accel` x real time."""
+    from app.viewer.state import GnssRecord, RunResults, mode_code
+    from estimator.types import FusionMode
+
+    s = Served(log)
+    sess = s.viewer.session
+    st = sess.state
+    total_s = hours * 3600.0
+    t0_ns = st.log.start_ns
+    sizes: list[tuple[float, int]] = []  # (log time s, frame bytes)
+    progress = {"log_s": 0.0}
+
+    def on_frame(nbytes):
+        sizes.append((progress["log_s"], nbytes))
+
+    def producer():
+        with st.lock:
+            st.results = RunResults(generation=st.results.generation + 1)
+        time.sleep(0.5)
+        wall0 = time.monotonic()
+        done_s = 0.0
+        pose_dt, fix_dt = 0.1, 0.2
+        next_fix = 0.0
+        R = 200.0
+        while done_s < total_s:
+            target = min((time.monotonic() - wall0) * accel, total_s)
+            with st.lock:
+                res = st.results
+                while done_s < target:
+                    a = done_s / 60.0
+                    p = np.array([R * np.cos(a) + done_s * 0.01, R * np.sin(a), 0.0])
+                    T = np.eye(4)
+                    T[:3, 3] = p
+                    t_ns = t0_ns + int(done_s * 1e9)
+                    mode = FusionMode.FUSED if int(done_s / 120) % 4 else FusionMode.VIO_ONLY
+                    res.global_poses.append(t_ns, T, mode_code(mode))
+                    res.local_poses.append(t_ns, T, 0)
+                    if done_s >= next_fix:
+                        res.gnss.append(GnssRecord(t_ns, p + 0.5, np.eye(3), True, False, 1.0, 2.0, 7.8, "accepted"))
+                        next_fix += fix_dt
+                    res.processed_t_ns = t_ns
+                    done_s += pose_dt
+                progress["log_s"] = done_s
+            time.sleep(0.02)
+
+    th = threading.Thread(target=producer, daemon=True)
+    try:
+        th.start()
+        asyncio.run(record_ws(s.port, total_s / accel + 2.0, on_frame=on_frame))
+        th.join(5)
+        n_chunks = s.viewer.scene.global_line.n_frozen
+    finally:
+        s.close()
+    early = [b for t, b in sizes if 10.0 < t <= 300.0]
+    late = [b for t, b in sizes if t > total_s - 300.0]
+    return {"early_median": pct(early, 50), "early_p99": pct(early, 99), "late_median": pct(late, 50),
+            "late_p99": pct(late, 99), "frames": len(sizes), "frozen_chunks": n_chunks,
+            "ratio_median": pct(late, 50) / pct(early, 50), "ratio_p99": pct(late, 99) / pct(early, 99)}
+
+
+def bench_export(log300: Path, repeats: int = 5) -> dict:
+    from fastapi.testclient import TestClient
+
+    from app.viewer import exports
+    from app.viewer.exports import FORMATS, TRAJECTORIES
+    from app.viewer.server import ViewerApp
+
+    v = ViewerApp(log300, speed=float("inf"))
+    out = {}
+    try:
+        v.session.play()
+        t0 = time.monotonic()
+        while not v.session.state.results.finished:
+            time.sleep(0.2)
+        out["replay_wall_s"] = time.monotonic() - t0
+        v.session.refuse()
+        out["poses"] = v.session.status()["figures"]["global_poses"]
+        out["duration_s"] = v.session.data.info.duration_s
+        with TestClient(v.app) as c:
+            for name in TRAJECTORIES:
+                for fmt in FORMATS:
+                    times, size = [], 0
+                    for _ in range(repeats):
+                        exports._CACHE.clear()  # measure the real work, not the export cache
+                        t = time.perf_counter()
+                        r = c.get(f"/api/trajectories/{name}", params={"format": fmt})
+                        times.append(time.perf_counter() - t)
+                        assert r.status_code == 200, (name, fmt, r.text)
+                        size = len(r.content)
+                    out[(name, fmt)] = (statistics.median(times), max(times), size)
+    finally:
+        v.close()
+    return out
+
+
+def main() -> int:
+    from app import SAMPLE_LOG
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--log", type=Path, default=SAMPLE_LOG, help="log for A and B (default: the bundled sample)")
+    ap.add_argument("--loads", type=int, default=3, help="page loads for A")
+    ap.add_argument("--hours", type=float, default=1.0, help="length of the synthetic long log for C")
+    ap.add_argument("--accel", type=float, default=60.0, help="speed-up of the long-log push in C")
+    ap.add_argument("--export-log", type=Path, default=None, help="a ~300 s log for D (default: simulate one)")
+    ap.add_argument("--skip-browser", action="store_true")
+    ap.add_argument("--sections", default="ABCD", help="which parts to run, e.g. AB or D")
+    args = ap.parse_args()
+    import logging
+
+    logging.basicConfig(level=logging.WARNING)
+    print(f"log: {args.log}")
+
+    sec = args.sections.upper()
+    if "A" in sec and not args.skip_browser and Path(CHROMIUM).exists():
+        a = bench_first_render(args.log, args.loads)
+        print(f"A first render ({args.loads} loads): connected median {statistics.median(a['connected_s']):.2f} s, "
+              f"panel+badge median {statistics.median(a['panel_s']):.2f} s, max {max(a['panel_s']):.2f} s "
+              f"(target <= 3 s) {'OK' if max(a['panel_s']) <= 3.0 else 'SLOW'}")
+    elif "A" in sec:
+        print("A first render: skipped (no chromium or --skip-browser)")
+
+    if "B" in sec:
+        b = bench_live_updates(args.log)
+        print(f"B live 1x: vehicle updates {b['vehicle_updates_per_s']:.1f}/s (min {b['min_updates_in_a_second']} in any second; "
+              f"target >= 10), frames {b['frames_per_s']:.1f}/s, bytes/frame median {b['bytes_median']:.0f} "
+              f"p99 {b['bytes_p99']:.0f}, real-time factor {b['rtf']:.2f}")
+    if "C" in sec:
+        c = bench_long_log(args.log, args.hours, args.accel)
+        print(f"C long log ({args.hours:g} h at {args.accel:g}x, {c['frames']} frames, {c['frozen_chunks']} frozen chunks): "
+              f"bytes/frame first 5 min median {c['early_median']:.0f} p99 {c['early_p99']:.0f}; last 5 min median "
+              f"{c['late_median']:.0f} p99 {c['late_p99']:.0f}; ratio median {c['ratio_median']:.2f} "
+              f"p99 {c['ratio_p99']:.2f}")
+    if "D" not in sec:
+        return 0
+
+    log300 = args.export_log
+    tmp = None
+    if log300 is None:
+        from app.sim.simulate import simulate
+
+        tmp = tempfile.TemporaryDirectory(prefix="gvio-bench-")
+        log300 = Path(tmp.name) / "drive300.mcap"
+        simulate("urban_loop", 1, log300, duration_s=300.0, images=False, progress=False)
+    d = bench_export(log300)  # every request uncached (cache cleared before each)
+    print(f"D export ({d['duration_s']:.0f} s log, {d['poses']} global poses; replay at max speed {d['replay_wall_s']:.1f} s):")
+    worst = 0.0
+    for k, v in d.items():
+        if not isinstance(k, tuple):
+            continue
+        med, mx, size = v
+        worst = max(worst, mx)
+        print(f"  {k[0]:16s} {k[1]:8s} median {med * 1000:7.1f} ms  max {mx * 1000:7.1f} ms  {size / 1024:8.1f} KiB")
+    print(f"D worst export {worst * 1000:.0f} ms (target < 1000 ms) {'OK' if worst < 1.0 else 'SLOW'}")
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,202 @@
+"""The global pose graph (paper Fig. 3, Eqs. 24-25) on gtsam's incremental fixed-lag smoother.
+
+One ``Pose3`` per keyframe: the body pose in ENU (paper Eq. 19). Factors: ``BetweenFactorPose3``
+between consecutive keyframes of one odometry piece (Eq. 24), ``GPSFactorArm`` with the lever
+arm under a Huber kernel and a full-covariance Gaussian (Eq. 25), and loose priors that anchor
+the first keyframe of a piece. Keyframes older than ``lag_s`` are marginalised, so an update
+costs the same after an hour as after a minute; their last estimate is kept for the smoothed
+trajectory.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import gtsam
+import numpy as np
+
+from estimator.global_fusion.geometry import pose3
+
+log = logging.getLogger(__name__)
+
+
+def key_of(index: int) -> int:
+    """gtsam key of keyframe ``index``."""
+    return gtsam.symbol("x", index)
+
+
+def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
+
+
+def huber(k: float, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
+
+
+class PoseGraph:
+    """Keyframe pose graph; add nodes and factors, then ``update()`` once per keyframe.
+
+    With ``keep_all=True`` every factor and initial value is also kept for the offline batch
+    smoother (``batch_estimate``).
+    """
+
+    READ_AHEAD_S = 3.0
+
+    def __init__(self, lag_s: float, relinearize_threshold: float, keep_all: bool = False,
+                 relinearize_skip: int = 1, factorization: str = "CHOLESKY") -> None:
+        self._factorization = factorization
+        self.lag_s = lag_s
+        self._relin = relinearize_threshold
+        self._relin_skip = relinearize_skip
+        self._smoother = self._make()
+        self._factors = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        self._t_s: dict[int, float] = {}  # index -> time (s) of nodes in the window (oldest first)
+        self.estimates: dict[int, np.ndarray] = {}  # index -> T_enu_body (kept after marginalisation)
+        self.latest_t_s = -np.inf
+        self.keep_all = keep_all
+        self.all_factors = gtsam.NonlinearFactorGraph() if keep_all else None
+        self.all_values = gtsam.Values() if keep_all else None
+        self.update_times_s: list[float] = []  # wall time of every update
+        self.update_stamps_s: list[float] = []  # log time of every update
+        self._next_read_s = -np.inf
+        self.failures = 0
+
+    def _make(self) -> gtsam.IncrementalFixedLagSmoother:
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(self._relin)
+        p.relinearizeSkip = self._relin_skip
+        p.setFactorization(self._factorization)
+        p.findUnusedFactorSlots = True  # reuse the slots of marginalised factors: bounded memory and cost
+        return gtsam.IncrementalFixedLagSmoother(self.lag_s, p)
+
+    # ------------------------------------------------------------------ building
+    def in_window(self, index: int) -> bool:
+        """Whether a node can still take factors."""
+        return index in self._t_s
+
+    def add_node(self, index: int, t_s: float, T_enu_body: np.ndarray) -> None:
+        k = key_of(index)
+        self._values.insert(k, pose3(T_enu_body))
+        self._stamps.insert((k, t_s))
+        self._t_s[index] = t_s
+        self.estimates[index] = T_enu_body
+        if self.keep_all:
+            self.all_values.insert(k, pose3(T_enu_body))
+
+    def _add(self, f) -> None:
+        self._factors.add(f)
+        if self.keep_all:
+            self.all_factors.add(f)
+
+    def add_prior(self, index: int, T_enu_body: np.ndarray, cov_tangent: np.ndarray) -> None:
+        self._add(gtsam.PriorFactorPose3(key_of(index), pose3(T_enu_body), gaussian(cov_tangent)))
+
+    def add_between(self, i: int, j: int, T_i_j: np.ndarray, cov_tangent: np.ndarray) -> None:
+        self._add(gtsam.BetweenFactorPose3(key_of(i), key_of(j), pose3(T_i_j), gaussian(cov_tangent)))
+
+    def add_gnss(self, index: int, p_enu_antenna: np.ndarray, lever_body_m: np.ndarray, cov_enu_m2: np.ndarray,
+                 huber_k: float | None) -> None:
+        """GNSS antenna position at node ``index`` with lever arm (in that node's body frame)."""
+        model = gaussian(cov_enu_m2)
+        if huber_k is not None:
+            model = huber(huber_k, model)
+        self._add(gtsam.GPSFactorArm(key_of(index), np.asarray(p_enu_antenna, float), np.asarray(lever_body_m, float), model))
+
+    # ------------------------------------------------------------------ solving
+    def update(self, t_now_s: float) -> float:
+        """Solve with everything added since the last call; returns the wall time (s)."""
+        if self._factors.size() == 0 and self._values.size() == 0:
+            return 0.0
+        self.latest_t_s = max(self.latest_t_s, t_now_s)
+        cutoff = self.latest_t_s - self.lag_s
+        leaving = [i for i, t in self._t_s.items() if t < cutoff]
+        # keep the final estimate of nodes about to be marginalised: read, in one pass every
+        # READ_AHEAD_S, every node that will leave within the next READ_AHEAD_S (their values
+        # hardly change in the last seconds of the window)
+        if self.latest_t_s >= self._next_read_s:
+            soon = [i for i, t in self._t_s.items() if t < cutoff + self.READ_AHEAD_S]
+            if soon:
+                try:
+                    est = self._smoother.calculateEstimate()
+                    for i in soon:
+                        k = key_of(i)
+                        if est.exists(k):
+                            self.estimates[i] = est.atPose3(k).matrix()
+                except (RuntimeError, IndexError):
+                    pass
+            self._next_read_s = self.latest_t_s + 0.5 * self.READ_AHEAD_S
+        t0 = time.perf_counter()
+        try:
+            self._smoother.update(self._factors, self._values, self._stamps)
+        except RuntimeError as e:  # IndeterminantLinearSystem etc.: the smoother state is unusable
+            self.failures += 1
+            log.warning("pose-graph update failed (%s); rebuilding from the latest estimates", e)
+            self._rebuild()
+        dt = time.perf_counter() - t0
+        self.update_times_s.append(dt)
+        self.update_stamps_s.append(t_now_s)
+        for i in leaving:
+            self._t_s.pop(i, None)
+        self._factors = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        return dt
+
+    def _rebuild(self) -> None:
+        """Fresh smoother holding the newest node of the window under a loose prior."""
+        self._smoother = self._make()
+        if not self._t_s:
+            return
+        newest = max(self._t_s, key=lambda i: self._t_s[i])
+        T = self.estimates[newest]
+        self._t_s = {newest: self._t_s[newest]}
+        f = gtsam.NonlinearFactorGraph()
+        f.add(gtsam.PriorFactorPose3(key_of(newest), pose3(T), gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([0.05, 0.05, 0.2, 3.0, 3.0, 3.0]))))
+        v = gtsam.Values()
+        v.insert(key_of(newest), pose3(T))
+        st = gtsam.FixedLagSmootherKeyTimestampMap()
+        st.insert((key_of(newest), self._t_s[newest]))
+        self._smoother.update(f, v, st)
+
+    def refresh(self, index: int) -> np.ndarray:
+        """Current estimate of a node in the window (stored for later; the last one if unavailable)."""
+        try:
+            T = self._smoother.calculateEstimatePose3(key_of(index)).matrix()
+        except (RuntimeError, IndexError):
+            return self.estimates[index]
+        self.estimates[index] = T
+        return T
+
+    def refresh_window(self) -> None:
+        """Read every node still in the window (for the smoothed trajectory)."""
+        for i in list(self._t_s):
+            self.refresh(i)
+
+    def marginal_covariance(self, index: int) -> np.ndarray | None:
+        """6x6 marginal covariance of a node in the window (Pose3 tangent: rot, trans; body)."""
+        try:
+            return np.asarray(self._smoother.marginalCovariance(key_of(index)))
+        except (RuntimeError, IndexError):
+            return None
+
+    def batch_estimate(self) -> dict[int, np.ndarray]:
+        """Levenberg-Marquardt over every factor ever added (requires ``keep_all``)."""
+        if not self.keep_all or self.all_values.size() == 0:
+            return {}
+        init = gtsam.Values()
+        for i in self.estimates:
+            k = key_of(i)
+            if self.all_values.exists(k):
+                init.insert(k, pose3(self.estimates[i]))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(50)
+        result = gtsam.LevenbergMarquardtOptimizer(self.all_factors, init, params).optimize()
+        out = {}
+        for i in self.estimates:
+            k = key_of(i)
+            if result.exists(k):
+                out[i] = result.atPose3(k).matrix()
+        return out

@@ -1,0 +1,215 @@
+"""GlobalEstimator on synthetic drives: accuracy, outage, outlier, failures, determinism, bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_global_synth import (
+    Drive,
+    make_drive,
+    position_errors,
+    replace_fix,
+    shift_fix,
+    truth_in_estimator_enu,
+)
+
+from app.export import tum_lines
+from estimator.config import GlobalFusionConfig
+from estimator.global_fusion.estimator import GlobalEstimator
+from estimator.pipeline import refuse
+from estimator.types import CovarianceType, FusionMode, GnssStatus, OdometrySample
+
+
+def rmse(x):
+    return float(np.sqrt(np.mean(np.asarray(x) ** 2)))
+
+
+@pytest.fixture(scope="module")
+def drive() -> Drive:
+    return make_drive(duration_s=120.0, seed=2)
+
+
+@pytest.fixture(scope="module")
+def adaptive(drive):
+    return refuse(GlobalFusionConfig(), drive.odometry, drive.fixes, drive.calibration)
+
+
+def test_fusion_beats_gnss_and_odometry(drive, adaptive):
+    tru = truth_in_estimator_enu(drive, adaptive.enu_origin_lla)
+    causal = rmse(position_errors(adaptive.poses, tru))
+    smooth = rmse(position_errors(adaptive.smoothed, tru))
+    odo = refuse(GlobalFusionConfig(fusion="odom-only"), drive.odometry, drive.fixes, drive.calibration)
+    gnss = refuse(GlobalFusionConfig(fusion="gnss-only"), drive.odometry, drive.fixes, drive.calibration)
+    # 1 m per-axis GNSS: horizontal RMS of raw fixes ~1.41 m
+    assert smooth < 0.45 and causal < 0.7
+    assert smooth < causal
+    assert causal < 0.6 * rmse(position_errors(gnss.poses, tru))
+    assert causal < rmse(position_errors(odo.poses, tru))
+    assert adaptive.mode_changes[0].mode == FusionMode.FUSED
+    assert "aligned to ENU" in adaptive.mode_changes[0].reason
+    # clean fixes: the 95 % chi-square test rejects about 5 % of them, no more
+    rejected = sum(not d.accepted for d in adaptive.decisions)
+    assert rejected / len(adaptive.decisions) < 0.08
+
+
+def test_batch_matches_fixed_lag_smoother(drive, adaptive):
+    batch = refuse(GlobalFusionConfig(fusion="batch"), drive.odometry, drive.fixes, drive.calibration)
+    tru = truth_in_estimator_enu(drive, batch.enu_origin_lla)
+    b, a = rmse(position_errors(batch.smoothed, tru)), rmse(position_errors(adaptive.smoothed, tru))
+    assert a <= 1.15 * b
+
+
+def test_every_output_carries_a_covariance(adaptive):
+    covs = [p.cov_tangent for p in adaptive.poses]
+    assert all(c is not None and c.shape == (6, 6) for c in covs)
+    sig = np.sqrt(np.array([np.diag(c)[3:] for c in covs]))
+    assert np.all(sig > 0.01) and np.median(sig) < 1.0
+
+
+def test_outage_of_60s_stays_within_odometry_drift():
+    d = make_drive(duration_s=150.0, seed=3)
+    t0, t1 = 50 * 10**9, 110 * 10**9
+    fixes = [f for f in d.fixes if not (t0 <= f.t_ns < t1)]
+    r = refuse(GlobalFusionConfig(), d.odometry, fixes, d.calibration)
+    tru = truth_in_estimator_enu(d, r.enu_origin_lla)
+    modes = [(c.t_ns, c.mode) for c in r.mode_changes]
+    assert any(m == FusionMode.VIO_ONLY and t0 < t <= t0 + 2.5e9 for t, m in modes)
+    assert any(m == FusionMode.FUSED and t1 < t <= t1 + 2e9 for t, m in modes)
+    err = {p.t_ns: e for p, e in zip(r.poses, position_errors(r.poses, tru))}
+    e_start = err[min(t for t in err if t >= t0)]
+    during = [e for t, e in err.items() if t0 <= t < t1]
+    # odometry drift over the outage: 1 % scale and 0.002 rad/s yaw drift over 60 s x 8 m/s = 480 m
+    drift_bound = 0.01 * 480 + 0.5 * 0.002 * 60 * 480
+    assert max(during) < e_start + drift_bound
+    assert max(during) > 1.0  # the outage really hurt: this is not a test that cannot fail
+    after = [e for t, e in err.items() if t >= t1 + 10e9]
+    assert rmse(after) < 0.8  # and GNSS pulled it back
+
+
+def test_30m_outlier_with_optimistic_covariance_is_rejected(drive):
+    fixes = list(drive.fixes)
+    bad = [200, 350, 420] + list(range(450, 460))  # three single outliers and a 2 s burst
+    for i in bad:
+        fixes[i] = shift_fix(fixes[i], [30.0, 0.0, 0.0])  # still reports 1 m sigma
+    r = refuse(GlobalFusionConfig(), drive.odometry, fixes, drive.calibration)
+    for i in bad:
+        assert not r.decisions[i].accepted and r.decisions[i].reason.startswith("chi2")
+    always = refuse(GlobalFusionConfig(fusion="always"), drive.odometry, fixes, drive.calibration)
+    assert all(always.decisions[i].accepted for i in bad)
+    tru = truth_in_estimator_enu(drive, r.enu_origin_lla)
+    t0, t1 = fixes[450].t_ns, fixes[459].t_ns + 3 * 10**9
+    e_ad = position_errors([p for p in r.poses if t0 <= p.t_ns <= t1], tru)
+    e_al = position_errors([p for p in always.poses if t0 <= p.t_ns <= t1], tru)
+    assert e_al.max() > 2.0 and e_ad.max() < 0.5 * e_al.max()
+
+
+def test_odometry_jump_starts_a_new_piece_and_is_re_anchored(drive):
+    odo = list(drive.odometry)
+    k = 60 * 20
+    J = np.eye(4)
+    J[:3, 3] = [7.0, -3.0, 0.0]
+    c, s = np.cos(0.3), np.sin(0.3)
+    J[:2, :2] = [[c, -s], [s, c]]
+    odo = odo[:k] + [OdometrySample(o.t_ns, J @ o.T_odom_body, o.segment_id) for o in odo[k:]]
+    r = refuse(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
+    assert r.collapses == 1
+    t_jump = odo[k].t_ns
+    ch = [c for c in r.mode_changes if c.t_ns >= t_jump]
+    assert ch[0].mode == FusionMode.GNSS_ONLY and ch[0].t_ns - t_jump < 0.5e9 and "jump" in ch[0].reason
+    assert ch[1].mode == FusionMode.FUSED
+    tru = truth_in_estimator_enu(drive, r.enu_origin_lla)
+    err = {p.t_ns: e for p, e in zip(r.poses, position_errors(r.poses, tru))}
+    assert max(e for t, e in err.items() if t_jump <= t < t_jump + 30e9) < 4.0
+    assert rmse([e for t, e in err.items() if t >= t_jump + 20e9]) < 0.8
+    # the 'always' baseline has no failure handling: the jump hurts it
+    al = refuse(GlobalFusionConfig(fusion="always"), odo, drive.fixes, drive.calibration)
+    e_al = {p.t_ns: e for p, e in zip(al.poses, position_errors(al.poses, tru))}
+    assert max(e_al[t] for t in e_al if t >= t_jump) > max(e for t, e in err.items() if t >= t_jump)
+
+
+def test_source_failure_flag_and_reset_give_gnss_only_then_fused(drive):
+    odo = []
+    for o in drive.odometry:
+        t = o.t_ns / 1e9
+        if 40 <= t < 43:
+            odo.append(OdometrySample(o.t_ns, np.eye(4), 0, failed=True))
+        elif t >= 43:
+            odo.append(OdometrySample(o.t_ns, o.T_odom_body, 1))  # new segment id, new frame (shifted)
+        else:
+            odo.append(o)
+    r = refuse(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
+    modes = [(c.t_ns / 1e9, c.mode) for c in r.mode_changes]
+    assert (40.0, FusionMode.GNSS_ONLY) in modes
+    assert any(m == FusionMode.FUSED and 43 < t < 45.5 for t, m in modes)
+    degraded = [p for p in r.poses if 40 <= p.t_ns / 1e9 < 43]
+    assert degraded and all(p.orientation_degraded and p.mode == FusionMode.GNSS_ONLY for p in degraded)
+    tru = truth_in_estimator_enu(drive, r.enu_origin_lla)
+    assert rmse(position_errors(degraded, tru)) < 3.0
+
+
+def test_determinism_same_bytes(drive):
+    a = refuse(GlobalFusionConfig(), drive.odometry[:1200], drive.fixes[:300], drive.calibration)
+    b = refuse(GlobalFusionConfig(), drive.odometry[:1200], drive.fixes[:300], drive.calibration)
+    assert tum_lines([(p.t_ns, p.T_enu_body) for p in a.poses]) == tum_lines([(p.t_ns, p.T_enu_body) for p in b.poses])
+    assert tum_lines(a.smoothed) == tum_lines(b.smoothed)
+    assert [d.reason for d in a.decisions] == [d.reason for d in b.decisions]
+
+
+def test_bad_input_is_skipped_with_counted_reasons(drive):
+    ge = GlobalEstimator(GlobalFusionConfig(), drive.calibration)
+    fixes = drive.fixes[:200]
+    odo = drive.odometry[:800]
+    bad_fixes = {
+        20: replace_fix(fixes[20], lat_deg=float("nan")),
+        30: replace_fix(fixes[30], status=int(GnssStatus.NO_FIX)),
+        40: replace_fix(fixes[40], cov_enu_m2=np.zeros((3, 3))),
+        50: replace_fix(fixes[50], cov_enu_m2=-np.eye(3)),
+        60: replace_fix(fixes[60], covariance_type=9),
+        70: replace_fix(fixes[70], covariance_type=int(CovarianceType.UNKNOWN)),
+    }
+    events = []
+    for o in odo:
+        events.append(("o", o))
+    for i, f in enumerate(fixes):
+        events.append(("g", bad_fixes.get(i, f)))
+    events.sort(key=lambda e: (e[1].t_ns, e[0] == "g"))
+    for k, (kind, m) in enumerate(events):
+        if kind == "o":
+            ge.feed_odometry(m)
+            if k == 100:
+                ge.feed_odometry(m)  # duplicate odometry stamp
+                ge.feed_odometry(OdometrySample(m.t_ns + 1, np.full((4, 4), np.nan)))
+        else:
+            d = ge.feed_gnss(m)
+            assert isinstance(d.reason, str) and d.reason
+            if m is fixes[80]:
+                assert not ge.feed_gnss(m).accepted  # duplicate stamp
+                assert not ge.feed_gnss(fixes[79]).accepted  # backwards
+    s = ge.skipped
+    assert s["gnss: bad coordinates (NaN, infinite or out of range)"] == 1
+    assert s["gnss: zero or negative covariance: default covariance used"] == 2
+    assert s["gnss: unknown covariance type 9: default covariance used"] == 1
+    assert s["gnss: covariance type UNKNOWN: default covariance used"] == 1
+    assert s["gnss: duplicate stamp"] == 1 and s["gnss: backwards stamp"] == 1
+    assert s["odometry: duplicate stamp"] == 1
+    assert s["odometry: non-finite or malformed pose"] == 1
+    reasons = [d.reason for d in ge.decisions]
+    assert "invalid status -1" in reasons
+    assert len(ge.decisions) == 202
+    assert ge.mode == FusionMode.FUSED  # and it kept working
+
+
+def test_live_threshold_change_applies_from_now(drive):
+    ge = GlobalEstimator(GlobalFusionConfig(), drive.calibration)
+    ev = sorted([(o.t_ns, 0, o) for o in drive.odometry[:1600]] + [(f.t_ns, 1, f) for f in drive.fixes[:400]],
+                key=lambda e: e[:2])
+    for t, kind, m in ev:
+        if t > 50e9 and ge.config.gating.sigma_rms_threshold_m > 1:
+            cfg = GlobalFusionConfig()
+            cfg.gating.sigma_rms_threshold_m = 0.5  # every fix (sigma_rms 1.22 m) now fails Eq. 21
+            ge.set_config(cfg)
+        ge.feed_odometry(m) if kind == 0 else ge.feed_gnss(m)
+    before = [d for d in ge.decisions if 20e9 < d.t_ns < 50e9]
+    after = [d for d in ge.decisions if d.t_ns > 50e9]
+    assert sum(d.accepted for d in before) > 0.85 * len(before)
+    assert not any(d.accepted for d in after) and after[0].reason.startswith("sigma_rms")
+    assert ge.mode == FusionMode.VIO_ONLY

@@ -1,0 +1,100 @@
+"""``gvio run`` / ``gvio eval`` end to end on the simulator's ``tiny`` scenario."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from app.cli import main as cli
+
+FILES = ["global.tum", "global_smoothed.tum", "global_lla.csv", "global_smoothed_lla.csv", "local.tum", "gnss.csv",
+         "modes.csv", "ground_truth.tum", "metrics.json", "config.yaml"]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tiny")
+    log = d / "tiny.mcap"
+    assert cli(["simulate", "--scenario", "tiny", "--seed", "3", "--no-images", "--no-progress", "--out", str(log)]) == 0
+    return log
+
+
+@pytest.fixture(scope="module")
+def run_dir(tiny, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    assert cli(["run", str(tiny), "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_run_writes_every_file_with_metrics(run_dir):
+    for f in FILES:
+        assert (run_dir / f).is_file(), f
+    m = json.loads((run_dir / "metrics.json").read_text())
+    assert m["ape_global"]["rmse_m"] < 2.0 and m["ape_global_smoothed"]["rmse_m"] < m["ape_global"]["rmse_m"] + 0.2
+    assert m["ape_local"]["se3"]["rmse_m"] > 0 and "scale_error_pct" in m["ape_local"]
+    assert m["vio_collapses_detected"] == 2  # tiny scripts one reset and one jump
+    assert 50 < m["gnss_available_rate_pct"] < 100
+    assert m["real_time_factor"] > 1
+    tum = np.loadtxt(run_dir / "global.tum")
+    assert tum.shape[1] == 8 and np.all(np.diff(tum[:, 0]) > 0)
+    assert np.allclose(np.linalg.norm(tum[:, 4:], axis=1), 1.0, atol=1e-6)
+    modes = (run_dir / "modes.csv").read_text().splitlines()
+    assert modes[0] == "t,mode,phi,psi,reason" and any("GNSS_ONLY" in r for r in modes)
+    gnss = (run_dir / "gnss.csv").read_text().splitlines()
+    assert gnss[0].startswith("t,e_m,n_m,u_m,sigma_rms_m,chi2_stat")
+    assert sum(',"invalid status -1"' in r for r in gnss) >= 5
+
+
+def test_run_is_deterministic(tiny, run_dir, tmp_path):
+    assert cli(["run", str(tiny), "--out", str(tmp_path), "--no-progress"]) == 0
+    for f in FILES:
+        if f != "metrics.json":
+            assert (tmp_path / f).read_bytes() == (run_dir / f).read_bytes(), f
+
+
+def test_baselines_and_eval_tables(tiny, run_dir, tmp_path, capsys):
+    alw = tmp_path / "always"
+    assert cli(["run", str(tiny), "--out", str(alw), "--fusion", "always", "--no-progress",
+                "--set", "global_fusion.huber_k=1.0"]) == 0
+    m = json.loads((alw / "metrics.json").read_text())
+    assert m["fusion"] == "always" and m["gnss_available_rate_pct"] > 90
+    capsys.readouterr()
+    assert cli(["eval", str(run_dir), str(alw)]) == 0
+    out = capsys.readouterr().out
+    assert "Table 1" in out and "Table 2" in out and "truth_traj" in out and "VI Collapse Times" in out
+
+
+def test_user_errors_are_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "app.cli", "run", str(tmp_path / "missing.mcap"), "--out", str(tmp_path)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "missing.mcap" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "app.cli", "eval", str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode == 2 and "metrics.json" in r.stderr
+
+
+def test_odometry_sources():
+    from types import SimpleNamespace
+
+    from estimator.config import EstimatorConfig
+    from estimator.pipeline import OdometrySourceUnavailable, Pipeline, _vio_result
+    from estimator.types import Calibration
+
+    try:
+        import estimator.vio  # noqa: F401
+    except ImportError:
+        with pytest.raises(OdometrySourceUnavailable, match="vio"):
+            Pipeline(EstimatorConfig(), Calibration(), odom_source="vio")
+    with pytest.raises(OdometrySourceUnavailable, match="unknown odometry source"):
+        Pipeline(EstimatorConfig(), Calibration(), odom_source="lidar")
+    # a VioOutput-like result: fed while tracking or failed, not while initialising
+    out = dict(t_ns=5, T_odom_body=np.eye(4), segment_id=2, cov_pose=None, v_odom_mps=np.zeros(3), failed=False,
+               track_ids=np.arange(3), track_uv_px=np.zeros((3, 2)), track_ages=np.ones(3))
+    odom, status, tracks = _vio_result(SimpleNamespace(status="initializing_static", **out))
+    assert odom is None and status == "initializing_static" and len(tracks["ids"]) == 3
+    odom, status, _ = _vio_result(SimpleNamespace(status="tracking", **out))
+    assert odom.segment_id == 2 and odom.t_ns == 5 and not odom.failed
+    out["failed"] = True
+    assert _vio_result(SimpleNamespace(status="failed", **out))[0].failed
