@@ -21,8 +21,9 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", help="MCAP log (or ROS 2 bag directory)")
-    p.add_argument("--out", required=True, help="output directory (created)")
+    p.add_argument("log", nargs="?", default=None,
+                   help="MCAP log (or ROS 2 bag directory); default: the bundled sample drive")
+    p.add_argument("--out", default=None, help="output directory (created); default: runs/<log name>")
     p.add_argument("--config", help="YAML configuration overriding the defaults")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting, e.g. --set global_fusion.gating.chi2_confidence=0.99")
@@ -64,7 +65,11 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.set)
     if args.fusion:
         cfg.global_fusion.fusion = args.fusion
-    out_dir = Path(args.out)
+    if args.log is None:
+        from app import SAMPLE_LOG
+
+        args.log = str(SAMPLE_LOG)
+    out_dir = Path(args.out) if args.out else Path("runs") / Path(args.log).stem
     reader = open_log(args.log, config=cfg)
     if args.odom_source == "log" and not reader.has("odom"):
         raise UserError(f"{args.log}: no usable odometry topic {cfg.topics.odom}; try --odom-source vio")

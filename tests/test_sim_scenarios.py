@@ -1,0 +1,89 @@
+"""Scenario registry: lengths, durations and fault scripts as the issues ask."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.random import PCG64, Generator
+
+from app.errors import UserError
+from app.sim.config import make_sim_config
+from app.sim.scenarios import SCENARIOS, get_scenario
+from app.sim.sensors import simulate_gnss
+from app.sim.simulate import build_drive
+
+
+def _drive(name, **kw):
+    s = SCENARIOS[name]
+    return build_drive(s, make_sim_config(s.config), 0, **kw)
+
+
+def _length(d):
+    st = d.trajectory.state(np.arange(0, d.duration_s, 0.1))
+    return float(np.sum(np.linalg.norm(np.diff(st.p_world_m, axis=0), axis=1)))
+
+
+@pytest.mark.parametrize("name,dur,length", [
+    ("urban_loop", (280, 320), (2000, 2600)),
+    ("urban_canyon", (250, 310), (1000, 1400)),
+    ("tiny", (20, 30), (80, 400)),
+    ("sample", (30, 60), (150, 700)),
+])
+def test_durations_and_lengths(name, dur, length):
+    d = _drive(name)
+    assert dur[0] <= d.duration_s <= dur[1]
+    assert length[0] <= _length(d) <= length[1]
+
+
+def test_long_drive_is_an_hour_of_laps():
+    d = _drive("long_drive")
+    assert d.duration_s == pytest.approx(3600.0)
+    assert d.laps >= 10
+    kinds = [f.kind for f in d.faults]
+    assert kinds.count("odom_reset") >= 3 and kinds.count("gnss_multipath") >= 8
+
+
+def test_urban_canyon_faults():
+    d = _drive("urban_canyon")
+    kinds = [f.kind for f in d.faults]
+    # two VIO collapses, each tied to a vision-killing event
+    assert kinds.count("odom_reset") + kinds.count("odom_jump") == 2
+    assert {"camera_blackout", "aggressive_manoeuvre", "textureless"} <= set(kinds)
+    man = next(f for f in d.faults if f.kind == "aggressive_manoeuvre")
+    jump = next(f for f in d.faults if f.kind == "odom_jump")
+    assert man.t_end_s <= jump.t_start_s <= man.t_end_s + 1.0
+    assert man.magnitude > 4.0  # m/s^2 lateral
+    mp = [f.magnitude for f in d.faults if f.kind == "gnss_multipath"]
+    assert len(mp) >= 3 and min(mp) >= 5 and max(mp) <= 30
+    # about 20 % of the receiver epochs degraded, corrupted or missing
+    cfg = d.config
+    g = simulate_gnss(d.trajectory, cfg.gnss, d.faults, d.duration_s, (0.0, 0.0, 0.0), Generator(PCG64(0)), True)
+    sig = np.array([np.sqrt(f.cov_enu_m2[0, 0]) for f in g.fixes])
+    nominal = cfg.gnss.sigma_enu_m[0]
+    bad = np.sum(sig > nominal + 1e-9) + np.sum(g.corrupted) + np.sum([f.status < 0 for f in g.fixes])
+    missing = g.n_epochs - len(g.fixes)
+    frac = (bad + missing) / g.n_epochs
+    assert 0.15 <= frac <= 0.30, frac
+
+
+def test_tiny_has_what_unit_tests_need():
+    d = _drive("tiny")
+    kinds = {f.kind for f in d.faults}
+    assert {"gnss_outage", "gnss_multipath", "odom_reset"} <= kinds
+    assert SCENARIOS["tiny"].config["camera"]["width_px"] == 320
+
+
+def test_unknown_scenario_lists_valid_ones():
+    with pytest.raises(UserError, match="valid scenarios: long_drive, sample, tiny, urban_canyon, urban_loop"):
+        get_scenario("carla")
+
+
+def test_duration_override_adds_laps_or_truncates():
+    short = _drive("urban_loop")
+    s = SCENARIOS["urban_loop"]
+    longer = build_drive(s, make_sim_config(s.config), 0, duration_s=500.0)
+    assert longer.duration_s == pytest.approx(500.0) and longer.laps > short.laps
+    cut = build_drive(s, make_sim_config(s.config), 0, duration_s=100.0)
+    assert cut.duration_s == pytest.approx(100.0)
+    assert all(f.t_end_s <= 100.0 for f in cut.faults)
+    none = build_drive(s, make_sim_config(s.config), 0, with_faults=False)
+    assert none.faults == []
