@@ -66,8 +66,32 @@ def main(args: argparse.Namespace) -> int:
     runs = [(Path(d).name or str(d), load_metrics(d)) for d in args.dirs]
     t1, t2 = tables(runs)
     if args.json:
-        print(json.dumps({"table1": t1, "table2": t2}, indent=2))
+        print(json.dumps({"table1": t1, "table2": t2, "calibration": calibration_table(runs)}, indent=2))
         return 0
     _print_table("Table 1. RMSE of the APE per trajectory, initialisation time and scale error", t1)
     _print_table("Table 2. Trajectory quantitative analysis", t2)
+    t3 = calibration_table(runs)
+    if len(t3) > 1:
+        _print_table("Online GNSS calibration (estimate +- marginal std; * = not yet trustworthy)", t3)
     return 0
+
+
+def calibration_table(runs: list[tuple[str, dict]]) -> list[list[str]]:
+    """Rows of the online calibration: time offset (ms) and lever arm (m) with std, truth when known."""
+    t = [["", "Time offset (ms)", "Lever arm x y z (m)", "Lever arm std (m)", "Truth offset (ms)", "Lever arm error (m)"]]
+    for name, m in runs:
+        c = m.get("gnss_calibration")
+        if not c:
+            continue
+        td, sd = c.get("time_offset_s"), c.get("time_offset_sigma_s")
+        off = "not estimated" if not c.get("estimating_time_offset") else (
+            f"{_f(td * 1e3 if td is not None else None, '{:.1f}')} +- {_f(sd * 1e3 if sd is not None else None, '{:.1f}')}"
+            + ("" if c.get("time_offset_trusted") else " *"))
+        L = c.get("lever_arm_m") or [None] * 3
+        sl = c.get("lever_arm_sigma_m") or [None] * 3
+        lev = "not estimated" if not c.get("estimating_lever_arm") else (
+            " ".join(_f(v) for v in L) + ("" if c.get("lever_arm_trusted") else " *"))
+        tr = (c.get("truth") or {}).get("time_offset_s")
+        t.append([name, off, lev, " ".join(_f(v) for v in sl), _f(tr * 1e3 if tr is not None else None, "{:.1f}"),
+                  _f(c.get("lever_arm_error_m"))])
+    return t

@@ -28,8 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting, e.g. --set global_fusion.gating.chi2_confidence=0.99")
     p.add_argument("--fusion", choices=FUSION_MODES, help="fusion mode (default from the config: adaptive)")
-    p.add_argument("--odom-source", choices=("log", "vio"), default="log",
-                   help="local odometry: the log's /odom or our VIO on the IMU and camera")
+    p.add_argument("--odom-source", choices=("auto", "log", "vio"), default="auto",
+                   help="local odometry: the log's /odom, our VIO on the IMU and camera, or auto "
+                        "(/odom when the log has it, else the VIO when it has images)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -71,6 +72,9 @@ def main(args: argparse.Namespace) -> int:
         args.log = str(SAMPLE_LOG)
     out_dir = Path(args.out) if args.out else Path("runs") / Path(args.log).stem
     reader = open_log(args.log, config=cfg)
+    if args.odom_source == "auto":
+        args.odom_source = "log" if reader.has("odom") or not reader.has("image") else "vio"
+        log.info("%s: odometry source %s", args.log, args.odom_source)
     if args.odom_source == "log" and not reader.has("odom"):
         raise UserError(f"{args.log}: no usable odometry topic {cfg.topics.odom}; try --odom-source vio")
     if not reader.has("gnss"):
@@ -145,6 +149,7 @@ def main(args: argparse.Namespace) -> int:
         "update_time_ms": _percentiles(ge.update_times_s),
         "skipped": {k: int(v) for k, v in sorted(ge.skipped.items())},
         "log_problems": {f"{t}: {r}": int(n) for (t, r), n in sorted(reader.problems.items())},
+        "gnss_calibration": _calibration_metrics(ge, calib, reader.metadata),
     }
     gt_origin = reader.enu_origin
     if gt and origin is not None and gt_origin is None:
@@ -167,6 +172,30 @@ def main(args: argparse.Namespace) -> int:
     (out_dir / "metrics.json").write_text(json.dumps(m, indent=2, sort_keys=False) + "\n")
     _print_summary(out_dir, m)
     return 0
+
+
+def _calibration_metrics(ge, calib, metadata: dict) -> dict | None:
+    """Online GNSS time offset / lever arm: final estimate with std, configured value, truth when the log has it."""
+    est = ge.calibration_estimate
+    if est is None:
+        return None
+    out = est.as_dict()
+    out["lever_arm_configured_m"] = [float(v) for v in np.asarray(calib.p_body_gnss_m).reshape(3)]
+    truth = {}
+    if "gnss_time_offset_s" in metadata:  # simulated logs record what they did
+        try:
+            truth["time_offset_s"] = float(metadata["gnss_time_offset_s"])
+            if "p_body_gnss_true_m" in metadata:
+                truth["lever_arm_m"] = [float(v) for v in json.loads(metadata["p_body_gnss_true_m"])]
+        except (TypeError, ValueError):
+            truth = {}
+    if truth:
+        out["truth"] = truth
+        if "time_offset_s" in truth and est.time_offset_s == est.time_offset_s:
+            out["time_offset_error_s"] = est.time_offset_s - truth["time_offset_s"]
+        if "lever_arm_m" in truth:
+            out["lever_arm_error_m"] = float(np.linalg.norm(np.asarray(est.lever_arm_m) - truth["lever_arm_m"]))
+    return out
 
 
 def _odom_covariance_from_metadata(cfg, metadata: dict) -> None:
@@ -197,6 +226,26 @@ def _print_summary(out_dir: Path, m: dict) -> None:
           f"GNSS available {rate:.1f} %" if rate is not None else "  no GNSS fixes")
     print(f"  collapses detected {m['vio_collapses_detected']}, mode changes {m['mode_changes']}, "
           f"run time {m['run_time_s']:.2f} s (x{m['real_time_factor'] or 0:.1f} real time)")
+    c = m.get("gnss_calibration")
+    if c:
+        print("  " + calibration_line(c))
+
+
+def calibration_line(c: dict) -> str:
+    """One line with the estimated GNSS time offset and lever arm (+- std) for a user's calibration."""
+    def num(v, fmt):
+        return "n/a" if v is None else fmt.format(v)
+    parts = []
+    if c.get("estimating_time_offset"):
+        td, sd = c.get("time_offset_s"), c.get("time_offset_sigma_s")
+        parts.append(f"GNSS time offset {num(td and td * 1e3, '{:.1f}')} +- {num(sd and sd * 1e3, '{:.1f}')} ms"
+                     + ("" if c.get("time_offset_trusted") else " (not yet trustworthy)"))
+    if c.get("estimating_lever_arm"):
+        L, sl = c.get("lever_arm_m") or [None] * 3, c.get("lever_arm_sigma_m") or [None] * 3
+        parts.append("lever arm p_body_gnss [" + ", ".join(num(v, "{:.3f}") for v in L) + "] +- ["
+                     + ", ".join(num(v, "{:.3f}") for v in sl) + "] m"
+                     + ("" if c.get("lever_arm_trusted") else " (not yet trustworthy)"))
+    return "; ".join(parts) if parts else "GNSS calibration not estimated"
 
 
 def load_streams(path, config=None):

@@ -49,6 +49,29 @@ class FailureDetectionConfig(_Section):
     recovery_s: float = Field(1.0, ge=0)  # healthy odometry needed before Phi returns to 1
 
 
+class GnssCalibrationConfig(_Section):
+    """Online GNSS time offset and lever arm (issue 6; docs/global-estimator.md)."""
+
+    estimate_time_offset: bool = True  # t_d: fix stamp = true time + t_d
+    estimate_lever_arm: bool = True  # p_body_gnss refined from the configured/logged value
+    time_offset_prior_s: float = 0.0
+    time_offset_prior_sigma_s: float = Field(0.05, gt=0)  # rough calibration: raise (e.g. 0.2)
+    time_offset_random_walk_s_per_rts: float = Field(5.0e-4, ge=0)  # slow drift of t_d, s/sqrt(s)
+    lever_arm_prior_sigma_m: float = Field(0.2, gt=0)  # x, y around the configured one; rough: 0.5
+    # z: unobservable on level roads, where a free z only trades with the height of the trajectory
+    lever_arm_vertical_prior_sigma_m: float = Field(0.05, gt=0)
+    lever_arm_random_walk_m_per_rts: float = Field(1.0e-4, ge=0)
+    epoch_s: float = Field(5.0, gt=0)  # a new offset / lever-arm key this often (random-walk steps)
+    velocity_window_s: float = Field(0.1, gt=0)  # body velocity / rate from the odometry over +-this
+    report_every_s: float = Field(1.0, gt=0)  # marginal covariance of the estimates this often
+    trusted_time_offset_sigma_s: float = Field(0.01, gt=0)  # std below this: trustworthy
+    trusted_lever_arm_sigma_m: float = Field(0.05, gt=0)
+    separability_max_corr: float = Field(0.9, gt=0, lt=1)  # |corr(t_d, lever x)| above: not separable
+    excitation_window_s: float = Field(20.0, gt=0)  # speed change / turning over this window
+    min_speed_change_mps: float = Field(1.0, ge=0)
+    min_heading_change_deg: float = Field(20.0, ge=0)
+
+
 class GlobalFusionConfig(_Section):
     fusion: Literal["adaptive", "always", "odom-only", "gnss-only", "batch"] = "adaptive"
     huber_k: float = Field(1.345, gt=0)
@@ -90,6 +113,7 @@ class GlobalFusionConfig(_Section):
     covariance_every_n_keyframes: int = Field(1, ge=1)
     gating: GnssGatingConfig = Field(default_factory=GnssGatingConfig)
     failure: FailureDetectionConfig = Field(default_factory=FailureDetectionConfig)
+    calibration: GnssCalibrationConfig = Field(default_factory=GnssCalibrationConfig)
 
 
 class VioConfig(_Section):
@@ -169,8 +193,8 @@ class VioConfig(_Section):
     smoother_relinearize_threshold: float = Field(0.01, gt=0)
     smoother_factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
     smoother_extra_iterations: int = Field(1, ge=0)  # extra ISAM2 iterations per keyframe
-    landmark_prior_sigma_m: float = Field(5.0, gt=0)  # weak prior on insertion (floor) ...
-    landmark_prior_depth_fraction: float = Field(3.0, gt=0)  # ... or this fraction of the depth
+    landmark_prior_sigma_m: float = Field(1.0, gt=0)  # weak prior on insertion (floor) ...
+    landmark_prior_depth_fraction: float = Field(0.5, gt=0)  # ... or this fraction of the depth
     min_landmark_observations: int = Field(3, ge=2)
     max_keyframe_landmarks: int = Field(70, ge=10)  # new landmarks only while a keyframe sees fewer (cost)
     min_triangulation_angle_deg: float = Field(1.0, gt=0)
@@ -181,7 +205,7 @@ class VioConfig(_Section):
     outlier_reprojection_px: float = Field(3.0, gt=0)  # after the update: landmark rejected
     max_keyframe_interval_s: float = Field(0.5, gt=0)  # force a keyframe after this long
     keyframe_min_common_tracks: int = Field(20, ge=0)  # fewer tracks shared with the last keyframe
-    keyframe_min_interval_s: float = Field(0.25, ge=0)  # back-end keyframes at most this often
+    keyframe_min_interval_s: float = Field(0.15, ge=0)  # back-end keyframes at most this often
     covariance_every_n_keyframes: int = Field(10, ge=1)  # marginal covariance refresh (cost)
     # warm restart of the smoother after a solver exception (same segment)
     restart_rot_sigma_rad: float = Field(0.005, gt=0)

@@ -144,6 +144,8 @@ class FusionResult:
     time_to_first_pose_ns: int | None
     wall_time_s: float
     solver_failures: int = 0
+    calibration: Any | None = None  # GnssCalibrationEstimate at the end (None: not estimated)
+    calibration_history: list = field(default_factory=list)  # the estimates over time
 
 
 def _kind_order(m: Measurement) -> int:
@@ -188,4 +190,4 @@ def refuse(
     smoothed = ge.smoothed_trajectory()
     return FusionResult(poses, smoothed, list(ge.decisions), ge.mode_history, ge.enu_origin_lla, ge.collapses,
                         Counter(ge.skipped), list(ge.update_times_s), ge.time_to_first_pose_ns,
-                        time.perf_counter() - t0, ge.solver_failures)
+                        time.perf_counter() - t0, ge.solver_failures, ge.calibration_estimate, ge.calibration_history)

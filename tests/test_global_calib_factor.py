@@ -5,7 +5,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimator.global_fusion_calib import antenna_position_enu, gnss_calib_factor
+from estimator.global_fusion.calib import antenna_position_enu, gnss_calib_factor
 
 X = gtsam.symbol_shorthand.X
 D = gtsam.symbol_shorthand.D

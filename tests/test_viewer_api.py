@@ -202,6 +202,11 @@ def test_run_to_end_produces_figures(client, viewer):
     modes = client.get("/api/modes").json()
     assert modes and modes[-1]["mode"] == s["mode"]
     assert any(m["mode"] == "FUSED" for m in modes)
+    cal = s["gnss_calibration"]  # online GNSS time offset / lever arm (issue 6), live in the status
+    assert cal is not None and cal["estimating_time_offset"] and cal["time_offset_sigma_s"] > 0
+    from app.viewer.scene import figures_html
+
+    assert "GNSS time offset" in figures_html(s) and "GNSS lever arm" in figures_html(s)
 
 
 def test_backwards_seek_reruns_deterministically(client):

@@ -58,6 +58,8 @@ class Status(BaseModel):
     gnss_cut: bool
     vio_status: str | None = None
     figures: Figures
+    gnss_calibration: dict | None = Field(None, description="online GNSS time offset (s) and lever arm (m, body) "
+                                          "with marginal std, trust flags and a note (null: not estimated)")
 
 
 class PlaybackRequest(BaseModel):

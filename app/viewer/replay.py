@@ -421,6 +421,9 @@ class ReplayEngine:
             ge = getattr(self.pipeline, "global_estimator", None)
             if ge is not None:
                 res.vio_collapses = int(ge.collapses)
+                cal = getattr(ge, "calibration_estimate", None)
+                if cal is not None and (res.gnss_calibration is None or res.gnss_calibration["t_s"] != cal.t_ns * 1e-9):
+                    res.gnss_calibration = cal.as_dict()
             for mc in getattr(out, "mode_changes", None) or ():
                 res.mode_changes.append(mc)
                 res.mode = FusionMode(mc.mode)
@@ -687,6 +690,7 @@ class ReplaySession:
                     "global_poses": res.global_poses.n,
                     "distance_m": res.err_dist_m[-1] if n_err else math.nan,
                 },
+                "gnss_calibration": res.gnss_calibration,
             }
 
     def mode_timeline(self) -> list[dict]:

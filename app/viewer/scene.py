@@ -337,9 +337,31 @@ def figures_html(s: dict) -> str:
         ("Real-time factor", _fmt(f["real_time_factor"], "x", 2)),
         ("Distance", _fmt(f["distance_m"], " m", 0)),
     ]
+    rows += calibration_rows(s.get("gnss_calibration"))
     body = "".join(f'<tr><td style="color:#555;padding-right:6px">{k}</td><td style="text-align:right">{v}</td></tr>'
                    for k, v in rows)
     return f'<table id="gvio-figures" style="width:100%;font-size:12.5px;border-collapse:collapse">{body}</table>'
+
+
+def calibration_rows(c: dict | None) -> list[tuple[str, str]]:
+    """Figure rows of the online GNSS calibration (estimate +- std; grey while not yet trustworthy)."""
+    if not c:
+        return []
+
+    def shade(txt: str, ok: bool) -> str:
+        return txt if ok else f'<span style="color:#999" title="not yet trustworthy">{txt} ?</span>'
+    rows = []
+    if c.get("estimating_time_offset") and c.get("time_offset_s") is not None:
+        sd = c.get("time_offset_sigma_s")
+        rows.append(("GNSS time offset", shade(f'{1e3 * c["time_offset_s"]:.1f} &plusmn; {_fmt(None if sd is None else 1e3 * sd, " ms", 1)}',
+                                               bool(c.get("time_offset_trusted")))))
+    if c.get("estimating_lever_arm") and c.get("lever_arm_m"):
+        L = " ".join(_fmt(v, "", 2) for v in c["lever_arm_m"])
+        sl = " ".join(_fmt(v, "", 2) for v in (c.get("lever_arm_sigma_m") or []))
+        rows.append(("GNSS lever arm (m)", shade(f"{L} &plusmn; {sl}", bool(c.get("lever_arm_trusted")))))
+    if c.get("note"):
+        rows.append(("", f'<span style="color:#777;font-size:11px">{html.escape(c["note"])}</span>'))
+    return rows
 
 
 def status_html(s: dict) -> str:

@@ -235,6 +235,7 @@ class RunResults:
     vio_status: str | None = None
     processed_t_ns: int | None = None  # log time of the last measurement fed
     finished: bool = False
+    gnss_calibration: dict | None = None  # online GNSS time offset / lever arm (GnssCalibrationEstimate.as_dict)
 
     @property
     def global_rmse_m(self) -> float:

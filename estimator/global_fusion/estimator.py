@@ -25,11 +25,14 @@ import math
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
+import gtsam
 import numpy as np
 import pymap3d
 
 from estimator.config import GlobalFusionConfig
 from estimator.global_fusion.alignment import fit_alignment, tilt_from_gravity
+from estimator.global_fusion.calib import GnssCalibrationEstimate
+from estimator.global_fusion.calibration import OnlineCalibration
 from estimator.global_fusion.failure import FailureDetector, OdomEvent
 from estimator.global_fusion.gating import GnssGate, mahalanobis_sq, sanitize_covariance
 from estimator.global_fusion.geometry import (
@@ -38,6 +41,7 @@ from estimator.global_fusion.geometry import (
     inv_T,
     is_pd,
     level_with_yaw,
+    yaw_of,
     relative_T,
     rotation_angle_rad,
     ros_to_tangent_cov,
@@ -169,6 +173,12 @@ class GlobalEstimator:
         self._modes = ModeManager()
         self._graph = PoseGraph(config.smoother_lag_s, config.relinearize_threshold, keep_all=self._fusion == "batch",
                                 relinearize_skip=config.relinearize_skip, factorization=config.factorization)
+        cc = config.calibration
+        # online GNSS time offset / lever arm (issue 6): in the adaptive and batch estimators; the
+        # 'always' baseline stays VINS-Fusion-like. Both flags off: the code path of issue 3.
+        self._calib = (OnlineCalibration(cc, self._lever, self._graph)
+                       if (cc.estimate_time_offset or cc.estimate_lever_arm) and self._fusion in ("adaptive", "batch")
+                       else None)
         self.enu_origin_lla: tuple[float, float, float] | None = None
         self.skipped: Counter[str] = Counter()
         self.decisions: list[GnssDecision] = []
@@ -224,6 +234,16 @@ class GlobalEstimator:
         """Graph updates that threw (the smoother was rebuilt each time)."""
         return self._graph.failures
 
+    @property
+    def calibration_estimate(self) -> GnssCalibrationEstimate | None:
+        """Latest online estimate of the GNSS time offset and lever arm (None: not estimated / not yet)."""
+        return self._calib.latest if self._calib is not None else None
+
+    @property
+    def calibration_history(self) -> list[GnssCalibrationEstimate]:
+        """Estimates with their marginal std, one every ``calibration.report_every_s`` of log time."""
+        return list(self._calib.history) if self._calib is not None else []
+
     def drain_mode_changes(self) -> list[ModeChange]:
         """Mode changes since the last call."""
         return self._modes.drain()
@@ -236,6 +256,8 @@ class GlobalEstimator:
         """
         if config.fusion != self._fusion or config.smoother_lag_s != self.config.smoother_lag_s:
             log.warning("set_config: fusion/smoother_lag_s changes apply on re-fusion only")
+        if config.calibration != self.config.calibration:
+            log.warning("set_config: global_fusion.calibration changes apply on re-fusion only")
         self.config = config
         self._gate.config = config.gating
         self._fail.config = config.failure
@@ -347,6 +369,30 @@ class GlobalEstimator:
         """Flush pending factors (call at the end of a log)."""
         if self._pending_gnss and self._piece is not None and self._piece.in_graph:
             self._flush_and_solve(self._last_odom.t_ns if self._last_odom else 0)
+
+    # ================================================================== calibration internals
+    def _td_s(self) -> float:
+        """Current time-offset estimate (0 when not estimated)."""
+        return self._calib.time_offset_s if self._calib is not None and self._calib.est_offset else 0.0
+
+    def _lever_now(self) -> np.ndarray:
+        """Current lever-arm estimate (the configured one when not estimated)."""
+        return self._calib.lever_arm_m if self._calib is not None else self._lever
+
+    def _body_rates(self, p: _Piece, t_ns: int, T_at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Body-frame velocity and angular rate at ``t_ns`` from finite differences of the odometry."""
+        c = self.config
+        h = int(c.calibration.velocity_window_s * 1e9)
+        gap, ex = c.gating.max_fix_to_odom_gap_s, c.max_extrapolation_s
+        Ta, Tb = p.local_pose_at(t_ns - h, gap, ex), p.local_pose_at(t_ns + h, gap, ex)
+        if Tb is None:
+            Ta, Tb = p.local_pose_at(t_ns - 2 * h, gap, ex), T_at
+        if Ta is None:
+            return np.zeros(3), np.zeros(3)
+        dt = 2 * h * 1e-9
+        v_b = T_at[:3, :3].T @ (Tb[:3, 3] - Ta[:3, 3]) / dt
+        w_b = np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(Ta[:3, :3].T @ Tb[:3, :3])), dtype=float) / dt
+        return v_b, w_b
 
     # ================================================================== odometry internals
     def _valid_odometry(self, o: OdometrySample) -> bool:
@@ -485,13 +531,20 @@ class GlobalEstimator:
         self._graph.add_between(i, j, relative_T(a.T_odom_body, b.T_odom_body), self._between_cov(i, j))
 
     def _flush_and_solve(self, t_ns: int) -> None:
-        for k, p_enu, lever_k, cov in self._pending_gnss:
-            if self._graph.in_window(k):
-                self._graph.add_gnss(k, p_enu, lever_k, cov, self.config.huber_k)
-            else:
+        if self._calib is not None:
+            self._calib.ensure_keys(seconds(t_ns))
+        for k, p_enu, lever_k, cov, *calib in self._pending_gnss:
+            if not self._graph.in_window(k):
                 self.skipped["gnss: keyframe already marginalised"] += 1
+            elif calib:
+                T_rel, v_b, w_b, t0 = calib[0]
+                self._graph.add_factor(self._calib.gnss_factor(k, p_enu, cov, self.config.huber_k, T_rel, v_b, w_b, t0))
+            else:
+                self._graph.add_gnss(k, p_enu, lever_k, cov, self.config.huber_k)
         self._pending_gnss.clear()
         self._graph.update(seconds(t_ns))
+        if self._calib is not None:
+            self._calib.after_update(t_ns)
         self._batch_cache = None
         p = self._piece
         newest = p.kfs[-1]
@@ -676,10 +729,12 @@ class GlobalEstimator:
             if not self._attach(t, p_enu, cov):
                 return reject("no odometry keyframe near the fix time", p_enu, chk.sigma_rms_m, stat, thr)
             if self.config.estimate_odom_scale and self._fusion != "always":
-                T_loc = piece.local_pose_at(t, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s,
+                t_true = t - int(round(self._td_s() * 1e9)) if self._calib is not None else t
+                T_loc = piece.local_pose_at(t_true, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s,
                                             raw=True)
                 if T_loc is not None:
-                    piece.scale_pairs.append((t, T_loc[:3, :3] @ self._lever + T_loc[:3, 3], p_enu, chk.sigma_rms_m))
+                    L = self._lever_now()
+                    piece.scale_pairs.append((t, T_loc[:3, :3] @ L + T_loc[:3, 3], p_enu, chk.sigma_rms_m))
                     piece.scale_count += 1
                     if piece.scale_count % 50 == 0:  # every 50 accepted fixes (the fit costs ~1 ms)
                         self._update_scale(piece)
@@ -736,23 +791,33 @@ class GlobalEstimator:
         p = self._piece
         if p is None or not p.kfs:
             return False
-        T_fix = p.local_pose_at(t_ns, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s)
+        t0 = self._td_s()
+        t_true = t_ns - int(round(t0 * 1e9)) if self._calib is not None else t_ns  # propagated with the current t_d
+        T_fix = p.local_pose_at(t_true, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s)
         if T_fix is None:
             return False
         tail = p.kfs[-64:]
         j = len(tail) - 1
-        while j > 0 and self._kfs[tail[j]].t_ns > t_ns:
+        while j > 0 and self._kfs[tail[j]].t_ns > t_true:
             j -= 1
         k = tail[j]
         T_rel = relative_T(self._kfs[k].T_odom_body, T_fix)
-        lever_k = T_rel[:3, :3] @ self._lever + T_rel[:3, 3]
-        self._pending_gnss.append((k, p_enu, lever_k, cov))
+        if self._calib is None:
+            lever_k = T_rel[:3, :3] @ self._lever + T_rel[:3, 3]
+            self._pending_gnss.append((k, p_enu, lever_k, cov))
+            return True
+        v_b, w_b = self._body_rates(p, t_true, T_fix)
+        lever_k = T_rel[:3, :3] @ self._lever_now() + T_rel[:3, 3]
+        self._pending_gnss.append((k, p_enu, lever_k, cov, (T_rel, v_b, w_b, t0)))
+        self._calib.note_motion(seconds(t_ns), float(np.linalg.norm(v_b)), yaw_of(T_fix[:3, :3]))
         return True
 
     def _predict_antenna(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
         """Predicted antenna ENU position at ``t_ns`` and its covariance (None: no prediction)."""
         p = self._piece
         c = self.config
+        if self._aligned and self._phi.phi and p is not None and p.T_enu_odom is not None and self._calib is not None:
+            return self._predict_antenna_calibrated(p, t_ns)
         if self._aligned and self._phi.phi and p is not None and p.T_enu_odom is not None:
             T_local = p.local_pose_at(t_ns, c.gating.max_fix_to_odom_gap_s, c.max_extrapolation_s)
             if T_local is not None:
@@ -773,6 +838,32 @@ class GlobalEstimator:
             s = s0 + (s0 + 3.0 * dt) * dt + (0.0 if v is not None else 15.0 * dt)
             return p_ant, np.eye(3) * s * s, None
         return None
+
+    def _predict_antenna_calibrated(self, p: _Piece, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+        """Antenna at the fix's true time (stamp - t_d) with the estimated lever arm; the covariance
+        includes the uncertainty of both (so an unconverged offset does not reject fixes at speed)."""
+        c = self.config
+        cal = self._calib
+        t_true = t_ns - int(round(self._td_s() * 1e9))
+        T_local = p.local_pose_at(t_true, c.gating.max_fix_to_odom_gap_s, c.max_extrapolation_s)
+        if T_local is None:
+            return None
+        T = p.T_enu_odom @ T_local
+        L = self._lever_now()
+        p_ant = T[:3, :3] @ L + T[:3, 3]
+        if self._last_cov is not None:
+            J = antenna_jacobian(T[:3, :3], L)
+            P = J @ self._last_cov @ J.T
+        else:
+            P = np.eye(3) * 25.0
+        R = T[:3, :3]
+        if cal.est_lever:
+            P = P + R @ np.diag(cal.lever_arm_sigma_m ** 2) @ R.T
+        if cal.est_offset:
+            v_b, w_b = self._body_rates(p, t_true, T_local)
+            j = R @ (v_b + np.cross(w_b, L))
+            P = P + np.outer(j, j) * cal.time_offset_sigma_s ** 2
+        return p_ant, P, T_local
 
     def _gnss_velocity(self) -> np.ndarray | None:
         tr = self._gnss_track
@@ -852,7 +943,7 @@ class GlobalEstimator:
             R = level_with_yaw(R, course)
         T = np.eye(4)
         T[:3, :3] = R
-        T[:3, 3] = p_ant - R @ self._lever
+        T[:3, 3] = p_ant - R @ self._lever_now()
         s = s0 + 2.0 * dt
         cov = np.diag([0.05**2, 0.05**2, 0.3**2, s * s, s * s, s * s])
         return T, cov

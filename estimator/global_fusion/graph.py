@@ -62,6 +62,12 @@ class PoseGraph:
         self.update_stamps_s: list[float] = []  # log time of every update
         self._next_read_s = -np.inf
         self.failures = 0
+        # vector variables besides the poses (GNSS time offset, lever arm): key -> time (s) while
+        # in the window, their latest estimate, and the std used to re-anchor them on a rebuild
+        self._vec_t: dict[int, float] = {}
+        self.vec_estimates: dict[int, np.ndarray] = {}
+        self.vec_sigmas: dict[int, np.ndarray] = {}
+        self.batch_vectors: dict[int, np.ndarray] = {}  # vector variables of the last batch solve
 
     def _make(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
@@ -96,6 +102,41 @@ class PoseGraph:
     def add_between(self, i: int, j: int, T_i_j: np.ndarray, cov_tangent: np.ndarray) -> None:
         self._add(gtsam.BetweenFactorPose3(key_of(i), key_of(j), pose3(T_i_j), gaussian(cov_tangent)))
 
+    def add_vector(self, key: int, t_s: float, value: np.ndarray, prior_sigma: np.ndarray) -> None:
+        """A vector variable (any gtsam key) with timestamp ``t_s`` (marginalised like a node)."""
+        v = np.asarray(value, dtype=float).copy()
+        self._values.insert(key, v)
+        self._stamps.insert((key, t_s))
+        self._vec_t[key] = t_s
+        self.vec_estimates[key] = v
+        self.vec_sigmas[key] = np.asarray(prior_sigma, dtype=float)
+        if self.keep_all:
+            self.all_values.insert(key, v)
+
+    def has_vector(self, key: int) -> bool:
+        """Whether a vector variable can still take factors."""
+        return key in self._vec_t
+
+    def add_factor(self, f) -> None:
+        """Any factor (its keys must be in the window or added in this update)."""
+        self._add(f)
+
+    def vector_estimate(self, key: int) -> np.ndarray:
+        """Current estimate of a vector variable (the last one read when unavailable)."""
+        if key in self._vec_t:
+            try:
+                self.vec_estimates[key] = np.asarray(self._smoother.calculateEstimateVector(key), dtype=float)
+            except (RuntimeError, IndexError):
+                pass
+        return self.vec_estimates[key]
+
+    def joint_marginal_covariance(self, keys: list[int]) -> np.ndarray | None:
+        """Joint marginal covariance of variables in the window (blocks in ``keys`` order)."""
+        try:
+            return np.asarray(self._smoother.getISAM2().jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix())
+        except (RuntimeError, IndexError, ValueError):
+            return None
+
     def add_gnss(self, index: int, p_enu_antenna: np.ndarray, lever_body_m: np.ndarray, cov_enu_m2: np.ndarray,
                  huber_k: float | None) -> None:
         """GNSS antenna position at node ``index`` with lever arm (in that node's body frame)."""
@@ -112,6 +153,9 @@ class PoseGraph:
         self.latest_t_s = max(self.latest_t_s, t_now_s)
         cutoff = self.latest_t_s - self.lag_s
         leaving = [i for i, t in self._t_s.items() if t < cutoff]
+        leaving_vec = [k for k, t in self._vec_t.items() if t < cutoff]
+        for k in leaving_vec:
+            self.vector_estimate(k)
         # keep the final estimate of nodes about to be marginalised: read, in one pass every
         # READ_AHEAD_S, every node that will leave within the next READ_AHEAD_S (their values
         # hardly change in the last seconds of the window)
@@ -139,6 +183,8 @@ class PoseGraph:
         self.update_stamps_s.append(t_now_s)
         for i in leaving:
             self._t_s.pop(i, None)
+        for k in leaving_vec:
+            self._vec_t.pop(k, None)
         self._factors = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._stamps = gtsam.FixedLagSmootherKeyTimestampMap()
@@ -159,6 +205,11 @@ class PoseGraph:
         v.insert(key_of(newest), pose3(T))
         st = gtsam.FixedLagSmootherKeyTimestampMap()
         st.insert((key_of(newest), self._t_s[newest]))
+        for k, t in self._vec_t.items():  # calibration variables: their last estimate and std
+            x = self.vec_estimates[k]
+            f.add(gtsam.PriorFactorVector(k, x, gtsam.noiseModel.Diagonal.Sigmas(np.maximum(self.vec_sigmas[k], 1e-6))))
+            v.insert(k, x)
+            st.insert((k, t))
         self._smoother.update(f, v, st)
 
     def refresh(self, index: int) -> np.ndarray:
@@ -191,6 +242,9 @@ class PoseGraph:
             k = key_of(i)
             if self.all_values.exists(k):
                 init.insert(k, pose3(self.estimates[i]))
+        for k, x in self.vec_estimates.items():
+            if self.all_values.exists(k):
+                init.insert(k, x)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(50)
         result = gtsam.LevenbergMarquardtOptimizer(self.all_factors, init, params).optimize()
@@ -199,4 +253,5 @@ class PoseGraph:
             k = key_of(i)
             if result.exists(k):
                 out[i] = result.atPose3(k).matrix()
+        self.batch_vectors = {k: np.asarray(result.atVector(k)) for k in self.vec_estimates if result.exists(k)}
         return out

@@ -1,0 +1,207 @@
+"""Online calibration of the GNSS time offset t_d and lever arm in the pose graph (issue 6).
+
+``OnlineCalibration`` owns the calibration variables of the fixed-lag graph and the GNSS
+factors that use them (``calib.gnss_calib_factor``).
+
+Variables and marginalisation. Time is cut into epochs of ``epoch_s``; each epoch has its own
+offset key (Vector1, s) and lever-arm key (Vector3, m, body frame), stamped with the epoch's
+start, linked to the previous epoch by a random-walk ``BetweenFactorVector`` (sigma =
+random_walk * sqrt(epoch length)). The prior sits on the first epoch only. When an old epoch
+leaves the smoother's window, gtsam marginalises it: its prior, the random walk and every fix
+it saw are folded into a Gaussian on the next epoch's key, so nothing is lost or counted twice,
+the prior still holds where the data say nothing (standing still, straight road), and the
+estimate can follow a slowly drifting offset. (A single never-marginalised key would need no
+random walk, but could not drift.)
+
+The readout gives the estimates at every update and their joint marginal covariance every
+``report_every_s`` (``ISAM2.jointMarginalCovariance``), with trust flags and a note on what is
+not observable: the offset is separable from the along-track lever arm only when the speed
+changes (t_d * v and L_x move the antenna along the same body axis), the horizontal lever arm
+is observable only in turns, the vertical one not on level roads.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import gtsam
+import numpy as np
+
+from estimator.config import GnssCalibrationConfig
+from estimator.global_fusion.calib import GnssCalibrationEstimate, gnss_calib_factor
+from estimator.global_fusion.graph import PoseGraph, key_of
+
+
+def offset_key(epoch: int) -> int:
+    """gtsam key of the time offset of calibration epoch ``epoch``."""
+    return gtsam.symbol("d", epoch)
+
+
+def lever_key(epoch: int) -> int:
+    """gtsam key of the lever arm of calibration epoch ``epoch``."""
+    return gtsam.symbol("l", epoch)
+
+
+class OnlineCalibration:
+    """Calibration variables, their factors and the readout (see the module docstring)."""
+
+    def __init__(self, config: GnssCalibrationConfig, lever_configured_m: np.ndarray, graph: PoseGraph) -> None:
+        self.config = config
+        self.est_offset = config.estimate_time_offset
+        self.est_lever = config.estimate_lever_arm
+        self.lever_configured_m = np.asarray(lever_configured_m, dtype=float).reshape(3).copy()
+        self._graph = graph
+        self.epoch = -1
+        self._epoch_t_s = -math.inf
+        self.time_offset_s = config.time_offset_prior_s if self.est_offset else 0.0
+        self.lever_arm_m = self.lever_configured_m.copy()
+        self.time_offset_sigma_s = config.time_offset_prior_sigma_s if self.est_offset else 0.0
+        self.lever_arm_sigma_m = self._lever_prior_sigma() if self.est_lever else np.zeros(3)
+        self._corr = np.full(3, np.nan)
+        self._have_marginal = False
+        self._next_report_s = -math.inf
+        self._motion: deque[tuple[float, float, float]] = deque()  # (t_s, speed, heading) of fused fixes
+        self.history: list[GnssCalibrationEstimate] = []
+        self.latest: GnssCalibrationEstimate | None = None
+
+    # ------------------------------------------------------------------ variables
+    def ensure_keys(self, t_s: float) -> None:
+        """Create the first epoch (with the prior) or a new one when the current is ``epoch_s`` old."""
+        c = self.config
+        if self.epoch >= 0 and t_s - self._epoch_t_s < c.epoch_s and self._keys_alive():
+            return
+        prev, prev_t = self.epoch, self._epoch_t_s
+        alive = prev >= 0 and self._keys_alive()
+        self.epoch += 1
+        self._epoch_t_s = t_s
+        g = self._graph
+        if self.est_offset:
+            k = offset_key(self.epoch)
+            g.add_vector(k, t_s, np.array([self.time_offset_s]), np.array([self.time_offset_sigma_s]))
+            if alive:
+                s = max(c.time_offset_random_walk_s_per_rts * math.sqrt(max(t_s - prev_t, 0.0)), 1e-6)
+                g.add_factor(gtsam.BetweenFactorVector(offset_key(prev), k, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, s)))
+            else:  # first epoch (or the chain was lost): the prior, or the current estimate and its std
+                mean = c.time_offset_prior_s if prev < 0 else self.time_offset_s
+                sig = c.time_offset_prior_sigma_s if prev < 0 else max(self.time_offset_sigma_s, 1e-4)
+                g.add_factor(gtsam.PriorFactorVector(k, np.array([mean]), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
+        if self.est_lever:
+            k = lever_key(self.epoch)
+            g.add_vector(k, t_s, self.lever_arm_m, self.lever_arm_sigma_m)
+            if alive:
+                s = max(c.lever_arm_random_walk_m_per_rts * math.sqrt(max(t_s - prev_t, 0.0)), 1e-6)
+                g.add_factor(gtsam.BetweenFactorVector(lever_key(prev), k, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, s)))
+            else:
+                mean = self.lever_configured_m if prev < 0 else self.lever_arm_m
+                sig = self._lever_prior_sigma() if prev < 0 else np.maximum(self.lever_arm_sigma_m, 1e-4)
+                g.add_factor(gtsam.PriorFactorVector(k, mean, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+
+    def _lever_prior_sigma(self) -> np.ndarray:
+        c = self.config
+        return np.array([c.lever_arm_prior_sigma_m, c.lever_arm_prior_sigma_m, c.lever_arm_vertical_prior_sigma_m])
+
+    def _keys_alive(self) -> bool:
+        g = self._graph
+        return ((not self.est_offset or g.has_vector(offset_key(self.epoch)))
+                and (not self.est_lever or g.has_vector(lever_key(self.epoch))))
+
+    def gnss_factor(self, index: int, p_enu: np.ndarray, cov: np.ndarray, huber_k: float | None, T_node_body: np.ndarray,
+                    v_body_mps: np.ndarray, omega_body_radps: np.ndarray, offset_origin_s: float):
+        """The calibration GNSS factor on keyframe ``index`` (current epoch's keys)."""
+        model = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
+        if huber_k is not None:
+            model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), model)
+        return gnss_calib_factor(
+            key_of(index), p_enu, model, v_body_mps, omega_body_radps,
+            offset_key=offset_key(self.epoch) if self.est_offset else None,
+            lever_key=lever_key(self.epoch) if self.est_lever else None,
+            fixed_offset_s=0.0, fixed_lever_m=None if self.est_lever else self.lever_configured_m,
+            offset_origin_s=offset_origin_s if self.est_offset else 0.0, T_node_body=T_node_body)
+
+    def note_motion(self, t_s: float, speed_mps: float, heading_rad: float) -> None:
+        """Speed and heading (odometry frame) at a fused fix, for the excitation check."""
+        m = self._motion
+        if m:
+            heading_rad = m[-1][2] + math.remainder(heading_rad - m[-1][2], math.tau)  # unwrapped
+        m.append((t_s, speed_mps, heading_rad))
+        while m and t_s - m[0][0] > self.config.excitation_window_s:
+            m.popleft()
+
+    # ------------------------------------------------------------------ readout
+    def after_update(self, t_ns: int) -> None:
+        """Read the estimates (every update) and their marginal covariance (every ``report_every_s``)."""
+        if self.epoch < 0:
+            return
+        g = self._graph
+        keys = []
+        if self.est_offset:
+            k = offset_key(self.epoch)
+            if g.has_vector(k):
+                self.time_offset_s = float(g.vector_estimate(k)[0])
+                keys.append(k)
+        if self.est_lever:
+            k = lever_key(self.epoch)
+            if g.has_vector(k):
+                self.lever_arm_m = np.asarray(g.vector_estimate(k), dtype=float).copy()
+                keys.append(k)
+        t_s = t_ns * 1e-9
+        if keys and t_s >= self._next_report_s:
+            self._next_report_s = t_s + self.config.report_every_s
+            P = g.joint_marginal_covariance(keys)
+            if P is not None and np.all(np.isfinite(P)) and np.all(np.diag(P) > 0):
+                self._have_marginal = True
+                sd = np.sqrt(np.diag(P))
+                i = 0
+                if self.est_offset:
+                    self.time_offset_sigma_s = float(sd[0])
+                    g.vec_sigmas[keys[0]] = sd[:1]
+                    i = 1
+                if self.est_lever:
+                    self.lever_arm_sigma_m = sd[i:i + 3].copy()
+                    g.vec_sigmas[keys[-1]] = sd[i:i + 3]
+                if self.est_offset and self.est_lever:
+                    self._corr = P[0, 1:4] / (sd[0] * sd[1:4])
+            self.latest = self._estimate(t_ns)
+            self.history.append(self.latest)
+        elif self.latest is None or keys:
+            self.latest = self._estimate(t_ns)
+
+    def _excitation(self) -> tuple[float, float]:
+        """(speed range m/s, heading range deg) of the fused fixes in the excitation window."""
+        m = self._motion
+        if len(m) < 2:
+            return 0.0, 0.0
+        sp = [x[1] for x in m]
+        hd = [x[2] for x in m]
+        return max(sp) - min(sp), math.degrees(max(hd) - min(hd))
+
+    def _estimate(self, t_ns: int) -> GnssCalibrationEstimate:
+        c = self.config
+        notes = []
+        dv, dh = self._excitation()
+        corr_x = abs(float(self._corr[0])) if np.isfinite(self._corr[0]) else 0.0
+        separable = True
+        if self.est_offset and self.est_lever:
+            separable = corr_x < c.separability_max_corr and dv >= c.min_speed_change_mps
+        off_ok = (not self.est_offset) or (self._have_marginal and self.time_offset_sigma_s < c.trusted_time_offset_sigma_s
+                                           and separable)
+        lev_ok = (not self.est_lever) or (self._have_marginal and float(np.max(self.lever_arm_sigma_m[:2])) < c.trusted_lever_arm_sigma_m)
+        if self.est_offset and not off_ok:
+            why = f"std {self.time_offset_sigma_s * 1e3:.0f} ms"
+            if dv < c.min_speed_change_mps:
+                why += (f"; speed changed by only {dv:.1f} m/s in {c.excitation_window_s:.0f} s: t_d*v and the "
+                        "along-track lever arm are not separable")
+            elif corr_x >= c.separability_max_corr:
+                why += f"; not separable from the along-track lever arm (corr {corr_x:.2f})"
+            notes.append(f"time offset not yet trustworthy ({why})")
+        if self.est_lever and not lev_ok:
+            why = f"std x/y {self.lever_arm_sigma_m[0]:.2f}/{self.lever_arm_sigma_m[1]:.2f} m"
+            if dh < c.min_heading_change_deg:
+                why += f"; heading changed by only {dh:.0f} deg: needs turns"
+            notes.append(f"lever arm not yet trustworthy ({why})")
+        if self.est_lever and self._have_marginal and self.lever_arm_sigma_m[2] > 0.8 * c.lever_arm_vertical_prior_sigma_m:
+            notes.append("vertical lever arm unobservable on level roads (kept at its prior)")
+        return GnssCalibrationEstimate(
+            t_ns, self.time_offset_s, self.time_offset_sigma_s,
+            self.lever_arm_m.copy(), self.lever_arm_sigma_m.copy(), self._corr.copy(), self.est_offset, self.est_lever,
+            bool(off_ok), bool(lev_ok), bool(separable), "; ".join(notes))
