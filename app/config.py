@@ -57,35 +57,40 @@ def _parse_scalar(text: str) -> Any:
         return text
 
 
-def _apply_override(tree: dict, dotted: str, value: Any) -> None:
-    keys = dotted.split(".")
-    node = tree
-    for k in keys[:-1]:
-        node = node.setdefault(k, {})
-        if not isinstance(node, dict):
-            raise ConfigError(f"--set {dotted}: '{k}' is not a section")
-    node[keys[-1]] = value
+def read_yaml_mapping(path: str | Path, what: str = "config file") -> dict:
+    """The top-level mapping of a YAML file; ``ConfigError`` naming the file otherwise."""
+    p = Path(path)
+    try:
+        loaded = yaml.safe_load(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: {what} not found") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: not valid YAML: {e}") from None
+    if loaded is not None and not isinstance(loaded, dict):
+        raise ConfigError(f"{p}: top level must be a mapping")
+    return loaded or {}
+
+
+def apply_overrides(tree: dict, overrides: list[str] | None) -> dict:
+    """Applies ``section.key=value`` overrides (values parsed as YAML) to ``tree`` in place."""
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected key.sub=value")
+        dotted, value = (x.strip() for x in item.split("=", 1))
+        keys = dotted.split(".")
+        node = tree
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {dotted}: '{k}' is not a section")
+        node[keys[-1]] = _parse_scalar(value)
+    return tree
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> GvioConfig:
     """Defaults, then the YAML file at ``path``, then ``key.sub=value`` overrides."""
-    tree: dict = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            loaded = yaml.safe_load(p.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: config file not found") from None
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{p}: not valid YAML: {e}") from None
-        if loaded is not None and not isinstance(loaded, dict):
-            raise ConfigError(f"{p}: top level must be a mapping")
-        tree = loaded or {}
-    for item in overrides or []:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected key.sub=value")
-        k, v = item.split("=", 1)
-        _apply_override(tree, k.strip(), _parse_scalar(v.strip()))
+    tree = read_yaml_mapping(path) if path is not None else {}
+    apply_overrides(tree, overrides)
     try:
         return GvioConfig.model_validate(tree)
     except ValidationError as e:

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from app.config import apply_overrides, read_yaml_mapping
 from app.errors import UserError
 
 
@@ -111,27 +111,8 @@ def make_sim_config(
     """Defaults, then the scenario's overrides, then a YAML file, then ``key.sub=value`` sets."""
     tree: dict = _merge({}, scenario_overrides or {})
     if yaml_path:
-        try:
-            with open(yaml_path) as f:
-                loaded = yaml.safe_load(f)
-        except FileNotFoundError:
-            raise UserError(f"{yaml_path}: simulator config file not found") from None
-        except yaml.YAMLError as e:
-            raise UserError(f"{yaml_path}: not valid YAML: {e}") from None
-        if loaded is not None and not isinstance(loaded, dict):
-            raise UserError(f"{yaml_path}: top level must be a mapping")
-        tree = _merge(tree, loaded or {})
-    for item in sets or []:
-        if "=" not in item:
-            raise UserError(f"--set {item!r}: expected key.sub=value")
-        key, val = item.split("=", 1)
-        node = tree
-        parts = key.strip().split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise UserError(f"--set {key}: '{p}' is not a section")
-        node[parts[-1]] = yaml.safe_load(val)
+        tree = _merge(tree, read_yaml_mapping(yaml_path, "simulator config file"))
+    apply_overrides(tree, sets)
     try:
         cfg = SimConfig.model_validate(tree)
     except ValidationError as e:
