@@ -52,8 +52,10 @@ class FailureDetectionConfig(_Section):
 class GnssCalibrationConfig(_Section):
     """Online GNSS time offset and lever arm (issue 6; docs/global-estimator.md)."""
 
-    estimate_time_offset: bool = True  # t_d: fix stamp = true time + t_d
-    estimate_lever_arm: bool = True  # p_body_gnss refined from the configured/logged value
+    # Off by default for now: on, it costs ~5x in re-fusion time (a Python factor re-evaluated on
+    # every update) and a few per cent of RMSE on well-calibrated logs; see docs/global-estimator.md.
+    estimate_time_offset: bool = False  # t_d: fix stamp = true time + t_d
+    estimate_lever_arm: bool = False  # p_body_gnss refined from the configured/logged value
     time_offset_prior_s: float = 0.0
     time_offset_prior_sigma_s: float = Field(0.05, gt=0)  # rough calibration: raise (e.g. 0.2)
     time_offset_random_walk_s_per_rts: float = Field(5.0e-4, ge=0)  # slow drift of t_d, s/sqrt(s)
@@ -178,7 +180,8 @@ class VioConfig(_Section):
     init_position_sigma_m: float = Field(0.005, gt=0)  # weights of the alignment rows (Eq. 16)
     init_velocity_sigma_mps: float = Field(0.005, gt=0)
     init_max_scale_sigma_rel: float = Field(0.08, gt=0)  # reject an alignment whose scale is this uncertain
-    gravity_prior_min_sigma_rad: float = Field(0.005, gt=0)  # floor on the stage-1 tilt sigma
+    init_max_scale_sigma_rel_static: float = Field(0.015, gt=0)  # ... when gravity comes from stage 1 (tight)
+    gravity_prior_min_sigma_rad: float = Field(0.001, gt=0)  # floor on the stage-1 tilt sigma
     gravity_prior_vio_sigma_rad: float = Field(0.02, gt=0)  # tilt from the previous segment
     gravity_prior_max_age_s: float = Field(30.0, gt=0)  # older gravity references are not used
     init_ba_iterations: int = Field(10, ge=0)  # LM visual-inertial BA of the first window (0: ISAM2 only)

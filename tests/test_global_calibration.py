@@ -86,6 +86,8 @@ def drive(duration_s, speed, yaw_rate, t_d, lever_written, seed=0, gnss_hz=10.0,
 def rough_config(**cal) -> GlobalFusionConfig:
     """A calibration known only roughly: t_d within 0.2 s, the lever arm within 0.5 m."""
     c = GlobalFusionConfig()
+    c.calibration.estimate_time_offset = True  # off by default; these tests are about it being on
+    c.calibration.estimate_lever_arm = True
     c.calibration.time_offset_prior_sigma_s = 0.2
     c.calibration.lever_arm_prior_sigma_m = 0.5
     for k, v in cal.items():

@@ -38,9 +38,13 @@ def logs(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def viewer(logs):
+    from app.config import load_config
     from app.viewer.server import ViewerApp
 
-    v = ViewerApp(logs / "clean.mcap", speed=1.0, logs_dir=logs)
+    # the online GNSS calibration (issue 6) is off by default; on here so its live readout is tested
+    cfg = load_config(None, ["global_fusion.calibration.estimate_time_offset=true",
+                             "global_fusion.calibration.estimate_lever_arm=true"])
+    v = ViewerApp(logs / "clean.mcap", config=cfg, speed=1.0, logs_dir=logs)
     yield v
     v.close()
 

@@ -357,7 +357,10 @@ class VioEstimator:
         est = self.static.estimate()
         refs = [] if self._gravity_ref is None else [self._gravity_ref]
         if est is not None:
-            sigma = G * max(float(est.tilt_sigma_rad), cfg.gravity_prior_min_sigma_rad)
+            # Noise part only: the horizontal accelerometer bias is absorbed into this gravity
+            # (tilt) and the alignment keeps the seed's zero horizontal bias, so the pair stays
+            # consistent until the body rotates; _gravity_prior_c0 adds that part.
+            sigma = max(float(est.accel_bias_along_gravity_sigma_mps2), G * cfg.gravity_prior_min_sigma_rad)
             refs.append((int(est.t_end_ns), -G * np.asarray(est.gravity_dir_body, float), sigma, "static"))
         # The most recent reference still covered by the IMU buffer.
         first = self.imu.first_t_ns
@@ -365,22 +368,33 @@ class VioEstimator:
         return max(refs, key=lambda r: r[0]) if refs else None
 
     def _gravity_prior_c0(self, t0_ns: int, seed: gtsam.imuBias.ConstantBias) -> tuple[np.ndarray, float, str] | None:
-        """Gravity in the first init camera frame c0, rotated from its reference time by the gyro."""
+        """Gravity in the first init camera frame c0, rotated from its reference time by the gyro.
+
+        For the stage-1 reference the sigma grows with the largest rotation of the init
+        keyframes away from the standstill attitude (times the horizontal accelerometer bias
+        prior): only a rotation separates that bias from the tilt it was absorbed into.
+        """
         ref = self._gravity_reference()
         if ref is None:
             return None
         t_ref, g_ref, sigma, source = ref
         if abs(t0_ns - t_ref) / NS_PER_S > self.config.gravity_prior_max_age_s:
             return None
-        if t_ref == t0_ns:
-            g_b0 = g_ref
-        else:
+        R_ref_b0 = np.eye(3)
+        if t_ref != t0_ns:
             a, b = (t_ref, t0_ns) if t_ref < t0_ns else (t0_ns, t_ref)
             pre = self.imu.preintegrate(a, b, self.params, seed, self.gap_s)
             if not pre.ok:
                 return None
             R_ab = pre.pim.deltaRij().matrix()  # R_body(a)_body(b)
-            g_b0 = R_ab.T @ g_ref if t_ref < t0_ns else R_ab @ g_ref
+            R_ref_b0 = R_ab if t_ref < t0_ns else R_ab.T
+        g_b0 = R_ref_b0.T @ g_ref
+        if source == "static":
+            R, theta = R_ref_b0, _rotation_angle_deg(R_ref_b0)
+            for p in self._init_preints:
+                R = R @ p.pim.deltaRij().matrix()
+                theta = max(theta, _rotation_angle_deg(R))
+            sigma = math.hypot(sigma, self.config.static_accel_bias_prior_mps2 * math.radians(theta))
         R_bc = np.asarray(self.calibration.T_body_camera, float)[:3, :3]
         return R_bc.T @ g_b0, sigma, source
 
@@ -421,7 +435,8 @@ class VioEstimator:
             gravity_prior_sigma_mps2=1.0 if g_prior is None else g_prior[1],
             position_sigma_m=cfg.init_position_sigma_m,
             velocity_sigma_mps=cfg.init_velocity_sigma_mps,
-            max_scale_sigma_rel=cfg.init_max_scale_sigma_rel,
+            max_scale_sigma_rel=(cfg.init_max_scale_sigma_rel_static if g_prior is not None and g_prior[2] == "static"
+                                 else cfg.init_max_scale_sigma_rel),
         )
         t2 = time.perf_counter()
         if not al.success:
@@ -430,7 +445,11 @@ class VioEstimator:
         bias = make_bias(al.bias_accel_mps2, al.bias_gyro_radps)
         window = SlidingWindow(self.calibration, cfg)
         try:
-            info = window.initialize(frames, al.R_w_body, al.p_w_body_m, al.v_w_mps, bias, al.preintegrations, landmarks)
+            # Seeded by stage 1, the accelerometer bias relative to the seed is known as well as
+            # the gravity its horizontal part was absorbed into (the prior's sigma).
+            ba_sigma = g_prior[1] if g_prior is not None and g_prior[2] == "static" else None
+            info = window.initialize(frames, al.R_w_body, al.p_w_body_m, al.v_w_mps, bias, al.preintegrations, landmarks,
+                                     accel_bias_prior_sigma_mps2=ba_sigma)
         except RuntimeError as exc:
             return None, f"window: {type(exc).__name__}: {exc}"
         t3 = time.perf_counter()

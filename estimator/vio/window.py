@@ -213,13 +213,16 @@ class SlidingWindow:
         bias: gtsam.imuBias.ConstantBias,
         preints: Sequence[PreintegratedImu],
         landmarks_w: Mapping[int, np.ndarray],
+        accel_bias_prior_sigma_mps2: float | None = None,
     ) -> dict[str, float]:
         """First window from the initialisation; returns timings and the refined scale factor.
 
         ``frames`` are the init keyframes (oldest first) with their states in {W};
         ``preints[k]`` integrates frames[k] -> frames[k+1]; ``landmarks_w`` are the SfM points
-        scaled into {W}. The result's ``"scale_correction"`` is the ratio of the path length
-        after the visual-inertial bundle adjustment to that of the alignment.
+        scaled into {W}. ``accel_bias_prior_sigma_mps2`` overrides the configured prior sigma
+        of the accelerometer bias (``init_prior_accel_bias_sigma_mps2``). The result's
+        ``"scale_correction"`` is the ratio of the path length after the visual-inertial
+        bundle adjustment to that of the alignment.
         """
         t0 = time.perf_counter()
         cfg = self.config
@@ -240,7 +243,8 @@ class SlidingWindow:
         graph.add(gtsam.PriorFactorVector(V(0), np.asarray(v_w_mps[0], float),
                                           gtsam.noiseModel.Isotropic.Sigma(3, cfg.init_prior_vel_sigma_mps)))
         graph.add(gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([cfg.init_prior_accel_bias_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3))))
+            np.array([cfg.init_prior_accel_bias_sigma_mps2 if accel_bias_prior_sigma_mps2 is None
+                      else accel_bias_prior_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3))))
         for k, p in enumerate(preints):
             graph.add(p.factor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1)))
         pix = [self._pixels(f) for f in frames]
@@ -334,7 +338,8 @@ class SlidingWindow:
         graph.add(gtsam.PriorFactorVector(V(0), np.asarray(state.v_w_mps, float),
                                           gtsam.noiseModel.Isotropic.Sigma(3, cfg.restart_vel_sigma_mps)))
         graph.add(gtsam.PriorFactorConstantBias(B(0), state.bias, gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([cfg.init_prior_accel_bias_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3))))
+            np.array([cfg.init_prior_accel_bias_sigma_mps2 if accel_bias_prior_sigma_mps2 is None
+                      else accel_bias_prior_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3))))
         stamps = {X(0): 0.0, V(0): 0.0, B(0): 0.0}
         pix = self._pixels(frame)
         lm_noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.restart_landmark_sigma_m)
