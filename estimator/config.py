@@ -176,7 +176,7 @@ class VioConfig(_Section):
     init_estimate_accel_bias: bool = False  # solve delta b_a in Eq. 16 (prior toward the seed)
     init_accel_bias_prior_weight: float = Field(1.0, gt=0)
     init_gyro_rotation_sigma_rad: float = Field(2.0e-3, gt=0)  # gyro rotation priors in the SfM BA
-    sfm_ba_iterations: int = Field(10, ge=1)
+    sfm_ba_iterations: int = Field(5, ge=1)  # 10 measured no better on urban_loop (docs/vio-backend.md)
     init_position_sigma_m: float = Field(0.005, gt=0)  # weights of the alignment rows (Eq. 16)
     init_velocity_sigma_mps: float = Field(0.005, gt=0)
     init_max_scale_sigma_rel: float = Field(0.08, gt=0)  # reject an alignment whose scale is this uncertain
@@ -184,7 +184,7 @@ class VioConfig(_Section):
     gravity_prior_min_sigma_rad: float = Field(0.001, gt=0)  # floor on the stage-1 tilt sigma
     gravity_prior_vio_sigma_rad: float = Field(0.02, gt=0)  # tilt from the previous segment
     gravity_prior_max_age_s: float = Field(30.0, gt=0)  # older gravity references are not used
-    init_ba_iterations: int = Field(10, ge=0)  # LM visual-inertial BA of the first window (0: ISAM2 only)
+    init_ba_iterations: int = Field(5, ge=0)  # LM visual-inertial BA of the first window (0: ISAM2 only)
     init_smoother_iterations: int = Field(3, ge=0)  # ISAM2 iterations instead, when the LM is off
     init_prior_rot_sigma_rad: float = Field(1.0e-3, gt=0)
     init_prior_pos_sigma_m: float = Field(1.0e-3, gt=0)

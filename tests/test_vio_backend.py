@@ -184,6 +184,19 @@ def test_vio_initialises_and_tracks_synthetic_drive(drive_data, drive_run):
     assert [o.to_odometry_sample() for o in outs if o.status.startswith("initializing")][0] is None
 
 
+def test_scale_right_after_a_static_start_is_within_one_percent(drive_data, drive_run):
+    """Stage-1 gravity (with the horizontal accel bias absorbed) as a tight prior fixes the scale.
+
+    The speed of the first 20 tracked frames (1 s) against the truth: with the gravity prior at
+    the looser stage-1 tilt sigma (0.01 rad) this drive started 1-2 % slow.
+    """
+    _, _, _, truth, _ = drive_data
+    vio, outs = drive_run
+    tr = [o for o in outs if o.status == "tracking"][:20]
+    ratio = np.array([np.linalg.norm(o.v_odom_mps) / np.linalg.norm(truth[o.t_ns][1]) for o in tr])
+    assert np.all(np.abs(ratio - 1.0) < 0.01), ratio
+
+
 def test_covariance_conversion_is_a_rotation_of_blocks():
     cov_t = np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
     c = tangent_to_ros_covariance(cov_t, np.eye(3))

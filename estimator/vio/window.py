@@ -338,8 +338,7 @@ class SlidingWindow:
         graph.add(gtsam.PriorFactorVector(V(0), np.asarray(state.v_w_mps, float),
                                           gtsam.noiseModel.Isotropic.Sigma(3, cfg.restart_vel_sigma_mps)))
         graph.add(gtsam.PriorFactorConstantBias(B(0), state.bias, gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([cfg.init_prior_accel_bias_sigma_mps2 if accel_bias_prior_sigma_mps2 is None
-                      else accel_bias_prior_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3))))
+            np.array([cfg.init_prior_accel_bias_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3))))
         stamps = {X(0): 0.0, V(0): 0.0, B(0): 0.0}
         pix = self._pixels(frame)
         lm_noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.restart_landmark_sigma_m)
