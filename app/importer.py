@@ -304,14 +304,6 @@ class TfTree:
         return None
 
 
-def _msg_T(tr) -> np.ndarray:
-    T = np.eye(4)
-    q = tr.rotation
-    T[:3, :3] = S.R_from_quat_xyzw((q.x, q.y, q.z, q.w))
-    T[:3, 3] = [tr.translation.x, tr.translation.y, tr.translation.z]
-    return T
-
-
 def _stamp_ns(st) -> int:
     sec = getattr(st, "sec", None)
     nsec = getattr(st, "nanosec", None)
@@ -418,7 +410,7 @@ def import_rosbag(src: Path, out: Path, *, topic_map: dict[str, str] | None = No
                     continue
                 for tr in m.transforms:
                     try:
-                        tf.add(tr.header.frame_id, tr.child_frame_id, _msg_T(tr.transform))
+                        tf.add(tr.header.frame_id, tr.child_frame_id, S.T_from_transform(tr.transform))
                     except ValueError:
                         report.skipped[f"{c.topic}: transform with a zero quaternion"] += 1
                 continue

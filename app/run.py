@@ -61,7 +61,7 @@ def main(args: argparse.Namespace) -> int:
     from app.logio.reader import open_log
     from app import export, metrics
     from estimator.pipeline import OdometrySourceUnavailable, Pipeline
-    from estimator.types import GnssFix, GroundTruthPose, OdometrySample
+    from estimator.types import GnssFix, GroundTruthPose
 
     cfg = load_config(args.config, args.set)
     if args.fusion:

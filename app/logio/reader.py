@@ -149,22 +149,6 @@ def _vec(v) -> np.ndarray:
     return np.array([v.x, v.y, v.z], dtype=float)
 
 
-def _pose_T(pose) -> np.ndarray:
-    T = np.eye(4)
-    q = pose.orientation
-    T[:3, :3] = S.R_from_quat_xyzw((q.x, q.y, q.z, q.w))
-    T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
-    return T
-
-
-def _transform_T(tr) -> np.ndarray:
-    T = np.eye(4)
-    q = tr.rotation
-    T[:3, :3] = S.R_from_quat_xyzw((q.x, q.y, q.z, q.w))
-    T[:3, 3] = [tr.translation.x, tr.translation.y, tr.translation.z]
-    return T
-
-
 # ---------------------------------------------------------------------- damage-tolerant MCAP access
 # The mcap library stops at the first broken record and, for an unindexed file, sorts all
 # messages before yielding any, so a truncated file yields nothing. These two readers keep
@@ -549,7 +533,7 @@ class LogReader:
                         if tr.header.frame_id != fr.body:
                             continue
                         try:
-                            T = _transform_T(tr.transform)
+                            T = S.T_from_transform(tr.transform)
                         except ValueError as e:
                             self._problem(raw.topic, raw.index, f"transform {fr.body}->{tr.child_frame_id}: {e}")
                             continue
@@ -691,7 +675,7 @@ class LogReader:
             return GnssFix(t_ns, float(m.latitude), float(m.longitude), float(m.altitude), cov,
                            int(m.status.status), int(m.position_covariance_type))
         if kind in ("odom", "ground_truth"):
-            T = _pose_T(m.pose.pose)
+            T = S.T_from_pose(m.pose.pose)
             if not np.all(np.isfinite(T)):
                 raise _Skip("NaN or infinite pose")
             v_child = _vec(m.twist.twist.linear)

@@ -72,6 +72,24 @@ def R_from_quat_xyzw(q) -> np.ndarray:
     )
 
 
+def T_from_pose(pose) -> np.ndarray:
+    """geometry_msgs/Pose (decoded message) -> 4x4 transform."""
+    T = np.eye(4)
+    q = pose.orientation
+    T[:3, :3] = R_from_quat_xyzw((q.x, q.y, q.z, q.w))
+    T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
+    return T
+
+
+def T_from_transform(tr) -> np.ndarray:
+    """geometry_msgs/Transform (decoded message) -> 4x4 transform."""
+    T = np.eye(4)
+    q = tr.rotation
+    T[:3, :3] = R_from_quat_xyzw((q.x, q.y, q.z, q.w))
+    T[:3, 3] = [tr.translation.x, tr.translation.y, tr.translation.z]
+    return T
+
+
 def pose_dict(T: np.ndarray) -> dict:
     q = quat_xyzw_from_R(T[:3, :3])
     return {
