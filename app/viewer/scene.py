@@ -63,7 +63,28 @@ def _speed_label(speed: float) -> str:
 # ----------------------------------------------------------------------------------------------
 # Frozen-chunk primitives
 # ----------------------------------------------------------------------------------------------
-class ChunkedPolyline:
+class _FrozenChunks:
+    """Scene handles of a growing item: frozen chunks (sent once) and one live tail."""
+
+    _frozen: list
+    _tail: object | None
+    visible: bool
+
+    def _handles(self) -> list:
+        return self._frozen + ([self._tail] if self._tail is not None else [])
+
+    def set_visible(self, visible: bool) -> None:
+        self.visible = visible
+        for h in self._handles():
+            h.visible = visible
+
+    def _remove_handles(self) -> None:
+        for h in self._handles():
+            h.remove()
+        self._frozen, self._tail = [], None
+
+
+class ChunkedPolyline(_FrozenChunks):
     """A growing polyline sent as frozen chunks of ``chunk`` segments plus one live tail."""
 
     def __init__(self, scene, name: str, thickness: float = 3.0, chunk: int = CHUNK_SEGMENTS) -> None:
@@ -108,15 +129,8 @@ class ChunkedPolyline:
             self._tail.colors = col
         self._dirty = False
 
-    def set_visible(self, visible: bool) -> None:
-        self.visible = visible
-        for h in self._frozen + ([self._tail] if self._tail is not None else []):
-            h.visible = visible
-
     def clear(self) -> None:
-        for h in self._frozen + ([self._tail] if self._tail is not None else []):
-            h.remove()
-        self._frozen, self._tail = [], None
+        self._remove_handles()
         self._pts = np.zeros((0, 3), dtype=np.float32)
         self._rgb = np.zeros((0, 3), dtype=np.uint8)
 
@@ -125,7 +139,7 @@ class ChunkedPolyline:
         return len(self._frozen)
 
 
-class ChunkedPoints:
+class ChunkedPoints(_FrozenChunks):
     """A growing point cloud in frozen chunks."""
 
     def __init__(self, scene, name: str, point_size: float = 0.8, chunk: int = CHUNK_POINTS) -> None:
@@ -164,14 +178,12 @@ class ChunkedPoints:
         self._dirty = False
 
     def clear(self) -> None:
-        for h in self._frozen + ([self._tail] if self._tail is not None else []):
-            h.remove()
-        self._frozen, self._tail = [], None
+        self._remove_handles()
         self._pts = np.zeros((0, 3), dtype=np.float32)
         self._rgb = np.zeros((0, 3), dtype=np.uint8)
 
 
-class ChunkedSegments:
+class ChunkedSegments(_FrozenChunks):
     """Growing independent segments (covariance ellipses) in frozen chunks of whole items."""
 
     def __init__(self, scene, name: str, per_chunk: int = CHUNK_ELLIPSES, thickness: float = 1.5) -> None:
@@ -213,15 +225,9 @@ class ChunkedSegments:
             self._tail.colors = col
         self._dirty = False
 
-    def set_visible(self, visible: bool) -> None:
-        self.visible = visible
-        for h in self._frozen + ([self._tail] if self._tail is not None else []):
-            h.visible = visible
-
     def clear(self) -> None:
-        for h in self._frozen + ([self._tail] if self._tail is not None else []):
-            h.remove()
-        self._frozen, self._tail, self._items = [], None, []
+        self._remove_handles()
+        self._items = []
 
 
 def ellipse_segments(center: np.ndarray, cov_enu_m2: np.ndarray, rgb) -> tuple[np.ndarray, np.ndarray] | None:
