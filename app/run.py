@@ -31,7 +31,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--odom-source", choices=("auto", "log", "vio"), default="auto",
                    help="local odometry: the log's /odom, our VIO on the IMU and camera, or auto "
                         "(/odom when the log has it, else the VIO when it has images)")
+    p.add_argument("--no-gnss-calibration", action="store_true",
+                   help="do not estimate the GNSS time offset and lever arm (use the log's calibration as it is)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+NO_CALIBRATION = ["global_fusion.calibration.estimate_time_offset=false", "global_fusion.calibration.estimate_lever_arm=false"]
 
 
 def reexpress_enu(poses, from_origin, to_origin):
@@ -63,7 +68,7 @@ def main(args: argparse.Namespace) -> int:
     from estimator.pipeline import OdometrySourceUnavailable, Pipeline
     from estimator.types import GnssFix, GroundTruthPose
 
-    cfg = load_config(args.config, args.set)
+    cfg = load_config(args.config, list(args.set) + (NO_CALIBRATION if args.no_gnss_calibration else []))
     if args.fusion:
         cfg.global_fusion.fusion = args.fusion
     if args.log is None:

@@ -173,13 +173,14 @@ def main() -> int:
         r_on, c_on, s_on, w_on = fuse(lat, on)
         _r_off, c_off, _s_off, w_off = fuse(lat, OFF)
         _r_pf, c_pf, s_pf, _w = fuse(perf, OFF)
+        _r_pn, c_pn, s_pn, _w = fuse(perf, on)  # the same (calibrating) run on the perfectly calibrated log
         e60 = estimate_at(r_on.calibration_history, a.at)
         eend = r_on.calibration
         d60, L60 = cal_errors(e60, lat[6])
         dend, Lend = cal_errors(eend, lat[6])
         row = dict(seed=seed, td60=e60.time_offset_s, dtd60=d60, dL60=L60, tdend=eend.time_offset_s, dtdend=dend,
                    dLend=Lend, std_td=eend.time_offset_sigma_s, rmse_on=c_on["rmse_m"], rmse_off=c_off["rmse_m"],
-                   rmse_perfect=c_pf["rmse_m"], smooth_on=s_on["rmse_m"], smooth_perfect=s_pf["rmse_m"], wall_on=w_on,
+                   rmse_perfect=c_pf["rmse_m"], rmse_perfect_on=c_pn["rmse_m"], smooth_perfect_on=s_pn["rmse_m"], smooth_on=s_on["rmse_m"], smooth_perfect=s_pf["rmse_m"], wall_on=w_on,
                    wall_off=w_off, h_on=c_on["horizontal_rmse_m"], h_off=c_off["horizontal_rmse_m"],
                    h_perfect=c_pf["horizontal_rmse_m"], lever_end=eend.lever_arm_m.tolist(), lever_std_end=eend.lever_arm_sigma_m.tolist(),
                    lever60=e60.lever_arm_m.tolist(), lever_std60=e60.lever_arm_sigma_m.tolist())
@@ -196,7 +197,8 @@ def main() -> int:
                            "lever_arm_m": json.loads(lat[6]["p_body_gnss_true_m"])}))
     if rows:
         m = {k: float(np.mean([abs(r[k]) if k.startswith("d") else r[k] for r in rows]))
-             for k in ("dtd60", "dL60", "dtdend", "dLend", "rmse_on", "rmse_off", "rmse_perfect", "smooth_on", "smooth_perfect")}
+             for k in ("dtd60", "dL60", "dtdend", "dLend", "rmse_on", "rmse_off", "rmse_perfect", "smooth_on", "smooth_perfect",
+                       "rmse_perfect_on", "smooth_perfect_on")}
         ratio = m["rmse_on"] / m["rmse_perfect"]
         h60 = float(np.mean([np.linalg.norm(np.array(r["lever60"][:2]) - np.array(json.loads(lat[6]["p_body_gnss_true_m"])[:2]))
                              for r in rows]))
@@ -204,9 +206,13 @@ def main() -> int:
               f"{'PASS' if m['dtd60'] <= 0.010 else 'FAIL'}; at the end {m['dtdend'] * 1e3:.1f} ms")
         print(f"mean |lever arm error| @{a.at:.0f} s {m['dL60']:.3f} m (horizontal {h60:.3f} m; target <= 0.15) "
               f"{'PASS' if m['dL60'] <= 0.15 else 'FAIL'}; at the end {m['dLend']:.3f} m")
-        print(f"causal RMSE: calibrated {m['rmse_on']:.3f} m, perfect calibration {m['rmse_perfect']:.3f} m "
-              f"(ratio {ratio:.3f}, target <= 1.10 {'PASS' if ratio <= 1.10 else 'FAIL'}), estimation off {m['rmse_off']:.3f} m; "
-              f"smoothed {m['smooth_on']:.3f} vs {m['smooth_perfect']:.3f} m")
+        ratio_on = m["rmse_on"] / m["rmse_perfect_on"]
+        print(f"causal RMSE: calibrated {m['rmse_on']:.3f} m; the same run on the perfectly calibrated log "
+              f"{m['rmse_perfect_on']:.3f} m (ratio {ratio_on:.3f}, target <= 1.10 {'PASS' if ratio_on <= 1.10 else 'FAIL'}); "
+              f"perfect log with the estimation off {m['rmse_perfect']:.3f} m (ratio {ratio:.3f} "
+              f"{'PASS' if ratio <= 1.10 else 'FAIL'}); this log with the estimation off {m['rmse_off']:.3f} m")
+        print(f"smoothed RMSE: calibrated {m['smooth_on']:.3f} m, perfect log estimation on {m['smooth_perfect_on']:.3f} m, "
+              f"off {m['smooth_perfect']:.3f} m")
         hm = {k: float(np.mean([r[k] for r in rows])) for k in ("h_on", "h_off", "h_perfect")}
         print(f"causal horizontal RMSE: calibrated {hm['h_on']:.3f} m, perfect {hm['h_perfect']:.3f} m "
               f"(ratio {hm['h_on'] / hm['h_perfect']:.3f}), estimation off {hm['h_off']:.3f} m")

@@ -52,10 +52,9 @@ class FailureDetectionConfig(_Section):
 class GnssCalibrationConfig(_Section):
     """Online GNSS time offset and lever arm (issue 6; docs/global-estimator.md)."""
 
-    # Off by default for now: on, it costs ~5x in re-fusion time (a Python factor re-evaluated on
-    # every update) and a few per cent of RMSE on well-calibrated logs; see docs/global-estimator.md.
-    estimate_time_offset: bool = False  # t_d: fix stamp = true time + t_d
-    estimate_lever_arm: bool = False  # p_body_gnss refined from the configured/logged value
+    # On by default (issue 6); both off reproduce the estimator without calibration exactly
+    estimate_time_offset: bool = True  # t_d: fix stamp = true time + t_d
+    estimate_lever_arm: bool = True  # p_body_gnss refined from the configured/logged value
     time_offset_prior_s: float = 0.0
     time_offset_prior_sigma_s: float = Field(0.05, gt=0)  # rough calibration: raise (e.g. 0.2)
     time_offset_random_walk_s_per_rts: float = Field(5.0e-4, ge=0)  # slow drift of t_d, s/sqrt(s)
@@ -63,6 +62,9 @@ class GnssCalibrationConfig(_Section):
     # z: unobservable on level roads, where a free z only trades with the height of the trajectory
     lever_arm_vertical_prior_sigma_m: float = Field(0.05, gt=0)
     lever_arm_random_walk_m_per_rts: float = Field(1.0e-4, ge=0)
+    # per-fix equality between the effective lever arm and (t_d, L) (calibration.add_gnss): far
+    # below the fix noise, far above the round-off of the fix covariance
+    effective_lever_sigma_m: float = Field(1.0e-3, gt=0)
     epoch_s: float = Field(5.0, gt=0)  # a new offset / lever-arm key this often (random-walk steps)
     velocity_window_s: float = Field(0.1, gt=0)  # body velocity / rate from the odometry over +-this
     report_every_s: float = Field(1.0, gt=0)  # marginal covariance of the estimates this often

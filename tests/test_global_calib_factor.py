@@ -5,11 +5,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimator.global_fusion.calib import antenna_position_enu, gnss_calib_factor
+from estimator.global_fusion.calib import antenna_position_enu, gnss_calib_factor, native_gnss_calib_factors
 
 X = gtsam.symbol_shorthand.X
 D = gtsam.symbol_shorthand.D
 L = gtsam.symbol_shorthand.L
+E = gtsam.symbol_shorthand.E
 
 
 def _values(rng):
@@ -77,7 +78,7 @@ def test_prediction_matches_exact_motion_for_small_offsets():
         assert np.linalg.norm(exact - approx) < 0.5 * (np.linalg.norm(v) * 0.3) * t_d**2 + 1e-9
 
 
-def _loop_problem(t_d_true, lever_true, lever_prior, rng, straight=False, n=600):
+def _loop_problem(t_d_true, lever_true, lever_prior, rng, straight=False, n=600, native=False):
     """Poses known well (as odometry would make them), fixes late by t_d, noisy at 0.3 m."""
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -95,7 +96,13 @@ def _loop_problem(t_d_true, lever_true, lever_prior, rng, straight=False, n=600)
         graph.add(gtsam.PriorFactorPose3(X(k), T, tight))
         T_true_time = T.compose(gtsam.Pose3.Expmap(np.concatenate([w, v_b]) * (-t_d_true)))
         z = T_true_time.transformFrom(lever_true) + rng.normal(size=3) * 0.3
-        graph.add(gnss_calib_factor(X(k), z, gnss_noise, v_b, w, offset_key=D(0), lever_key=L(0)))
+        if native:  # what the estimator adds: C++ factors, a per-fix effective lever arm E(k)
+            fs, e0 = native_gnss_calib_factors(X(k), E(k), z, gnss_noise, v_b, w, lever_prior, offset_key=D(0), lever_key=L(0))
+            values.insertPoint3(E(k), e0)
+            for f in fs:
+                graph.add(f)
+        else:
+            graph.add(gnss_calib_factor(X(k), z, gnss_noise, v_b, w, offset_key=D(0), lever_key=L(0)))
         T = T.compose(gtsam.Pose3.Expmap(np.concatenate([w, v_b]) * dt))
     values.insert(D(0), np.array([0.0]))
     values.insert(L(0), np.asarray(lever_prior, dtype=float))
@@ -127,3 +134,39 @@ def test_straight_line_offset_and_along_track_lever_not_separable():
     corr = cov[0, 1] / (std_d * std_lx)
     assert std_d > 0.05  # cannot be trusted to 10 ms
     assert abs(corr) > 0.95
+
+
+def test_native_factors_match_the_custom_factor():
+    """The C++ split (GPSFactorArmCalib + linear equality) solves the loop like the reference
+    CustomFactor: same offset and lever arm (the dropped second-order term is sub-centimetre
+    here although L_0 is 0.6 m off), same marginal std."""
+    lever_true = np.array([0.4, -0.2, 1.3])
+    prior = lever_true + [0.5, 0.3, -0.2]
+    r_ref, m_ref = _loop_problem(0.15, lever_true, prior, np.random.default_rng(11))
+    r_nat, m_nat = _loop_problem(0.15, lever_true, prior, np.random.default_rng(11), native=True)
+    assert abs(r_nat.atVector(D(0))[0] - r_ref.atVector(D(0))[0]) < 2e-3
+    assert np.linalg.norm(r_nat.atVector(L(0)) - r_ref.atVector(L(0))) < 0.02
+    assert abs(r_nat.atVector(D(0))[0] - 0.15) < 0.01
+    assert np.linalg.norm(r_nat.atVector(L(0)) - lever_true) < 0.15
+    s_ref, s_nat = np.sqrt(m_ref.marginalCovariance(D(0))[0, 0]), np.sqrt(m_nat.marginalCovariance(D(0))[0, 0])
+    assert abs(s_nat - s_ref) < 0.05 * s_ref
+
+
+def test_native_equality_is_exact_at_its_linearisation_point():
+    """At (t_0, L_0) the effective lever arm e0 makes the GPS factor's error the model's error."""
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        T = gtsam.Pose3(gtsam.Rot3.RzRyRx(*rng.normal(size=3)), gtsam.Point3(*rng.normal(size=3) * 5))
+        T_r = gtsam.Pose3(gtsam.Rot3.RzRyRx(*(rng.normal(size=3) * 0.05)), gtsam.Point3(*rng.normal(size=3))).matrix()
+        z, v, w, L0 = rng.normal(size=3), rng.normal(size=3) * 10, rng.normal(size=3) * 0.3, rng.normal(size=3)
+        noise = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
+        fs, e0 = native_gnss_calib_factors(X(0), E(0), z, noise, v, w, L0, offset_key=D(0), lever_key=L(0),
+                                           offset_origin_s=0.1, T_node_body=T_r)
+        ref = gnss_calib_factor(X(0), z, noise, v, w, offset_key=D(0), lever_key=L(0), offset_origin_s=0.1, T_node_body=T_r)
+        vals = gtsam.Values()
+        vals.insert(X(0), T)
+        vals.insert(D(0), np.array([0.1]))
+        vals.insert(L(0), L0)
+        vals.insertPoint3(E(0), e0)
+        np.testing.assert_allclose(fs[0].unwhitenedError(vals), ref.unwhitenedError(vals), atol=1e-9)
+        assert fs[1].error(vals) < 1e-18

@@ -19,6 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--logs-dir", type=Path, default=None, help="directory of .mcap logs offered in the viewer's log list")
     parser.add_argument("--config", type=Path, default=None, help="YAML configuration file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
+    parser.add_argument("--no-gnss-calibration", action="store_true",
+                        help="do not estimate the GNSS time offset and lever arm")
     parser.add_argument("--max-upload-mb", type=float, default=512.0, help="largest log accepted by upload (MB)")
     parser.add_argument("--odom-source", choices=("auto", "log", "vio"), default="auto",
                         help="local odometry: the log's /odom, our VIO on IMU + images, or auto (/odom if present)")
@@ -42,6 +44,7 @@ def main(args: argparse.Namespace) -> int:
     from app import SAMPLE_LOG
     from app.config import load_config
     from app.errors import UserError
+    from app.run import NO_CALIBRATION
     from app.viewer.server import ViewerApp
 
     logging.getLogger("websockets").setLevel(logging.WARNING)  # viser's internal server chatter
@@ -51,7 +54,7 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"{log_path}: no such log{hint}")
     if not (0 < args.port < 65536):
         raise UserError(f"--port {args.port}: must be 1..65535")
-    config = load_config(args.config, args.set)
+    config = load_config(args.config, list(args.set) + (NO_CALIBRATION if args.no_gnss_calibration else []))
     speed = parse_speed(args.speed)
     _check_port_free(args.host, args.port)
     print(f"gvio serve: reading {log_path} ...", file=sys.stderr, flush=True)

@@ -133,6 +133,58 @@ def gnss_calib_factor(
     return gtsam.CustomFactor(noise, keys, fn)
 
 
+def native_gnss_calib_factors(
+    pose_key: int,
+    e_key: int,
+    z_enu_m: np.ndarray,
+    noise: gtsam.noiseModel.Base,
+    v_body_mps: np.ndarray,
+    omega_body_radps: np.ndarray,
+    lever0_m: np.ndarray,
+    offset_key: int | None = None,
+    lever_key: int | None = None,
+    offset_origin_s: float = 0.0,
+    T_node_body: np.ndarray | None = None,
+    equality_sigma_m: float = 1.0e-3,
+) -> tuple[list, np.ndarray]:
+    """The model of ``gnss_calib_factor`` with gtsam's C++ factors only (what the estimator uses).
+
+    h = p_k + R_k e with the *effective lever arm* e = p_r + R_r (L - (t_d - t_0)(v_b + w_b x L))
+    is split into ``GPSFactorArmCalib(pose_key, e_key)`` (the measurement with ``noise``) and a
+    linear equality between the Point3 ``e_key`` and the calibration keys,
+    e = p_r + R_r L - (t_d - t_0) R_r (v_b + w_b x L_0), as a ``LinearContainerFactor`` with
+    sigma ``equality_sigma_m`` (far below the fix noise). Linearising the rate at ``lever0_m``
+    (L_0, the current estimate) drops (t_d - t_0) w_b x (L - L_0): sub-millimetre once t_0 is the
+    current offset estimate. A Python ``CustomFactor`` is re-linearised on most updates of the
+    fixed-lag smoother (~150 calls per update on urban_loop, 5x the time of the whole re-fusion);
+    these are not. Returns the two factors and the initial value of ``e_key`` (at t_0, L_0).
+    Without ``lever_key`` the lever arm is ``lever0_m``, without ``offset_key`` t_d = t_0.
+    """
+    T_r = np.eye(4) if T_node_body is None else np.asarray(T_node_body, dtype=float)
+    R_r, p_r = T_r[:3, :3], T_r[:3, 3]
+    L0 = np.asarray(lever0_m, dtype=float).reshape(3)
+    w = np.asarray(omega_body_radps, dtype=float)
+    rate = np.asarray(v_body_mps, dtype=float) + np.array(
+        [w[1] * L0[2] - w[2] * L0[1], w[2] * L0[0] - w[0] * L0[2], w[0] * L0[1] - w[1] * L0[0]])
+    e0 = p_r + R_r @ L0
+    factors = [gtsam.GPSFactorArmCalib(pose_key, e_key, np.asarray(z_enu_m, dtype=float), noise)]
+    keys, blocks, lin = [e_key], [np.eye(3)], gtsam.Values()
+    lin.insertPoint3(e_key, e0)
+    if offset_key is not None:
+        keys.append(offset_key)
+        blocks.append((R_r @ rate).reshape(3, 1))
+        lin.insert(offset_key, np.array([float(offset_origin_s)]))
+    if lever_key is not None:
+        keys.append(lever_key)
+        blocks.append(-R_r)
+        lin.insert(lever_key, L0.copy())
+    # A delta = 0: the equality holds exactly at the linearisation point (e0, t_0, L_0)
+    args = [a for kb in zip(keys, blocks) for a in kb]
+    jf = gtsam.JacobianFactor(*args, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, equality_sigma_m))
+    factors.append(gtsam.LinearContainerFactor(jf, lin))
+    return factors, e0
+
+
 @dataclass(frozen=True)
 class GnssCalibrationEstimate:
     """The online estimate of the GNSS time offset and lever arm at one time.

@@ -1,11 +1,12 @@
 """Online calibration of the GNSS time offset t_d and lever arm in the pose graph (issue 6).
 
 ``OnlineCalibration`` owns the calibration variables of the fixed-lag graph and the GNSS
-factors that use them (``calib.gnss_calib_factor``).
+factors that use them (``calib.native_gnss_calib_factors``: the model of ``calib.gnss_calib_factor``
+in gtsam's C++ factors).
 
 Variables and marginalisation. Time is cut into epochs of ``epoch_s``; each epoch has its own
-offset key (Vector1, s) and lever-arm key (Vector3, m, body frame), stamped with the epoch's
-start, linked to the previous epoch by a random-walk ``BetweenFactorVector`` (sigma =
+offset key (Vector1, s) and lever-arm key (Vector3, m, body frame), re-stamped at every update
+while its epoch lasts (so it leaves the window after the poses it connects to), linked to the previous epoch by a random-walk ``BetweenFactorVector`` (sigma =
 random_walk * sqrt(epoch length)). The prior sits on the first epoch only. When an old epoch
 leaves the smoother's window, gtsam marginalises it: its prior, the random walk and every fix
 it saw are folded into a Gaussian on the next epoch's key, so nothing is lost or counted twice,
@@ -28,7 +29,7 @@ import gtsam
 import numpy as np
 
 from estimator.config import GnssCalibrationConfig
-from estimator.global_fusion.calib import GnssCalibrationEstimate, gnss_calib_factor
+from estimator.global_fusion.calib import GnssCalibrationEstimate, native_gnss_calib_factors
 from estimator.global_fusion.graph import PoseGraph, key_of
 
 
@@ -60,6 +61,7 @@ class OnlineCalibration:
         self._corr = np.full(3, np.nan)
         self._have_marginal = False
         self._next_report_s = -math.inf
+        self._aux = 0  # per-fix effective-lever-arm keys issued
         self._motion: deque[tuple[float, float, float]] = deque()  # (t_s, speed, heading) of fused fixes
         self.history: list[GnssCalibrationEstimate] = []
         self.latest: GnssCalibrationEstimate | None = None
@@ -69,6 +71,8 @@ class OnlineCalibration:
         """Create the first epoch (with the prior) or a new one when the current is ``epoch_s`` old."""
         c = self.config
         if self.epoch >= 0 and t_s - self._epoch_t_s < c.epoch_s and self._keys_alive():
+            for k in self._current_keys():  # alive until lag_s after its last fix (see PoseGraph.touch_vector)
+                self._graph.touch_vector(k, t_s)
             return
         prev, prev_t = self.epoch, self._epoch_t_s
         alive = prev >= 0 and self._keys_alive()
@@ -96,6 +100,10 @@ class OnlineCalibration:
                 sig = self._lever_prior_sigma() if prev < 0 else np.maximum(self.lever_arm_sigma_m, 1e-4)
                 g.add_factor(gtsam.PriorFactorVector(k, mean, gtsam.noiseModel.Diagonal.Sigmas(sig)))
 
+    def _current_keys(self) -> list[int]:
+        keys = [offset_key(self.epoch)] if self.est_offset else []
+        return keys + ([lever_key(self.epoch)] if self.est_lever else [])
+
     def _lever_prior_sigma(self) -> np.ndarray:
         c = self.config
         return np.array([c.lever_arm_prior_sigma_m, c.lever_arm_prior_sigma_m, c.lever_arm_vertical_prior_sigma_m])
@@ -105,18 +113,27 @@ class OnlineCalibration:
         return ((not self.est_offset or g.has_vector(offset_key(self.epoch)))
                 and (not self.est_lever or g.has_vector(lever_key(self.epoch))))
 
-    def gnss_factor(self, index: int, p_enu: np.ndarray, cov: np.ndarray, huber_k: float | None, T_node_body: np.ndarray,
-                    v_body_mps: np.ndarray, omega_body_radps: np.ndarray, offset_origin_s: float):
-        """The calibration GNSS factor on keyframe ``index`` (current epoch's keys)."""
+    def add_gnss(self, index: int, t_s: float, p_enu: np.ndarray, cov: np.ndarray, huber_k: float | None,
+                 T_node_body: np.ndarray, v_body_mps: np.ndarray, omega_body_radps: np.ndarray, offset_origin_s: float) -> None:
+        """Add the fix on keyframe ``index`` with C++ factors only (``calib.native_gnss_calib_factors``):
+        a per-fix effective-lever-arm Point3 (stamped ``t_s``, marginalised with its keyframe),
+        ``GPSFactorArmCalib`` with the fix covariance and Huber kernel, and the linear equality to
+        the current epoch's offset / lever-arm keys."""
         model = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
         if huber_k is not None:
             model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), model)
-        return gnss_calib_factor(
-            key_of(index), p_enu, model, v_body_mps, omega_body_radps,
+        self._aux += 1
+        e_key = gtsam.symbol("e", self._aux)
+        factors, e0 = native_gnss_calib_factors(
+            key_of(index), e_key, p_enu, model, v_body_mps, omega_body_radps,
+            self.lever_arm_m if self.est_lever else self.lever_configured_m,
             offset_key=offset_key(self.epoch) if self.est_offset else None,
             lever_key=lever_key(self.epoch) if self.est_lever else None,
-            fixed_offset_s=0.0, fixed_lever_m=None if self.est_lever else self.lever_configured_m,
-            offset_origin_s=offset_origin_s if self.est_offset else 0.0, T_node_body=T_node_body)
+            offset_origin_s=offset_origin_s if self.est_offset else 0.0, T_node_body=T_node_body,
+            equality_sigma_m=self.config.effective_lever_sigma_m)
+        self._graph.add_aux_point(e_key, t_s, e0)
+        for f in factors:
+            self._graph.add_factor(f)
 
     def note_motion(self, t_s: float, speed_mps: float, heading_rad: float) -> None:
         """Speed and heading (odometry frame) at a fused fix, for the excitation check."""

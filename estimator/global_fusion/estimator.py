@@ -37,6 +37,7 @@ from estimator.global_fusion.failure import FailureDetector, OdomEvent
 from estimator.global_fusion.gating import GnssGate, mahalanobis_sq, sanitize_covariance
 from estimator.global_fusion.geometry import (
     antenna_jacobian,
+    cross3,
     interpolate_T,
     inv_T,
     is_pd,
@@ -176,6 +177,7 @@ class GlobalEstimator:
         cc = config.calibration
         # online GNSS time offset / lever arm (issue 6): in the adaptive and batch estimators; the
         # 'always' baseline stays VINS-Fusion-like. Both flags off: the code path of issue 3.
+        self._rates_cache: tuple | None = None
         self._calib = (OnlineCalibration(cc, self._lever, self._graph)
                        if (cc.estimate_time_offset or cc.estimate_lever_arm) and self._fusion in ("adaptive", "batch")
                        else None)
@@ -381,6 +383,14 @@ class GlobalEstimator:
 
     def _body_rates(self, p: _Piece, t_ns: int, T_at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Body-frame velocity and angular rate at ``t_ns`` from finite differences of the odometry."""
+        key = (p.id, t_ns, p.samples_t[-1] if p.samples_t else 0)  # the gating and the attachment of a fix ask twice
+        if self._rates_cache is not None and self._rates_cache[0] == key:
+            return self._rates_cache[1]
+        out = self._body_rates_uncached(p, t_ns, T_at)
+        self._rates_cache = (key, out)
+        return out
+
+    def _body_rates_uncached(self, p: _Piece, t_ns: int, T_at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
         h = int(c.calibration.velocity_window_s * 1e9)
         gap, ex = c.gating.max_fix_to_odom_gap_s, c.max_extrapolation_s
@@ -538,7 +548,7 @@ class GlobalEstimator:
                 self.skipped["gnss: keyframe already marginalised"] += 1
             elif calib:
                 T_rel, v_b, w_b, t0 = calib[0]
-                self._graph.add_factor(self._calib.gnss_factor(k, p_enu, cov, self.config.huber_k, T_rel, v_b, w_b, t0))
+                self._calib.add_gnss(k, self._kfs[k].t_ns * 1e-9, p_enu, cov, self.config.huber_k, T_rel, v_b, w_b, t0)
             else:
                 self._graph.add_gnss(k, p_enu, lever_k, cov, self.config.huber_k)
         self._pending_gnss.clear()
@@ -861,7 +871,7 @@ class GlobalEstimator:
             P = P + R @ np.diag(cal.lever_arm_sigma_m ** 2) @ R.T
         if cal.est_offset:
             v_b, w_b = self._body_rates(p, t_true, T_local)
-            j = R @ (v_b + np.cross(w_b, L))
+            j = R @ (v_b + cross3(w_b, L))
             P = P + np.outer(j, j) * cal.time_offset_sigma_s ** 2
         return p_ant, P, T_local
 

@@ -68,6 +68,8 @@ class PoseGraph:
         self.vec_estimates: dict[int, np.ndarray] = {}
         self.vec_sigmas: dict[int, np.ndarray] = {}
         self.batch_vectors: dict[int, np.ndarray] = {}  # vector variables of the last batch solve
+        self._aux_t: dict[int, float] = {}  # auxiliary Point3 variables (per-fix effective lever arms)
+        self.aux_values: dict[int, np.ndarray] = {}  # their initial values (batch solve only)
 
     def _make(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
@@ -113,6 +115,29 @@ class PoseGraph:
         if self.keep_all:
             self.all_values.insert(key, v)
 
+    def touch_vector(self, key: int, t_s: float) -> None:
+        """Re-stamp a vector variable in the window with ``t_s`` (it then leaves ``lag_s`` after that).
+
+        The calibration keys are re-stamped while they take factors, so that the smoother
+        marginalises them only after every pose they connect to (a leaf then). Stamped at their
+        creation instead, they left while their fixes' poses were still in the window, and the
+        fixed-lag smoother re-linearised every factor of the affected cliques on every update
+        (~150 Python factor calls per update on urban_loop instead of a few).
+        """
+        if key in self._vec_t and t_s > self._vec_t[key]:
+            self._stamps.insert((key, t_s))
+            self._vec_t[key] = t_s
+
+    def add_aux_point(self, key: int, t_s: float, value: np.ndarray) -> None:
+        """An auxiliary Point3 variable (marginalised like a node at ``t_s``; dropped on a rebuild)."""
+        v = np.asarray(value, dtype=float).reshape(3).copy()
+        self._values.insertPoint3(key, v)
+        self._stamps.insert((key, t_s))
+        self._aux_t[key] = t_s
+        if self.keep_all:
+            self.all_values.insertPoint3(key, v)
+            self.aux_values[key] = v
+
     def has_vector(self, key: int) -> bool:
         """Whether a vector variable can still take factors."""
         return key in self._vec_t
@@ -154,6 +179,7 @@ class PoseGraph:
         cutoff = self.latest_t_s - self.lag_s
         leaving = [i for i, t in self._t_s.items() if t < cutoff]
         leaving_vec = [k for k, t in self._vec_t.items() if t < cutoff]
+        leaving_aux = [k for k, t in self._aux_t.items() if t < cutoff]
         for k in leaving_vec:
             self.vector_estimate(k)
         # keep the final estimate of nodes about to be marginalised: read, in one pass every
@@ -185,6 +211,8 @@ class PoseGraph:
             self._t_s.pop(i, None)
         for k in leaving_vec:
             self._vec_t.pop(k, None)
+        for k in leaving_aux:
+            self._aux_t.pop(k, None)
         self._factors = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._stamps = gtsam.FixedLagSmootherKeyTimestampMap()
@@ -193,6 +221,7 @@ class PoseGraph:
     def _rebuild(self) -> None:
         """Fresh smoother holding the newest node of the window under a loose prior."""
         self._smoother = self._make()
+        self._aux_t = {}  # per-fix auxiliaries: their factors are gone with the old smoother
         if not self._t_s:
             return
         newest = max(self._t_s, key=lambda i: self._t_s[i])
@@ -245,6 +274,8 @@ class PoseGraph:
         for k, x in self.vec_estimates.items():
             if self.all_values.exists(k):
                 init.insert(k, x)
+        for k, x in self.aux_values.items():
+            init.insertPoint3(k, x)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(50)
         result = gtsam.LevenbergMarquardtOptimizer(self.all_factors, init, params).optimize()
