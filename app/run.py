@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fusion", choices=FUSION_MODES, help="fusion mode (default from the config: adaptive)")
     p.add_argument("--odom-source", choices=("auto", "log", "vio"), default="auto",
                    help="local odometry: the log's /odom, our VIO on the IMU and camera, or auto "
-                        "(/odom when the log has it, else the VIO when it has images)")
+                        "(the VIO when the log has images and IMU, else /odom)")
     p.add_argument("--no-gnss-calibration", action="store_true",
                    help="do not estimate the GNSS time offset and lever arm (use the log's calibration as it is)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -78,7 +78,10 @@ def main(args: argparse.Namespace) -> int:
     out_dir = Path(args.out) if args.out else Path("runs") / Path(args.log).stem
     reader = open_log(args.log, config=cfg)
     if args.odom_source == "auto":
-        args.odom_source = "log" if reader.has("odom") or not reader.has("image") else "vio"
+        from app.odometry_sources import resolve_odom_source
+
+        args.odom_source = resolve_odom_source("auto", has_odom=reader.has("odom"), has_images=reader.has("image"),
+                                               has_imu=reader.has("imu"))
         log.info("%s: odometry source %s", args.log, args.odom_source)
     if args.odom_source == "log" and not reader.has("odom"):
         raise UserError(f"{args.log}: no usable odometry topic {cfg.topics.odom}; try --odom-source vio")

@@ -194,7 +194,7 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
     """Open and validate a log and cache what every run needs; raises ``LogError``.
 
     ``odom_source``: ``log`` fuses the log's /odom, ``vio`` runs our VIO on the IMU and images,
-    ``auto`` takes /odom when the log has it and the VIO otherwise.
+    ``auto`` takes the VIO when the log has images and IMU, /odom otherwise.
     """
     if odom_source not in ODOM_SOURCES:
         raise UserError(f"odometry source {odom_source!r}: expected one of {', '.join(ODOM_SOURCES)}")
@@ -218,7 +218,9 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
         if not odometry and not (has_images and reader.has("imu")):
             raise LogError(f"{path}: no {config.topics.odom} odometry, and no camera images with {config.topics.imu} "
                            "for the VIO: nothing to replay")
-        odom_source = "log" if odometry else "vio"
+        from app.odometry_sources import resolve_odom_source
+
+        odom_source = resolve_odom_source("auto", has_odom=bool(odometry), has_images=has_images, has_imu=reader.has("imu"))
     if odom_source == "log" and not odometry:
         raise LogError(f"{path}: no usable {config.topics.odom} odometry" + (" (try the VIO: --odom-source vio)" if has_images else ""))
     if odom_source == "vio" and not (has_images and reader.has("imu")):

@@ -23,7 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="do not estimate the GNSS time offset and lever arm")
     parser.add_argument("--max-upload-mb", type=float, default=512.0, help="largest log accepted by upload (MB)")
     parser.add_argument("--odom-source", choices=("auto", "log", "vio"), default="auto",
-                        help="local odometry: the log's /odom, our VIO on IMU + images, or auto (/odom if present)")
+                        help="local odometry: the log's /odom, our VIO on IMU + images, or auto (the VIO when the log has images and IMU, else /odom)")
     parser.add_argument("--play", action="store_true", help="start playing immediately")
 
 
