@@ -66,7 +66,7 @@ def main(args: argparse.Namespace) -> int:
     from app.logio.reader import open_log
     from app import export, metrics
     from estimator.pipeline import OdometrySourceUnavailable, Pipeline
-    from estimator.types import GnssFix, GroundTruthPose
+    from estimator.types import CameraFrame, GnssFix, GroundTruthPose, ImuSample
 
     cfg = load_config(args.config, list(args.set) + (NO_CALIBRATION if args.no_gnss_calibration else []))
     if args.fusion:
@@ -100,10 +100,18 @@ def main(args: argparse.Namespace) -> int:
     total = sum(counts.get(topics[k], 0) for k in kinds) or None
 
     poses, local, gt, fixes_seen = [], [], [], 0
-    t_wall = time.perf_counter()
+    stages: dict[str, list[float]] = {k: [] for k in STAGES}  # wall seconds per call, by stage
+    clock = time.perf_counter
+    t_wall, t_cpu = clock(), time.process_time()
     t_first = t_last = None
     with tqdm(total=total, unit="msg", desc="gvio run", disable=args.no_progress, mininterval=0.5) as bar:
-        for m in reader.measurements(kinds):
+        it = iter(reader.measurements(kinds))
+        while True:
+            t0 = clock()
+            m = next(it, None)
+            if m is None:
+                break
+            t_read = clock() - t0
             bar.update(1)
             t_first = m.t_ns if t_first is None else t_first
             t_last = m.t_ns
@@ -111,6 +119,14 @@ def main(args: argparse.Namespace) -> int:
                 gt.append((m.t_ns, m.T_enu_body))
                 continue
             step = pipe.feed(m)
+            if isinstance(m, CameraFrame):
+                stages["read_decode_image"].append(t_read)
+                stages["vio_frontend"].append(step.vio_frontend_ms * 1e-3)
+                stages["vio_backend"].append((step.vio_ms - step.vio_frontend_ms) * 1e-3)
+            elif isinstance(m, ImuSample) and pipe.vio is not None:
+                stages["vio_imu"].append(step.vio_ms * 1e-3)
+            if step.odom is not None or isinstance(m, GnssFix):
+                stages["global"].append(step.global_ms * 1e-3)
             if isinstance(m, GnssFix):
                 fixes_seen += 1
             if step.odom is not None:
@@ -120,7 +136,8 @@ def main(args: argparse.Namespace) -> int:
     ge = pipe.global_estimator
     ge.finish()
     smoothed = ge.smoothed_trajectory()
-    run_time_s = time.perf_counter() - t_wall
+    run_time_s = clock() - t_wall
+    run_cpu_s = time.process_time() - t_cpu
 
     out_dir.mkdir(parents=True, exist_ok=True)
     origin = ge.enu_origin_lla
@@ -154,6 +171,8 @@ def main(args: argparse.Namespace) -> int:
         "time_to_first_global_pose_s": ge.time_to_first_pose_ns * 1e-9 if ge.time_to_first_pose_ns is not None else None,
         "run_time_s": run_time_s,
         "real_time_factor": log_duration_s / run_time_s if run_time_s > 0 else None,
+        "run_cpu_s": run_cpu_s,
+        "stage_time_ms": {k: dict(_percentiles(v), total_s=float(np.sum(v))) for k, v in stages.items() if v},
         "update_time_ms": _percentiles(ge.update_times_s),
         "skipped": {k: int(v) for k, v in sorted(ge.skipped.items())},
         "log_problems": {f"{t}: {r}": int(n) for (t, r), n in sorted(reader.problems.items())},
@@ -217,6 +236,12 @@ def _odom_covariance_from_metadata(cfg, metadata: dict) -> None:
         cfg.global_fusion.odom_covariance = "absolute"
 
 
+# per-call wall time recorded by `gvio run` (metrics.json "stage_time_ms"): reading + decoding an
+# image from the log, the VIO front-end and back-end per frame, the VIO's IMU handling per
+# sample, the global estimator per odometry sample or fix
+STAGES = ("read_decode_image", "vio_frontend", "vio_backend", "vio_imu", "global")
+
+
 def _percentiles(xs) -> dict | None:
     if not xs:
         return None
@@ -234,6 +259,11 @@ def _print_summary(out_dir: Path, m: dict) -> None:
           f"GNSS available {rate:.1f} %" if rate is not None else "  no GNSS fixes")
     print(f"  collapses detected {m['vio_collapses_detected']}, mode changes {m['mode_changes']}, "
           f"run time {m['run_time_s']:.2f} s (x{m['real_time_factor'] or 0:.1f} real time)")
+    st = m.get("stage_time_ms") or {}
+    if "vio_frontend" in st:
+        print("  per frame (median / p99 ms): " + ", ".join(
+            f"{k.replace('_', ' ')} {st[k]['median']:.1f} / {st[k]['p99']:.1f}"
+            for k in ("read_decode_image", "vio_frontend", "vio_backend", "global") if k in st))
     c = m.get("gnss_calibration")
     if c:
         print("  " + calibration_line(c))

@@ -56,6 +56,11 @@ class StepOutput:
     odom: OdometrySample | None = None
     vio_status: Any | None = None
     tracks: Any | None = None
+    # wall milliseconds of this step: the VIO (front-end and back-end as it reports them) and the
+    # global estimator (for benchmarks and the viewer's real-time figures; 0 when not run)
+    vio_ms: float = 0.0
+    vio_frontend_ms: float = 0.0
+    global_ms: float = 0.0
 
 
 def _make_vio(config: EstimatorConfig, calibration: Calibration):
@@ -106,21 +111,31 @@ class Pipeline:
         """Route one measurement; returns what it produced."""
         out = StepOutput()
         ge = self.global_estimator
+        clock = time.perf_counter
+        t0 = clock()
         if isinstance(m, ImuSample):
             ge.feed_imu(m)
             if self.vio is not None:
+                t1 = clock()
                 out.odom, out.vio_status, out.tracks = _vio_result(self.vio.feed_imu(m))
+                out.vio_ms = (clock() - t1) * 1e3
         elif isinstance(m, CameraFrame):
             if self.vio is not None:
-                out.odom, out.vio_status, out.tracks = _vio_result(self.vio.feed_camera(m))
+                res = self.vio.feed_camera(m)
+                out.vio_ms = (clock() - t0) * 1e3
+                out.vio_frontend_ms = float(getattr(res, "frontend_ms", 0.0) or 0.0)
+                out.odom, out.vio_status, out.tracks = _vio_result(res)
         elif isinstance(m, OdometrySample):
             if self.odom_source == "log":
                 out.odom = m
         elif isinstance(m, GnssFix):
             out.gnss_decision = ge.feed_gnss(m)
+        t2 = clock()
         if out.odom is not None:
             out.global_pose = ge.feed_odometry(out.odom)
         out.mode_changes = ge.drain_mode_changes()
+        t3 = clock()
+        out.global_ms = (t3 - t2) * 1e3 + ((t2 - t0) * 1e3 if isinstance(m, GnssFix) else 0.0)
         return out
 
     def set_config(self, config: EstimatorConfig) -> None:
