@@ -106,6 +106,7 @@ class GlobalFusionConfig(_Section):
     psi_recover_fixes: int = Field(3, ge=1)  # consecutive accepted fixes before Psi -> 1
     max_extrapolation_s: float = Field(0.3, ge=0)  # a fix may lie this far past the last odometry
     min_course_speed_mps: float = Field(1.5, ge=0)  # GNSS course used for heading above this
+    coast_after_s: float = Field(0.3, gt=0)  # GNSS_ONLY and no odometry-driven output this long: a pose per fix
     reanchor_after_s: float = Field(12.0, gt=0)  # consistent chi2 rejections this long: we are wrong, re-anchor
     reanchor_sigma_m: float = Field(3.0, gt=0)  # prior on the first keyframe of a new segment
     reanchor_sigma_yaw_rad: float = Field(0.2, gt=0)

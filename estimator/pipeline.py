@@ -130,6 +130,7 @@ class Pipeline:
                 out.odom = m
         elif isinstance(m, GnssFix):
             out.gnss_decision = ge.feed_gnss(m)
+            out.global_pose = ge.coast(m.t_ns)  # GNSS_ONLY while the odometry sends nothing
         t2 = clock()
         if out.odom is not None:
             out.global_pose = ge.feed_odometry(out.odom)
@@ -194,6 +195,9 @@ def refuse(
                 poses.append(g)
         elif isinstance(m, GnssFix):
             ge.feed_gnss(m)
+            g = ge.coast(m.t_ns)
+            if g is not None:
+                poses.append(g)
         else:
             ge.feed_imu(m)
         n += 1

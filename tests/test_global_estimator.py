@@ -146,6 +146,39 @@ def test_source_failure_flag_and_reset_give_gnss_only_then_fused(drive):
     assert rmse(position_errors(degraded, tru)) < 3.0
 
 
+def test_silent_odometry_after_a_failure_gives_gnss_only_poses_at_fix_rate(drive):
+    """A VIO sends one failed sample, then nothing while it re-initialises: the trajectory has no
+    hole, there is a GNSS-only pose at every fix of the silence, then FUSED again on the new
+    segment; nothing is output twice and the stamps stay increasing."""
+    odo = []
+    for o in drive.odometry:
+        t = o.t_ns / 1e9
+        if 40 <= t < 40.05:
+            odo.append(OdometrySample(o.t_ns, o.T_odom_body, 0, failed=True))
+        elif 40.05 <= t < 46:
+            continue  # re-initialising: silence
+        elif t >= 46:
+            odo.append(OdometrySample(o.t_ns, o.T_odom_body, 1))
+        else:
+            odo.append(o)
+    r = refuse(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
+    stamps = [p.t_ns for p in r.poses]
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    silent = [p for p in r.poses if 40.5 <= p.t_ns / 1e9 < 46]
+    fixes = [f for f in drive.fixes if 40.5 <= f.t_ns / 1e9 < 46]
+    assert len(silent) >= 0.9 * len(fixes)
+    assert all(p.mode == FusionMode.GNSS_ONLY and p.orientation_degraded for p in silent)
+    tru = truth_in_estimator_enu(drive, r.enu_origin_lla)
+    tt = np.array(sorted(tru))
+    P = np.array([tru[t] for t in tt])
+    err = [np.linalg.norm(p.T_enu_body[:2, 3] - [np.interp(p.t_ns, tt, P[:, i]) for i in range(2)]) for p in silent]
+    assert rmse(err) < 3.0
+    assert any(p.mode == FusionMode.FUSED for p in r.poses if p.t_ns / 1e9 > 48)
+    # with the odometry streaming, no extra poses appear at the fixes
+    full = refuse(GlobalFusionConfig(), drive.odometry, drive.fixes, drive.calibration)
+    assert len(full.poses) == sum(1 for _ in drive.odometry) - sum(1 for p in drive.odometry if p.t_ns < full.poses[0].t_ns)
+
+
 def test_determinism_same_bytes(drive):
     a = refuse(GlobalFusionConfig(), drive.odometry[:1200], drive.fixes[:300], drive.calibration)
     b = refuse(GlobalFusionConfig(), drive.odometry[:1200], drive.fixes[:300], drive.calibration)

@@ -197,6 +197,7 @@ class GlobalEstimator:
         self._last_odom: OdometrySample | None = None
         self._last_fix_t: int | None = None
         self._last_out: GlobalPose | None = None
+        self._last_odom_out_ns: int | None = None  # stamp of the last output made with an odometry sample
         self._last_cov: np.ndarray | None = None
         self._kf_since_cov = 0
         self._gnss_track: deque[tuple[int, np.ndarray, float, np.ndarray]] = deque(maxlen=64)  # accepted (t, p_ant, sigma, cov)
@@ -365,6 +366,30 @@ class GlobalEstimator:
             if A is None:
                 continue
             out.append((t, A @ T))
+        return out
+
+    def coast(self, t_ns: int) -> GlobalPose | None:
+        """A GNSS-only pose at ``t_ns`` while the odometry is down and nothing else produces output.
+
+        Poses come with odometry samples; when the source has failed and is re-initialising (a
+        VIO sends nothing meanwhile) or has stopped, call this after each fix: in GNSS_ONLY mode,
+        with no output for ``coast_after_s``, it returns the GNSS-track pose (position from the
+        fixes, heading from their course; orientation flagged degraded), so the trajectory has no
+        hole. None otherwise (streaming odometry, or no mode that allows it).
+        """
+        if self._modes.mode != FusionMode.GNSS_ONLY or self._fusion == "odom-only":
+            return None
+        if self._last_odom_out_ns is not None and seconds(t_ns - self._last_odom_out_ns) < self.config.coast_after_s:
+            return None
+        if self._out_t and t_ns <= self._out_t[-1]:
+            return None
+        T, cov = self._gnss_only_pose(t_ns)
+        if T is None:
+            return None
+        self._record(t_ns, -1, T)
+        p = self._piece
+        out = GlobalPose(t_ns, T, FusionMode.GNSS_ONLY, p.id if p else -1, cov, True)
+        self._last_out = out
         return out
 
     def finish(self) -> None:
@@ -927,6 +952,7 @@ class GlobalEstimator:
             self._record(o.t_ns, -1, T)
             out = GlobalPose(o.t_ns, T, mode, p.id if p else -1, cov, True)
         self._last_out = out
+        self._last_odom_out_ns = o.t_ns
         if self.time_to_first_pose_ns is None and self._t_first_ns is not None:
             self.time_to_first_pose_ns = o.t_ns - self._t_first_ns
         return out
