@@ -130,7 +130,7 @@ def main() -> int:
         for mode in a.modes:
             c = load_config(None, a.set)
             c.global_fusion.fusion = mode
-            r = refuse(c, d["odometry"], d["fixes"], d["calibration"], imu=d["imu"])
+            r = refuse(c, d["odometry"], d["fixes"], d["calibration"], imu=d["imu"], odom_source="vio")
             g = reexpress_enu(d["gt"], d["origin"], r.enu_origin_lla)
             ca = ape_metrics(g, [(p.t_ns, p.T_enu_body) for p in r.poses]) or {}
             sm = ape_metrics(g, r.smoothed) or {}

@@ -63,6 +63,22 @@ class StepOutput:
     global_ms: float = 0.0
 
 
+def fusion_config_for(config: GlobalFusionConfig, odom_source: str) -> GlobalFusionConfig:
+    """The global-fusion config for an odometry source.
+
+    Our VIO's pose covariance is the marginal of its newest pose in the sliding window: absolute
+    in its odometry frame (0.2-1.5 m, gauge-dependent), neither growing like a dead-reckoning
+    covariance nor the covariance of one step. Read as per-step (what ``odom_covariance: auto``
+    falls back to when the difference of two is not positive definite) it made every relative
+    factor metres loose, so the graph followed the fixes, multipath included (urban_loop seed 1:
+    smoothed 1.25 m against 0.62 m). So with ``odom_source="vio"`` an ``auto`` setting becomes
+    ``ignore``: the relative factors use the configured drift sigmas (``odom_sigma_*``).
+    """
+    if odom_source == "vio" and config.odom_covariance == "auto":
+        return config.model_copy(update={"odom_covariance": "ignore"})
+    return config
+
+
 def _make_vio(config: EstimatorConfig, calibration: Calibration):
     try:
         from estimator.vio import VioEstimator  # lazy: the VIO is optional for log odometry
@@ -105,7 +121,7 @@ class Pipeline:
         self.config = config
         self.odom_source = odom_source
         self.vio = _make_vio(config, calibration) if odom_source == "vio" else None
-        self.global_estimator = GlobalEstimator(config.global_fusion, calibration)
+        self.global_estimator = GlobalEstimator(fusion_config_for(config.global_fusion, odom_source), calibration)
 
     def feed(self, m: Measurement) -> StepOutput:
         """Route one measurement; returns what it produced."""
@@ -142,7 +158,7 @@ class Pipeline:
     def set_config(self, config: EstimatorConfig) -> None:
         """Live threshold change (applies from the next measurement)."""
         self.config = config
-        self.global_estimator.set_config(config.global_fusion)
+        self.global_estimator.set_config(fusion_config_for(config.global_fusion, self.odom_source))
 
 
 @dataclass
@@ -175,13 +191,15 @@ def refuse(
     calibration: Calibration,
     imu: Iterable[ImuSample] | None = None,
     progress: Any | None = None,
+    odom_source: str = "log",
 ) -> FusionResult:
     """Full global fusion from cached odometry and fixes (deterministic; no VIO re-run).
 
     Streams are merged by stamp (IMU, then odometry, then GNSS at equal stamps). ``progress``
     is an optional callable taking the number of measurements processed since its last call.
+    ``odom_source``: where the odometry came from (``fusion_config_for``).
     """
-    gcfg = config.global_fusion if isinstance(config, EstimatorConfig) else config
+    gcfg = fusion_config_for(config.global_fusion if isinstance(config, EstimatorConfig) else config, odom_source)
     t0 = time.perf_counter()
     ge = GlobalEstimator(gcfg, calibration)
     streams = [iter(odometry), iter(fixes)] + ([iter(imu)] if imu is not None else [])

@@ -749,7 +749,7 @@ class ReplaySession:
 
         cfg = self.state.config_for(params)
         t0 = time.perf_counter()
-        result = batch_refuse(cfg, odometry, fixes, self.data.calibration)
+        result = batch_refuse(cfg, odometry, fixes, self.data.calibration, odom_source=self.data.odom_source)
         wall = time.perf_counter() - t0
         gt = self.data.ground_truth
         origin = result.enu_origin_lla
