@@ -123,6 +123,7 @@ def run_log(path: Path, config: VioConfig, max_seconds: float | None, traj_dir: 
         statuses[o.status] = statuses.get(o.status, 0) + 1
     res["statuses"] = statuses
     res["failures"] = [(round((t - t_first) / NS_PER_S, 2), r) for t, r in vio.failure_reasons]
+    res["solver_restarts"] = vio.n_solver_restarts  # warm restarts after an ISAM2 exception (same segment)
     res["vio_faults"] = [(f.get("kind"), f.get("t_start_s"), f.get("t_end_s")) for f in faults]
     res["inits"] = [
         {

@@ -149,9 +149,13 @@ class VioConfig(_Section):
     bright_level: int = Field(250, ge=0, le=255)  # pixels >= this are "saturated"
     bad_image_fraction: float = Field(0.98, gt=0, le=1)
     # --- IMU preintegration (estimator/vio/preintegration.py) ---
-    # Floors on the bias random walks given to gtsam: tiny sigmas make ISAM2's Cholesky fail.
-    preint_accel_random_walk_floor_mps3_rthz: float = Field(1.0e-3, ge=0)
-    preint_gyro_random_walk_floor_radps2_rthz: float = Field(1.0e-4, ge=0)
+    # Floors on the bias random walks given to gtsam, against degenerate calibrations. At
+    # 1e-3 / 1e-4 (10x the simulator's calibration) the biases wandered and took tilt, scale
+    # and yaw with them (urban_loop, 5 seeds: APE 1.3-3.2 m and one divergence, instead of
+    # 1.2-3.0 m; docs/vio-frontend.md); ISAM2's occasional
+    # Cholesky exception is handled by the warm restart (2-3 per 300 s either way).
+    preint_accel_random_walk_floor_mps3_rthz: float = Field(1.0e-5, ge=0)
+    preint_gyro_random_walk_floor_radps2_rthz: float = Field(1.0e-6, ge=0)
     preint_integration_variance: float = Field(1.0e-8, ge=0)
     imu_gap_factor: float = Field(2.5, gt=1)  # gap if dt > factor / imu_rate_hz
     imu_max_gap_s: float = Field(0.05, gt=0)  # gap threshold when the IMU rate is unknown
@@ -199,10 +203,26 @@ class VioConfig(_Section):
     smoother_relinearize_threshold: float = Field(0.01, gt=0)
     smoother_factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
     smoother_extra_iterations: int = Field(1, ge=0)  # extra ISAM2 iterations per keyframe
-    landmark_prior_sigma_m: float = Field(1.0, gt=0)  # weak prior on insertion (floor) ...
-    landmark_prior_depth_fraction: float = Field(0.5, gt=0)  # ... or this fraction of the depth
+    # Weak prior on a landmark added while tracking, sigma max(floor, fraction x depth), in a
+    # segment initialised with stage-1 gravity. Marginalised, these priors leave absolute
+    # position information on the keyframes and hold a scale error in place: 1 m / 0.5 gave
+    # 4-24 m APE on urban_loop, 20 m / 5 1.0-2.4 m (docs/vio-backend.md).
+    landmark_prior_sigma_m: float = Field(20.0, gt=0)
+    landmark_prior_depth_fraction: float = Field(5.0, gt=0)
+    # Priors on the SfM landmarks of the first window: they keep the initial scale (within 1 %
+    # after a static start; with 20 m / 5 there seed 3 of urban_loop was -1.02 %)
+    init_landmark_prior_sigma_m: float = Field(1.0, gt=0)
+    init_landmark_prior_depth_fraction: float = Field(0.5, gt=0)
+    # Landmarks of a segment re-initialised in motion (no stage 1; scale known to ~5 % only):
+    # with the weak priors the blackout test's new segment drifted 2.8 m over 15 m
+    reinit_landmark_prior_sigma_m: float = Field(1.0, gt=0)
+    reinit_landmark_prior_depth_fraction: float = Field(0.5, gt=0)
     min_landmark_observations: int = Field(3, ge=2)
-    max_keyframe_landmarks: int = Field(70, ge=10)  # new landmarks only while a keyframe sees fewer (cost)
+    # New landmarks only while a keyframe sees fewer (cost): in a segment initialised with
+    # stage-1 gravity (70: -0.05 to +0.67 m APE on urban_loop), and in one re-initialised in
+    # motion (100 there: the blackout test's new segment drifted 0.63 m instead of 0.47 m)
+    max_keyframe_landmarks: int = Field(100, ge=10)
+    reinit_max_keyframe_landmarks: int = Field(70, ge=10)
     min_triangulation_angle_deg: float = Field(1.0, gt=0)
     min_landmark_depth_m: float = Field(0.5, gt=0)
     max_landmark_depth_m: float = Field(150.0, gt=0)

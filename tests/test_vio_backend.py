@@ -162,6 +162,9 @@ def test_vio_initialises_and_tracks_synthetic_drive(drive_data, drive_run):
     assert vio.n_failures == 0, vio.failure_reasons
     rep = [o.init_report for o in outs if o.init_report is not None]
     assert len(rep) == 1 and rep[0].static_seeded and rep[0].gravity_prior == "static"
+    # A segment initialised with stage-1 gravity gets the (weak) landmark priors of a well-posed scale.
+    cfg = VioConfig()
+    assert vio.window.landmark_prior == (cfg.landmark_prior_sigma_m, cfg.landmark_prior_depth_fraction)
     tr = [o for o in outs if o.status == "tracking"]
     # Align the first VIO pose with the truth (the VIO frame is gravity-aligned: yaw + offset).
     A = truth[tr[0].t_ns][0] @ np.linalg.inv(tr[0].T_odom_body)
@@ -241,6 +244,9 @@ def test_failure_detection_and_new_segment():
     after = [o for o in outs if o.status == "tracking" and o.t_ns > failed[0].t_ns]
     assert after and all(o.segment_id == 1 for o in after)
     assert len(vio.init_reports) == 2 and vio.init_reports[1].gravity_prior == "previous_segment"
+    # Re-initialised in motion (scale known to ~5 % only): the re-initialisation landmark priors.
+    cfg = VioConfig()
+    assert vio.window.landmark_prior == (cfg.reinit_landmark_prior_sigma_m, cfg.reinit_landmark_prior_depth_fraction)
     # The new segment is metrically right on its own (scale from the re-initialisation).
     A = truth[after[0].t_ns][0] @ np.linalg.inv(after[0].T_odom_body)
     err = [np.linalg.norm((A @ o.T_odom_body)[:3, 3] - truth[o.t_ns][0][:3, 3]) for o in after]

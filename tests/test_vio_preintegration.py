@@ -192,18 +192,18 @@ def test_params_from_noise_with_floors():
     noise = ImuNoise(
         gyro_noise_density_radps_rthz=2e-4,
         accel_noise_density_mps2_rthz=3e-3,
-        gyro_random_walk_radps2_rthz=1e-6,  # below the default floor 1e-4
-        accel_random_walk_mps3_rthz=5e-3,  # above the default floor 1e-3
+        gyro_random_walk_radps2_rthz=1e-7,  # below the default floor 1e-6
+        accel_random_walk_mps3_rthz=5e-3,  # above the default floor 1e-5
     )
     p = make_preintegration_params(noise, 9.80665)
     assert np.allclose(p.getGyroscopeCovariance(), np.eye(3) * 4e-8)
     assert np.allclose(p.getAccelerometerCovariance(), np.eye(3) * 9e-6)
-    assert np.allclose(p.getBiasOmegaCovariance(), np.eye(3) * 1e-8)
+    assert np.allclose(p.getBiasOmegaCovariance(), np.eye(3) * 1e-12, rtol=1e-9, atol=0.0)
     assert np.allclose(p.getBiasAccCovariance(), np.eye(3) * 25e-6)
     assert np.allclose(p.n_gravity, [0.0, 0.0, -9.80665])
     no_floor = VioConfig(preint_gyro_random_walk_floor_radps2_rthz=0.0)
     assert np.allclose(
-        make_preintegration_params(noise, 9.8, no_floor).getBiasOmegaCovariance(), np.eye(3) * 1e-12
+        make_preintegration_params(noise, 9.8, no_floor).getBiasOmegaCovariance(), np.eye(3) * 1e-14, rtol=1e-9, atol=0.0
     )
     with pytest.raises(ValueError):
         make_preintegration_params(noise, -1.0)

@@ -5,8 +5,9 @@ renders a 30 s drive: 4.5 s standstill, then 145 m through a small town, with a 
 camera blackout at 17.0-18.5 s. The VIO must initialise soon after the vehicle moves
 (stage 1 seeds from the standstill), detect the blackout as a failure, re-initialise in a
 new segment, and keep each segment's APE (after SE(3) alignment, evo) within the stored
-tolerances. The tolerances are about 1.5x the figures measured when they were stored
-(segment 0: 0.80 m over 64 m; segment 1: 1.46 m over 58 m).
+tolerances. The tolerances are about 1.6x the figures measured when they were stored
+(segment 0: 0.24 m over 64 m; segment 1: 0.51 m over 54 m; before the weak landmark priors
+and the calibration's bias random walks they were 0.80 m and 1.46 m, tolerances 1.2 / 2.2 m).
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from estimator.vio.vio import VioEstimator
 
 TOLERANCE = {
     "first_init_before_s": 8.0,
-    "ape_m": {0: 1.2, 1: 2.2},
+    "ape_m": {0: 0.4, 1: 0.8},
     "blackout_s": (17.0, 18.5),
     "reinit_before_s": 24.0,
 }

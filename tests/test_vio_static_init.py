@@ -289,36 +289,48 @@ def test_vibrating_imu_is_never_stationary():
     assert init.n_motion_events > 100
 
 
+def _black(t_ns: int) -> TrackedFrame:
+    return TrackedFrame(t_ns, np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64),
+                        0, 0, float("nan"), 0.0, False, "black_image")
+
+
 def test_bad_frames_and_samples_ignored():
     rng = np.random.default_rng(8)
     samples, _ = simulate(rng, MEMS, 2.0)
     init = StaticInitializer(VioConfig(), MEMS, G)
     for k, s in enumerate(samples):
         init.add_imu(s)
-        if k % 5 == 0:
-            init.add_frame(
-                TrackedFrame(
-                    s.t_ns,
-                    np.zeros(0, np.int64),
-                    np.zeros((0, 2)),
-                    np.zeros((0, 2)),
-                    np.zeros(0, np.int64),
-                    0,
-                    0,
-                    float("nan"),
-                    0.0,
-                    False,
-                    "black_image",
-                )
-            )
+        if k % 10 == 0:
+            init.add_frame(_black(s.t_ns))
+        elif k % 10 == 5:
+            init.add_frame(frame(s.t_ns, 0.0))
     init.add_imu(ImuSample(samples[-1].t_ns + 1, np.array([np.nan] * 3), np.zeros(3)))
     init.add_imu(samples[3])  # out of order
-    assert init.n_frames_ignored == 40
+    assert init.n_frames_ignored == 20
     assert init.is_stationary
     r = init.estimate()
-    assert r is not None and r.n_imu_samples == 200
+    assert r is not None and r.n_imu_samples == 200 and r.n_frames == 20
     init.reset()
     assert init.estimate() is None and not init.is_stationary
+
+
+def test_blackout_at_constant_velocity_gives_no_stage1_estimate():
+    """The IMU alone cannot tell rest from constant velocity: a period seen mostly through
+    black images (a camera blackout while driving) is quiet for the IMU but yields no
+    estimate, neither while it lasts nor once the images show motion again."""
+    rng = np.random.default_rng(9)
+    samples, _ = simulate(rng, MEMS, 2.0)
+    init = StaticInitializer(VioConfig(), MEMS, G, imu_rate_hz=100.0)
+    for k, s in enumerate(samples):
+        init.add_imu(s)
+        if k % 5 == 0:
+            init.add_frame(_black(s.t_ns) if k >= 10 else frame(s.t_ns, 0.0))
+    assert init.is_stationary and init.stationary_duration_s > 1.5
+    assert init.estimate() is None
+    t = samples[-1].t_ns
+    init.add_frame(frame(t + 1, 0.0))
+    init.add_frame(frame(t + 2, 5.0))  # parallax: motion, the period ends
+    assert init.n_motion_events == 1 and init.last_completed is None and init.estimate() is None
 
 
 def test_tracker_restart_during_standstill_does_not_end_the_period():

@@ -58,8 +58,9 @@ def make_preintegration_params(
 
     Navigation frame z up (``MakeSharedU``). Gyro/accel white noise covariances are the
     densities squared (gtsam multiplies by 1/dt itself); the bias random walks are
-    ``max(density, floor)`` squared with the floors from ``config`` (defaults 1e-3 m/s^3/rtHz
-    and 1e-4 rad/s^2/rtHz, below which ISAM2's Cholesky was seen to fail).
+    ``max(density, floor)`` squared with the floors from ``config`` (defaults 1e-5 m/s^3/rtHz
+    and 1e-6 rad/s^2/rtHz, against degenerate calibrations; ISAM2's occasional Cholesky
+    exception with small random walks is handled by the VIO's warm restart).
     """
     cfg = config or VioConfig()
     if not np.isfinite(gravity_mps2) or gravity_mps2 <= 0:

@@ -396,6 +396,7 @@ class StaticInitializer:
         self._p0 = 0  # first row of the current stationary period
         self._psum = np.zeros(6)  # sum of the period's rows (running)
         self._period_frames = 0
+        self._period_bad_frames = 0  # unusable images during the current period
         self._ref: TrackedFrame | None = None
         self._prev_frame_t_ns: int | None = None
         self._completed: StaticInitResult | None = None
@@ -461,7 +462,7 @@ class StaticInitializer:
         i_trim = int(np.searchsorted(self._t[self._p0 : n], t_trim_ns, side="right")) + self._p0
         if i_trim - self._p0 >= 2:
             dur = (self._t[i_trim - 1] - self._t[self._p0]) / NS_PER_S
-            if dur >= self.config.static_min_duration_s:
+            if dur >= self.config.static_min_duration_s and self._images_confirm_rest():
                 res = self._estimate_rows(self._p0, i_trim)
                 if res is not None:
                     self._completed = res
@@ -469,7 +470,14 @@ class StaticInitializer:
                     log.info("stationary period of %.2f s ended (%s)", dur, reason)
         self._set_p0(int(np.searchsorted(self._t[:n], t_restart_ns, side="right")))
         self._period_frames = 0
+        self._period_bad_frames = 0
         self._cache = None
+
+    def _images_confirm_rest(self) -> bool:
+        """Not more unusable than usable images in the period: at constant velocity the IMU
+        looks at rest, so a period seen mostly through black or featureless images (a camera
+        blackout while driving) gives no stage-1 estimate."""
+        return self._period_bad_frames <= self._period_frames
 
     def add_imu(self, sample: ImuSample) -> None:
         """Feed one IMU sample (invalid or out-of-order samples are ignored)."""
@@ -530,6 +538,7 @@ class StaticInitializer:
         c = self.config
         if frame.status in BAD_IMAGE_STATUSES or frame.n_features < max(c.min_features_ok, 1):
             self.n_frames_ignored += 1
+            self._period_bad_frames += 1
             return
         prev_t = self._prev_frame_t_ns
         self._prev_frame_t_ns = int(frame.t_ns)
@@ -577,7 +586,7 @@ class StaticInitializer:
 
     def estimate(self) -> StaticInitResult | None:
         """Estimate of the current period if long enough, else of the last completed one."""
-        if self.stationary_duration_s >= self.config.static_min_duration_s:
+        if self.stationary_duration_s >= self.config.static_min_duration_s and self._images_confirm_rest():
             key = (int(self._t[self._p0]), int(self._t[self._n - 1]), self._period_frames)
             if self._cache is None or self._cache_key != key:
                 self._cache = self._estimate_rows(self._p0, self._n)

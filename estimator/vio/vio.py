@@ -398,6 +398,22 @@ class VioEstimator:
         R_bc = np.asarray(self.calibration.T_body_camera, float)[:3, :3]
         return R_bc.T @ g_b0, sigma, source
 
+    def _landmark_policy(self, g_prior: tuple[np.ndarray, float, str] | None) -> tuple[tuple[float, float], int]:
+        """((sigma floor m, depth fraction) of the landmark priors, landmark cap) of a new segment.
+
+        A segment initialised with stage 1's gravity passed the tight scale test
+        (``init_max_scale_sigma_rel_static``) and gets ``landmark_prior_*`` and
+        ``max_keyframe_landmarks``; any other (re-initialisation in motion, scale known to
+        ``init_max_scale_sigma_rel``, tilt to ``gravity_prior_vio_sigma_rad``) gets
+        ``reinit_landmark_prior_*`` and ``reinit_max_keyframe_landmarks``: weak priors and many
+        landmarks there hold a wrong initial scale in place instead of letting the IMU fix it.
+        """
+        cfg = self.config
+        if g_prior is not None and g_prior[2] == "static":
+            return (cfg.landmark_prior_sigma_m, cfg.landmark_prior_depth_fraction), cfg.max_keyframe_landmarks
+        return ((cfg.reinit_landmark_prior_sigma_m, cfg.reinit_landmark_prior_depth_fraction),
+                cfg.reinit_max_keyframe_landmarks)
+
     def _try_initialize(self, seed: gtsam.imuBias.ConstantBias) -> tuple[InitReport | None, str]:
         cfg = self.config
         self._init_attempts += 1
@@ -443,7 +459,7 @@ class VioEstimator:
             return None, f"alignment: {al.reason}"
         landmarks = {i: al.R_w_c0 @ (al.scale * X) + al.p_w_c0_m for i, X in sfm.points_c0.items()}
         bias = make_bias(al.bias_accel_mps2, al.bias_gyro_radps)
-        window = SlidingWindow(self.calibration, cfg)
+        window = SlidingWindow(self.calibration, cfg, *self._landmark_policy(g_prior))
         try:
             # Seeded by stage 1, the accelerometer bias relative to the seed is known as well as
             # the gravity its horizontal part was absorbed into (the prior's sigma).
@@ -506,7 +522,7 @@ class VioEstimator:
             bias_accel_mps2=latest.bias_accel_mps2,
             bias_gyro_radps=latest.bias_gyro_radps,
         )
-        win = SlidingWindow(self.calibration, self.config)
+        win = SlidingWindow(self.calibration, self.config, old.landmark_prior, old.max_keyframe_landmarks)
         win.restart(tracked, state, dict(old.landmark_points), self._last_cov_tangent)
         self.window = win
         return win

@@ -73,10 +73,17 @@ def _pose_matrix(p: gtsam.Pose3) -> np.ndarray:
 class SlidingWindow:
     """Fixed-lag visual-inertial smoother (see module docstring)."""
 
-    def __init__(self, calibration: Calibration, config: VioConfig) -> None:
+    def __init__(self, calibration: Calibration, config: VioConfig,
+                 landmark_prior: tuple[float, float] | None = None, max_keyframe_landmarks: int | None = None) -> None:
+        """``landmark_prior`` = (sigma floor m, fraction of the depth) of the prior on a new
+        landmark, default ``(landmark_prior_sigma_m, landmark_prior_depth_fraction)``; new
+        landmarks are added while a keyframe sees fewer than ``max_keyframe_landmarks``
+        (default: the config's)."""
         if calibration.camera is None:
             raise ValueError("calibration has no camera intrinsics")
         self.config = config
+        self.landmark_prior = landmark_prior or (config.landmark_prior_sigma_m, config.landmark_prior_depth_fraction)
+        self.max_keyframe_landmarks = int(max_keyframe_landmarks or config.max_keyframe_landmarks)
         cam = calibration.camera
         self.K = gtsam.Cal3_S2(cam.fx_px, cam.fy_px, 0.0, cam.cx_px, cam.cy_px)
         self._K_mat = np.array([[cam.fx_px, 0, cam.cx_px], [0, cam.fy_px, cam.cy_px], [0, 0, 1.0]])
@@ -127,8 +134,12 @@ class SlidingWindow:
             np.asarray(uv, float), self.pixel_noise, X(k), L(track), self.K, False, False, self.body_P_cam
         )
 
-    def _landmark_prior(self, track: int, p_w: np.ndarray, depth_m: float) -> gtsam.PriorFactorPoint3:
-        sigma = max(self.config.landmark_prior_sigma_m, self.config.landmark_prior_depth_fraction * depth_m)
+    def _landmark_prior(self, track: int, p_w: np.ndarray, depth_m: float,
+                        prior: tuple[float, float] | None = None) -> gtsam.PriorFactorPoint3:
+        """Weak prior on a new landmark at ``p_w`` in {W}: isotropic sigma max(floor, fraction x
+        depth), ``prior`` = (floor m, fraction), default the segment's ``landmark_prior``."""
+        floor_m, fraction = prior or self.landmark_prior
+        sigma = max(floor_m, fraction * depth_m)
         return gtsam.PriorFactorPoint3(L(track), p_w, gtsam.noiseModel.Isotropic.Sigma(3, sigma))
 
     def _camera_T_c_w(self, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -249,6 +260,7 @@ class SlidingWindow:
             graph.add(p.factor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1)))
         pix = [self._pixels(f) for f in frames]
         n_obs = 0
+        init_prior = (cfg.init_landmark_prior_sigma_m, cfg.init_landmark_prior_depth_fraction)
         for track, p_w in landmarks_w.items():
             seen = []
             for k, f in enumerate(frames):
@@ -259,7 +271,7 @@ class SlidingWindow:
                 continue
             values.insert(L(track), np.asarray(p_w, float))
             depth = float(np.linalg.norm(np.asarray(p_w) - p_w_body_m[seen[-1][0]]))
-            graph.add(self._landmark_prior(track, np.asarray(p_w, float), depth))
+            graph.add(self._landmark_prior(track, np.asarray(p_w, float), depth, init_prior))
             for k, uv in seen:
                 graph.add(self._proj_factor(uv, k, track))
                 n_obs += 1
@@ -418,7 +430,7 @@ class SlidingWindow:
             obs = [o for o in self.pending.get(t, []) if o[0] >= oldest]
             obs.append((k, uv))
             self.pending[t] = obs
-            if len(obs) < cfg.min_landmark_observations or n_seen >= cfg.max_keyframe_landmarks:
+            if len(obs) < cfg.min_landmark_observations or n_seen >= self.max_keyframe_landmarks:
                 continue
             tri = self._triangulate(obs)
             if tri is None:
