@@ -109,6 +109,7 @@ class GlobalFusionConfig(_Section):
     coast_after_s: float = Field(0.3, gt=0)  # GNSS_ONLY and no odometry-driven output this long: a pose per fix
     reanchor_after_s: float = Field(12.0, gt=0)  # consistent chi2 rejections this long: we are wrong, re-anchor
     reanchor_sigma_m: float = Field(3.0, gt=0)  # prior on the first keyframe of a new segment
+    realign_after_gap_s: float = Field(5.0, gt=0)  # a segment starting this long after the last fused pose is aligned afresh
     reanchor_sigma_yaw_rad: float = Field(0.2, gt=0)
     reanchor_sigma_tilt_rad: float = Field(0.05, gt=0)
     estimate_odom_scale: bool = True  # correct the odometry's scale from the GNSS track (not in 'always')

@@ -179,6 +179,34 @@ def test_silent_odometry_after_a_failure_gives_gnss_only_poses_at_fix_rate(drive
     assert len(full.poses) == sum(1 for _ in drive.odometry) - sum(1 for p in drive.odometry if p.t_ns < full.poses[0].t_ns)
 
 
+def test_segment_after_a_long_gap_is_aligned_to_gnss_afresh(drive):
+    """A new odometry segment 10 s after the last one, in a frame turned by 90 deg: continuity
+    would give a wrong heading, so the piece waits (GNSS_ONLY) until it has moved enough for its
+    own yaw + translation fit, then FUSED again and accurate."""
+    c, s_ = np.cos(np.pi / 2), np.sin(np.pi / 2)
+    R = np.eye(4)
+    R[:2, :2] = [[c, -s_], [s_, c]]
+    odo = []
+    for o in drive.odometry:
+        t = o.t_ns / 1e9
+        if 40 <= t < 40.05:
+            odo.append(OdometrySample(o.t_ns, o.T_odom_body, 0, failed=True))
+        elif 40.05 <= t < 50:
+            continue
+        elif t >= 50:
+            odo.append(OdometrySample(o.t_ns, R @ o.T_odom_body, 1))
+        else:
+            odo.append(o)
+    r = refuse(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
+    fused = [c_ for c_ in r.mode_changes if c_.mode == FusionMode.FUSED and c_.t_ns / 1e9 > 50]
+    assert fused and "new segment aligned" in fused[0].reason and fused[0].t_ns / 1e9 < 60
+    tru = truth_in_estimator_enu(drive, r.enu_origin_lla)
+    after = [p for p in r.poses if p.t_ns / 1e9 > fused[0].t_ns / 1e9 + 3.0]
+    assert rmse(position_errors(after, tru)) < 1.0
+    waiting = [p for p in r.poses if 50.5 < p.t_ns / 1e9 < fused[0].t_ns / 1e9]
+    assert waiting and all(p.mode == FusionMode.GNSS_ONLY for p in waiting)
+
+
 def test_determinism_same_bytes(drive):
     a = refuse(GlobalFusionConfig(), drive.odometry[:1200], drive.fixes[:300], drive.calibration)
     b = refuse(GlobalFusionConfig(), drive.odometry[:1200], drive.fixes[:300], drive.calibration)

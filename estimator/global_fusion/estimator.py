@@ -88,6 +88,8 @@ class _Piece:
     raw_last: np.ndarray | None = None  # newest raw (unscaled) source pose
     scale_pairs: list = field(default_factory=list)  # (t_ns, p_odom_antenna (raw), p_enu, sigma)
     scale_count: int = 0
+    awaiting_alignment: bool = False  # started after a long gap: aligned to GNSS afresh (see _try_realign)
+    align_pairs: list = field(default_factory=list)  # (p_odom_antenna, p_enu, sigma) while awaiting
 
     def add_cov(self, cov: np.ndarray | None) -> None:
         if cov is None or not np.all(np.isfinite(cov)):
@@ -316,15 +318,18 @@ class GlobalEstimator:
                 log.info("odometry break at %.3f s: %s", seconds(o.t_ns), check_reason)
             self._start_piece(o)
         else:
-            was = self._phi.phi
-            self._phi.healthy(o.t_ns)
-            if not was and self._phi.phi:
-                reason = self._phi.reason
             T_raw = o.T_odom_body
             o = self._scaled(self._piece, o)
             self._last_odom = o
             self._piece.add_sample(o.t_ns, o.T_odom_body, self.config.smoother_lag_s + 5.0, T_raw)
             self._piece.add_cov(o.cov_pose)
+            if self._piece.awaiting_alignment:
+                self._try_realign(self._piece, o)
+            if not self._piece.awaiting_alignment:
+                was = self._phi.phi
+                self._phi.healthy(o.t_ns)
+                if not was and self._phi.phi:
+                    reason = self._phi.reason
 
         if self._piece is not None and self._phi.phi:
             self._advance_piece(o)
@@ -592,13 +597,15 @@ class GlobalEstimator:
                 self._last_cov = cov
             self._kf_since_cov = 0
 
-    def _anchor_piece(self, p: _Piece, o: OdometrySample) -> None:
+    def _anchor_piece(self, p: _Piece, o: OdometrySample, given: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Put a new piece into the graph from its first sample, re-anchored by GNSS.
 
         The first keyframe gets a loose prior from continuity: the last fused pose before the
         break, moved on with its velocity over the gap; sigmas grow with the gap. The keyframes
         of the piece so far and the fixes accepted since its start are added at once, so the GNSS
-        factors pull the piece into place.
+        factors pull the piece into place. ``given`` = (T_enu_body of the first sample, 6x6 prior
+        covariance) from a fresh alignment instead of continuity. After a gap longer than
+        ``realign_after_gap_s`` the piece waits for that alignment (``_try_realign``).
         """
         if self._last_good is None:
             return
@@ -606,15 +613,28 @@ class GlobalEstimator:
         t_s0, T_s0 = p.samples_t[0], p.samples_T[0]
         t_g, T_g, v_g = self._last_good
         gap = max(seconds(t_s0 - t_g), 0.0)
-        T0 = T_g.copy()
-        T0[:3, 3] = T_g[:3, 3] + v_g * min(gap, 5.0)
-        course = self._gnss_course()
-        if gap > 3.0 and course is not None:
-            T0[:3, :3] = level_with_yaw(T_g[:3, :3], course)
-        sp = c.reanchor_sigma_m + 1.5 * gap
-        sy = min(c.reanchor_sigma_yaw_rad + 0.15 * gap, 1.0)
-        st = c.reanchor_sigma_tilt_rad
-        cov = np.diag([st * st, st * st, sy * sy, sp * sp, sp * sp, sp * sp])
+        if given is not None:
+            T0, cov = given
+            gap = 0.0
+            sp, sy = float(np.sqrt(cov[3, 3])), float(np.sqrt(cov[2, 2]))
+        else:
+            if gap > c.realign_after_gap_s and self._fusion != "always":
+                # continuity says little after this long (heading from a course at low speed, a
+                # failed segment's last velocity): align the new piece to the GNSS track afresh
+                p.awaiting_alignment = True
+                p.align_pairs = []
+                self._phi.failure(o.t_ns, f"new odometry segment after a {gap:.0f} s gap: aligning it to GNSS")
+                log.info("piece %d: %.1f s after the last fused pose, aligning to GNSS afresh", p.id, gap)
+                return
+            T0 = T_g.copy()
+            T0[:3, 3] = T_g[:3, 3] + v_g * min(gap, 5.0)
+            course = self._gnss_course()
+            if gap > 3.0 and course is not None:
+                T0[:3, :3] = level_with_yaw(T_g[:3, :3], course)
+            sp = c.reanchor_sigma_m + 1.5 * gap
+            sy = min(c.reanchor_sigma_yaw_rad + 0.15 * gap, 1.0)
+            st = c.reanchor_sigma_tilt_rad
+            cov = np.diag([st * st, st * st, sy * sy, sp * sp, sp * sp, sp * sp])
         p.T_enu_odom = T0 @ inv_T(T_s0)
         p.in_graph = True
         p.kfs = []
@@ -696,6 +716,31 @@ class GlobalEstimator:
         if p.kfs:
             self._flush_and_solve(t_ns)
 
+    def _try_realign(self, p: _Piece, o: OdometrySample) -> None:
+        """Align a piece that started after a long gap to the GNSS track, like the first alignment
+        (robust yaw + translation fit over ``align_min_distance_m``; the odometry frame taken as
+        level, as our VIO's and the simulator's are), then anchor it with that prior."""
+        c = self.config
+        pairs = p.align_pairs
+        if len(pairs) < c.align_min_fixes:
+            return
+        p_odom = np.array([q[0] for q in pairs])
+        extent = float(np.max(np.linalg.norm(p_odom[:, :2] - p_odom[0, :2], axis=1)))
+        if extent < c.align_min_distance_m:
+            return
+        fit = fit_alignment(p_odom, np.array([q[1] for q in pairs]), np.array([q[2] for q in pairs]), None)
+        if fit.inliers.sum() < c.align_min_fixes or fit.inliers.mean() < 0.6:
+            return
+        p.awaiting_alignment = False
+        p.align_pairs = []
+        T0 = fit.T_enu_odom @ p.samples_T[0]
+        sy = max(fit.yaw_sigma_rad * 3.0, 0.05)
+        st = c.reanchor_sigma_tilt_rad
+        cov = np.diag([st * st, st * st, sy * sy, 3.0**2, 3.0**2, 3.0**2])
+        self._mode_reason = (f"new segment aligned to ENU from {int(fit.inliers.sum())}/{len(pairs)} fixes over "
+                             f"{extent:.0f} m (yaw sigma {math.degrees(fit.yaw_sigma_rad):.2f} deg)")
+        self._anchor_piece(p, o, given=(T0, cov))
+
     # ================================================================== GNSS internals
     def _decide(self, fix: GnssFix) -> GnssDecision:
         t = fix.t_ns
@@ -760,6 +805,10 @@ class GlobalEstimator:
             p_odom_ant = T_local[:3, :3] @ self._lever + T_local[:3, 3]
             self._init_pairs.append((len(self.decisions), p_odom_ant, p_enu, chk.sigma_rms_m, cov))
             reason = "accepted (provisional: initialising)"
+        elif piece is not None and piece.awaiting_alignment:
+            T_local = piece.local_pose_at(t, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s)
+            if T_local is not None:
+                piece.align_pairs.append((T_local[:3, :3] @ self._lever + T_local[:3, 3], p_enu, chk.sigma_rms_m))
         elif self._phi.phi and piece is not None and piece.in_graph:
             if not self._attach(t, p_enu, cov):
                 return reject("no odometry keyframe near the fix time", p_enu, chk.sigma_rms_m, stat, thr)
