@@ -6,7 +6,7 @@
 For each log (rendered by ``gvio simulate``, with images), the pipeline runs once with our VIO as
 the odometry source (``estimator.pipeline.Pipeline(odom_source="vio")``, a progress bar on
 stderr); the VIO's odometry samples, the fixes and the IMU are cached in ``--cache`` (keyed by
-the log, the effective config and the source of ``estimator/vio``), then every fusion mode is
+the log, the VIO config and the source of ``estimator/vio``), then every fusion mode is
 re-fused from that cache (``estimator.pipeline.refuse``: the same VIO output for each mode) and
 scored with evo against the ground truth (ENU, no alignment).
 
@@ -48,7 +48,7 @@ def _cache_key(log: Path, cfg) -> str:
     h = hashlib.sha1()
     h.update(str(log.resolve()).encode())
     h.update(str(log.stat().st_mtime_ns).encode())
-    h.update(cfg.model_dump_json().encode())
+    h.update(cfg.vio.model_dump_json().encode())  # the VIO's output depends on its own section only
     for f in sorted((ROOT / "estimator" / "vio").glob("*.py")):
         h.update(f.read_bytes())
     return h.hexdigest()[:16]
