@@ -88,7 +88,8 @@ def main(args: argparse.Namespace) -> int:
     if not reader.has("gnss"):
         log.warning("%s: no GNSS topic %s: no global output possible", args.log, cfg.topics.gnss)
     calib = reader.calibration
-    _odom_covariance_from_metadata(cfg, reader.metadata)
+    if args.odom_source == "log":  # the metadata describes the log's /odom, not our VIO
+        _odom_covariance_from_metadata(cfg, reader.metadata)
     try:
         pipe = Pipeline(cfg, calib, odom_source=args.odom_source)
     except OdometrySourceUnavailable as e:

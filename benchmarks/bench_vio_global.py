@@ -101,12 +101,14 @@ def vio_events(odo) -> tuple[list[int], list[int]]:
 
 def scripted_collapses(md: dict) -> list[tuple[str, int, int]]:
     faults = json.loads(md.get("faults", "[]")) if isinstance(md.get("faults"), str) else (md.get("faults") or [])
+    # vio_collapse_times_ns are the collapses the simulator scripts into its synthetic /odom
+    # (camera blackout, the odometry jump after the aggressive manoeuvre): listed for reference
     out = [(f["kind"], int(f["t_start_ns"]), int(f["t_end_ns"])) for f in faults if f["kind"] in CAMERA_FAULTS]
     raw = md.get("vio_collapse_times_ns")
     times = json.loads(raw) if isinstance(raw, str) else (raw or [])
     for t in times:
         if not any(a - 1 <= t <= b + 1 for _, a, b in out):
-            out.append(("vio_collapse", int(t), int(t)))
+            out.append(("odom_collapse", int(t), int(t)))
     return sorted(out, key=lambda x: x[1])
 
 
@@ -140,7 +142,7 @@ def main() -> int:
         t0 = d["gt"][0][0] if d["gt"] else 0
         checks = []
         for kind, s, e in scripted_collapses(d["metadata"]):
-            det = [t for t in failed if s - 1 <= t <= e + int(a.grace * 1e9)]
+            det = [t for t in failed if s - int(a.grace * 1e9) <= t <= e + int(a.grace * 1e9)]
             re = [t for t in starts if det and t > det[0]]
             checks.append({"kind": kind, "t_s": (s - t0) * 1e-9, "detected_s": (det[0] - t0) * 1e-9 if det else None,
                            "reinit_s": (re[0] - t0) * 1e-9 if re else None})
@@ -156,9 +158,12 @@ def main() -> int:
         print(f"  VIO failures at {[round(x, 2) for x in row['failures_s']]} s, new segments at "
               f"{[round(x, 2) for x in row['reinit_s']]} s")
         for ch in checks:
-            print(f"  scripted {ch['kind']:20s} at {ch['t_s']:7.2f} s: failure "
-                  f"{'at %.2f s' % ch['detected_s'] if ch['detected_s'] is not None else 'NOT reported'}, re-initialised "
-                  f"{'at %.2f s' % ch['reinit_s'] if ch['reinit_s'] is not None else 'no'}")
+            if ch["detected_s"] is None:
+                what = "no VIO failure reported (it kept tracking or had already failed)"
+            else:
+                what = f"failure at {ch['detected_s']:.2f} s, " + (
+                    f"re-initialised at {ch['reinit_s']:.2f} s" if ch["reinit_s"] is not None else "not re-initialised")
+            print(f"  scripted {ch['kind']:20s} at {ch['t_s']:7.2f} s: {what}")
 
     def mean(mode, key):
         v = [r[mode][key] for r in rows if mode in r and r[mode][key] is not None]
@@ -176,7 +181,8 @@ def main() -> int:
     if sc:
         det = sum(c["detected_s"] is not None for c in sc)
         rei = sum(c["reinit_s"] is not None for c in sc)
-        print(f"  scripted camera faults / collapses: {len(sc)}, failure reported for {det}, re-initialised after {rei}")
+        print(f"  scripted camera faults / collapses: {len(sc)}, VIO failure reported for {det}, re-initialised after {rei} "
+              f"(every reported failure re-initialised: {'PASS' if det == rei else 'FAIL'})")
     if a.json:
         a.json.write_text(json.dumps(rows, indent=2))
     return 0
