@@ -146,21 +146,29 @@ def test_source_failure_flag_and_reset_give_gnss_only_then_fused(drive):
     assert rmse(position_errors(degraded, tru)) < 3.0
 
 
+def _fail_then_silent(drive, t_fail_s: float, t_back_s: float, T_new_old=None) -> list[OdometrySample]:
+    """The drive's odometry with one failed sample at ``t_fail_s``, nothing until ``t_back_s``
+    (a VIO re-initialising), then segment 1 (its frame turned by ``T_new_old`` if given)."""
+    out = []
+    for o in drive.odometry:
+        t = o.t_ns / 1e9
+        if t_fail_s <= t < t_fail_s + 0.05:
+            out.append(OdometrySample(o.t_ns, o.T_odom_body, 0, failed=True))
+        elif t_fail_s + 0.05 <= t < t_back_s:
+            continue
+        elif t >= t_back_s:
+            T = o.T_odom_body if T_new_old is None else T_new_old @ o.T_odom_body
+            out.append(OdometrySample(o.t_ns, T, 1))
+        else:
+            out.append(o)
+    return out
+
+
 def test_silent_odometry_after_a_failure_gives_gnss_only_poses_at_fix_rate(drive):
     """A VIO sends one failed sample, then nothing while it re-initialises: the trajectory has no
     hole, there is a GNSS-only pose at every fix of the silence, then FUSED again on the new
     segment; nothing is output twice and the stamps stay increasing."""
-    odo = []
-    for o in drive.odometry:
-        t = o.t_ns / 1e9
-        if 40 <= t < 40.05:
-            odo.append(OdometrySample(o.t_ns, o.T_odom_body, 0, failed=True))
-        elif 40.05 <= t < 46:
-            continue  # re-initialising: silence
-        elif t >= 46:
-            odo.append(OdometrySample(o.t_ns, o.T_odom_body, 1))
-        else:
-            odo.append(o)
+    odo = _fail_then_silent(drive, 40.0, 46.0)
     r = refuse(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
     stamps = [p.t_ns for p in r.poses]
     assert all(b > a for a, b in zip(stamps, stamps[1:]))
@@ -186,17 +194,7 @@ def test_segment_after_a_long_gap_is_aligned_to_gnss_afresh(drive):
     c, s_ = np.cos(np.pi / 2), np.sin(np.pi / 2)
     R = np.eye(4)
     R[:2, :2] = [[c, -s_], [s_, c]]
-    odo = []
-    for o in drive.odometry:
-        t = o.t_ns / 1e9
-        if 40 <= t < 40.05:
-            odo.append(OdometrySample(o.t_ns, o.T_odom_body, 0, failed=True))
-        elif 40.05 <= t < 50:
-            continue
-        elif t >= 50:
-            odo.append(OdometrySample(o.t_ns, R @ o.T_odom_body, 1))
-        else:
-            odo.append(o)
+    odo = _fail_then_silent(drive, 40.0, 50.0, R)
     r = refuse(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
     fused = [c_ for c_ in r.mode_changes if c_.mode == FusionMode.FUSED and c_.t_ns / 1e9 > 50]
     assert fused and "new segment aligned" in fused[0].reason and fused[0].t_ns / 1e9 < 60
