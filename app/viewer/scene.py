@@ -66,9 +66,17 @@ def _speed_label(speed: float) -> str:
 class _FrozenChunks:
     """Scene handles of a growing item: frozen chunks (sent once) and one live tail."""
 
-    _frozen: list
-    _tail: object | None
-    visible: bool
+    def __init__(self, scene, name: str) -> None:
+        self.scene, self.name = scene, name
+        self._frozen: list = []
+        self._tail: object | None = None
+        self._dirty = False
+        self.visible = True
+
+    def _reset_points(self) -> None:
+        """Empty the not-yet-frozen points and colours (the polyline and point cloud buffers)."""
+        self._pts = np.zeros((0, 3), dtype=np.float32)
+        self._rgb = np.zeros((0, 3), dtype=np.uint8)
 
     def _handles(self) -> list:
         return self._frozen + ([self._tail] if self._tail is not None else [])
@@ -88,13 +96,9 @@ class ChunkedPolyline(_FrozenChunks):
     """A growing polyline sent as frozen chunks of ``chunk`` segments plus one live tail."""
 
     def __init__(self, scene, name: str, thickness: float = 3.0, chunk: int = CHUNK_SEGMENTS) -> None:
-        self.scene, self.name, self.thickness, self.chunk = scene, name, thickness, chunk
-        self._pts = np.zeros((0, 3), dtype=np.float32)
-        self._rgb = np.zeros((0, 3), dtype=np.uint8)
-        self._frozen: list = []
-        self._tail = None
-        self._dirty = False
-        self.visible = True
+        super().__init__(scene, name)
+        self.thickness, self.chunk = thickness, chunk
+        self._reset_points()
 
     def extend(self, p: np.ndarray, rgb: np.ndarray) -> None:
         """Append points (N, 3) with the colour (N, 3) of the segment ending at each point."""
@@ -131,8 +135,7 @@ class ChunkedPolyline(_FrozenChunks):
 
     def clear(self) -> None:
         self._remove_handles()
-        self._pts = np.zeros((0, 3), dtype=np.float32)
-        self._rgb = np.zeros((0, 3), dtype=np.uint8)
+        self._reset_points()
 
     @property
     def n_frozen(self) -> int:
@@ -143,12 +146,9 @@ class ChunkedPoints(_FrozenChunks):
     """A growing point cloud in frozen chunks."""
 
     def __init__(self, scene, name: str, point_size: float = 0.8, chunk: int = CHUNK_POINTS) -> None:
-        self.scene, self.name, self.point_size, self.chunk = scene, name, point_size, chunk
-        self._pts = np.zeros((0, 3), dtype=np.float32)
-        self._rgb = np.zeros((0, 3), dtype=np.uint8)
-        self._frozen: list = []
-        self._tail = None
-        self._dirty = False
+        super().__init__(scene, name)
+        self.point_size, self.chunk = point_size, chunk
+        self._reset_points()
 
     def _add(self, name, p, c):
         return self.scene.add_point_cloud(name, p, c, point_size=self.point_size, point_shape="circle",
@@ -179,20 +179,16 @@ class ChunkedPoints(_FrozenChunks):
 
     def clear(self) -> None:
         self._remove_handles()
-        self._pts = np.zeros((0, 3), dtype=np.float32)
-        self._rgb = np.zeros((0, 3), dtype=np.uint8)
+        self._reset_points()
 
 
 class ChunkedSegments(_FrozenChunks):
     """Growing independent segments (covariance ellipses) in frozen chunks of whole items."""
 
     def __init__(self, scene, name: str, per_chunk: int = CHUNK_ELLIPSES, thickness: float = 1.5) -> None:
-        self.scene, self.name, self.per_chunk, self.thickness = scene, name, per_chunk, thickness
+        super().__init__(scene, name)
+        self.per_chunk, self.thickness = per_chunk, thickness
         self._items: list[tuple[np.ndarray, np.ndarray]] = []
-        self._frozen: list = []
-        self._tail = None
-        self._dirty = False
-        self.visible = True
 
     def _add(self, name, items):
         seg = np.concatenate([s for s, _ in items]).astype(np.float32)
