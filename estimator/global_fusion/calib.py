@@ -30,6 +30,8 @@ from functools import partial
 import gtsam
 import numpy as np
 
+from estimator.global_fusion.geometry import cross3
+
 
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
@@ -163,9 +165,7 @@ def native_gnss_calib_factors(
     T_r = np.eye(4) if T_node_body is None else np.asarray(T_node_body, dtype=float)
     R_r, p_r = T_r[:3, :3], T_r[:3, 3]
     L0 = np.asarray(lever0_m, dtype=float).reshape(3)
-    w = np.asarray(omega_body_radps, dtype=float)
-    rate = np.asarray(v_body_mps, dtype=float) + np.array(
-        [w[1] * L0[2] - w[2] * L0[1], w[2] * L0[0] - w[0] * L0[2], w[0] * L0[1] - w[1] * L0[0]])
+    rate = np.asarray(v_body_mps, dtype=float) + cross3(np.asarray(omega_body_radps, dtype=float), L0)
     e0 = p_r + R_r @ L0
     factors = [gtsam.GPSFactorArmCalib(pose_key, e_key, np.asarray(z_enu_m, dtype=float), noise)]
     keys, blocks, lin = [e_key], [np.eye(3)], gtsam.Values()

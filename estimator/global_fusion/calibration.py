@@ -109,9 +109,7 @@ class OnlineCalibration:
         return np.array([c.lever_arm_prior_sigma_m, c.lever_arm_prior_sigma_m, c.lever_arm_vertical_prior_sigma_m])
 
     def _keys_alive(self) -> bool:
-        g = self._graph
-        return ((not self.est_offset or g.has_vector(offset_key(self.epoch)))
-                and (not self.est_lever or g.has_vector(lever_key(self.epoch))))
+        return all(self._graph.has_vector(k) for k in self._current_keys())
 
     def add_gnss(self, index: int, t_s: float, p_enu: np.ndarray, cov: np.ndarray, huber_k: float | None,
                  T_node_body: np.ndarray, v_body_mps: np.ndarray, omega_body_radps: np.ndarray, offset_origin_s: float) -> None:

@@ -669,14 +669,14 @@ class GlobalEstimator:
         if self._fusion == "gnss-only":
             return
         p_odom = np.array([q[1] for q in pairs])
-        extent = float(np.max(np.linalg.norm(p_odom[:, :2] - p_odom[0, :2], axis=1)))
+        extent = self._extent_m(p_odom)
         if extent < c.align_min_distance_m:
             return
         R_lv = None
         if c.use_imu_gravity and self._imu_n >= 50 and p.samples_T:
             R_lv = tilt_from_gravity(self._imu_f_sum / self._imu_n, p.samples_T[0][:3, :3])
-        fit = fit_alignment(p_odom, np.array([q[2] for q in pairs]), np.array([q[3] for q in pairs]), R_lv)
-        if fit.inliers.sum() < c.align_min_fixes or fit.inliers.mean() < 0.6:
+        fit = self._fit_track(p_odom, [q[2] for q in pairs], [q[3] for q in pairs], R_lv)
+        if fit is None:
             return
         self._aligned = True
         self._mode_reason = (f"aligned to ENU from {int(fit.inliers.sum())}/{len(pairs)} fixes over "
@@ -716,6 +716,18 @@ class GlobalEstimator:
         if p.kfs:
             self._flush_and_solve(t_ns)
 
+    @staticmethod
+    def _extent_m(p_odom: np.ndarray) -> float:
+        """Horizontal reach of an odometry track from its first point (m)."""
+        return float(np.max(np.linalg.norm(p_odom[:, :2] - p_odom[0, :2], axis=1)))
+
+    def _fit_track(self, p_odom: np.ndarray, p_enu: list, sigma_m: list, R_level_odom: np.ndarray | None):
+        """Robust odometry -> ENU fit of a GNSS track (``fit_alignment``); None when too few inliers."""
+        fit = fit_alignment(p_odom, np.array(p_enu), np.array(sigma_m), R_level_odom)
+        if fit.inliers.sum() < self.config.align_min_fixes or fit.inliers.mean() < 0.6:
+            return None
+        return fit
+
     def _try_realign(self, p: _Piece, o: OdometrySample) -> None:
         """Align a piece that started after a long gap to the GNSS track, like the first alignment
         (robust yaw + translation fit over ``align_min_distance_m``; the odometry frame taken as
@@ -725,11 +737,11 @@ class GlobalEstimator:
         if len(pairs) < c.align_min_fixes:
             return
         p_odom = np.array([q[0] for q in pairs])
-        extent = float(np.max(np.linalg.norm(p_odom[:, :2] - p_odom[0, :2], axis=1)))
+        extent = self._extent_m(p_odom)
         if extent < c.align_min_distance_m:
             return
-        fit = fit_alignment(p_odom, np.array([q[1] for q in pairs]), np.array([q[2] for q in pairs]), None)
-        if fit.inliers.sum() < c.align_min_fixes or fit.inliers.mean() < 0.6:
+        fit = self._fit_track(p_odom, [q[1] for q in pairs], [q[2] for q in pairs], None)
+        if fit is None:
             return
         p.awaiting_alignment = False
         p.align_pairs = []
