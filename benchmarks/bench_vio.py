@@ -14,6 +14,11 @@ For each log: feeds the IMU and the images to ``VioEstimator`` in log order and 
 
     MPLBACKEND=Agg /work/venv/bin/python benchmarks/bench_vio.py LOG.mcap [LOG2.mcap ...]
         [--max-seconds S] [--set vio.key=value ...] [--json OUT.json] [--traj-dir DIR]
+        [--init-repeats N]
+
+``--init-repeats N`` (default 10) re-solves each successful initialisation N more times on the
+same window and reports the median and minimum CPU time of the solve (one measurement moves
+by +-30 % on a shared machine).
 """
 from __future__ import annotations
 
@@ -70,10 +75,38 @@ def _write_tum(path: Path, t_s: np.ndarray, poses: list[np.ndarray]) -> None:
             f.write(f"{t:.9f} {T[0, 3]:.6f} {T[1, 3]:.6f} {T[2, 3]:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
 
 
-def run_log(path: Path, config: VioConfig, max_seconds: float | None, traj_dir: Path | None = None) -> dict:
+class _RepeatedInitVio(VioEstimator):
+    """The estimator, re-solving each successful initialisation ``repeats`` more times.
+
+    The init solve of one window is tens of milliseconds, and on a shared machine one
+    measurement moves by +-30 %; the repeats (same frames, same preintegrations, the
+    estimator's state restored after each) give its median and minimum CPU time.
+    """
+
+    def __init__(self, calibration, config, repeats: int) -> None:
+        super().__init__(calibration, config)
+        self.repeats = repeats
+        self.repeat_cpu_ms: list[list[float]] = []
+
+    def _try_initialize(self, seed):
+        report, why = super()._try_initialize(seed)
+        if report is not None and self.repeats > 0:
+            kept = (self.window, self.segment_id, list(self.init_reports), self._init_attempts)
+            cpu = []
+            for _ in range(self.repeats):
+                again, _ = super()._try_initialize(seed)
+                if again is not None:
+                    cpu.append(again.total_cpu_ms)
+            self.window, self.segment_id, self.init_reports, self._init_attempts = kept
+            self.repeat_cpu_ms.append(cpu)
+        return report, why
+
+
+def run_log(path: Path, config: VioConfig, max_seconds: float | None, traj_dir: Path | None = None,
+            init_repeats: int = 0) -> dict:
     reader = open_log(path)
     calib = reader.calibration
-    vio = VioEstimator(calib, config)
+    vio = _RepeatedInitVio(calib, config, init_repeats)
     meta = reader.metadata
     faults = []
     try:
@@ -142,6 +175,11 @@ def run_log(path: Path, config: VioConfig, max_seconds: float | None, traj_dir: 
         }
         for r in vio.init_reports
     ]
+    for entry, rep_ms in zip(res["inits"], vio.repeat_cpu_ms):
+        if rep_ms:
+            entry["repeat_cpu_ms_median"] = round(float(np.median(rep_ms)), 1)
+            entry["repeat_cpu_ms_min"] = round(float(np.min(rep_ms)), 1)
+            entry["repeats"] = len(rep_ms)
     # Per segment accuracy (only "tracking" outputs; the failed sample ends a segment).
     segs: dict[int, list] = {}
     for o in outs:
@@ -206,6 +244,8 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], help="vio.key=value (VioConfig field)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--traj-dir", type=Path, default=None, help="write TUM trajectories per segment (evo_ape tum ...)")
+    ap.add_argument("--init-repeats", type=int, default=10,
+                    help="re-solve each successful initialisation N more times for its median CPU time (0: off)")
     ap.add_argument("-v", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO if args.v else logging.WARNING, stream=sys.stderr)
@@ -217,7 +257,7 @@ def main() -> int:
     config = VioConfig(**overrides)
     results = []
     for p in args.logs:
-        r = run_log(p, config, args.max_seconds, args.traj_dir)
+        r = run_log(p, config, args.max_seconds, args.traj_dir, args.init_repeats)
         results.append(r)
         print(json.dumps(r, indent=1, default=float))
         sys.stdout.flush()
@@ -225,9 +265,15 @@ def main() -> int:
         apes = [s["ape_pct_of_distance"] for r in results for s in r["segments"]]
         inits = [i["total_ms"] for r in results for i in r["inits"]]
         inits_cpu = [i["total_cpu_ms"] for r in results for i in r["inits"]]
-        print(f"summary over {len(results)} logs: APE % of distance median {np.median(apes):.3f} max {np.max(apes):.3f}; "
+        first_rep = [r["inits"][0]["repeat_cpu_ms_median"] for r in results
+                     if r["inits"] and "repeat_cpu_ms_median" in r["inits"][0]]
+        apes_m = [s["ape_se3_rmse_m"] for r in results for s in r["segments"]]
+        print(f"summary over {len(results)} logs: APE m mean {np.mean(apes_m):.3f} max {np.max(apes_m):.3f}; "
+              f"APE % of distance median {np.median(apes):.3f} max {np.max(apes):.3f}; "
               f"init ms median {np.median(inits):.1f} max {np.max(inits):.1f} (CPU ms median "
-              f"{np.median(inits_cpu):.1f} max {np.max(inits_cpu):.1f})")
+              f"{np.median(inits_cpu):.1f} max {np.max(inits_cpu):.1f})"
+              + (f"; first init, median of repeats, CPU ms: mean {np.mean(first_rep):.1f} max {np.max(first_rep):.1f}"
+                 if first_rep else ""))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1, default=float))
     return 0

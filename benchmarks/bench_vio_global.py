@@ -13,7 +13,9 @@ scored with evo against the ground truth (ENU, no alignment).
 Per log: global APE RMSE causal / smoothed / max per mode; the VIO's failures (its ``failed``
 samples) and re-initialisations (first sample of each new segment); for each scripted camera
 fault in the log's metadata (``camera_blackout``, ``textureless``, ``aggressive_manoeuvre``) and
-each ``vio_collapse_times_ns``, whether a failure was reported within it (+``--grace`` s) and
+each ``vio_collapse_times_ns``, whether a failure was reported within it (+-``--grace`` s; from
+``--lookahead`` s before a texture-less zone, which the forward camera sees before the vehicle
+enters it) and
 how long until the next segment started. Targets printed with PASS/FAIL: urban_loop adaptive
 smoothed <= 0.45 m; every scripted collapse detected and re-initialised; adaptive RMSE below
 ``always``.
@@ -119,6 +121,8 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/gvio_bench_vio_global"))
     ap.add_argument("--set", action="append", default=[], help="config override (VIO and global)")
     ap.add_argument("--grace", type=float, default=1.0, help="a failure up to this long after a fault counts (s)")
+    ap.add_argument("--lookahead", type=float, default=3.0,
+                    help="a failure up to this long before a texture-less zone counts: the camera sees it coming (s)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     cfg = load_config(None, a.set)
@@ -142,7 +146,8 @@ def main() -> int:
         t0 = d["gt"][0][0] if d["gt"] else 0
         checks = []
         for kind, s, e in scripted_collapses(d["metadata"]):
-            det = [t for t in failed if s - int(a.grace * 1e9) <= t <= e + int(a.grace * 1e9)]
+            before = a.lookahead if kind == "textureless" else a.grace
+            det = [t for t in failed if s - int(before * 1e9) <= t <= e + int(a.grace * 1e9)]
             re = [t for t in starts if det and t > det[0]]
             checks.append({"kind": kind, "t_s": (s - t0) * 1e-9, "detected_s": (det[0] - t0) * 1e-9 if det else None,
                            "reinit_s": (re[0] - t0) * 1e-9 if re else None})

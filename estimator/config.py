@@ -189,21 +189,27 @@ class VioConfig(_Section):
     init_velocity_sigma_mps: float = Field(0.005, gt=0)
     init_max_scale_sigma_rel: float = Field(0.08, gt=0)  # reject an alignment whose scale is this uncertain
     init_max_scale_sigma_rel_static: float = Field(0.015, gt=0)  # ... when gravity comes from stage 1 (tight)
+    init_stage1_force_factor: bool = True  # first window: stage 1's specific force, tilt / horizontal bias free
+    init_static_gate_max_age_s: float = Field(10.0, ge=0)  # ... for init windows starting this soon after the standstill
     gravity_prior_min_sigma_rad: float = Field(0.001, gt=0)  # floor on the stage-1 tilt sigma
     gravity_prior_vio_sigma_rad: float = Field(0.02, gt=0)  # tilt from the previous segment
     gravity_prior_max_age_s: float = Field(30.0, gt=0)  # older gravity references are not used
-    init_ba_iterations: int = Field(5, ge=0)  # LM visual-inertial BA of the first window (0: ISAM2 only)
+    init_ba_iterations: int = Field(2, ge=0)  # LM visual-inertial BA of the first window (0: ISAM2 only)
     init_smoother_iterations: int = Field(3, ge=0)  # ISAM2 iterations instead, when the LM is off
     init_prior_rot_sigma_rad: float = Field(1.0e-3, gt=0)
     init_prior_pos_sigma_m: float = Field(1.0e-3, gt=0)
     init_prior_vel_sigma_mps: float = Field(1.0, gt=0)
     init_prior_accel_bias_sigma_mps2: float = Field(0.1, gt=0)
-    init_prior_gyro_bias_sigma_radps: float = Field(0.01, gt=0)
+    init_prior_gyro_bias_sigma_radps: float = Field(0.01, gt=0)  # without a stage-1 estimate
+    init_align_gyro_bias_prior_sigma_radps: float = Field(0.05, gt=0)  # alignment's, without stage 1
+    # With stage 1: its bias sigma (+ random walk since), floored here.
+    init_gyro_bias_sigma_floor_radps: float = Field(1.0e-5, gt=0)
     smoother_type: Literal["incremental", "batch"] = "incremental"  # gtsam fixed-lag smoother
     batch_smoother_iterations: int = Field(5, ge=1)
     smoother_relinearize_threshold: float = Field(0.01, gt=0)
     smoother_factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
-    smoother_extra_iterations: int = Field(1, ge=0)  # extra ISAM2 iterations per keyframe
+    smoother_extra_iterations: int = Field(1, ge=0)  # extra ISAM2 iterations per keyframe ...
+    smoother_extra_iterations_keyframes: int = Field(100, ge=0)  # ... for a segment's first n keyframes
     # Weak prior on a landmark added while tracking, sigma max(floor, fraction x depth), in a
     # segment initialised with stage-1 gravity. Marginalised, these priors leave absolute
     # position information on the keyframes and hold a scale error in place: 1 m / 0.5 gave
@@ -239,6 +245,7 @@ class VioConfig(_Section):
     restart_pos_sigma_m: float = Field(0.05, gt=0)
     restart_vel_sigma_mps: float = Field(0.1, gt=0)
     restart_landmark_sigma_m: float = Field(0.3, gt=0)
+    nonholonomic_sigma_mps: float = Field(0.0, ge=0)
     # failure detection (VINS-Mono's live thresholds as defaults)
     fail_max_accel_bias_mps2: float = Field(2.5, gt=0)
     fail_max_gyro_bias_radps: float = Field(1.0, gt=0)

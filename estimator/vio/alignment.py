@@ -9,9 +9,10 @@ frame ``{W}`` (z up, against gravity; yaw and origin of the first keyframe body 
 Steps, each solved in closed form:
 
 1. **Gyroscope bias**: minimise ``sum_k || Log(dR_k(b_g)^T R_bi^T R_bj) ||^2`` by Gauss-Newton,
-   the Jacobian of the preintegrated rotation with respect to ``b_g`` taken by re-integrating
-   the measurements with a perturbed bias (exact, since gtsam's Python API does not expose
-   the preintegration Jacobians). Seeded with the stage-1 (static) bias; a weak prior pulls
+   each iteration re-integrating the measurements with the current bias and taking the Jacobian
+   of the preintegrated rotation with respect to ``b_g`` from gtsam's first-order bias
+   correction (``predict`` with a perturbed bias; the Python API does not expose the
+   preintegration Jacobians themselves). Seeded with the stage-1 (static) bias; a weak prior pulls
    toward it when the rotation is poorly excited.
 2. **Linear alignment** (Eq. 16): unknowns ``[v_b0^b0 .. v_bn^bn, g^c0, s, (delta b_a)]``
    (Eq. 15). For consecutive keyframes i, j with ``dt``, body rotations ``R_i = R_c0_bi``::
@@ -102,6 +103,7 @@ def refine_gyro_bias(
     bg0 = bg.copy()
     ba = np.asarray(bias_accel_mps2, float)
     rms = float("nan")
+    nav_identity = gtsam.NavState()
     for _ in range(iterations):
         H = np.zeros((3, 3))
         b = np.zeros(3)
@@ -111,18 +113,22 @@ def refine_gyro_bias(
             base = _with_bias(p, ba, bg)
             dR0 = base.pim.deltaRij().matrix()
             r = _log_so3(dR0.T @ R_ij)
+            # The Jacobian from gtsam's first-order bias correction about the re-integrated
+            # measurements (``predict``): exact to first order, no re-integration per column.
+            dR0_lin = base.predict(nav_identity, make_bias(ba, bg)).attitude().matrix()
             J = np.zeros((3, 3))
             for a in range(3):
                 d = np.zeros(3)
                 d[a] = eps_radps
-                dRa = _with_bias(p, ba, bg + d).pim.deltaRij().matrix()
+                dRa = base.predict(nav_identity, make_bias(ba, bg + d)).attitude().matrix()
                 # dR(bg + d) = dR0 Exp(J d) -> J[:, a] = Log(dR0^T dRa) / eps
-                J[:, a] = _log_so3(dR0.T @ dRa) / eps_radps
+                J[:, a] = _log_so3(dR0_lin.T @ dRa) / eps_radps
             H += J.T @ J
             b += J.T @ r
             sq += float(r @ r)
-        # Weak prior toward the seed; relative weight from the number of intervals.
-        w_prior = (1e-3 / prior_sigma_radps) ** 2 * max(len(preints), 1)
+        # Prior toward the seed (stage 1's bias and sigma, or a weak one), weighed against
+        # rotation residuals of ~1e-3 rad per interval (the residuals are not whitened).
+        w_prior = (1e-3 / prior_sigma_radps) ** 2
         H += w_prior * np.eye(3)
         b += w_prior * (bg0 - bg)
         bg = bg + np.linalg.solve(H, b)

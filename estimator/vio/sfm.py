@@ -128,6 +128,7 @@ def reconstruct(
     relative_rotations: Sequence[np.ndarray] | None = None,
     rotation_sigma_rad: float = 2e-3,
     max_ba_points: int = 80,
+    ba_lambda_initial: float = 100.0,
 ) -> SfmResult:
     """Reconstruct the window (see module docstring). ``focal_px`` converts px thresholds.
 
@@ -288,6 +289,10 @@ def reconstruct(
             graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), rel, rot_noise))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(ba_iterations)
+    # The DLT / PnP start is far from the optimum: from gtsam's default damping (1e-5) the
+    # first iteration rejects ~7 steps before its damping reaches ~1e2 (measured on urban_loop);
+    # starting there gives the same solution in half the time.
+    params.setlambdaInitial(ba_lambda_initial)
     try:
         est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
     except RuntimeError as exc:  # gtsam raises IndeterminantLinearSystem etc. as RuntimeError

@@ -186,6 +186,7 @@ class VioEstimator:
         self._last_vel = np.zeros(3)
         self._last_cov: np.ndarray | None = None
         self._last_cov_tangent: np.ndarray | None = None
+        self._static_ref_rotation: tuple[np.ndarray, float] | None = None
         self._last_kf_frame: TrackedFrame | None = None
         self._gravity_ref: tuple[int, np.ndarray, float, str] | None = None
         self._too_few = 0
@@ -389,6 +390,8 @@ class VioEstimator:
             R_ab = pre.pim.deltaRij().matrix()  # R_body(a)_body(b)
             R_ref_b0 = R_ab if t_ref < t0_ns else R_ab.T
         g_b0 = R_ref_b0.T @ g_ref
+        # For the first window's stage-1 specific-force factor (see _try_initialize).
+        self._static_ref_rotation = (R_ref_b0, sigma) if source == "static" else None
         if source == "static":
             R, theta = R_ref_b0, _rotation_angle_deg(R_ref_b0)
             for p in self._init_preints:
@@ -398,21 +401,43 @@ class VioEstimator:
         R_bc = np.asarray(self.calibration.T_body_camera, float)[:3, :3]
         return R_bc.T @ g_b0, sigma, source
 
-    def _landmark_policy(self, g_prior: tuple[np.ndarray, float, str] | None) -> tuple[tuple[float, float], int]:
+    def _stage1_gyro_bias_sigma(self, t_ns: int) -> float | None:
+        """Sigma of stage 1's gyroscope bias at ``t_ns``, or None without a stage-1 estimate.
+
+        Stage 1 measures the bias directly while the vehicle stands (a few 1e-5 rad/s from a few
+        seconds at 100 Hz), far better than the few seconds of visual rotations of the init
+        window can; its covariance, grown by the calibration's random walk since the end of the
+        stationary period, is the prior of the alignment and of the first window.
+        """
+        est = self.static.estimate()
+        if est is None:
+            return None
+        rw = max(float(self.calibration.imu_noise.gyro_random_walk_radps2_rthz),
+                 self.config.preint_gyro_random_walk_floor_radps2_rthz)
+        dt_s = max(t_ns - int(est.t_end_ns), 0) / NS_PER_S
+        var = float(np.max(np.diag(est.gyro_bias_cov))) + rw * rw * dt_s
+        return max(math.sqrt(var), self.config.init_gyro_bias_sigma_floor_radps)
+
+    def _landmark_policy(self, strict_scale: bool) -> tuple[tuple[float, float], int]:
         """((sigma floor m, depth fraction) of the landmark priors, landmark cap) of a new segment.
 
-        A segment initialised with stage 1's gravity passed the tight scale test
-        (``init_max_scale_sigma_rel_static``) and gets ``landmark_prior_*`` and
-        ``max_keyframe_landmarks``; any other (re-initialisation in motion, scale known to
-        ``init_max_scale_sigma_rel``, tilt to ``gravity_prior_vio_sigma_rad``) gets
+        A segment whose scale passed the tight test after a standstill
+        (``init_max_scale_sigma_rel_static``) gets ``landmark_prior_*`` and
+        ``max_keyframe_landmarks``; any other (re-initialisation in motion, or long after the
+        standstill: scale known to ``init_max_scale_sigma_rel``) gets
         ``reinit_landmark_prior_*`` and ``reinit_max_keyframe_landmarks``: weak priors and many
         landmarks there hold a wrong initial scale in place instead of letting the IMU fix it.
         """
         cfg = self.config
-        if g_prior is not None and g_prior[2] == "static":
+        if strict_scale:
             return (cfg.landmark_prior_sigma_m, cfg.landmark_prior_depth_fraction), cfg.max_keyframe_landmarks
         return ((cfg.reinit_landmark_prior_sigma_m, cfg.reinit_landmark_prior_depth_fraction),
                 cfg.reinit_max_keyframe_landmarks)
+
+    def _since_standstill_s(self, t_ns: int) -> float:
+        """Seconds from the end of stage 1's stationary period to ``t_ns`` (0 while standing)."""
+        est = self.static.estimate()
+        return float("inf") if est is None else max(t_ns - int(est.t_end_ns), 0) / NS_PER_S
 
     def _try_initialize(self, seed: gtsam.imuBias.ConstantBias) -> tuple[InitReport | None, str]:
         cfg = self.config
@@ -437,6 +462,19 @@ class VioEstimator:
         if not sfm.success:
             return None, f"sfm: {sfm.reason}"
         g_prior = self._gravity_prior_c0(int(frames[0].t_ns), seed)
+        static_g = g_prior is not None and g_prior[2] == "static"
+        # Stage 1's gyro bias sigma where its gravity is used too (a recent standstill).
+        bg_sigma = self._stage1_gyro_bias_sigma(int(frames[0].t_ns)) if static_g else None
+        stage1_force = None
+        est = self.static.estimate()
+        if static_g and self._static_ref_rotation is not None and est is not None:
+            R_ref_b0, sigma_f = self._static_ref_rotation
+            f_ref = float(est.accel_magnitude_mps2) * np.asarray(est.gravity_dir_body, float)
+            stage1_force = (R_ref_b0, f_ref, sigma_f)
+        # The tight scale test right after a standstill; once the window has moved on by
+        # init_static_gate_max_age_s without passing it (weak texture, little acceleration),
+        # the in-motion test, and the segment is treated as one initialised in motion.
+        strict = static_g and self._since_standstill_s(int(frames[0].t_ns)) <= cfg.init_static_gate_max_age_s
         al = align_visual_inertial(
             sfm.R_c0_cam,
             sfm.p_c0_cam,
@@ -446,26 +484,27 @@ class VioEstimator:
             bias_gyro0_radps=np.asarray(seed.gyroscope(), float),
             bias_accel0_mps2=np.asarray(seed.accelerometer(), float),
             estimate_accel_bias=cfg.init_estimate_accel_bias,
+            gyro_bias_prior_sigma_radps=cfg.init_align_gyro_bias_prior_sigma_radps if bg_sigma is None else bg_sigma,
             accel_bias_prior_weight=cfg.init_accel_bias_prior_weight,
             gravity_prior_c0_mps2=None if g_prior is None else g_prior[0],
             gravity_prior_sigma_mps2=1.0 if g_prior is None else g_prior[1],
             position_sigma_m=cfg.init_position_sigma_m,
             velocity_sigma_mps=cfg.init_velocity_sigma_mps,
-            max_scale_sigma_rel=(cfg.init_max_scale_sigma_rel_static if g_prior is not None and g_prior[2] == "static"
-                                 else cfg.init_max_scale_sigma_rel),
+            max_scale_sigma_rel=cfg.init_max_scale_sigma_rel_static if strict else cfg.init_max_scale_sigma_rel,
         )
         t2 = time.perf_counter()
         if not al.success:
             return None, f"alignment: {al.reason}"
         landmarks = {i: al.R_w_c0 @ (al.scale * X) + al.p_w_c0_m for i, X in sfm.points_c0.items()}
         bias = make_bias(al.bias_accel_mps2, al.bias_gyro_radps)
-        window = SlidingWindow(self.calibration, cfg, *self._landmark_policy(g_prior))
+        window = SlidingWindow(self.calibration, cfg, *self._landmark_policy(strict))
         try:
             # Seeded by stage 1, the accelerometer bias relative to the seed is known as well as
             # the gravity its horizontal part was absorbed into (the prior's sigma).
-            ba_sigma = g_prior[1] if g_prior is not None and g_prior[2] == "static" else None
+            ba_sigma = g_prior[1] if static_g else None
             info = window.initialize(frames, al.R_w_body, al.p_w_body_m, al.v_w_mps, bias, al.preintegrations, landmarks,
-                                     accel_bias_prior_sigma_mps2=ba_sigma)
+                                     accel_bias_prior_sigma_mps2=ba_sigma, gyro_bias_prior_sigma_radps=bg_sigma,
+                                     stage1_force=stage1_force if cfg.init_stage1_force_factor else None)
         except RuntimeError as exc:
             return None, f"window: {type(exc).__name__}: {exc}"
         t3 = time.perf_counter()
@@ -523,7 +562,7 @@ class VioEstimator:
             bias_gyro_radps=latest.bias_gyro_radps,
         )
         win = SlidingWindow(self.calibration, self.config, old.landmark_prior, old.max_keyframe_landmarks)
-        win.restart(tracked, state, dict(old.landmark_points), self._last_cov_tangent)
+        win.restart(tracked, state, dict(old.landmark_points), self._last_cov_tangent, old.last_bias_marginal)
         self.window = win
         return win
 

@@ -70,6 +70,69 @@ def _pose_matrix(p: gtsam.Pose3) -> np.ndarray:
     return np.asarray(p.matrix(), dtype=float)
 
 
+def _skew3(u: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+
+
+def nonholonomic_factor(pose_key: int, vel_key: int, sigma_mps: float) -> gtsam.CustomFactor:
+    """Land-vehicle motion constraint: the body velocity has no lateral (y) or vertical (z) part.
+
+    Residual ``[R^T v]_{y,z}`` with ``R`` the body attitude in {W} and ``v`` the velocity in
+    {W}; Jacobians with gtsam's Pose3 retraction ``R Exp(dtheta)``, ``t + R dt``:
+    d(R^T v)/dtheta = [R^T v]x, d/dt = 0, d/dv = R^T.
+    """
+    # Huber: the constraint holds at the rear axle; an IMU ahead of it slides sideways in turns.
+    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
+                                           gtsam.noiseModel.Isotropic.Sigma(2, sigma_mps))
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
+        pose = values.atPose3(this.keys()[0])
+        v = values.atVector(this.keys()[1])
+        R = pose.rotation().matrix()
+        u = R.T @ v
+        if H is not None:
+            Jp = np.zeros((2, 6))
+            Jp[:, :3] = _skew3(u)[1:]
+            H[0] = Jp
+            H[1] = R.T[1:]
+        return u[1:]
+
+    return gtsam.CustomFactor(noise, [pose_key, vel_key], error)
+
+
+def static_specific_force_factor(pose_key: int, bias_key: int, R_ref_body: np.ndarray, f_ref_mps2: np.ndarray,
+                                 gravity_mps2: float, sigma_mps2: float) -> gtsam.CustomFactor:
+    """Stage 1's measurement, kept whole: the specific force at the standstill.
+
+    At rest the accelerometer reads ``R_s^T g_up + b_a``; stage 1 measured it (``f_ref``, in
+    the standstill body frame) but cannot split it into tilt and horizontal bias. With
+    ``R_ref_body`` the gyro rotation from the standstill body to this keyframe's body, the
+    residual is ``R_ref_body R^T (G e_z) + b_a - f_ref``: the sum is held to stage 1's noise,
+    tilt and horizontal bias each only by weak priors, so that the first turns separate them
+    (a horizontal bias frozen into the tilt leaks gravity after every turn). Jacobians with
+    gtsam's retractions: d/dtheta = R_ref_body [R^T g]x, d/db_a = I (bias tangent: accel, gyro).
+    """
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma_mps2)
+    R_rb = np.asarray(R_ref_body, float)
+    f_ref = np.asarray(f_ref_mps2, float)
+    g_up = np.array([0.0, 0.0, float(gravity_mps2)])
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
+        R = values.atPose3(this.keys()[0]).rotation().matrix()
+        b = values.atConstantBias(this.keys()[1])
+        u = R.T @ g_up
+        if H is not None:
+            Jp = np.zeros((3, 6))
+            Jp[:, :3] = R_rb @ _skew3(u)
+            Jb = np.zeros((3, 6))
+            Jb[:, :3] = np.eye(3)
+            H[0] = Jp
+            H[1] = Jb
+        return R_rb @ u + np.asarray(b.accelerometer(), float) - f_ref
+
+    return gtsam.CustomFactor(noise, [pose_key, bias_key], error)
+
+
 class SlidingWindow:
     """Fixed-lag visual-inertial smoother (see module docstring)."""
 
@@ -90,6 +153,10 @@ class SlidingWindow:
         self.T_body_camera = np.asarray(calibration.T_body_camera, dtype=float)
         self.body_P_cam = gtsam.Pose3(self.T_body_camera)
         self.focal_px = float(0.5 * (cam.fx_px + cam.fy_px))
+        self.gravity_mps2 = float(calibration.gravity_mps2)
+        noise = calibration.imu_noise  # bias random walks as the preintegration uses them
+        self.gyro_rw = max(float(noise.gyro_random_walk_radps2_rthz), config.preint_gyro_random_walk_floor_radps2_rthz)
+        self.accel_rw = max(float(noise.accel_random_walk_mps3_rthz), config.preint_accel_random_walk_floor_mps3_rthz)
         self._fxy = (float(cam.fx_px), float(cam.fy_px), float(cam.cx_px), float(cam.cy_px))
         self._cam_cache: dict[int, tuple[KeyframeState, np.ndarray, np.ndarray]] = {}
         base = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma_px)
@@ -117,6 +184,8 @@ class SlidingWindow:
         self.n_updates = 0
         self.last_update_ms = float("nan")
         self.last_marginal_cov: np.ndarray | None = None
+        # (t_ns, 6x6 marginal of the newest bias: accel, gyro), refreshed with the pose's.
+        self.last_bias_marginal: tuple[int, np.ndarray] | None = None
         self.n_landmarks_added = 0
         self.n_obs_last = 0
         self.n_outliers_last = 0
@@ -225,13 +294,20 @@ class SlidingWindow:
         preints: Sequence[PreintegratedImu],
         landmarks_w: Mapping[int, np.ndarray],
         accel_bias_prior_sigma_mps2: float | None = None,
+        gyro_bias_prior_sigma_radps: float | None = None,
+        stage1_force: tuple[np.ndarray, np.ndarray, float] | None = None,
     ) -> dict[str, float]:
         """First window from the initialisation; returns timings and the refined scale factor.
 
         ``frames`` are the init keyframes (oldest first) with their states in {W};
         ``preints[k]`` integrates frames[k] -> frames[k+1]; ``landmarks_w`` are the SfM points
-        scaled into {W}. ``accel_bias_prior_sigma_mps2`` overrides the configured prior sigma
-        of the accelerometer bias (``init_prior_accel_bias_sigma_mps2``). The result's
+        scaled into {W}. ``accel_bias_prior_sigma_mps2`` / ``gyro_bias_prior_sigma_radps`` override
+        the configured prior sigmas of the biases (``init_prior_accel_bias_sigma_mps2``,
+        ``init_prior_gyro_bias_sigma_radps``). ``stage1_force`` = (R_ref_body, f_ref, sigma)
+        adds stage 1's specific force (``static_specific_force_factor``) on the first keyframe
+        and then leaves its tilt and the accelerometer bias to weak priors
+        (``static_accel_bias_prior_mps2``, and that over G for the tilt; the yaw keeps
+        ``init_prior_rot_sigma_rad``). The result's
         ``"scale_correction"`` is the ratio of the path length after the visual-inertial
         bundle adjustment to that of the alignment.
         """
@@ -249,24 +325,37 @@ class SlidingWindow:
             values.insert(B(k), bias)
             for key in (X(k), V(k), B(k)):
                 stamps[key] = float(k)
-        graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)), gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([cfg.init_prior_rot_sigma_rad] * 3 + [cfg.init_prior_pos_sigma_m] * 3))))
+        sg = cfg.init_prior_gyro_bias_sigma_radps if gyro_bias_prior_sigma_radps is None else gyro_bias_prior_sigma_radps
+        if stage1_force is None:
+            graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)), gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([cfg.init_prior_rot_sigma_rad] * 3 + [cfg.init_prior_pos_sigma_m] * 3))))
+            sa = cfg.init_prior_accel_bias_sigma_mps2 if accel_bias_prior_sigma_mps2 is None else accel_bias_prior_sigma_mps2
+            graph.add(gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([sa] * 3 + [sg] * 3))))
+        else:
+            R_ref_body, f_ref, sigma_f = stage1_force
+            up = np.asarray(R_w_body[0], float).T @ np.array([0.0, 0.0, 1.0])  # up in the first body
+            P_up = np.outer(up, up)
+            sh = cfg.static_accel_bias_prior_mps2
+            s_yaw = cfg.init_prior_rot_sigma_rad
+            s_tilt = max(s_yaw, sh / self.gravity_mps2)
+            cov = np.zeros((6, 6))
+            cov[:3, :3] = s_yaw**2 * P_up + s_tilt**2 * (np.eye(3) - P_up)
+            cov[3:, 3:] = cfg.init_prior_pos_sigma_m**2 * np.eye(3)
+            graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)), gtsam.noiseModel.Gaussian.Covariance(cov)))
+            graph.add(gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([sh] * 3 + [sg] * 3))))
+            graph.add(static_specific_force_factor(X(0), B(0), R_ref_body, f_ref, self.gravity_mps2, sigma_f))
         graph.add(gtsam.PriorFactorVector(V(0), np.asarray(v_w_mps[0], float),
                                           gtsam.noiseModel.Isotropic.Sigma(3, cfg.init_prior_vel_sigma_mps)))
-        graph.add(gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([cfg.init_prior_accel_bias_sigma_mps2 if accel_bias_prior_sigma_mps2 is None
-                      else accel_bias_prior_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3))))
         for k, p in enumerate(preints):
             graph.add(p.factor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1)))
         pix = [self._pixels(f) for f in frames]
         n_obs = 0
         init_prior = (cfg.init_landmark_prior_sigma_m, cfg.init_landmark_prior_depth_fraction)
+        index = [{int(t): j for j, t in enumerate(f.ids)} for f in frames]
         for track, p_w in landmarks_w.items():
-            seen = []
-            for k, f in enumerate(frames):
-                j = np.searchsorted(f.ids, track)
-                if j < f.ids.shape[0] and f.ids[j] == track:
-                    seen.append((k, pix[k][j]))
+            seen = [(k, pix[k][j]) for k, ix in enumerate(index) if (j := ix.get(int(track))) is not None]
             if len(seen) < 2:
                 continue
             values.insert(L(track), np.asarray(p_w, float))
@@ -325,11 +414,14 @@ class SlidingWindow:
         state: KeyframeState,
         landmarks_w: Mapping[int, np.ndarray],
         cov_tangent: np.ndarray | None = None,
+        bias_marginal: tuple[int, np.ndarray] | None = None,
     ) -> None:
         """Warm start after a solver exception in another window (same segment, same frame).
 
         One keyframe at ``state`` (the IMU prediction for ``frame``) with priors on pose
-        (``cov_tangent``, the last marginal, floored by ``restart_*_sigma``), velocity and bias,
+        (``cov_tangent``, the last marginal, floored by ``restart_*_sigma``), velocity and bias
+        (``bias_marginal`` = (t_ns, 6x6), the old window's last bias marginal grown by the
+        random walks since; without it the initialisation's bias priors),
         and the old window's landmarks that ``frame`` observes, each with a prior of
         ``restart_landmark_sigma_m``. New landmarks are triangulated as usual afterwards.
         """
@@ -349,8 +441,13 @@ class SlidingWindow:
         graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Diagonal.Sigmas(sig)))
         graph.add(gtsam.PriorFactorVector(V(0), np.asarray(state.v_w_mps, float),
                                           gtsam.noiseModel.Isotropic.Sigma(3, cfg.restart_vel_sigma_mps)))
-        graph.add(gtsam.PriorFactorConstantBias(B(0), state.bias, gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([cfg.init_prior_accel_bias_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3))))
+        bias_sig = np.array([cfg.init_prior_accel_bias_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3)
+        if bias_marginal is not None and np.all(np.isfinite(bias_marginal[1])):
+            dt_s = max(int(frame.t_ns) - int(bias_marginal[0]), 0) / 1e9
+            rw = np.array([self.accel_rw] * 3 + [self.gyro_rw] * 3)
+            grown = np.sqrt(np.clip(np.diag(bias_marginal[1]), 0.0, None) + rw**2 * dt_s)
+            bias_sig = np.minimum(bias_sig, np.maximum(grown, 1e-6))
+        graph.add(gtsam.PriorFactorConstantBias(B(0), state.bias, gtsam.noiseModel.Diagonal.Sigmas(bias_sig)))
         stamps = {X(0): 0.0, V(0): 0.0, B(0): 0.0}
         pix = self._pixels(frame)
         lm_noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.restart_landmark_sigma_m)
@@ -394,6 +491,8 @@ class SlidingWindow:
         values.insert(B(k), prev.bias)
         stamps: dict[int, float] = {X(k): float(k), V(k): float(k), B(k): float(k)}
         graph.add(preint.factor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k)))
+        if cfg.nonholonomic_sigma_mps > 0:
+            graph.add(nonholonomic_factor(X(k), V(k), cfg.nonholonomic_sigma_mps))
         pix = self._pixels(frame)
         T_c_w_pred = np.linalg.inv(self.states[k].T_w_body @ self.T_body_camera)
         n_obs = 0
@@ -465,9 +564,12 @@ class SlidingWindow:
         # Landmarks seen now: refresh their estimate, reject those reprojecting badly.
         n_out = self._check_outliers(frame, pix, est, oldest)
         if cfg.smoother_type != "batch":
-            for _ in range(cfg.smoother_extra_iterations):
+            # A young segment (its scale and biases still settling) gets the extra iterations;
+            # once settled, ISAM2's one step per update follows (they cost ~7 ms a keyframe).
+            extra = cfg.smoother_extra_iterations if k < cfg.smoother_extra_iterations_keyframes else 0
+            for _ in range(extra):
                 self.smoother.update()
-            if cfg.smoother_extra_iterations:
+            if extra:
                 est = self.smoother.calculateEstimate()
                 self._read_states(est, [kk for kk in self.states if kk >= oldest])
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
@@ -526,4 +628,9 @@ class SlidingWindow:
             log.debug("marginal covariance failed: %s", exc)
             return None
         self.last_marginal_cov = cov
+        try:
+            self.last_bias_marginal = (self.kf_t_ns[self.index],
+                                       np.asarray(self.smoother.marginalCovariance(B(self.index)), float))
+        except RuntimeError as exc:
+            log.debug("bias marginal failed: %s", exc)
         return cov
