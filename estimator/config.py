@@ -194,7 +194,7 @@ class VioConfig(_Section):
     gravity_prior_min_sigma_rad: float = Field(0.001, gt=0)  # floor on the stage-1 tilt sigma
     gravity_prior_vio_sigma_rad: float = Field(0.02, gt=0)  # tilt from the previous segment
     gravity_prior_max_age_s: float = Field(30.0, gt=0)  # older gravity references are not used
-    init_ba_iterations: int = Field(2, ge=0)  # LM visual-inertial BA of the first window (0: ISAM2 only)
+    init_ba_iterations: int = Field(5, ge=0)  # LM visual-inertial BA of the first window (0: ISAM2 only)
     init_smoother_iterations: int = Field(3, ge=0)  # ISAM2 iterations instead, when the LM is off
     init_prior_rot_sigma_rad: float = Field(1.0e-3, gt=0)
     init_prior_pos_sigma_m: float = Field(1.0e-3, gt=0)
@@ -208,8 +208,7 @@ class VioConfig(_Section):
     batch_smoother_iterations: int = Field(5, ge=1)
     smoother_relinearize_threshold: float = Field(0.01, gt=0)
     smoother_factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
-    smoother_extra_iterations: int = Field(1, ge=0)  # extra ISAM2 iterations per keyframe ...
-    smoother_extra_iterations_keyframes: int = Field(100, ge=0)  # ... for a segment's first n keyframes
+    smoother_extra_iterations: int = Field(1, ge=0)  # extra ISAM2 iterations per keyframe
     # Weak prior on a landmark added while tracking, sigma max(floor, fraction x depth), in a
     # segment initialised with stage-1 gravity. Marginalised, these priors leave absolute
     # position information on the keyframes and hold a scale error in place: 1 m / 0.5 gave

@@ -564,12 +564,9 @@ class SlidingWindow:
         # Landmarks seen now: refresh their estimate, reject those reprojecting badly.
         n_out = self._check_outliers(frame, pix, est, oldest)
         if cfg.smoother_type != "batch":
-            # A young segment (its scale and biases still settling) gets the extra iterations;
-            # once settled, ISAM2's one step per update follows (they cost ~7 ms a keyframe).
-            extra = cfg.smoother_extra_iterations if k < cfg.smoother_extra_iterations_keyframes else 0
-            for _ in range(extra):
+            for _ in range(cfg.smoother_extra_iterations):
                 self.smoother.update()
-            if extra:
+            if cfg.smoother_extra_iterations:
                 est = self.smoother.calculateEstimate()
                 self._read_states(est, [kk for kk in self.states if kk >= oldest])
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
