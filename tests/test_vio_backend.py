@@ -39,6 +39,17 @@ def _camera_truth(calib, truth, frames):
     return R, p
 
 
+def _window_truth(window_data):
+    """(calib, keyframes, truth, true camera rotations / centres in c0, preintegrations)."""
+    calib, imu, kfs, truth = window_data
+    R_t, p_t = _camera_truth(calib, truth, kfs)
+    buf = ImuBuffer()
+    buf.extend(imu)
+    params = make_preintegration_params(calib.imu_noise, calib.gravity_mps2)
+    pre = [buf.preintegrate(a.t_ns, b.t_ns, params) for a, b in zip(kfs[:-1], kfs[1:])]
+    return calib, kfs, truth, R_t, p_t, pre
+
+
 def _run(vio: VioEstimator, imu, frames, edit=None):
     outs = []
     i = 0
@@ -96,13 +107,8 @@ def test_sfm_fails_cleanly_without_parallax(window_data):
 
 
 def test_alignment_recovers_scale_gravity_velocities(window_data):
-    calib, imu, kfs, truth = window_data
-    R_t, p_t = _camera_truth(calib, truth, kfs)
+    calib, kfs, truth, R_t, p_t, pre = _window_truth(window_data)
     true_scale = 3.7
-    buf = ImuBuffer()
-    buf.extend(imu)
-    params = make_preintegration_params(calib.imu_noise, calib.gravity_mps2)
-    pre = [buf.preintegrate(a.t_ns, b.t_ns, params) for a, b in zip(kfs[:-1], kfs[1:])]
     al = align_visual_inertial(R_t, [p / true_scale for p in p_t], pre, calib.T_body_camera, calib.gravity_mps2,
                                bias_accel0_mps2=np.array([0.05, -0.04, 0.03]))
     assert al.success, al.reason
@@ -120,12 +126,7 @@ def test_alignment_recovers_scale_gravity_velocities(window_data):
 
 
 def test_alignment_rejects_a_mirrored_reconstruction(window_data):
-    calib, imu, kfs, truth = window_data
-    R_t, p_t = _camera_truth(calib, truth, kfs)
-    buf = ImuBuffer()
-    buf.extend(imu)
-    params = make_preintegration_params(calib.imu_noise, calib.gravity_mps2)
-    pre = [buf.preintegrate(a.t_ns, b.t_ns, params) for a, b in zip(kfs[:-1], kfs[1:])]
+    calib, _, _, R_t, p_t, pre = _window_truth(window_data)
     al = align_visual_inertial(R_t, [-p for p in p_t], pre, calib.T_body_camera, calib.gravity_mps2)
     assert not al.success
     assert "scale" in al.reason or "gravity" in al.reason
@@ -335,12 +336,7 @@ def test_solver_exception_restarts_the_smoother_in_the_same_segment(drive_data, 
 def test_gyro_bias_refinement_keeps_a_tight_stage1_seed(window_data):
     """With stage 1's sigma (a few 1e-5 rad/s) as the prior the seed stays; with a loose
     prior the visual rotations move the bias to where they say (the truth, here)."""
-    calib, imu, kfs, truth = window_data
-    R_t, p_t = _camera_truth(calib, truth, kfs)
-    buf = ImuBuffer()
-    buf.extend(imu)
-    params = make_preintegration_params(calib.imu_noise, calib.gravity_mps2)
-    pre = [buf.preintegrate(a.t_ns, b.t_ns, params) for a, b in zip(kfs[:-1], kfs[1:])]
+    calib, _, _, R_t, _, pre = _window_truth(window_data)
     R_bc = calib.T_body_camera[:3, :3]
     R_c0_body = [R @ R_bc.T for R in R_t]
     truth_bg = np.array([0.003, -0.002, 0.004])
