@@ -401,6 +401,25 @@ class VioEstimator:
         R_bc = np.asarray(self.calibration.T_body_camera, float)[:3, :3]
         return R_bc.T @ g_b0, sigma, source
 
+    def _stage1_priors(self, t0_ns: int, static_g: bool) -> tuple[float | None, tuple | None, bool]:
+        """What stage 1 gives an init window starting at ``t0_ns`` whose gravity prior is stage
+        1's (``static_g``): (gyro bias sigma, the specific-force constraint for the first
+        window (R_ref_b0, f_ref, sigma), whether the tight scale test applies).
+
+        The tight test only right after the standstill: once the window has moved on by
+        ``init_static_gate_max_age_s`` without passing it (weak texture, little acceleration),
+        the in-motion test, and the segment is treated as one initialised in motion.
+        """
+        if not static_g:
+            return None, None, False
+        force = None
+        est = self.static.estimate()
+        if self._static_ref_rotation is not None and est is not None and self.config.init_stage1_force_factor:
+            R_ref_b0, sigma_f = self._static_ref_rotation
+            force = (R_ref_b0, float(est.accel_magnitude_mps2) * np.asarray(est.gravity_dir_body, float), sigma_f)
+        strict = self._since_standstill_s(t0_ns) <= self.config.init_static_gate_max_age_s
+        return self._stage1_gyro_bias_sigma(t0_ns), force, strict
+
     def _stage1_gyro_bias_sigma(self, t_ns: int) -> float | None:
         """Sigma of stage 1's gyroscope bias at ``t_ns``, or None without a stage-1 estimate.
 
@@ -463,18 +482,7 @@ class VioEstimator:
             return None, f"sfm: {sfm.reason}"
         g_prior = self._gravity_prior_c0(int(frames[0].t_ns), seed)
         static_g = g_prior is not None and g_prior[2] == "static"
-        # Stage 1's gyro bias sigma where its gravity is used too (a recent standstill).
-        bg_sigma = self._stage1_gyro_bias_sigma(int(frames[0].t_ns)) if static_g else None
-        stage1_force = None
-        est = self.static.estimate()
-        if static_g and self._static_ref_rotation is not None and est is not None:
-            R_ref_b0, sigma_f = self._static_ref_rotation
-            f_ref = float(est.accel_magnitude_mps2) * np.asarray(est.gravity_dir_body, float)
-            stage1_force = (R_ref_b0, f_ref, sigma_f)
-        # The tight scale test right after a standstill; once the window has moved on by
-        # init_static_gate_max_age_s without passing it (weak texture, little acceleration),
-        # the in-motion test, and the segment is treated as one initialised in motion.
-        strict = static_g and self._since_standstill_s(int(frames[0].t_ns)) <= cfg.init_static_gate_max_age_s
+        bg_sigma, stage1_force, strict = self._stage1_priors(int(frames[0].t_ns), static_g)
         al = align_visual_inertial(
             sfm.R_c0_cam,
             sfm.p_c0_cam,
@@ -504,7 +512,7 @@ class VioEstimator:
             ba_sigma = g_prior[1] if static_g else None
             info = window.initialize(frames, al.R_w_body, al.p_w_body_m, al.v_w_mps, bias, al.preintegrations, landmarks,
                                      accel_bias_prior_sigma_mps2=ba_sigma, gyro_bias_prior_sigma_radps=bg_sigma,
-                                     stage1_force=stage1_force if cfg.init_stage1_force_factor else None)
+                                     stage1_force=stage1_force)
         except RuntimeError as exc:
             return None, f"window: {type(exc).__name__}: {exc}"
         t3 = time.perf_counter()
