@@ -313,12 +313,12 @@ def test_solver_exception_restarts_the_smoother_in_the_same_segment(drive_data, 
     orig = window_mod.SlidingWindow.add_keyframe
     calls = {"n": 0}
 
-    def flaky(self, frame, preint):
+    def flaky(self, frame, preint, **kw):
         calls["n"] += 1
         if calls["n"] == 15:
-            orig(self, frame, preint)  # leaves the smoother half-updated, like a real failure
+            orig(self, frame, preint, **kw)  # leaves the smoother half-updated, like a real failure
             raise RuntimeError("Indeterminate linear system detected while working near variable x15")
-        return orig(self, frame, preint)
+        return orig(self, frame, preint, **kw)
 
     monkeypatch.setattr(window_mod.SlidingWindow, "add_keyframe", flaky)
     vio = VioEstimator(calib, VioConfig())
@@ -405,3 +405,23 @@ def test_static_specific_force_factor_jacobians_and_residual():
         v2.insert(bk, values.atConstantBias(bk).retract(d[6:]))
         J[:, i] = (f.unwhitenedError(v2) - e0) / eps
     assert np.allclose(A * 0.01, J, atol=1e-5)
+
+
+def test_zero_velocity_update_at_a_stop():
+    """A stop mid-drive (StopDrive: 2 s braking, 3 s standing, 2 s pulling away): with the
+    zero-velocity update the keyframes while standing keep |v| below 2 cm/s (measured 0.4-0.9
+    cm/s; without it 1.9-3.5 cm/s), and the drive goes on in the same segment."""
+    from vio_synthetic import StopDrive
+
+    calib, imu, frames, truth, _ = simulate(duration_s=18.0, drive=StopDrive(t_static_s=2.0), pixel_sigma=0.5, seed=3)
+    speeds = {}
+    for z in (VioConfig().zupt_velocity_sigma_mps, 0.0):
+        vio = VioEstimator(calib, VioConfig(zupt_velocity_sigma_mps=z))
+        outs = _run(vio, imu, frames)
+        assert vio.n_failures == 0
+        standing = [o for o in outs if o.status == "tracking" and o.is_keyframe and 12.0e9 <= o.t_ns <= 14.0e9]
+        assert len(standing) >= 3
+        speeds[z] = max(float(np.linalg.norm(o.v_odom_mps)) for o in standing)
+    z_on = VioConfig().zupt_velocity_sigma_mps
+    assert z_on > 0 and speeds[z_on] < 0.02
+    assert speeds[z_on] < speeds[0.0]

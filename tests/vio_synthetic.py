@@ -236,3 +236,31 @@ def simulate(
             )
         )
     return calib, imu, frames, truth, drive
+
+
+@dataclass
+class StopDrive(Drive):
+    """``Drive`` with a stop: from ``t_stop_s`` the clock of the drive slows to a halt over
+    ``ramp_s`` (cosine), stands for ``hold_s``, and speeds up again over ``ramp_s``."""
+
+    t_stop_s: float = 9.0
+    ramp_s: float = 2.0
+    hold_s: float = 3.0
+
+    def _warp(self, t: float) -> float:
+        a, r, h = self.t_stop_s, self.ramp_s, self.hold_s
+        if t <= a:
+            return t
+        u = min(t - a, r)
+        w = a + 0.5 * (u + r / np.pi * np.sin(np.pi * u / r))  # d/dt: (1 + cos) / 2, 1 -> 0
+        if t <= a + r + h:
+            return w
+        u = min(t - a - r - h, r)
+        w += 0.5 * (u - r / np.pi * np.sin(np.pi * u / r))  # (1 - cos) / 2, 0 -> 1
+        return w + max(t - a - 2 * r - h, 0.0)
+
+    def position(self, t: float) -> np.ndarray:
+        return super().position(self._warp(t))
+
+    def rotation(self, t: float) -> np.ndarray:
+        return super().rotation(self._warp(t))

@@ -623,7 +623,7 @@ class VioEstimator:
         prev_index = latest.index
         restarted = False
         try:
-            st = win.add_keyframe(tracked, pre)
+            st = win.add_keyframe(tracked, pre, stationary=self.static.is_stationary)
         except RuntimeError as exc:
             # The smoother is inconsistent after an exception: rebuild it, warm, from the
             # prediction and the landmarks it had (same segment); if that fails too, reset.

@@ -184,6 +184,7 @@ class SlidingWindow:
         self.n_updates = 0
         self.last_update_ms = float("nan")
         self.last_marginal_cov: np.ndarray | None = None
+        self._prev_stationary = False  # the last keyframe got a zero-velocity update
         # (t_ns, 6x6 marginal of the newest bias: accel, gyro), refreshed with the pose's.
         self.last_bias_marginal: tuple[int, np.ndarray] | None = None
         self.n_landmarks_added = 0
@@ -468,8 +469,14 @@ class SlidingWindow:
 
 
     # ----------------------------------------------------------------------------------------
-    def add_keyframe(self, frame: TrackedFrame, preint: PreintegratedImu) -> KeyframeState:
-        """Add a keyframe (IMU factor from the previous one, its observations) and solve."""
+    def add_keyframe(self, frame: TrackedFrame, preint: PreintegratedImu, stationary: bool = False) -> KeyframeState:
+        """Add a keyframe (IMU factor from the previous one, its observations) and solve.
+
+        ``stationary`` (stage 1 sees the vehicle standing): a zero-velocity update, a prior of
+        ``zupt_velocity_sigma_mps`` on the velocity and, when the previous keyframe stood too,
+        no motion between the two (``zupt_rotation_sigma_rad``, ``zupt_translation_sigma_m``):
+        the gyro bias is then measured as in stage 1 instead of drifting through the stop.
+        """
         cfg = self.config
         prev = self.latest
         k = self.index + 1
@@ -493,6 +500,12 @@ class SlidingWindow:
         graph.add(preint.factor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k)))
         if cfg.nonholonomic_sigma_mps > 0:
             graph.add(nonholonomic_factor(X(k), V(k), cfg.nonholonomic_sigma_mps))
+        if stationary and cfg.zupt_velocity_sigma_mps > 0:
+            graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, cfg.zupt_velocity_sigma_mps)))
+            if self._prev_stationary:
+                graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(
+                    np.array([cfg.zupt_rotation_sigma_rad] * 3 + [cfg.zupt_translation_sigma_m] * 3))))
+        self._prev_stationary = bool(stationary and cfg.zupt_velocity_sigma_mps > 0)
         pix = self._pixels(frame)
         T_c_w_pred = np.linalg.inv(self.states[k].T_w_body @ self.T_body_camera)
         n_obs = 0
