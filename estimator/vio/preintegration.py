@@ -51,6 +51,15 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 # Parameters
 # --------------------------------------------------------------------------------------------
+def bias_random_walks(imu_noise: ImuNoise, config: VioConfig | None = None) -> tuple[float, float]:
+    """(accel m/s^3/rtHz, gyro rad/s^2/rtHz): the calibration's bias random walks, floored by
+    ``preint_*_random_walk_floor_*`` (what the preintegration, the window's restart priors and
+    stage 1's grown gyro-bias sigma all use)."""
+    cfg = config or VioConfig()
+    return (max(float(imu_noise.accel_random_walk_mps3_rthz), cfg.preint_accel_random_walk_floor_mps3_rthz),
+            max(float(imu_noise.gyro_random_walk_radps2_rthz), cfg.preint_gyro_random_walk_floor_radps2_rthz))
+
+
 def make_preintegration_params(
     imu_noise: ImuNoise, gravity_mps2: float, config: VioConfig | None = None
 ) -> gtsam.PreintegrationCombinedParams:
@@ -69,10 +78,7 @@ def make_preintegration_params(
     i3 = np.eye(3)
     p.setGyroscopeCovariance(i3 * float(imu_noise.gyro_noise_density_radps_rthz) ** 2)
     p.setAccelerometerCovariance(i3 * float(imu_noise.accel_noise_density_mps2_rthz) ** 2)
-    gyro_rw = max(
-        float(imu_noise.gyro_random_walk_radps2_rthz), cfg.preint_gyro_random_walk_floor_radps2_rthz
-    )
-    accel_rw = max(float(imu_noise.accel_random_walk_mps3_rthz), cfg.preint_accel_random_walk_floor_mps3_rthz)
+    accel_rw, gyro_rw = bias_random_walks(imu_noise, cfg)
     p.setBiasOmegaCovariance(i3 * gyro_rw**2)
     p.setBiasAccCovariance(i3 * accel_rw**2)
     p.setIntegrationCovariance(i3 * cfg.preint_integration_variance)

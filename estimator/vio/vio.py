@@ -39,6 +39,7 @@ from estimator.vio.frontend import FeatureTracker, TrackedFrame
 from estimator.vio.preintegration import (
     ImuBuffer,
     PreintegratedImu,
+    bias_random_walks,
     gap_threshold_s,
     make_bias,
     make_preintegration_params,
@@ -431,10 +432,8 @@ class VioEstimator:
         est = self.static.estimate()
         if est is None:
             return None
-        rw = max(float(self.calibration.imu_noise.gyro_random_walk_radps2_rthz),
-                 self.config.preint_gyro_random_walk_floor_radps2_rthz)
-        dt_s = max(t_ns - int(est.t_end_ns), 0) / NS_PER_S
-        var = float(np.max(np.diag(est.gyro_bias_cov))) + rw * rw * dt_s
+        _, rw = bias_random_walks(self.calibration.imu_noise, self.config)
+        var = float(np.max(np.diag(est.gyro_bias_cov))) + rw * rw * self._since_standstill_s(t_ns)
         return max(math.sqrt(var), self.config.init_gyro_bias_sigma_floor_radps)
 
     def _landmark_policy(self, strict_scale: bool) -> tuple[tuple[float, float], int]:

@@ -32,9 +32,9 @@ import gtsam
 import numpy as np
 
 from estimator.config import VioConfig
-from estimator.types import Calibration
+from estimator.types import NS_PER_S, Calibration
 from estimator.vio.frontend import TrackedFrame
-from estimator.vio.preintegration import PreintegratedImu
+from estimator.vio.preintegration import PreintegratedImu, bias_random_walks
 
 log = logging.getLogger(__name__)
 
@@ -154,9 +154,7 @@ class SlidingWindow:
         self.body_P_cam = gtsam.Pose3(self.T_body_camera)
         self.focal_px = float(0.5 * (cam.fx_px + cam.fy_px))
         self.gravity_mps2 = float(calibration.gravity_mps2)
-        noise = calibration.imu_noise  # bias random walks as the preintegration uses them
-        self.gyro_rw = max(float(noise.gyro_random_walk_radps2_rthz), config.preint_gyro_random_walk_floor_radps2_rthz)
-        self.accel_rw = max(float(noise.accel_random_walk_mps3_rthz), config.preint_accel_random_walk_floor_mps3_rthz)
+        self.accel_rw, self.gyro_rw = bias_random_walks(calibration.imu_noise, config)
         self._fxy = (float(cam.fx_px), float(cam.fy_px), float(cam.cx_px), float(cam.cy_px))
         self._cam_cache: dict[int, tuple[KeyframeState, np.ndarray, np.ndarray]] = {}
         base = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma_px)
@@ -444,7 +442,7 @@ class SlidingWindow:
                                           gtsam.noiseModel.Isotropic.Sigma(3, cfg.restart_vel_sigma_mps)))
         bias_sig = np.array([cfg.init_prior_accel_bias_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3)
         if bias_marginal is not None and np.all(np.isfinite(bias_marginal[1])):
-            dt_s = max(int(frame.t_ns) - int(bias_marginal[0]), 0) / 1e9
+            dt_s = max(int(frame.t_ns) - int(bias_marginal[0]), 0) / NS_PER_S
             rw = np.array([self.accel_rw] * 3 + [self.gyro_rw] * 3)
             grown = np.sqrt(np.clip(np.diag(bias_marginal[1]), 0.0, None) + rw**2 * dt_s)
             bias_sig = np.minimum(bias_sig, np.maximum(grown, 1e-6))
