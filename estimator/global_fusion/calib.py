@@ -33,10 +33,6 @@ import numpy as np
 from estimator.global_fusion.geometry import cross3
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def antenna_position_enu(
     T_enu_body: gtsam.Pose3, t_offset_s: float, p_body_gnss_m: np.ndarray, v_body_mps: np.ndarray, omega_body_radps: np.ndarray
 ) -> np.ndarray:
@@ -80,7 +76,7 @@ def _error(
     err = pose.translation() + R @ u - z_enu_m
     if H is not None:
         H0 = np.empty((3, 6))
-        H0[:, :3] = -R @ _skew(u)
+        H0[:, :3] = -R @ gtsam.SO3.Hat(u)
         H0[:, 3:] = R
         H[0] = H0
         j = 1
@@ -125,7 +121,7 @@ def gnss_calib_factor(
         _error,
         np.asarray(z_enu_m, dtype=float),
         np.asarray(v_body_mps, dtype=float),
-        _skew(np.asarray(omega_body_radps, dtype=float)),
+        gtsam.SO3.Hat(np.asarray(omega_body_radps, dtype=float)),
         None if offset_key is not None else float(fixed_offset_s),
         None if lever_key is not None else np.asarray(fixed_lever_m, dtype=float),
         float(offset_origin_s),

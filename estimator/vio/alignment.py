@@ -74,10 +74,6 @@ class AlignmentResult:
     time_ms: float = 0.0
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def _log_so3(R: np.ndarray) -> np.ndarray:
     return np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(R)), dtype=float)
 
@@ -157,7 +153,7 @@ def rotation_to_gravity(g_c0: np.ndarray, R_c0_body0: np.ndarray) -> np.ndarray:
     if s < 1e-12:
         R = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
     else:
-        vx = _skew(v)
+        vx = gtsam.SO3.Hat(v)
         R = np.eye(3) + vx + vx @ vx * ((1 - c) / s**2)
     R_w_b0 = R @ R_c0_body0
     yaw = np.arctan2(R_w_b0[1, 0], R_w_b0[0, 0])

@@ -70,10 +70,6 @@ def _pose_matrix(p: gtsam.Pose3) -> np.ndarray:
     return np.asarray(p.matrix(), dtype=float)
 
 
-def _skew3(u: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
-
-
 def nonholonomic_factor(pose_key: int, vel_key: int, sigma_mps: float) -> gtsam.CustomFactor:
     """Land-vehicle motion constraint: the body velocity has no lateral (y) or vertical (z) part.
 
@@ -92,7 +88,7 @@ def nonholonomic_factor(pose_key: int, vel_key: int, sigma_mps: float) -> gtsam.
         u = R.T @ v
         if H is not None:
             Jp = np.zeros((2, 6))
-            Jp[:, :3] = _skew3(u)[1:]
+            Jp[:, :3] = gtsam.SO3.Hat(u)[1:]
             H[0] = Jp
             H[1] = R.T[1:]
         return u[1:]
@@ -123,7 +119,7 @@ def static_specific_force_factor(pose_key: int, bias_key: int, R_ref_body: np.nd
         u = R.T @ g_up
         if H is not None:
             Jp = np.zeros((3, 6))
-            Jp[:, :3] = R_rb @ _skew3(u)
+            Jp[:, :3] = R_rb @ gtsam.SO3.Hat(u)
             Jb = np.zeros((3, 6))
             Jb[:, :3] = np.eye(3)
             H[0] = Jp
