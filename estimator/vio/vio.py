@@ -28,6 +28,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import gtsam
 import numpy as np
@@ -158,6 +159,16 @@ def tangent_to_ros_covariance(cov_tangent: np.ndarray, R_odom_body: np.ndarray) 
     return 0.5 * (cov + cov.T)
 
 
+class GravityPrior(NamedTuple):
+    """Gravity prior of an init window (``VioEstimator._gravity_prior_c0``)."""
+
+    g_c0_mps2: np.ndarray  # gravity in the first init camera frame c0
+    sigma_mps2: float  # its sigma (for stage 1: grown with the rotation since the standstill)
+    source: str  # "static" (stage 1) or "previous_segment"
+    R_ref_b0: np.ndarray  # gyro rotation from the reference body to the first init keyframe's body
+    ref_sigma_mps2: float  # the reference's own sigma (stage 1's noise part)
+
+
 class VioEstimator:
     """Monocular VIO over a camera and an IMU (see module docstring).
 
@@ -187,7 +198,6 @@ class VioEstimator:
         self._last_vel = np.zeros(3)
         self._last_cov: np.ndarray | None = None
         self._last_cov_tangent: np.ndarray | None = None
-        self._static_ref_rotation: tuple[np.ndarray, float] | None = None
         self._last_kf_frame: TrackedFrame | None = None
         self._gravity_ref: tuple[int, np.ndarray, float, str] | None = None
         self._too_few = 0
@@ -369,7 +379,7 @@ class VioEstimator:
         refs = [r for r in refs if first is not None and r[0] >= first]
         return max(refs, key=lambda r: r[0]) if refs else None
 
-    def _gravity_prior_c0(self, t0_ns: int, seed: gtsam.imuBias.ConstantBias) -> tuple[np.ndarray, float, str] | None:
+    def _gravity_prior_c0(self, t0_ns: int, seed: gtsam.imuBias.ConstantBias) -> GravityPrior | None:
         """Gravity in the first init camera frame c0, rotated from its reference time by the gyro.
 
         For the stage-1 reference the sigma grows with the largest rotation of the init
@@ -391,8 +401,7 @@ class VioEstimator:
             R_ab = pre.pim.deltaRij().matrix()  # R_body(a)_body(b)
             R_ref_b0 = R_ab if t_ref < t0_ns else R_ab.T
         g_b0 = R_ref_b0.T @ g_ref
-        # For the first window's stage-1 specific-force factor (see _try_initialize).
-        self._static_ref_rotation = (R_ref_b0, sigma) if source == "static" else None
+        ref_sigma = sigma
         if source == "static":
             R, theta = R_ref_b0, _rotation_angle_deg(R_ref_b0)
             for p in self._init_preints:
@@ -400,24 +409,24 @@ class VioEstimator:
                 theta = max(theta, _rotation_angle_deg(R))
             sigma = math.hypot(sigma, self.config.static_accel_bias_prior_mps2 * math.radians(theta))
         R_bc = np.asarray(self.calibration.T_body_camera, float)[:3, :3]
-        return R_bc.T @ g_b0, sigma, source
+        return GravityPrior(R_bc.T @ g_b0, sigma, source, R_ref_b0, ref_sigma)
 
-    def _stage1_priors(self, t0_ns: int, static_g: bool) -> tuple[float | None, tuple | None, bool]:
-        """What stage 1 gives an init window starting at ``t0_ns`` whose gravity prior is stage
-        1's (``static_g``): (gyro bias sigma, the specific-force constraint for the first
-        window (R_ref_b0, f_ref, sigma), whether the tight scale test applies).
+    def _stage1_priors(self, t0_ns: int, g_prior: GravityPrior | None) -> tuple[float | None, tuple | None, bool]:
+        """What stage 1 gives an init window starting at ``t0_ns`` when ``g_prior`` is stage 1's
+        gravity: (gyro bias sigma, the specific-force constraint for the first window
+        (R_ref_b0, f_ref, sigma), whether the tight scale test applies); else (None, None, False).
 
         The tight test only right after the standstill: once the window has moved on by
         ``init_static_gate_max_age_s`` without passing it (weak texture, little acceleration),
         the in-motion test, and the segment is treated as one initialised in motion.
         """
-        if not static_g:
+        if g_prior is None or g_prior.source != "static":
             return None, None, False
         force = None
         est = self.static.estimate()
-        if self._static_ref_rotation is not None and est is not None and self.config.init_stage1_force_factor:
-            R_ref_b0, sigma_f = self._static_ref_rotation
-            force = (R_ref_b0, float(est.accel_magnitude_mps2) * np.asarray(est.gravity_dir_body, float), sigma_f)
+        if est is not None and self.config.init_stage1_force_factor:
+            f_ref = float(est.accel_magnitude_mps2) * np.asarray(est.gravity_dir_body, float)
+            force = (g_prior.R_ref_b0, f_ref, g_prior.ref_sigma_mps2)
         strict = self._since_standstill_s(t0_ns) <= self.config.init_static_gate_max_age_s
         return self._stage1_gyro_bias_sigma(t0_ns), force, strict
 
@@ -480,8 +489,8 @@ class VioEstimator:
         if not sfm.success:
             return None, f"sfm: {sfm.reason}"
         g_prior = self._gravity_prior_c0(int(frames[0].t_ns), seed)
-        static_g = g_prior is not None and g_prior[2] == "static"
-        bg_sigma, stage1_force, strict = self._stage1_priors(int(frames[0].t_ns), static_g)
+        static_g = g_prior is not None and g_prior.source == "static"
+        bg_sigma, stage1_force, strict = self._stage1_priors(int(frames[0].t_ns), g_prior)
         al = align_visual_inertial(
             sfm.R_c0_cam,
             sfm.p_c0_cam,
@@ -493,8 +502,8 @@ class VioEstimator:
             estimate_accel_bias=cfg.init_estimate_accel_bias,
             gyro_bias_prior_sigma_radps=cfg.init_align_gyro_bias_prior_sigma_radps if bg_sigma is None else bg_sigma,
             accel_bias_prior_weight=cfg.init_accel_bias_prior_weight,
-            gravity_prior_c0_mps2=None if g_prior is None else g_prior[0],
-            gravity_prior_sigma_mps2=1.0 if g_prior is None else g_prior[1],
+            gravity_prior_c0_mps2=None if g_prior is None else g_prior.g_c0_mps2,
+            gravity_prior_sigma_mps2=1.0 if g_prior is None else g_prior.sigma_mps2,
             position_sigma_m=cfg.init_position_sigma_m,
             velocity_sigma_mps=cfg.init_velocity_sigma_mps,
             max_scale_sigma_rel=cfg.init_max_scale_sigma_rel_static if strict else cfg.init_max_scale_sigma_rel,
@@ -508,7 +517,7 @@ class VioEstimator:
         try:
             # Seeded by stage 1, the accelerometer bias relative to the seed is known as well as
             # the gravity its horizontal part was absorbed into (the prior's sigma).
-            ba_sigma = g_prior[1] if static_g else None
+            ba_sigma = g_prior.sigma_mps2 if static_g else None
             info = window.initialize(frames, al.R_w_body, al.p_w_body_m, al.v_w_mps, bias, al.preintegrations, landmarks,
                                      accel_bias_prior_sigma_mps2=ba_sigma, gyro_bias_prior_sigma_radps=bg_sigma,
                                      stage1_force=stage1_force)
@@ -541,7 +550,7 @@ class VioEstimator:
             total_cpu_ms=(time.process_time() - c0) * 1e3,
             attempts=self._init_attempts,
             static_seeded=self.static.estimate() is not None,
-            gravity_prior=None if g_prior is None else g_prior[2],
+            gravity_prior=None if g_prior is None else g_prior.source,
         )
         self.init_reports.append(report)
         log.info("VIO initialised (segment %d): scale %.4f, %.1f ms", self.segment_id, al.scale, report.total_ms)
