@@ -515,8 +515,10 @@ class VioEstimator:
         bias = make_bias(al.bias_accel_mps2, al.bias_gyro_radps)
         window = SlidingWindow(self.calibration, cfg, *self._landmark_policy(strict))
         try:
-            # Seeded by stage 1, the accelerometer bias relative to the seed is known as well as
-            # the gravity its horizontal part was absorbed into (the prior's sigma).
+            # Seeded by stage 1 without its specific-force factor (init_stage1_force_factor off),
+            # the accelerometer bias relative to the seed is known as well as the gravity its
+            # horizontal part was absorbed into (the prior's sigma); with the factor, the window
+            # leaves the bias to static_accel_bias_prior_mps2 and ignores this.
             ba_sigma = g_prior.sigma_mps2 if static_g else None
             info = window.initialize(frames, al.R_w_body, al.p_w_body_m, al.v_w_mps, bias, al.preintegrations, landmarks,
                                      accel_bias_prior_sigma_mps2=ba_sigma, gyro_bias_prior_sigma_radps=bg_sigma,
