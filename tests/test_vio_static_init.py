@@ -294,16 +294,24 @@ def _black(t_ns: int) -> TrackedFrame:
                         0, 0, float("nan"), 0.0, False, "black_image")
 
 
+def _feed(init: StaticInitializer, samples, frame_at) -> TrackedFrame | None:
+    """Every IMU sample, and after sample k the frame ``frame_at(k, sample)`` unless None;
+    returns the last frame fed."""
+    last = None
+    for k, s in enumerate(samples):
+        init.add_imu(s)
+        f = frame_at(k, s)
+        if f is not None:
+            init.add_frame(f)
+            last = f
+    return last
+
+
 def test_bad_frames_and_samples_ignored():
     rng = np.random.default_rng(8)
     samples, _ = simulate(rng, MEMS, 2.0)
     init = StaticInitializer(VioConfig(), MEMS, G)
-    for k, s in enumerate(samples):
-        init.add_imu(s)
-        if k % 10 == 0:
-            init.add_frame(_black(s.t_ns))
-        elif k % 10 == 5:
-            init.add_frame(frame(s.t_ns, 0.0))
+    _feed(init, samples, lambda k, s: _black(s.t_ns) if k % 10 == 0 else frame(s.t_ns, 0.0) if k % 10 == 5 else None)
     init.add_imu(ImuSample(samples[-1].t_ns + 1, np.array([np.nan] * 3), np.zeros(3)))
     init.add_imu(samples[3])  # out of order
     assert init.n_frames_ignored == 20
@@ -321,10 +329,7 @@ def test_blackout_at_constant_velocity_gives_no_stage1_estimate():
     rng = np.random.default_rng(9)
     samples, _ = simulate(rng, MEMS, 2.0)
     init = StaticInitializer(VioConfig(), MEMS, G, imu_rate_hz=100.0)
-    for k, s in enumerate(samples):
-        init.add_imu(s)
-        if k % 5 == 0:
-            init.add_frame(_black(s.t_ns) if k >= 10 else frame(s.t_ns, 0.0))
+    _feed(init, samples, lambda k, s: None if k % 5 else _black(s.t_ns) if k >= 10 else frame(s.t_ns, 0.0))
     assert init.is_stationary and init.stationary_duration_s > 1.5
     assert init.estimate() is None
     t = samples[-1].t_ns
@@ -337,25 +342,18 @@ def test_tracker_restart_during_standstill_does_not_end_the_period():
     rng = np.random.default_rng(12)
     samples, _ = simulate(rng, MEMS, 3.0)
     init = StaticInitializer(VioConfig(), MEMS, G, imu_rate_hz=100.0)
-    for k, s in enumerate(samples):
-        init.add_imu(s)
-        if k % 5 == 0:
-            f = frame(s.t_ns, 0.0)
-            if k >= 150:  # after a bad image the tracker hands out new ids
-                f = TrackedFrame(
-                    f.t_ns,
-                    f.ids + 1000,
-                    f.uv_px,
-                    f.xy_norm,
-                    f.ages,
-                    0,
-                    f.n_new,
-                    f.ransac_inlier_ratio,
-                    0.0,
-                    True,
-                    "ok",
-                )
-            init.add_frame(f)
+
+    def frame_at(k, s):
+        if k % 5:
+            return None
+        f = frame(s.t_ns, 0.0)
+        if k < 150:
+            return f
+        # after a bad image the tracker hands out new ids
+        return TrackedFrame(f.t_ns, f.ids + 1000, f.uv_px, f.xy_norm, f.ages, 0, f.n_new, f.ransac_inlier_ratio,
+                            0.0, True, "ok")
+
+    f = _feed(init, samples, frame_at)
     assert init.n_motion_events == 0 and not init.motion_started
     assert init.stationary_duration_s == pytest.approx(2.99)
     # ... and motion seen against the new reference still ends it.
@@ -393,25 +391,15 @@ def test_noisy_tracks_at_rest_stay_stationary():
     samples, _ = simulate(rng, MEMS, 3.0)
     init = StaticInitializer(VioConfig(), MEMS, G, imu_rate_hz=100.0)
     base = rng.uniform([-0.8, -0.6], [0.8, 0.6], (120, 2))
-    for k, s in enumerate(samples):
-        init.add_imu(s)
-        if k % 5 == 0:
-            xy = base + rng.normal(0.0, 0.5 / VioConfig().virtual_focal_px, base.shape)
-            init.add_frame(
-                TrackedFrame(
-                    s.t_ns,
-                    np.arange(120, dtype=np.int64),
-                    xy * 400 + 400,
-                    xy,
-                    np.ones(120, np.int64),
-                    120,
-                    0,
-                    1.0,
-                    0.0,
-                    False,
-                    "ok",
-                )
-            )
+
+    def frame_at(k, s):
+        if k % 5:
+            return None
+        xy = base + rng.normal(0.0, 0.5 / VioConfig().virtual_focal_px, base.shape)
+        return TrackedFrame(s.t_ns, np.arange(120, dtype=np.int64), xy * 400 + 400, xy, np.ones(120, np.int64), 120,
+                            0, 1.0, 0.0, False, "ok")
+
+    _feed(init, samples, frame_at)
     assert init.n_motion_events == 0
     assert init.stationary_duration_s == pytest.approx(2.99)
     assert init.last_parallax_px < 0.5
