@@ -1,6 +1,8 @@
 """Writer/reader round trip, checked with our reader, mcap_ros2 and rosbags (a second implementation)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -148,3 +150,41 @@ def test_ros2_bag_directory(small_log, tmp_path):
     )
     n = sum(1 for m in open_log(bag).measurements(["gnss"]))
     assert n == len(data["gnss"])
+
+
+def test_fast_decoders_match_the_generic_one(small_log, monkeypatch):
+    """rosbags' deserialisers (standard Imu / Odometry / NavSatFix schemas) and mcap_ros2's decoder give the same measurements."""
+    from app.logio import reader as R
+
+    path, *_ = small_log
+    used = []
+    real = R._fast_decoder
+    monkeypatch.setattr(R, "_fast_decoder", lambda schema: used.append(schema.name) or real(schema))
+    fast = list(open_log(path).measurements())
+    assert {S.IMU, S.ODOMETRY, S.NAV_SAT_FIX} <= set(used)
+    monkeypatch.setattr(R, "_fast_decoder", lambda schema: None)
+    slow = list(open_log(path).measurements())
+    assert len(fast) == len(slow) > 0
+    for a, b in zip(fast, slow):
+        assert type(a) is type(b) and a.t_ns == b.t_ns
+        for fld in dataclasses.fields(a):
+            k = fld.name
+            v, w = getattr(a, k), getattr(b, k)
+            if isinstance(v, np.ndarray):
+                np.testing.assert_array_equal(v, w)
+            else:
+                assert v == w, k
+
+
+def test_fast_decoder_only_for_the_standard_schema():
+    from mcap.records import Schema
+
+    from app.logio.reader import _fast_decoder
+
+    std = S.msgdef(S.IMU).encode()
+    assert _fast_decoder(Schema(id=1, name=S.IMU, encoding="ros2msg", data=std)) is not None
+    vendor = std.replace(b"float64[9] orientation_covariance", b"float32[9] orientation_covariance")
+    assert vendor != std
+    assert _fast_decoder(Schema(id=1, name=S.IMU, encoding="ros2msg", data=vendor)) is None
+    assert _fast_decoder(Schema(id=1, name=S.CAMERA_INFO, encoding="ros2msg", data=S.msgdef(S.CAMERA_INFO).encode())) is None
+    assert _fast_decoder(Schema(id=1, name=S.IMU, encoding="ros2idl", data=std)) is None

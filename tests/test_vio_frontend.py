@@ -316,6 +316,33 @@ def test_bad_images_reported(plane, image, status):
     assert nxt.ids.min() > good.ids.max()
 
 
+@pytest.mark.parametrize("fraction", [0.5, 0.98, 1.0])
+def test_black_and_saturated_verdicts_match_pixel_counts(fraction):
+    """The mean-based shortcut decides as counting the pixels would, right at the boundary."""
+    from estimator.vio.frontend import check_image
+
+    c = VioConfig(bad_image_fraction=fraction)
+    rng = np.random.default_rng(3)
+    n = H * W
+    for k in range(40):
+        share = rng.uniform(fraction - 0.02, min(1.0, fraction + 0.02))
+        img = rng.integers(c.dark_level + 1, c.bright_level, size=n, dtype=np.uint8)
+        m = int(round(share * n))
+        if k % 2:  # dark pixels (at and below dark_level), the rest mid-grey or bright
+            img[:m] = rng.integers(0, c.dark_level + 1, size=m)
+            img[m:] = np.where(rng.random(n - m) < 0.5, img[m:], 255)
+        else:
+            img[:m] = rng.integers(c.bright_level, 256, size=m)
+        img = rng.permutation(img).reshape(H, W).astype(np.uint8)
+        if np.count_nonzero(img <= c.dark_level) / n >= fraction:
+            want = "black_image"
+        elif np.count_nonzero(img >= c.bright_level) / n >= fraction:
+            want = "saturated"
+        else:
+            want = "ok"
+        assert check_image(img, INTR, c)[1] == want
+
+
 def test_few_features_and_conversions(plane):
     tr = FeatureTracker(INTR, VioConfig())
     img = np.full((H, W), 128, np.uint8)

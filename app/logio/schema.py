@@ -17,11 +17,17 @@ ALL_TYPES = (IMU, COMPRESSED_IMAGE, IMAGE, CAMERA_INFO, NAV_SAT_FIX, TF_MESSAGE,
 
 
 @lru_cache(maxsize=None)
-def msgdef(msgtype: str) -> str:
-    """Concatenated ROS 2 message definition text for ``msgtype`` (as ros2 bag writes it)."""
+def typestore():
+    """rosbags' ROS 2 Humble type store (built once per process, ~0.5 s)."""
     from rosbags.typesys import Stores, get_typestore
 
-    text, _ = get_typestore(Stores.ROS2_HUMBLE).generate_msgdef(msgtype, ros_version=2)
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
+@lru_cache(maxsize=None)
+def msgdef(msgtype: str) -> str:
+    """Concatenated ROS 2 message definition text for ``msgtype`` (as ros2 bag writes it)."""
+    text, _ = typestore().generate_msgdef(msgtype, ros_version=2)
     return text
 
 

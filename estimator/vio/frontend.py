@@ -148,12 +148,18 @@ def check_image(
     if (w, h) != (intrinsics.width_px, intrinsics.height_px):
         return None, "size_mismatch"
     img = np.ascontiguousarray(img)
-    hist = cv2.calcHist([img], [0], None, [256], [0, 256]).ravel()
-    n = float(img.size)
-    if hist[: config.dark_level + 1].sum() / n >= config.bad_image_fraction:
-        return None, "black_image"
-    if hist[config.bright_level :].sum() / n >= config.bad_image_fraction:
-        return None, "saturated"
+    # Pixel counts only where the mean allows the verdict (exact, ~15x cheaper on normal images):
+    # a fraction f of pixels <= dark needs mean <= f*dark + (1-f)*255, one >= bright needs mean >= f*bright.
+    f, n = config.bad_image_fraction, float(img.size)
+    mean = cv2.mean(img)[0]
+    if mean <= f * config.dark_level + (1.0 - f) * 255.0 + 1e-9:
+        dark = cv2.threshold(img, config.dark_level, 1, cv2.THRESH_BINARY_INV)[1]
+        if cv2.countNonZero(dark) / n >= f:
+            return None, "black_image"
+    if mean >= f * config.bright_level - 1e-9:
+        bright = cv2.threshold(img, config.bright_level - 1, 1, cv2.THRESH_BINARY)[1]
+        if cv2.countNonZero(bright) / n >= f:
+            return None, "saturated"
     return img, "ok"
 
 
