@@ -268,6 +268,9 @@ def _print_summary(out_dir: Path, m: dict) -> None:
     c = m.get("gnss_calibration")
     if c:
         print("  " + calibration_line(c))
+    elif m.get("odom_source") == "vio":
+        print("  GNSS time offset and lever arm not estimated on the VIO's odometry "
+              "(--set global_fusion.calibration.with_vio=true estimates them; docs/global-estimator.md)")
 
 
 def calibration_line(c: dict) -> str:

@@ -37,6 +37,10 @@ class GnssGatingConfig(_Section):
     # chi-square on the innovation: S = R_fix + H P_pred H^T (True) or R_fix alone (paper, False)
     use_prediction_covariance: bool = True
     max_fix_to_odom_gap_s: float = Field(0.5, gt=0)  # a fix farther than this from odometry is dropped
+    # chi2-refused fixes tested again, alone, against the re-converged estimate after this many
+    # accepted fixes in a row; fused if they pass while their keyframe is in the window
+    hindsight_regate: bool = True
+    hindsight_after_fixes: int = Field(10, ge=1)
 
 
 class FailureDetectionConfig(_Section):
@@ -54,6 +58,10 @@ class GnssCalibrationConfig(_Section):
 
     # On by default (issue 6); both off reproduce the estimator without calibration exactly
     estimate_time_offset: bool = True  # t_d: fix stamp = true time + t_d
+    # ... except on our VIO's odometry unless this is set: the VIO's slowly drifting scale is not
+    # in the model and both estimates take it (urban_loop seed 2, true t_d 0 and lever error 0:
+    # t_d -40 +- 16 ms, lateral lever +0.33 +- 0.10 m; fused smoothed 0.65 m against 0.33 m off)
+    with_vio: bool = False
     estimate_lever_arm: bool = True  # p_body_gnss refined from the configured/logged value
     time_offset_prior_s: float = 0.0
     time_offset_prior_sigma_s: float = Field(0.05, gt=0)  # rough calibration: raise (e.g. 0.2)

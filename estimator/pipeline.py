@@ -73,10 +73,21 @@ def fusion_config_for(config: GlobalFusionConfig, odom_source: str) -> GlobalFus
     factor metres loose, so the graph followed the fixes, multipath included (urban_loop seed 1:
     smoothed 1.25 m against 0.62 m). So with ``odom_source="vio"`` an ``auto`` setting becomes
     ``ignore``: the relative factors use the configured drift sigmas (``odom_sigma_*``).
+
+    The online GNSS calibration (time offset, lever arm) is off on the VIO's odometry unless
+    ``calibration.with_vio`` is set: the VIO's scale drifts slowly (1-4 % over a cruise), which
+    the calibration's model does not have, and it is taken up by t_d and the lever arm (see
+    ``GnssCalibrationConfig.with_vio``).
     """
-    if odom_source == "vio" and config.odom_covariance == "auto":
-        return config.model_copy(update={"odom_covariance": "ignore"})
-    return config
+    if odom_source != "vio":
+        return config
+    update: dict = {}
+    if config.odom_covariance == "auto":
+        update["odom_covariance"] = "ignore"
+    cal = config.calibration
+    if not cal.with_vio and (cal.estimate_time_offset or cal.estimate_lever_arm):
+        update["calibration"] = cal.model_copy(update={"estimate_time_offset": False, "estimate_lever_arm": False})
+    return config.model_copy(update=update) if update else config
 
 
 def _make_vio(config: EstimatorConfig, calibration: Calibration):

@@ -254,3 +254,22 @@ def test_report_line_metrics_and_eval_table(city):
     rows = calibration_table([("run", {"gnss_calibration": m}), ("plain", {})])
     assert len(rows) == 2 and rows[1][0] == "run" and rows[1][4] == "150.0"
     assert _calibration_metrics(SimpleNamespace(calibration_estimate=None), Calibration(), {}) is None
+
+
+def test_calibration_off_on_vio_odometry_unless_asked():
+    """On our VIO's odometry the calibration is off by default (its scale drift is not in the
+    model); ``with_vio`` turns it on; other sources keep the user's setting."""
+    from estimator.config import GlobalFusionConfig
+    from estimator.pipeline import fusion_config_for
+
+    c = GlobalFusionConfig()
+    assert c.calibration.estimate_time_offset and c.calibration.estimate_lever_arm
+    vio = fusion_config_for(c, "vio").calibration
+    assert not vio.estimate_time_offset and not vio.estimate_lever_arm
+    assert c.calibration.estimate_time_offset  # the user's config is not changed
+    log = fusion_config_for(c, "log").calibration
+    assert log.estimate_time_offset and log.estimate_lever_arm
+    asked = GlobalFusionConfig(calibration={"with_vio": True})
+    on = fusion_config_for(asked, "vio").calibration
+    assert on.estimate_time_offset and on.estimate_lever_arm
+    assert fusion_config_for(asked, "vio").odom_covariance == "ignore"

@@ -102,6 +102,27 @@ def test_30m_outlier_with_optimistic_covariance_is_rejected(drive):
     assert e_al.max() > 2.0 and e_ad.max() < 0.5 * e_al.max()
 
 
+def test_clean_fixes_refused_after_a_burst_are_fused_in_hindsight(drive):
+    """The windowed chi2 still holds a burst's statistics for p-1 fixes after it: the clean fixes
+    right after a burst are refused at the time, and accepted once the estimate has re-converged;
+    the burst itself stays refused."""
+    fixes = list(drive.fixes)
+    burst = list(range(450, 470))
+    for i in burst:
+        fixes[i] = shift_fix(fixes[i], [15.0, 0.0, 0.0])
+    after = range(470, 470 + GlobalFusionConfig().gating.chi2_window - 1)
+    off = refuse(GlobalFusionConfig(gating={"hindsight_regate": False}), drive.odometry, fixes, drive.calibration)
+    on = refuse(GlobalFusionConfig(), drive.odometry, fixes, drive.calibration)
+    assert all(not off.decisions[i].accepted for i in after)
+    assert all(on.decisions[i].accepted and on.decisions[i].reason.startswith("accepted in hindsight") for i in after)
+    assert all(not on.decisions[i].accepted for i in burst)
+    refused = [i for i, d in enumerate(off.decisions) if not d.accepted]
+    regated = [i for i, d in enumerate(on.decisions) if d.reason.startswith("accepted in hindsight")]
+    assert set(regated) <= set(refused) and not set(regated) & set(burst)
+    tru = truth_in_estimator_enu(drive, on.enu_origin_lla)
+    assert rmse(position_errors(on.smoothed, tru)) <= rmse(position_errors(off.smoothed, tru)) + 1e-3
+
+
 def test_odometry_jump_starts_a_new_piece_and_is_re_anchored(drive):
     odo = list(drive.odometry)
     k = 60 * 20

@@ -34,7 +34,7 @@ from estimator.global_fusion.alignment import fit_alignment, tilt_from_gravity
 from estimator.global_fusion.calib import GnssCalibrationEstimate
 from estimator.global_fusion.calibration import OnlineCalibration
 from estimator.global_fusion.failure import FailureDetector, OdomEvent
-from estimator.global_fusion.gating import GnssGate, mahalanobis_sq, sanitize_covariance
+from estimator.global_fusion.gating import GnssGate, chi2_threshold, mahalanobis_sq, sanitize_covariance
 from estimator.global_fusion.geometry import (
     antenna_jacobian,
     cross3,
@@ -214,6 +214,11 @@ class GlobalEstimator:
         self._mode_reason = ""
         self._reject_run: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []  # chi2 rejections in a row
         self.reanchors = 0
+        # chi2-refused fixes to test again once the estimate has re-converged (_regate_in_hindsight):
+        # (index in decisions, t_ns, p_enu, cov, piece id)
+        self._hindsight: deque[tuple[int, int, np.ndarray, np.ndarray, int]] = deque()
+        self._accepted_run = 0
+        self.hindsight_accepted = 0
 
     # ================================================================== public API
     @property
@@ -797,6 +802,9 @@ class GlobalEstimator:
             self._gate.record(own)
             if not ok and self._fusion not in ("always", "gnss-only"):
                 self._reject_run.append((t, p_enu - p_pred, p_enu, cov))
+                self._accepted_run = 0
+                if self.config.gating.hindsight_regate and self._phi.phi and self._piece is not None and self._piece.in_graph:
+                    self._hindsight.append((len(self.decisions), t, p_enu, cov, self._piece.id))
                 if self._stuck():
                     self._reanchor_from_gnss(t)
                 return reject(f"chi2 {E:.1f} > {thr:.1f}", p_enu, chk.sigma_rms_m, E, thr, count=False)
@@ -824,6 +832,9 @@ class GlobalEstimator:
         elif self._phi.phi and piece is not None and piece.in_graph:
             if not self._attach(t, p_enu, cov):
                 return reject("no odometry keyframe near the fix time", p_enu, chk.sigma_rms_m, stat, thr)
+            self._accepted_run += 1
+            if self._hindsight and self._accepted_run % self.config.gating.hindsight_after_fixes == 0:
+                self._regate_in_hindsight()
             if self.config.estimate_odom_scale and self._fusion != "always":
                 t_true = t - int(round(self._td_s() * 1e9)) if self._calib is not None else t
                 T_loc = piece.local_pose_at(t_true, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s,
@@ -882,22 +893,72 @@ class GlobalEstimator:
                              f"by {np.linalg.norm(offset):.1f} m")
         log.info("re-anchored piece %d to GNSS at %.3f s (offset %.1f m)", p.id, seconds(t_ns), np.linalg.norm(offset))
 
-    def _attach(self, t_ns: int, p_enu: np.ndarray, cov: np.ndarray) -> bool:
-        """Queue a GNSS factor on the nearest earlier keyframe with the lever arm moved to it."""
+    def _fix_keyframe(self, t_ns: int) -> tuple[int, np.ndarray, np.ndarray, int, float] | None:
+        """(keyframe k, T_k_fix, T_odom_fix, true time, t_d used) for a fix stamped ``t_ns``: the
+        nearest keyframe of the current piece at or before the fix's true time (stamp - t_d)."""
         p = self._piece
         if p is None or not p.kfs:
-            return False
+            return None
         t0 = self._td_s()
         t_true = t_ns - int(round(t0 * 1e9)) if self._calib is not None else t_ns  # propagated with the current t_d
         T_fix = p.local_pose_at(t_true, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s)
         if T_fix is None:
-            return False
-        tail = p.kfs[-64:]
+            return None
+        tail = p.kfs[-256:]
         j = len(tail) - 1
         while j > 0 and self._kfs[tail[j]].t_ns > t_true:
             j -= 1
         k = tail[j]
-        T_rel = relative_T(self._kfs[k].T_odom_body, T_fix)
+        return k, relative_T(self._kfs[k].T_odom_body, T_fix), T_fix, t_true, t0
+
+    def _regate_in_hindsight(self) -> None:
+        """Test the chi2-refused fixes again against the estimate as it is now.
+
+        After an outlier burst (multipath) the prediction can be off by more than the gate allows,
+        so clean fixes after it are refused too until the window statistic recovers. Once
+        ``hindsight_after_fixes`` fixes in a row have been accepted, each refused fix whose
+        keyframe is still in the smoother's window is tested alone (chi-square, 3 dof, the gate's
+        confidence) against the current estimate of its keyframe moved to its time; those that
+        pass are fused (their decision becomes "accepted in hindsight"), the others are kept for
+        the next test until their keyframe leaves the window. Outliers stay out: a fix 12 m off
+        fails this test as it failed the first. The causal output already given is not changed;
+        the smoothed trajectory and everything after are.
+        """
+        thr = chi2_threshold(self.config.gating.chi2_confidence, 3)
+        keep: deque = deque()
+        piece = self._piece
+        L = self._lever_now() if self._calib is not None else self._lever
+        while self._hindsight:
+            item = self._hindsight.popleft()
+            i_dec, t_f, p_enu, cov, piece_id = item
+            if piece is None or piece_id != piece.id:
+                continue
+            fk = self._fix_keyframe(t_f)
+            if fk is None or not self._graph.in_window(fk[0]) or fk[0] not in self._graph.estimates:
+                continue
+            k, T_rel = fk[0], fk[1]
+            T = self._graph.estimates[k] @ T_rel
+            S = cov.copy()
+            if self._last_cov is not None:
+                J = antenna_jacobian(T[:3, :3], L)
+                S = S + J @ self._last_cov @ J.T
+            if mahalanobis_sq(p_enu - (T[:3, :3] @ L + T[:3, 3]), S) > thr:
+                keep.append(item)
+                continue
+            if not self._attach(t_f, p_enu, cov, note_motion=False):
+                continue
+            d = self.decisions[i_dec]
+            self.decisions[i_dec] = dataclasses.replace(d, accepted=True, reason=f"accepted in hindsight ({d.reason})")
+            self.hindsight_accepted += 1
+        self._hindsight = keep
+
+    def _attach(self, t_ns: int, p_enu: np.ndarray, cov: np.ndarray, note_motion: bool = True) -> bool:
+        """Queue a GNSS factor on the nearest earlier keyframe with the lever arm moved to it."""
+        fk = self._fix_keyframe(t_ns)
+        if fk is None:
+            return False
+        k, T_rel, T_fix, t_true, t0 = fk
+        p = self._piece
         if self._calib is None:
             lever_k = T_rel[:3, :3] @ self._lever + T_rel[:3, 3]
             self._pending_gnss.append((k, p_enu, lever_k, cov))
@@ -905,7 +966,8 @@ class GlobalEstimator:
         v_b, w_b = self._body_rates(p, t_true, T_fix)
         lever_k = T_rel[:3, :3] @ self._lever_now() + T_rel[:3, 3]
         self._pending_gnss.append((k, p_enu, lever_k, cov, (T_rel, v_b, w_b, t0)))
-        self._calib.note_motion(seconds(t_ns), float(np.linalg.norm(v_b)), yaw_of(T_fix[:3, :3]))
+        if note_motion:
+            self._calib.note_motion(seconds(t_ns), float(np.linalg.norm(v_b)), yaw_of(T_fix[:3, :3]))
         return True
 
     def _predict_antenna(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
