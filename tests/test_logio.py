@@ -153,15 +153,22 @@ def test_ros2_bag_directory(small_log, tmp_path):
 
 
 def test_fast_decoders_match_the_generic_one(small_log, monkeypatch):
-    """rosbags' deserialisers (standard Imu / Odometry / NavSatFix schemas) and mcap_ros2's decoder give the same measurements."""
+    """rosbags' deserialisers (standard Imu / Odometry schemas) and mcap_ros2's decoder give the same measurements."""
     from app.logio import reader as R
 
     path, *_ = small_log
     used = []
     real = R._fast_decoder
-    monkeypatch.setattr(R, "_fast_decoder", lambda schema: used.append(schema.name) or real(schema))
+
+    def spy(schema):
+        dec = real(schema)
+        if dec is not None:
+            used.append(schema.name)
+        return dec
+
+    monkeypatch.setattr(R, "_fast_decoder", spy)
     fast = list(open_log(path).measurements())
-    assert {S.IMU, S.ODOMETRY, S.NAV_SAT_FIX} <= set(used)
+    assert sorted(set(used)) == sorted({S.IMU, S.ODOMETRY})  # /odom and /ground_truth/odom, /imu
     monkeypatch.setattr(R, "_fast_decoder", lambda schema: None)
     slow = list(open_log(path).measurements())
     assert len(fast) == len(slow) > 0

@@ -710,11 +710,11 @@ class LogReader:
 
 
 #: High-rate types decoded with rosbags' generated CDR deserialisers when the log's schema is
-#: the standard definition: 2.8x faster than mcap_ros2's generic decoder for Imu and Odometry
-#: (41 / 92 us against 117 / 263 us a message), which at 100 Hz IMU and ground truth is ~7 %
-#: of a whole ``gvio run``. Any other schema text (a vendor's own Imu, say) goes to mcap_ros2,
-#: which parses the text the log carries.
-_FAST_TYPES = (S.IMU, S.ODOMETRY, S.NAV_SAT_FIX)
+#: the standard definition: 2.8x / 2.9x faster than mcap_ros2's generic decoder for Imu and
+#: Odometry (41 / 92 us against 117 / 263 us a message on the sample), which at 100 Hz IMU and
+#: ground truth is ~7 % of a whole ``gvio run``. Any other schema text (a vendor's own Imu, say)
+#: goes to mcap_ros2, which parses the text the log carries. (NavSatFix, 10 Hz: no gain.)
+_FAST_TYPES = (S.IMU, S.ODOMETRY)
 
 
 def _fast_decoder(schema: Schema):
