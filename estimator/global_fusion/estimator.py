@@ -917,38 +917,47 @@ class GlobalEstimator:
         After an outlier burst (multipath) the prediction can be off by more than the gate allows,
         so clean fixes after it are refused too until the window statistic recovers. Once
         ``hindsight_after_fixes`` fixes in a row have been accepted, each refused fix whose
-        keyframe is still in the smoother's window is tested alone (chi-square, 3 dof, the gate's
-        confidence) against the current estimate of its keyframe moved to its time; those that
-        pass are fused (their decision becomes "accepted in hindsight"), the others are kept for
-        the next test until their keyframe leaves the window. Outliers stay out: a fix 12 m off
-        fails this test as it failed the first. The causal output already given is not changed;
-        the smoothed trajectory and everything after are.
+        keyframe is still in the smoother's window gets its statistic again, against the current
+        estimate of its keyframe moved to its time, and is fused (its decision becomes "accepted in
+        hindsight") when it passes the gate's own two tests in hindsight: alone (3 dof) and over at
+        least one run of up to ``chi2_window`` consecutive refused fixes that contains it (3 dof
+        each, as Eq. 23). The window keeps a burst out whose fixes report a covariance large
+        enough for each to pass alone (urban_canyon: 8-11 m off with a 4.5 m sigma); a clean fix
+        right after a burst has a run of clean ones after it. The others are kept for the next test until
+        their keyframe leaves the window. The causal output already given is not changed; the
+        smoothed trajectory and everything after are.
         """
-        thr = chi2_threshold(self.config.gating.chi2_confidence, 3)
-        keep: deque = deque()
+        gate = self.config.gating
+        thr1 = chi2_threshold(gate.chi2_confidence, 3)
         piece = self._piece
         L = self._lever_now() if self._calib is not None else self._lever
-        while self._hindsight:
-            item = self._hindsight.popleft()
+        items, stats = [], []
+        for item in self._hindsight:
             i_dec, t_f, p_enu, cov, piece_id = item
             if piece is None or piece_id != piece.id:
                 continue
             fk = self._fix_keyframe(t_f)
             if fk is None or not self._graph.in_window(fk[0]) or fk[0] not in self._graph.estimates:
                 continue
-            k, T_rel = fk[0], fk[1]
-            T = self._graph.estimates[k] @ T_rel
+            T = self._graph.estimates[fk[0]] @ fk[1]
             S = cov.copy()
             if self._last_cov is not None:
                 J = antenna_jacobian(T[:3, :3], L)
                 S = S + J @ self._last_cov @ J.T
-            if mahalanobis_sq(p_enu - (T[:3, :3] @ L + T[:3, 3]), S) > thr:
-                keep.append(item)
+            items.append(item)
+            stats.append(mahalanobis_sq(p_enu - (T[:3, :3] @ L + T[:3, 3]), S))
+        keep: deque = deque()
+        p = gate.chi2_window
+        for j, item in enumerate(items):
+            # every run of up to p consecutive refused fixes that contains j (shorter at the ends)
+            wins = [stats[a: a + p] for a in range(max(0, j - p + 1), j + 1)]
+            ok = stats[j] <= thr1 and any(sum(w) <= chi2_threshold(gate.chi2_confidence, 3 * len(w)) for w in wins)
+            if not ok or not self._attach(item[1], item[2], item[3], note_motion=False):
+                if not ok:
+                    keep.append(item)
                 continue
-            if not self._attach(t_f, p_enu, cov, note_motion=False):
-                continue
-            d = self.decisions[i_dec]
-            self.decisions[i_dec] = dataclasses.replace(d, accepted=True, reason=f"accepted in hindsight ({d.reason})")
+            d = self.decisions[item[0]]
+            self.decisions[item[0]] = dataclasses.replace(d, accepted=True, reason=f"accepted in hindsight ({d.reason})")
             self.hindsight_accepted += 1
         self._hindsight = keep
 
