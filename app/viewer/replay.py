@@ -692,7 +692,9 @@ class ReplaySession:
                     "global_poses": res.global_poses.n,
                     "distance_m": res.err_dist_m[-1] if n_err else math.nan,
                 },
-                "gnss_calibration": res.gnss_calibration,
+                "gnss_calibration": res.gnss_calibration if res.gnss_calibration is not None or self.data.odom_source != "vio"
+                else {"note": "GNSS time offset and lever arm not estimated on the VIO's odometry "
+                              "(global_fusion.calibration.with_vio)"},
             }
 
     def mode_timeline(self) -> list[dict]:
