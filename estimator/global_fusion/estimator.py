@@ -805,6 +805,9 @@ class GlobalEstimator:
                 self._accepted_run = 0
                 if self.config.gating.hindsight_regate and self._phi.phi and self._piece is not None and self._piece.in_graph:
                     self._hindsight.append((len(self.decisions), t, p_enu, cov, self._piece.id))
+                    lag_ns = int(self.config.smoother_lag_s * 1e9)  # older ones cannot be fused any more
+                    while self._hindsight and t - self._hindsight[0][1] > lag_ns:
+                        self._hindsight.popleft()
                 if self._stuck():
                     self._reanchor_from_gnss(t)
                 return reject(f"chi2 {E:.1f} > {thr:.1f}", p_enu, chk.sigma_rms_m, E, thr, count=False)
