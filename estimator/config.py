@@ -37,8 +37,9 @@ class GnssGatingConfig(_Section):
     # chi-square on the innovation: S = R_fix + H P_pred H^T (True) or R_fix alone (paper, False)
     use_prediction_covariance: bool = True
     max_fix_to_odom_gap_s: float = Field(0.5, gt=0)  # a fix farther than this from odometry is dropped
-    # chi2-refused fixes tested again, alone, against the re-converged estimate after this many
-    # accepted fixes in a row; fused if they pass while their keyframe is in the window
+    # chi2-refused fixes tested again against the re-converged estimate (alone and in runs of up to
+    # chi2_window refused fixes) after this many accepted since the last refusal; fused if they
+    # pass while their keyframe is in the window
     hindsight_regate: bool = True
     hindsight_after_fixes: int = Field(10, ge=1)
 

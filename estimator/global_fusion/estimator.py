@@ -217,7 +217,7 @@ class GlobalEstimator:
         # chi2-refused fixes to test again once the estimate has re-converged (_regate_in_hindsight):
         # (index in decisions, t_ns, p_enu, cov, piece id)
         self._hindsight: deque[tuple[int, int, np.ndarray, np.ndarray, int]] = deque()
-        self._accepted_run = 0
+        self._accepted_run = 0  # fixes accepted since the last chi2 refusal
         self.hindsight_accepted = 0
 
     # ================================================================== public API
@@ -919,19 +919,18 @@ class GlobalEstimator:
 
         After an outlier burst (multipath) the prediction can be off by more than the gate allows,
         so clean fixes after it are refused too until the window statistic recovers. Once
-        ``hindsight_after_fixes`` fixes in a row have been accepted, each refused fix whose
+        ``hindsight_after_fixes`` fixes have been accepted since the last chi-square refusal, each refused fix whose
         keyframe is still in the smoother's window gets its statistic again, against the current
         estimate of its keyframe moved to its time, and is fused (its decision becomes "accepted in
         hindsight") when it passes the gate's own two tests in hindsight: alone (3 dof) and over at
         least one run of up to ``chi2_window`` consecutive refused fixes that contains it (3 dof
         each, as Eq. 23). The window keeps a burst out whose fixes report a covariance large
         enough for each to pass alone (urban_canyon: 8-11 m off with a 4.5 m sigma); a clean fix
-        right after a burst has a run of clean ones after it. The others are kept for the next test until
-        their keyframe leaves the window. The causal output already given is not changed; the
-        smoothed trajectory and everything after are.
+        right after a burst has a run of clean ones after it. The others are kept for the next
+        test until their keyframe leaves the window. The causal output already given is not
+        changed; the smoothed trajectory and everything after are.
         """
         gate = self.config.gating
-        thr1 = chi2_threshold(gate.chi2_confidence, 3)
         piece = self._piece
         L = self._lever_now() if self._calib is not None else self._lever
         items, stats = [], []
@@ -943,21 +942,19 @@ class GlobalEstimator:
             if fk is None or not self._graph.in_window(fk[0]) or fk[0] not in self._graph.estimates:
                 continue
             T = self._graph.estimates[fk[0]] @ fk[1]
-            S = cov.copy()
-            if self._last_cov is not None:
-                J = antenna_jacobian(T[:3, :3], L)
-                S = S + J @ self._last_cov @ J.T
+            P = self._antenna_cov(T[:3, :3], L)
             items.append(item)
-            stats.append(mahalanobis_sq(p_enu - (T[:3, :3] @ L + T[:3, 3]), S))
+            stats.append(mahalanobis_sq(p_enu - (T[:3, :3] @ L + T[:3, 3]), cov if P is None else cov + P))
         keep: deque = deque()
         p = gate.chi2_window
+        thr = [chi2_threshold(gate.chi2_confidence, 3 * n) for n in range(1, p + 1)]  # by run length
         for j, item in enumerate(items):
             # every run of up to p consecutive refused fixes that contains j (shorter at the ends)
             wins = [stats[a: a + p] for a in range(max(0, j - p + 1), j + 1)]
-            ok = stats[j] <= thr1 and any(sum(w) <= chi2_threshold(gate.chi2_confidence, 3 * len(w)) for w in wins)
-            if not ok or not self._attach(item[1], item[2], item[3], note_motion=False):
-                if not ok:
-                    keep.append(item)
+            if stats[j] > thr[0] or not any(sum(w) <= thr[len(w) - 1] for w in wins):
+                keep.append(item)
+                continue
+            if not self._attach(item[1], item[2], item[3], note_motion=False):
                 continue
             d = self.decisions[item[0]]
             self.decisions[item[0]] = dataclasses.replace(d, accepted=True, reason=f"accepted in hindsight ({d.reason})")
@@ -982,6 +979,13 @@ class GlobalEstimator:
             self._calib.note_motion(seconds(t_ns), float(np.linalg.norm(v_b)), yaw_of(T_fix[:3, :3]))
         return True
 
+    def _antenna_cov(self, R_enu_body: np.ndarray, lever_body_m: np.ndarray) -> np.ndarray | None:
+        """The newest keyframe's marginal covariance moved to the antenna (ENU, m^2); None before the first."""
+        if self._last_cov is None:
+            return None
+        J = antenna_jacobian(R_enu_body, lever_body_m)
+        return J @ self._last_cov @ J.T
+
     def _predict_antenna(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
         """Predicted antenna ENU position at ``t_ns`` and its covariance (None: no prediction)."""
         p = self._piece
@@ -993,12 +997,8 @@ class GlobalEstimator:
             if T_local is not None:
                 T = p.T_enu_odom @ T_local
                 p_ant = T[:3, :3] @ self._lever + T[:3, 3]
-                if self._last_cov is not None:
-                    J = antenna_jacobian(T[:3, :3], self._lever)
-                    P = J @ self._last_cov @ J.T
-                else:
-                    P = np.eye(3) * 25.0
-                return p_ant, P, T_local
+                P = self._antenna_cov(T[:3, :3], self._lever)
+                return p_ant, np.eye(3) * 25.0 if P is None else P, T_local
         if self._gnss_track and (not self._phi.phi or self._fusion == "gnss-only"):
             t0, p0, s0, _ = self._gnss_track[-1]
             dt = seconds(t_ns - t0)
@@ -1021,11 +1021,8 @@ class GlobalEstimator:
         T = p.T_enu_odom @ T_local
         L = self._lever_now()
         p_ant = T[:3, :3] @ L + T[:3, 3]
-        if self._last_cov is not None:
-            J = antenna_jacobian(T[:3, :3], L)
-            P = J @ self._last_cov @ J.T
-        else:
-            P = np.eye(3) * 25.0
+        P = self._antenna_cov(T[:3, :3], L)
+        P = np.eye(3) * 25.0 if P is None else P
         R = T[:3, :3]
         if cal.est_lever:
             P = P + R @ np.diag(cal.lever_arm_sigma_m ** 2) @ R.T
