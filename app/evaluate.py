@@ -78,7 +78,8 @@ def main(args: argparse.Namespace) -> int:
 
 def calibration_table(runs: list[tuple[str, dict]]) -> list[list[str]]:
     """Rows of the online calibration: time offset (ms) and lever arm (m) with std, truth when known."""
-    t = [["", "Time offset (ms)", "Lever arm x y z (m)", "Lever arm std (m)", "Truth offset (ms)", "Lever arm error (m)"]]
+    t = [["", "Time offset (ms)", "Lever arm x y z (m)", "Lever arm std (m)", "Odometry scale", "Truth offset (ms)",
+          "Lever arm error (m)"]]
     for name, m in runs:
         c = m.get("gnss_calibration")
         if not c:
@@ -92,6 +93,8 @@ def calibration_table(runs: list[tuple[str, dict]]) -> list[list[str]]:
         lev = "not estimated" if not c.get("estimating_lever_arm") else (
             " ".join(_f(v) for v in L) + ("" if c.get("lever_arm_trusted") else " *"))
         tr = (c.get("truth") or {}).get("time_offset_s")
-        t.append([name, off, lev, " ".join(_f(v) for v in sl), _f(tr * 1e3 if tr is not None else None, "{:.1f}"),
+        scale = (f"{_f(c.get('odom_scale'), '{:.4f}')} +- {_f(c.get('odom_scale_sigma'), '{:.4f}')}"
+                 if c.get("estimating_odom_scale") else "not estimated")
+        t.append([name, off, lev, " ".join(_f(v) for v in sl), scale, _f(tr * 1e3 if tr is not None else None, "{:.1f}"),
                   _f(c.get("lever_arm_error_m"))])
     return t

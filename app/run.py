@@ -32,11 +32,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="local odometry: the log's /odom, our VIO on the IMU and camera, or auto "
                         "(the VIO when the log has images and IMU, else /odom)")
     p.add_argument("--no-gnss-calibration", action="store_true",
-                   help="do not estimate the GNSS time offset and lever arm (use the log's calibration as it is)")
+                   help="do not estimate the GNSS time offset, lever arm and odometry scale (use the log's calibration as it is)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-NO_CALIBRATION = ["global_fusion.calibration.estimate_time_offset=false", "global_fusion.calibration.estimate_lever_arm=false"]
+NO_CALIBRATION = ["global_fusion.calibration.estimate_time_offset=false", "global_fusion.calibration.estimate_lever_arm=false",
+                  "global_fusion.calibration.estimate_odom_scale=false"]
 
 
 def reexpress_enu(poses, from_origin, to_origin):
@@ -287,6 +288,8 @@ def calibration_line(c: dict) -> str:
         parts.append("lever arm p_body_gnss [" + ", ".join(num(v, "{:.3f}") for v in L) + "] +- ["
                      + ", ".join(num(v, "{:.3f}") for v in sl) + "] m"
                      + ("" if c.get("lever_arm_trusted") else " (not yet trustworthy)"))
+    if c.get("estimating_odom_scale"):
+        parts.append(f"odometry scale {num(c.get('odom_scale'), '{:.4f}')} +- {num(c.get('odom_scale_sigma'), '{:.4f}')}")
     return "; ".join(parts) if parts else "GNSS calibration not estimated"
 
 

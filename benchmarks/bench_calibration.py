@@ -37,7 +37,8 @@ from app.metrics import ape_metrics  # noqa: E402
 from app.run import load_streams, reexpress_enu  # noqa: E402
 from estimator.pipeline import refuse  # noqa: E402
 
-OFF = ["global_fusion.calibration.estimate_time_offset=false", "global_fusion.calibration.estimate_lever_arm=false"]
+OFF = ["global_fusion.calibration.estimate_time_offset=false", "global_fusion.calibration.estimate_lever_arm=false",
+       "global_fusion.calibration.estimate_odom_scale=false"]
 
 
 def cached_log(cache: Path, name: str, sim_sets: list[str], seed: int, scenario: str) -> tuple:
@@ -92,6 +93,14 @@ def cal_errors(e, md) -> tuple[float, float]:
     return e.time_offset_s - td_true, float(np.linalg.norm(e.lever_arm_m - L_true))
 
 
+def md_scale(md) -> str:
+    """The simulator's odometry scale as the estimator reports it (true distance / odometry distance)."""
+    try:
+        return ", ".join(f"{1.0 / float(s['scale']):.4f}" for s in json.loads(md["odom_segments"]))
+    except (KeyError, ValueError, TypeError, ZeroDivisionError):
+        return "unknown"
+
+
 def raw_fix_hrmse(data, tau_s: float = 0.0) -> float:
     """Raw fixes against the ground truth interpolated at the fix stamps minus ``tau_s`` (no lever arm), horizontal."""
     odo, fixes, imu, gt, cal, origin, md = data
@@ -143,7 +152,7 @@ def plot(path: Path, series: list[tuple[str, list, dict | None]]) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3], help="simulator seeds (none: comma2k19 only)")
     ap.add_argument("--scenario", default="urban_loop")
     ap.add_argument("--latency", type=float, default=0.15, help="simulated GNSS latency t_d (s)")
     ap.add_argument("--lever-error", type=float, nargs=3, default=[0.4, -0.3, 0.0], help="error in the written lever arm (m)")
@@ -189,6 +198,8 @@ def main() -> int:
                 eend.time_offset_sigma_s * 1e3, row["rmse_on"], row["rmse_off"], row["rmse_perfect"],
                 row["rmse_on"] / row["rmse_perfect"], row["smooth_on"], row["smooth_perfect"], w_on, w_off)
         print(" ".join(f"{v:>9}" if isinstance(v, int) else f"{v:9.3f}" for v in vals))
+        print(f"          odometry scale @60 s {e60.odom_scale:.4f} +- {e60.odom_scale_sigma:.4f}, end {eend.odom_scale:.4f}"
+              f" +- {eend.odom_scale_sigma:.4f}; true {md_scale(lat[6])}")
         print(f"          lever @60 s {np.round(e60.lever_arm_m, 3)} +- {np.round(e60.lever_arm_sigma_m, 3)}; end "
               f"{np.round(eend.lever_arm_m, 3)} +- {np.round(eend.lever_arm_sigma_m, 3)}; true {json.loads(lat[6]['p_body_gnss_true_m'])}")
         if not plots:
@@ -225,7 +236,9 @@ def main() -> int:
         rough = ["global_fusion.calibration.time_offset_prior_sigma_s=0.2", "global_fusion.calibration.lever_arm_prior_sigma_m=0.5"]
         # the log has no fix accuracy (covariance type 0): the estimator then uses gating.default_sigma_m (2 m)
         tight = ["global_fusion.gating.default_sigma_m=0.5"]
+        no_scale = ["global_fusion.calibration.estimate_odom_scale=false"]
         for label, sets in (("estimation on (default priors)", list(a.set)), ("estimation on (rough priors)", rough + a.set),
+                            ("on (rough), scale not estimated", rough + no_scale + a.set),
                             ("estimation off", OFF + a.set), ("on, fixes sigma 0.5 m", tight + a.set),
                             ("off, fixes sigma 0.5 m", tight + OFF + a.set)):
             r, c, s, w = fuse(data, sets)
@@ -234,11 +247,12 @@ def main() -> int:
             if r.calibration is not None:
                 e = r.calibration
                 print(f"    t_d {e.time_offset_s * 1e3:.1f} +- {e.time_offset_sigma_s * 1e3:.1f} ms, lever "
-                      f"{np.round(e.lever_arm_m, 3)} +- {np.round(e.lever_arm_sigma_m, 3)} m; {e.note}")
+                      f"{np.round(e.lever_arm_m, 3)} +- {np.round(e.lever_arm_sigma_m, 3)} m, odometry scale "
+                      f"{e.odom_scale:.4f} +- {e.odom_scale_sigma:.4f}; {e.note}")
                 for q in (10, 20, 30, 45):
                     x = estimate_at(r.calibration_history, q)
                     print(f"    @{q:>2} s: t_d {x.time_offset_s * 1e3:6.1f} +- {x.time_offset_sigma_s * 1e3:5.1f} ms, lever "
-                          f"{np.round(x.lever_arm_m, 2)} +- {np.round(x.lever_arm_sigma_m, 2)}")
+                          f"{np.round(x.lever_arm_m, 2)} +- {np.round(x.lever_arm_sigma_m, 2)}, scale {x.odom_scale:.4f}")
                 if label.endswith("(rough priors)"):
                     plots.append(("comma2k19 (rough priors)", r.calibration_history, None))
     if a.plot and plots:

@@ -64,6 +64,12 @@ class GnssCalibrationConfig(_Section):
     # t_d -40 +- 16 ms, lateral lever +0.33 +- 0.10 m; fused smoothed 0.65 m against 0.33 m off)
     with_vio: bool = False
     estimate_lever_arm: bool = True  # p_body_gnss refined from the configured/logged value
+    # the odometry's scale error as a variable of the graph (one per odometry piece), estimated
+    # jointly with t_d: while the speed changes an unmodelled scale looks like a time offset
+    # (comma2k19: CAN speed 0.8 % low). Replaces the fit outside the graph (estimate_odom_scale).
+    estimate_odom_scale: bool = True
+    odom_scale_prior_sigma: float = Field(0.02, gt=0)  # relative scale error, e.g. 0.02 = 2 %
+    odom_scale_random_walk_per_rts: float = Field(2.0e-4, ge=0)  # slow change of the scale, 1/sqrt(s)
     time_offset_prior_s: float = 0.0
     time_offset_prior_sigma_s: float = Field(0.05, gt=0)  # rough calibration: raise (e.g. 0.2)
     time_offset_random_walk_s_per_rts: float = Field(5.0e-4, ge=0)  # slow drift of t_d, s/sqrt(s)

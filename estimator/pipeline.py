@@ -85,8 +85,9 @@ def fusion_config_for(config: GlobalFusionConfig, odom_source: str) -> GlobalFus
     if config.odom_covariance == "auto":
         update["odom_covariance"] = "ignore"
     cal = config.calibration
-    if not cal.with_vio and (cal.estimate_time_offset or cal.estimate_lever_arm):
-        update["calibration"] = cal.model_copy(update={"estimate_time_offset": False, "estimate_lever_arm": False})
+    if not cal.with_vio and (cal.estimate_time_offset or cal.estimate_lever_arm or cal.estimate_odom_scale):
+        update["calibration"] = cal.model_copy(
+            update={"estimate_time_offset": False, "estimate_lever_arm": False, "estimate_odom_scale": False})
     return config.model_copy(update=update) if update else config
 
 

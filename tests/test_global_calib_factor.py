@@ -5,7 +5,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimator.global_fusion.calib import antenna_position_enu, gnss_calib_factor, native_gnss_calib_factors
+from estimator.global_fusion.calib import (
+    antenna_position_enu,
+    gnss_calib_factor,
+    native_gnss_calib_factors,
+    scaled_between_factor,
+)
 
 X = gtsam.symbol_shorthand.X
 D = gtsam.symbol_shorthand.D
@@ -170,3 +175,65 @@ def test_native_equality_is_exact_at_its_linearisation_point():
         vals.insertPoint3(E(0), e0)
         np.testing.assert_allclose(fs[0].unwhitenedError(vals), ref.unwhitenedError(vals), atol=1e-9)
         assert fs[1].error(vals) < 1e-18
+
+
+def _random_pose(rng, t_scale=5.0):
+    return gtsam.Pose3(gtsam.Rot3.RzRyRx(*rng.normal(size=3)), gtsam.Point3(*rng.normal(size=3) * t_scale))
+
+
+def test_scaled_between_jacobians_match_numerical():
+    rng = np.random.default_rng(8)
+    S = gtsam.symbol_shorthand.S
+    for _ in range(6):
+        vals = gtsam.Values()
+        Xi = _random_pose(rng)
+        Z = _random_pose(rng, 3.0)
+        # X_j near X_i Z(ds) (as in a solved graph) but not on it
+        Xj = Xi.compose(Z).retract(rng.normal(size=6) * 0.3)
+        vals.insert(X(0), Xi)
+        vals.insert(X(1), Xj)
+        vals.insert(S(0), np.array([rng.normal() * 0.05]))
+        f = scaled_between_factor(X(0), X(1), S(0), Z.matrix(), gtsam.noiseModel.Unit.Create(6))
+        A, _b = f.linearize(vals).jacobian()
+        np.testing.assert_allclose(A, np.hstack(_numerical_jacobians(f, vals)), atol=1e-5)
+
+
+def test_scaled_between_is_the_between_factor_at_zero_scale_error():
+    """ds = 0: the residual of gtsam's BetweenFactorPose3; ds: the between factor of the relative
+    pose with its translation scaled by 1 + ds."""
+    rng = np.random.default_rng(9)
+    S = gtsam.symbol_shorthand.S
+    unit = gtsam.noiseModel.Unit.Create(6)
+    for ds in (0.0, 0.03, -0.2):
+        Xi, Z, Xj = _random_pose(rng), _random_pose(rng, 3.0), _random_pose(rng)
+        vals = gtsam.Values()
+        vals.insert(X(0), Xi)
+        vals.insert(X(1), Xj)
+        vals.insert(S(0), np.array([ds]))
+        f = scaled_between_factor(X(0), X(1), S(0), Z.matrix(), unit)
+        Zs = gtsam.Pose3(Z.rotation(), (1.0 + ds) * Z.translation())
+        ref = gtsam.BetweenFactorPose3(X(0), X(1), Zs, unit)
+        np.testing.assert_allclose(f.unwhitenedError(vals), ref.unwhitenedError(vals), atol=1e-9)
+
+
+def test_scale_error_recovered_from_positions():
+    """A chain of odometry 2 % short, with noisy absolute positions: ds = +2 % is found."""
+    rng = np.random.default_rng(10)
+    S = gtsam.symbol_shorthand.S
+    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    T = gtsam.Pose3()
+    step = gtsam.Pose3(gtsam.Rot3.Yaw(0.05), gtsam.Point3(2.0, 0.0, 0.0))  # a 2 m step on a curve
+    odo = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[1e-3] * 3, [0.01] * 3])
+    v.insert(S(0), np.zeros(1))
+    g.add(gtsam.PriorFactorVector(S(0), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, 0.05)))
+    for k in range(60):
+        v.insert(X(k), T)
+        g.add(gtsam.GPSFactor(X(k), T.translation() + rng.normal(size=3) * 0.5, gtsam.noiseModel.Isotropic.Sigma(3, 0.5)))
+        if k:
+            meas = gtsam.Pose3(step.rotation(), step.translation() / 1.02)  # odometry 2 % short
+            g.add(scaled_between_factor(X(k - 1), X(k), S(0), meas.matrix(), odo))
+        T = T.compose(step)
+    g.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(np.r_[[1e-3] * 3, [1.0] * 3])))
+    r = gtsam.LevenbergMarquardtOptimizer(g, v).optimize()
+    ds = r.atVector(S(0))[0]
+    assert abs((1.0 + ds) - 1.02) < 0.004

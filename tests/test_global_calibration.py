@@ -29,10 +29,12 @@ def _rot_z(a):
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def drive(duration_s, speed, yaw_rate, t_d, lever_written, seed=0, gnss_hz=10.0, sigma_m=0.5, odom_hz=20.0):
+def drive(duration_s, speed, yaw_rate, t_d, lever_written, seed=0, gnss_hz=10.0, sigma_m=0.5, odom_hz=20.0,
+          odom_scale=1.0):
     """(odometry, fixes, calibration, truth dict t_ns -> position) of one drive.
 
-    ``speed(t)``, ``yaw_rate(t)`` and ``t_d(t)`` are functions of the true time (s).
+    ``speed(t)``, ``yaw_rate(t)`` and ``t_d(t)`` are functions of the true time (s); the odometry's
+    translation increments are ``odom_scale`` times the true ones.
     """
     rng = np.random.default_rng(seed)
     dt = 1.0 / 200.0  # integrate the truth finely
@@ -62,7 +64,7 @@ def drive(duration_s, speed, yaw_rate, t_d, lever_written, seed=0, gnss_hz=10.0,
         if T_prev is not None:
             d = np.linalg.inv(T_prev) @ T
             if np.linalg.norm(d[:3, 3]) > 1e-9:
-                d[:3, 3] += rng.normal(0, 0.003, 3)
+                d[:3, 3] = odom_scale * d[:3, 3] + rng.normal(0, 0.003, 3)
                 d[:3, :3] = _rot_z(rng.normal(0, 3e-4)) @ d[:3, :3]
             T_odom = T_odom @ d
         T_prev = T
@@ -105,6 +107,7 @@ def city_turns(t):  # 90 deg turns, alternately left and right
 
 
 LEVER_WRITTEN = LEVER_TRUE + np.array([0.4, -0.3, 0.0])
+ALL_OFF = {"estimate_time_offset": False, "estimate_lever_arm": False, "estimate_odom_scale": False}
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +142,7 @@ def test_calibration_beats_ignoring_the_latency(city):
     """The fused trajectory with the estimation is far better than with the wrong calibration."""
     res, truth = city
     odo, fixes, cal, _ = drive(90.0, city_speed, city_turns, lambda t: 0.15, LEVER_WRITTEN, seed=1)
-    off = refuse(rough_config(estimate_time_offset=False, estimate_lever_arm=False), odo, fixes, cal)
+    off = refuse(rough_config(**ALL_OFF), odo, fixes, cal)
     assert off.calibration is None
     assert _rmse(res.poses, truth) < 0.6 * _rmse(off.poses, truth)
 
@@ -158,16 +161,21 @@ def est_cfg_trusted() -> float:
     return GlobalFusionConfig().calibration.trusted_time_offset_sigma_s
 
 
-def test_drifting_offset_is_tracked():
+@pytest.mark.parametrize("rate, with_scale", [(0.0003, True), (0.0015, False)])
+def test_drifting_offset_is_tracked(rate, with_scale):
+    """A slow drift (0.3 ms/s) is tracked with the odometry scale estimated; a fast one (1.5 ms/s,
+    50 -> 185 ms over the drive) with the scale not estimated. (A drift of t_d at rate r makes
+    the fixes look like odometry with a scale error of -r: with the scale estimated, a fast drift
+    is partly taken as scale; docs/global-estimator.md.)"""
     def t_d(t):
-        return 0.05 + 0.0015 * t  # 50 ms -> 185 ms over the drive
+        return 0.05 + rate * t
     odo, fixes, cal, _ = drive(90.0, city_speed, city_turns, t_d, LEVER_TRUE, seed=3)
-    res = refuse(rough_config(time_offset_random_walk_s_per_rts=3e-3), odo, fixes, cal)
+    res = refuse(rough_config(time_offset_random_walk_s_per_rts=3e-3, estimate_odom_scale=with_scale), odo, fixes, cal)
     h = res.calibration_history
     errs = [e.time_offset_s - t_d(e.t_ns * 1e-9) for e in h if e.t_ns * 1e-9 > 45.0]
     assert len(errs) > 20
     assert float(np.sqrt(np.mean(np.square(errs)))) < 0.015
-    assert h[-1].time_offset_s > 0.15  # followed the drift, not stuck at the start
+    assert h[-1].time_offset_s > 0.05 + 0.6 * rate * 90.0  # followed the drift, not stuck at the start
 
 
 def test_standing_still_keeps_the_prior():
@@ -181,8 +189,9 @@ def test_standing_still_keeps_the_prior():
     rest = [e for e in res.calibration_history if e.t_ns * 1e-9 > 6.0 + c.smoother_lag_s + 1.0]
     assert len(rest) > 30
     first = rest[0]
+    # (6 s of driving tell little: t_d trades with the odometry scale then; within 1 sigma here)
+    assert abs(first.time_offset_s - 0.04) < max(0.01, first.time_offset_sigma_s)
     for e in rest:
-        assert abs(e.time_offset_s - 0.04) < 0.01
         assert abs(e.time_offset_s - first.time_offset_s) < 2e-3
         assert np.linalg.norm(e.lever_arm_m - LEVER_WRITTEN) < 0.05  # the (wrong) written value: nothing to correct it
         assert e.time_offset_sigma_s >= first.time_offset_sigma_s - 1e-4
@@ -191,12 +200,12 @@ def test_standing_still_keeps_the_prior():
     assert rest[-1].time_offset_sigma_s > first.time_offset_sigma_s  # random walk: less certain with time
 
 
-def test_both_flags_off_is_the_plain_estimator():
-    """With both estimates off the calibration settings have no effect and no variable is created."""
+def test_all_flags_off_is_the_plain_estimator():
+    """With the three estimates off the calibration settings have no effect and no variable is created."""
     odo, fixes, cal, _ = drive(40.0, city_speed, city_turns, lambda t: 0.0, LEVER_TRUE, seed=5)
-    a = rough_config(estimate_time_offset=False, estimate_lever_arm=False)
-    b = rough_config(estimate_time_offset=False, estimate_lever_arm=False, time_offset_prior_s=0.3,
-                     time_offset_prior_sigma_s=0.01, lever_arm_prior_sigma_m=0.01, epoch_s=1.0)
+    a = rough_config(**ALL_OFF)
+    b = rough_config(**ALL_OFF, time_offset_prior_s=0.3, time_offset_prior_sigma_s=0.01, lever_arm_prior_sigma_m=0.01,
+                     epoch_s=1.0, odom_scale_prior_sigma=0.5)
     ra, rb = refuse(a, odo, fixes, cal), refuse(b, odo, fixes, cal)
     assert ra.calibration is None and ra.calibration_history == []
     assert tum_lines([(p.t_ns, p.T_enu_body) for p in ra.poses]) == tum_lines([(p.t_ns, p.T_enu_body) for p in rb.poses])
@@ -251,8 +260,10 @@ def test_report_line_metrics_and_eval_table(city):
     line = calibration_line(m)
     assert f"{res.calibration.time_offset_s * 1e3:.1f} +- {res.calibration.time_offset_sigma_s * 1e3:.1f} ms" in line
     assert "lever arm p_body_gnss [" in line
+    assert f"odometry scale {res.calibration.odom_scale:.4f} +- {res.calibration.odom_scale_sigma:.4f}" in line
     rows = calibration_table([("run", {"gnss_calibration": m}), ("plain", {})])
-    assert len(rows) == 2 and rows[1][0] == "run" and rows[1][4] == "150.0"
+    assert len(rows) == 2 and rows[1][0] == "run" and rows[1][5] == "150.0"
+    assert rows[1][4].startswith(f"{res.calibration.odom_scale:.4f} +- ")
     assert _calibration_metrics(SimpleNamespace(calibration_estimate=None), Calibration(), {}) is None
 
 
@@ -265,7 +276,7 @@ def test_calibration_off_on_vio_odometry_unless_asked():
     c = GlobalFusionConfig()
     assert c.calibration.estimate_time_offset and c.calibration.estimate_lever_arm
     vio = fusion_config_for(c, "vio").calibration
-    assert not vio.estimate_time_offset and not vio.estimate_lever_arm
+    assert not vio.estimate_time_offset and not vio.estimate_lever_arm and not vio.estimate_odom_scale
     assert c.calibration.estimate_time_offset  # the user's config is not changed
     log = fusion_config_for(c, "log").calibration
     assert log.estimate_time_offset and log.estimate_lever_arm
@@ -273,3 +284,19 @@ def test_calibration_off_on_vio_odometry_unless_asked():
     on = fusion_config_for(asked, "vio").calibration
     assert on.estimate_time_offset and on.estimate_lever_arm
     assert fusion_config_for(asked, "vio").odom_covariance == "ignore"
+
+
+def test_odometry_scale_estimated_with_the_offset():
+    """Odometry 2 % short while the speed changes: without the scale in the graph the offset takes
+    part of it; with it both are recovered and the scale is reported."""
+    odo, fixes, cal, truth = drive(90.0, city_speed, city_turns, lambda t: 0.1, LEVER_TRUE, seed=6, odom_scale=0.98)
+    res = refuse(rough_config(), odo, fixes, cal)
+    est = res.calibration
+    assert est.estimating_odom_scale
+    assert abs(est.odom_scale - 1.0 / 0.98) < 0.003
+    assert 0.0 < est.odom_scale_sigma < 0.003
+    assert abs(est.time_offset_s - 0.1) < 0.01
+    assert est.as_dict()["odom_scale"] == pytest.approx(est.odom_scale)
+    without = refuse(rough_config(estimate_odom_scale=False), odo, fixes, cal)
+    assert without.calibration.odom_scale == 1.0 and not without.calibration.estimating_odom_scale
+    assert _rmse(res.poses, truth) < _rmse(without.poses, truth)

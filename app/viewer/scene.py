@@ -361,6 +361,8 @@ def calibration_rows(c: dict | None) -> list[tuple[str, str]]:
         L = " ".join(_fmt(v, "", 2) for v in c["lever_arm_m"])
         sl = " ".join(_fmt(v, "", 2) for v in (c.get("lever_arm_sigma_m") or []))
         rows.append(("GNSS lever arm (m)", shade(f"{L} &plusmn; {sl}", bool(c.get("lever_arm_trusted")))))
+    if c.get("estimating_odom_scale") and c.get("odom_scale") is not None:
+        rows.append(("Odometry scale", f'{c["odom_scale"]:.4f} &plusmn; {_fmt(c.get("odom_scale_sigma"), "", 4)}'))
     if c.get("note"):
         rows.append(("", f'<span style="color:#777;font-size:11px">{html.escape(c["note"])}</span>'))
     return rows

@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, help="YAML configuration file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
     parser.add_argument("--no-gnss-calibration", action="store_true",
-                        help="do not estimate the GNSS time offset and lever arm")
+                        help="do not estimate the GNSS time offset, lever arm and odometry scale")
     parser.add_argument("--max-upload-mb", type=float, default=512.0, help="largest log accepted by upload (MB)")
     parser.add_argument("--odom-source", choices=("auto", "log", "vio"), default="auto",
                         help="local odometry: the log's /odom, our VIO on IMU + images, or auto (the VIO when the log has images and IMU, else /odom)")

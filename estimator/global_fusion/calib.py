@@ -181,6 +181,43 @@ def native_gnss_calib_factors(
     return factors, e0
 
 
+def _scaled_between_error(
+    R_m: gtsam.Rot3, d_m: np.ndarray, c_m: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values,
+    H: list[np.ndarray] | None,
+) -> np.ndarray:
+    keys = this.keys()
+    Xi, Xj = values.atPose3(keys[0]), values.atPose3(keys[1])
+    ds = float(values.atVector(keys[2])[0])
+    hx = Xi.between(Xj)
+    E = gtsam.Pose3(R_m, (1.0 + ds) * d_m).between(hx)  # Z(ds)^-1 Xi^-1 Xj
+    e = gtsam.Pose3.Logmap(E)
+    if H is not None:
+        J = gtsam.Pose3.LogmapDerivative(E)  # Logmap(E Exp(x)) = e + J x
+        H[0] = -J @ hx.inverse().AdjointMap()  # Xi Exp(x): hx -> hx Exp(-Ad(hx^-1) x)
+        H[1] = J  # Xj Exp(x): E -> E Exp(x)
+        # Z(ds + x) = Z(ds) Exp([0, x c]), c = R_m^T d_m: E -> E Exp(-Ad(E^-1) [0, x c])
+        H[2] = -J @ (E.inverse().AdjointMap()[:, 3:] @ c_m).reshape(6, 1)
+    return e
+
+
+def scaled_between_factor(
+    key_i: int, key_j: int, scale_key: int, T_i_j: np.ndarray, noise: gtsam.noiseModel.Base
+) -> gtsam.CustomFactor:
+    """Odometry between-factor whose translation is scaled by ``1 + ds`` (``scale_key``, Vector1).
+
+    Residual ``Logmap(Z(ds)^-1 X_i^-1 X_j)`` with ``Z(ds) = (R_ij, (1 + ds) t_ij)``: the
+    ``BetweenFactorPose3`` of the measured relative pose ``T_i_j`` (4x4, odometry) when ds = 0.
+    ds is the odometry's scale error (true distance / odometry distance - 1), one per piece, so
+    that the graph estimates it jointly with the GNSS time offset (an unmodelled scale looks like
+    an offset while the speed changes). Analytic Jacobians (``tests/test_global_calib_factor.py``).
+    """
+    T = np.asarray(T_i_j, dtype=float)
+    R_m = gtsam.Rot3(T[:3, :3])
+    d_m = np.ascontiguousarray(T[:3, 3])
+    fn = partial(_scaled_between_error, R_m, d_m, np.ascontiguousarray(T[:3, :3].T @ d_m))
+    return gtsam.CustomFactor(noise, [key_i, key_j, scale_key], fn)
+
+
 @dataclass(frozen=True)
 class GnssCalibrationEstimate:
     """The online estimate of the GNSS time offset and lever arm at one time.
@@ -205,6 +242,9 @@ class GnssCalibrationEstimate:
     lever_arm_trusted: bool = False
     separable: bool = False
     note: str = ""
+    odom_scale: float = 1.0  # true distance / odometry distance of the newest odometry piece
+    odom_scale_sigma: float = 0.0
+    estimating_odom_scale: bool = False
 
     def as_dict(self) -> dict:
         """JSON-friendly form (metrics.json, the viewer)."""
@@ -224,4 +264,7 @@ class GnssCalibrationEstimate:
             "lever_arm_trusted": self.lever_arm_trusted,
             "separable": self.separable,
             "note": self.note,
+            "estimating_odom_scale": self.estimating_odom_scale,
+            "odom_scale": f(self.odom_scale),
+            "odom_scale_sigma": f(self.odom_scale_sigma),
         }

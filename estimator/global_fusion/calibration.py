@@ -29,8 +29,8 @@ import gtsam
 import numpy as np
 
 from estimator.config import GnssCalibrationConfig
-from estimator.global_fusion.calib import GnssCalibrationEstimate, native_gnss_calib_factors
-from estimator.global_fusion.graph import PoseGraph, key_of
+from estimator.global_fusion.calib import GnssCalibrationEstimate, native_gnss_calib_factors, scaled_between_factor
+from estimator.global_fusion.graph import PoseGraph, gaussian, key_of
 
 
 def offset_key(epoch: int) -> int:
@@ -43,6 +43,11 @@ def lever_key(epoch: int) -> int:
     return gtsam.symbol("l", epoch)
 
 
+def scale_key(piece: int) -> int:
+    """gtsam key of the odometry scale error of odometry piece ``piece``."""
+    return gtsam.symbol("s", piece)
+
+
 class OnlineCalibration:
     """Calibration variables, their factors and the readout (see the module docstring)."""
 
@@ -50,6 +55,7 @@ class OnlineCalibration:
         self.config = config
         self.est_offset = config.estimate_time_offset
         self.est_lever = config.estimate_lever_arm
+        self.est_scale = config.estimate_odom_scale
         self.lever_configured_m = np.asarray(lever_configured_m, dtype=float).reshape(3).copy()
         self._graph = graph
         self.epoch = -1
@@ -58,6 +64,11 @@ class OnlineCalibration:
         self.lever_arm_m = self.lever_configured_m.copy()
         self.time_offset_sigma_s = config.time_offset_prior_sigma_s if self.est_offset else 0.0
         self.lever_arm_sigma_m = self._lever_prior_sigma() if self.est_lever else np.zeros(3)
+        self.odom_scale_error = 0.0  # of the newest piece: true distance / odometry distance - 1
+        self.odom_scale_sigma = config.odom_scale_prior_sigma if self.est_scale else 0.0
+        self._scale_piece = -1  # odometry piece of the newest scale key
+        self._scale_n = -1  # scale keys issued
+        self._scale_t_s = -math.inf  # start of the newest scale key's epoch
         self._corr = np.full(3, np.nan)
         self._have_marginal = False
         self._next_report_s = -math.inf
@@ -133,6 +144,39 @@ class OnlineCalibration:
         for f in factors:
             self._graph.add_factor(f)
 
+    def add_between(self, i: int, j: int, piece: int, t_s: float, T_i_j: np.ndarray, cov: np.ndarray) -> None:
+        """The odometry factor between keyframes ``i`` and ``j`` of ``piece`` with the piece's scale error.
+
+        Like the offset and lever arm, the scale error has a key per epoch (``epoch_s``) linked by
+        a random walk (``odom_scale_random_walk_per_rts``), so each pose connects to one nearby
+        key and the graph stays banded (one key for the whole piece, connected to every pose in
+        the window, made the smoother 2x slower). A new piece starts under the prior (mean 0,
+        sigma ``odom_scale_prior_sigma``); a key lost (a gap, a rebuild of the graph) comes back
+        with its last estimate and std as the prior.
+        """
+        c = self.config
+        g = self._graph
+        k = scale_key(self._scale_n) if self._scale_n >= 0 else None
+        alive = k is not None and g.has_vector(k)
+        if piece != self._scale_piece or not alive or t_s - self._scale_t_s >= c.epoch_s:
+            prev, prev_t = k, self._scale_t_s
+            self._scale_n += 1
+            k = scale_key(self._scale_n)
+            self._scale_t_s = t_s
+            if piece != self._scale_piece:
+                self._scale_piece = piece
+                self.odom_scale_error, self.odom_scale_sigma = 0.0, c.odom_scale_prior_sigma
+            g.add_vector(k, t_s, np.array([self.odom_scale_error]), np.array([self.odom_scale_sigma]))
+            if alive and prev is not None and self._scale_piece == piece and prev_t > -math.inf:
+                sig = max(c.odom_scale_random_walk_per_rts * math.sqrt(max(t_s - prev_t, 0.0)), 1e-6)
+                g.add_factor(gtsam.BetweenFactorVector(prev, k, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
+            else:
+                g.add_factor(gtsam.PriorFactorVector(k, np.array([self.odom_scale_error]),
+                                                     gtsam.noiseModel.Isotropic.Sigma(1, max(self.odom_scale_sigma, 1e-4))))
+        else:
+            g.touch_vector(k, t_s)
+        g.add_factor(scaled_between_factor(key_of(i), key_of(j), k, T_i_j, gaussian(cov)))
+
     def note_motion(self, t_s: float, speed_mps: float, heading_rad: float) -> None:
         """Speed and heading (odometry frame) at a fused fix, for the excitation check."""
         m = self._motion
@@ -159,6 +203,10 @@ class OnlineCalibration:
             if g.has_vector(k):
                 self.lever_arm_m = np.asarray(g.vector_estimate(k), dtype=float).copy()
                 keys.append(k)
+        k_s = scale_key(self._scale_n) if self._scale_n >= 0 else None
+        if k_s is not None and g.has_vector(k_s):
+            self.odom_scale_error = float(g.vector_estimate(k_s)[0])
+            keys.append(k_s)
         t_s = t_ns * 1e-9
         if keys and t_s >= self._next_report_s:
             self._next_report_s = t_s + self.config.report_every_s
@@ -167,15 +215,18 @@ class OnlineCalibration:
                 self._have_marginal = True
                 sd = np.sqrt(np.diag(P))
                 i = 0
-                if self.est_offset:
+                if self.est_offset and keys[0] == offset_key(self.epoch):
                     self.time_offset_sigma_s = float(sd[0])
                     g.vec_sigmas[keys[0]] = sd[:1]
                     i = 1
-                if self.est_lever:
+                if self.est_lever and i < len(keys) and keys[i] == lever_key(self.epoch):
                     self.lever_arm_sigma_m = sd[i:i + 3].copy()
-                    g.vec_sigmas[keys[-1]] = sd[i:i + 3]
-                if self.est_offset and self.est_lever:
-                    self._corr = P[0, 1:4] / (sd[0] * sd[1:4])
+                    g.vec_sigmas[keys[i]] = sd[i:i + 3]
+                    if i == 1:
+                        self._corr = P[0, 1:4] / (sd[0] * sd[1:4])
+                if keys[-1] == k_s:
+                    self.odom_scale_sigma = float(sd[-1])
+                    g.vec_sigmas[k_s] = sd[-1:]
             self.latest = self._estimate(t_ns)
             self.history.append(self.latest)
         elif self.latest is None or keys:
@@ -219,4 +270,5 @@ class OnlineCalibration:
         return GnssCalibrationEstimate(
             t_ns, self.time_offset_s, self.time_offset_sigma_s,
             self.lever_arm_m.copy(), self.lever_arm_sigma_m.copy(), self._corr.copy(), self.est_offset, self.est_lever,
-            bool(off_ok), bool(lev_ok), bool(separable), "; ".join(notes))
+            bool(off_ok), bool(lev_ok), bool(separable), "; ".join(notes),
+            1.0 + self.odom_scale_error, self.odom_scale_sigma, self.est_scale)

@@ -181,8 +181,10 @@ class GlobalEstimator:
         # 'always' baseline stays VINS-Fusion-like. Both flags off: the code path of issue 3.
         self._rates_cache: tuple | None = None
         self._calib = (OnlineCalibration(cc, self._lever, self._graph)
-                       if (cc.estimate_time_offset or cc.estimate_lever_arm) and self._fusion in ("adaptive", "batch")
+                       if (cc.estimate_time_offset or cc.estimate_lever_arm or cc.estimate_odom_scale)
+                       and self._fusion in ("adaptive", "batch")
                        else None)
+        self._scale_in_graph = self._calib is not None and self._calib.est_scale
         self.enu_origin_lla: tuple[float, float, float] | None = None
         self.skipped: Counter[str] = Counter()
         self.decisions: list[GnssDecision] = []
@@ -573,6 +575,10 @@ class GlobalEstimator:
 
     def _add_between(self, i: int, j: int) -> None:
         a, b = self._kfs[i], self._kfs[j]
+        if self._scale_in_graph:  # with the piece's odometry scale error (calibration.estimate_odom_scale)
+            self._calib.add_between(i, j, a.piece, seconds(b.t_ns), relative_T(a.T_odom_body, b.T_odom_body),
+                                    self._between_cov(i, j))
+            return
         self._graph.add_between(i, j, relative_T(a.T_odom_body, b.T_odom_body), self._between_cov(i, j))
 
     def _flush_and_solve(self, t_ns: int) -> None:
@@ -838,7 +844,7 @@ class GlobalEstimator:
             self._accepted_run += 1
             if self._hindsight and self._accepted_run % self.config.gating.hindsight_after_fixes == 0:
                 self._regate_in_hindsight()
-            if self.config.estimate_odom_scale and self._fusion != "always":
+            if self.config.estimate_odom_scale and self._fusion != "always" and not self._scale_in_graph:
                 t_true = t - int(round(self._td_s() * 1e9)) if self._calib is not None else t
                 T_loc = piece.local_pose_at(t_true, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s,
                                             raw=True)
