@@ -300,3 +300,25 @@ def test_odometry_scale_estimated_with_the_offset():
     without = refuse(rough_config(estimate_odom_scale=False), odo, fixes, cal)
     assert without.calibration.odom_scale == 1.0 and not without.calibration.estimating_odom_scale
     assert _rmse(res.poses, truth) < _rmse(without.poses, truth)
+
+
+def test_odometry_scale_restarts_with_a_new_odometry_segment():
+    """Each odometry piece has its own scale: after a reset (new segment, new frame) the scale
+    starts again from its prior and converges to the new piece's scale."""
+    import dataclasses
+
+    odo_a, fixes, cal, _ = drive(120.0, city_speed, city_turns, lambda t: 0.1, LEVER_TRUE, seed=7, odom_scale=0.98)
+    odo_b, _, _, _ = drive(120.0, city_speed, city_turns, lambda t: 0.1, LEVER_TRUE, seed=7, odom_scale=1.02)
+    shift = np.eye(4)
+    shift[:3, :3] = _rot_z(0.7)
+    shift[:3, 3] = [40.0, -15.0, 0.0]
+    t_reset = 60 * NS
+    odo = [o for o in odo_a if o.t_ns < t_reset] + [
+        dataclasses.replace(o, T_odom_body=shift @ o.T_odom_body, segment_id=1) for o in odo_b if o.t_ns >= t_reset]
+    res = refuse(rough_config(), odo, fixes, cal)
+    h = res.calibration_history
+    before = [e for e in h if 50 * NS < e.t_ns < t_reset]
+    assert before and abs(before[-1].odom_scale - 1.0 / 0.98) < 0.005
+    after = res.calibration
+    assert abs(after.odom_scale - 1.0 / 1.02) < 0.005  # the second piece's own scale
+    assert abs(after.time_offset_s - 0.1) < 0.015

@@ -158,16 +158,17 @@ class OnlineCalibration:
         g = self._graph
         k = scale_key(self._scale_n) if self._scale_n >= 0 else None
         alive = k is not None and g.has_vector(k)
-        if piece != self._scale_piece or not alive or t_s - self._scale_t_s >= c.epoch_s:
+        new_piece = piece != self._scale_piece
+        if new_piece or not alive or t_s - self._scale_t_s >= c.epoch_s:
             prev, prev_t = k, self._scale_t_s
             self._scale_n += 1
             k = scale_key(self._scale_n)
             self._scale_t_s = t_s
-            if piece != self._scale_piece:
+            if new_piece:
                 self._scale_piece = piece
                 self.odom_scale_error, self.odom_scale_sigma = 0.0, c.odom_scale_prior_sigma
             g.add_vector(k, t_s, np.array([self.odom_scale_error]), np.array([self.odom_scale_sigma]))
-            if alive and prev is not None and self._scale_piece == piece and prev_t > -math.inf:
+            if alive and not new_piece:  # the next epoch of the same piece: the random walk
                 sig = max(c.odom_scale_random_walk_per_rts * math.sqrt(max(t_s - prev_t, 0.0)), 1e-6)
                 g.add_factor(gtsam.BetweenFactorVector(prev, k, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
             else:
