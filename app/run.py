@@ -270,7 +270,7 @@ def _print_summary(out_dir: Path, m: dict) -> None:
     if c:
         print("  " + calibration_line(c))
     elif m.get("odom_source") == "vio":
-        print("  GNSS time offset and lever arm not estimated on the VIO's odometry "
+        print("  GNSS time offset, lever arm and odometry scale not estimated on the VIO's odometry "
               "(--set global_fusion.calibration.with_vio=true estimates them; docs/global-estimator.md)")
 
 

@@ -693,7 +693,7 @@ class ReplaySession:
                     "distance_m": res.err_dist_m[-1] if n_err else math.nan,
                 },
                 "gnss_calibration": res.gnss_calibration if res.gnss_calibration is not None or self.data.odom_source != "vio"
-                else {"note": "GNSS time offset and lever arm not estimated on the VIO's odometry "
+                else {"note": "GNSS time offset, lever arm and odometry scale not estimated on the VIO's odometry "
                               "(global_fusion.calibration.with_vio)"},
             }
 
