@@ -148,9 +148,8 @@ class OnlineCalibration:
         """The odometry factor between keyframes ``i`` and ``j`` of ``piece`` with the piece's scale error.
 
         Like the offset and lever arm, the scale error has a key per epoch (``epoch_s``) linked by
-        a random walk (``odom_scale_random_walk_per_rts``), so each pose connects to one nearby
-        key and the graph stays banded (one key for the whole piece, connected to every pose in
-        the window, made the smoother 2x slower). A new piece starts under the prior (mean 0,
+        a random walk (``odom_scale_random_walk_per_rts``): the scale may change slowly, and each
+        pose connects to one nearby key (the graph stays banded). A new piece starts under the prior (mean 0,
         sigma ``odom_scale_prior_sigma``); a key lost (a gap, a rebuild of the graph) comes back
         with its last estimate and std as the prior.
         """
