@@ -34,11 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.config import load_config  # noqa: E402
 from app.metrics import ape_metrics  # noqa: E402
+from app.run import NO_CALIBRATION as OFF  # noqa: E402  (what --no-gnss-calibration sets)
 from app.run import load_streams, reexpress_enu  # noqa: E402
 from estimator.pipeline import refuse  # noqa: E402
-
-OFF = ["global_fusion.calibration.estimate_time_offset=false", "global_fusion.calibration.estimate_lever_arm=false",
-       "global_fusion.calibration.estimate_odom_scale=false"]
 
 
 def cached_log(cache: Path, name: str, sim_sets: list[str], seed: int, scenario: str) -> tuple:

@@ -64,7 +64,7 @@ class GnssCalibrationConfig(_Section):
     # t_d -40 +- 16 ms, lateral lever +0.33 +- 0.10 m; fused smoothed 0.65 m against 0.33 m off)
     with_vio: bool = False
     estimate_lever_arm: bool = True  # p_body_gnss refined from the configured/logged value
-    # the odometry's scale error as a variable of the graph (one per odometry piece), estimated
+    # the odometry's scale error as a variable of the graph (per epoch of each odometry piece), estimated
     # jointly with t_d: while the speed changes an unmodelled scale looks like a time offset
     # (comma2k19: CAN speed 0.8 % low). Replaces the fit outside the graph (estimate_odom_scale).
     estimate_odom_scale: bool = True

@@ -207,8 +207,9 @@ def scaled_between_factor(
 
     Residual ``Logmap(Z(ds)^-1 X_i^-1 X_j)`` with ``Z(ds) = (R_ij, (1 + ds) t_ij)``: the
     ``BetweenFactorPose3`` of the measured relative pose ``T_i_j`` (4x4, odometry) when ds = 0.
-    ds is the odometry's scale error (true distance / odometry distance - 1), one per piece, so
-    that the graph estimates it jointly with the GNSS time offset (an unmodelled scale looks like
+    ds is the odometry's scale error (true distance / odometry distance - 1), a variable per epoch
+    of each odometry piece (``OnlineCalibration.add_between``), so that the graph estimates it
+    jointly with the GNSS time offset (an unmodelled scale looks like
     an offset while the speed changes). Analytic Jacobians (``tests/test_global_calib_factor.py``).
     """
     T = np.asarray(T_i_j, dtype=float)
@@ -228,6 +229,8 @@ class GnssCalibrationEstimate:
     correlation of t_d with each lever-arm axis. ``time_offset_trusted`` /
     ``lever_arm_trusted``: std below the configured thresholds and, for the offset, separable
     from the along-track lever arm. ``note`` says why an estimate is not yet trustworthy.
+    ``odom_scale`` (true distance / odometry distance of the newest odometry piece) and its std:
+    1 and 0 when the scale is not estimated (``estimating_odom_scale``).
     """
 
     t_ns: int

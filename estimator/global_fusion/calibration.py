@@ -43,9 +43,9 @@ def lever_key(epoch: int) -> int:
     return gtsam.symbol("l", epoch)
 
 
-def scale_key(piece: int) -> int:
-    """gtsam key of the odometry scale error of odometry piece ``piece``."""
-    return gtsam.symbol("s", piece)
+def scale_key(n: int) -> int:
+    """gtsam key of the ``n``-th odometry-scale variable (one per epoch of each odometry piece)."""
+    return gtsam.symbol("s", n)
 
 
 class OnlineCalibration:

@@ -575,11 +575,11 @@ class GlobalEstimator:
 
     def _add_between(self, i: int, j: int) -> None:
         a, b = self._kfs[i], self._kfs[j]
+        T_i_j, cov = relative_T(a.T_odom_body, b.T_odom_body), self._between_cov(i, j)
         if self._scale_in_graph:  # with the piece's odometry scale error (calibration.estimate_odom_scale)
-            self._calib.add_between(i, j, a.piece, seconds(b.t_ns), relative_T(a.T_odom_body, b.T_odom_body),
-                                    self._between_cov(i, j))
-            return
-        self._graph.add_between(i, j, relative_T(a.T_odom_body, b.T_odom_body), self._between_cov(i, j))
+            self._calib.add_between(i, j, a.piece, seconds(b.t_ns), T_i_j, cov)
+        else:
+            self._graph.add_between(i, j, T_i_j, cov)
 
     def _flush_and_solve(self, t_ns: int) -> None:
         if self._calib is not None:
