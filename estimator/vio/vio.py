@@ -169,6 +169,13 @@ class GravityPrior(NamedTuple):
     ref_sigma_mps2: float  # the reference's own sigma (stage 1's noise part)
 
 
+def _first_sentence(text: str, limit: int = 160) -> str:
+    """The first sentence of an exception text (gtsam's go on with general advice)."""
+    flat = " ".join(text.split())
+    end = flat.find(". ")
+    return (flat[: end + 1] if 0 <= end < limit else flat[:limit])
+
+
 class VioEstimator:
     """Monocular VIO over a camera and an IMU (see module docstring).
 
@@ -637,7 +644,7 @@ class VioEstimator:
         except RuntimeError as exc:
             # The smoother is inconsistent after an exception: rebuild it, warm, from the
             # prediction and the landmarks it had (same segment); if that fails too, reset.
-            msg = f"solver error: {type(exc).__name__}: {' '.join(str(exc).split())[:160]}"
+            msg = f"solver error: {type(exc).__name__}: {_first_sentence(str(exc))}"
             log.warning("%s; restarting the smoother", msg)
             try:
                 win = self._restart_window(tracked, latest, pred, win)
