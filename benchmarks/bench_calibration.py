@@ -2,6 +2,7 @@
 
     python benchmarks/bench_calibration.py --seeds 1 2 3
     python benchmarks/bench_calibration.py --seeds 1 --comma /work/data_converted/comma2k19_example1.mcap --plot cal.png
+    python benchmarks/bench_calibration.py --seeds 1 2 3 --scenario tiny --duration 150 --no-faults   # turns, few speed changes
 
 Simulator part: for each seed, two ``urban_loop`` logs (``gvio simulate --no-images``, cached in
 ``--cache``): one with a GNSS latency (``gnss.latency_s``) and an error in the written lever arm
@@ -39,13 +40,13 @@ from app.run import load_streams, reexpress_enu  # noqa: E402
 from estimator.pipeline import refuse  # noqa: E402
 
 
-def cached_log(cache: Path, name: str, sim_sets: list[str], seed: int, scenario: str) -> tuple:
+def cached_log(cache: Path, name: str, sim_sets: list[str], seed: int, scenario: str, sim_args: list[str] = ()) -> tuple:
     cache.mkdir(parents=True, exist_ok=True)
     log = cache / f"{name}.mcap"
     if not log.exists():
         tmp = log.with_name(f"{name}_partial.mcap")
         cmd = [sys.executable, "-m", "app.cli", "simulate", "--scenario", scenario, "--seed", str(seed), "--no-images",
-               "--no-progress", "--out", str(tmp)]
+               "--no-progress", "--out", str(tmp)] + list(sim_args)
         for s in sim_sets:
             cmd += ["--set", s]
         subprocess.run(cmd, check=True)
@@ -152,6 +153,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3], help="simulator seeds (none: comma2k19 only)")
     ap.add_argument("--scenario", default="urban_loop")
+    ap.add_argument("--duration", type=float, default=None, help="drive length (s; gvio simulate --duration: more laps)")
+    ap.add_argument("--no-faults", action="store_true", help="without the scenario's scripted faults (gvio simulate --no-faults)")
     ap.add_argument("--latency", type=float, default=0.15, help="simulated GNSS latency t_d (s)")
     ap.add_argument("--lever-error", type=float, nargs=3, default=[0.4, -0.3, 0.0], help="error in the written lever arm (m)")
     ap.add_argument("--at", type=float, default=60.0, help="report the estimates this long after the first one (s)")
@@ -168,15 +171,17 @@ def main() -> int:
     if a.rough_priors:
         on = ["global_fusion.calibration.time_offset_prior_sigma_s=0.2", "global_fusion.calibration.lever_arm_prior_sigma_m=0.5"] + on
     err_sets = [f"gnss.latency_s={a.latency}", "gnss.lever_arm_error_m=[" + ",".join(str(v) for v in a.lever_error) + "]"]
-    print(f"simulator {a.scenario}: latency {a.latency * 1e3:.0f} ms, written lever arm error {a.lever_error} m "
+    sim_args = (["--duration", str(a.duration)] if a.duration else []) + (["--no-faults"] if a.no_faults else [])
+    print(f"simulator {a.scenario} {' '.join(sim_args)}: latency {a.latency * 1e3:.0f} ms, written lever arm error {a.lever_error} m "
           f"(|{np.linalg.norm(a.lever_error):.2f}| m); calibrated runs: {' '.join(on) or 'defaults'}")
     hdr = ("seed", "td@60 ms", "dtd@60", "dL@60 m", "td end", "dtd end", "dL end", "std td", "RMSE on", "RMSE off",
            "RMSE perf", "ratio", "sm on", "sm perf", "t on s", "t off s")
     print(" ".join(f"{h:>9}" for h in hdr))
     rows, plots = [], []
+    name = a.scenario + (f"_d{a.duration:g}" if a.duration else "") + ("_nofaults" if a.no_faults else "")
     for seed in a.seeds:
-        lat = cached_log(cache, f"{a.scenario}_{seed}_lat{int(a.latency * 1e3)}", err_sets, seed, a.scenario)
-        perf = cached_log(cache, f"{a.scenario}_{seed}_perfect", [], seed, a.scenario)
+        lat = cached_log(cache, f"{name}_{seed}_lat{int(a.latency * 1e3)}", err_sets, seed, a.scenario, sim_args)
+        perf = cached_log(cache, f"{name}_{seed}_perfect", [], seed, a.scenario, sim_args)
         r_on, c_on, s_on, w_on = fuse(lat, on)
         _r_off, c_off, _s_off, w_off = fuse(lat, OFF)
         _r_pf, c_pf, s_pf, _w = fuse(perf, OFF)
