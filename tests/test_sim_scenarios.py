@@ -73,7 +73,7 @@ def test_tiny_has_what_unit_tests_need():
 
 
 def test_unknown_scenario_lists_valid_ones():
-    with pytest.raises(UserError, match="valid scenarios: long_drive, sample, tiny, urban_canyon, urban_loop"):
+    with pytest.raises(UserError, match="valid scenarios: calibration_loop, long_drive, sample, tiny, urban_canyon, urban_loop"):
         get_scenario("carla")
 
 
@@ -87,3 +87,19 @@ def test_duration_override_adds_laps_or_truncates():
     assert all(f.t_end_s <= 100.0 for f in cut.faults)
     none = build_drive(s, make_sim_config(s.config), 0, with_faults=False)
     assert none.faults == []
+
+
+def test_calibration_loop_turns_and_changes_speed_in_every_minute():
+    """What the online time-offset (speed changes) and lever-arm (turns) estimates need."""
+    d = _drive("calibration_loop")
+    assert not d.faults
+    t = np.arange(0.0, d.duration_s, 0.1)
+    st = d.trajectory.state(t)
+    v = np.linalg.norm(np.diff(st.p_world_m, axis=0), axis=1) / 0.1
+    heading = np.unwrap(np.arctan2(np.diff(st.p_world_m[:, 1]), np.diff(st.p_world_m[:, 0])))
+    moving = v > 1.0
+    for t0 in (5.0, 65.0):  # each minute after the initial standstill
+        w = (t[1:] >= t0) & (t[1:] < t0 + 60.0)
+        assert v[w].max() > 7.0 and v[w].min() < 0.5  # a stop and cruising
+        h = heading[w & moving]
+        assert abs(h[-1] - h[0]) > np.radians(4 * 90 - 20)  # at least four 90 deg turns

@@ -160,6 +160,18 @@ SCENARIOS: dict[str, Scenario] = {
             },
         ),
         Scenario(
+            name="calibration_loop",
+            description="Laps of one 40 m block with a stop on two of its four sides (~150 s): turns and speed "
+                        "changes in every minute, which the online GNSS time-offset and lever-arm estimates feed on",
+            layout=TINY,
+            nodes=((0, 0), (1, 0), (1, 1), (0, 1)),
+            laps=None,
+            duration_s=150.0,
+            start_offset_m=12.0,
+            stops_per_lap=(Stop(1, 0.5, 4.0), Stop(3, 0.5, 4.0)),
+            config={"vehicle": {"v_cruise_mps": 10.0, "turn_length_m": 20.0}},
+        ),
+        Scenario(
             name="sample",
             description="The bundled sample: 30 s Carla-like drive at 800x600 (grey JPEG q60) with an outage, a "
                         "multipath episode and a camera blackout with an odometry reset",
