@@ -172,7 +172,7 @@ def main() -> int:
         on = ["global_fusion.calibration.time_offset_prior_sigma_s=0.2", "global_fusion.calibration.lever_arm_prior_sigma_m=0.5"] + on
     err_sets = [f"gnss.latency_s={a.latency}", "gnss.lever_arm_error_m=[" + ",".join(str(v) for v in a.lever_error) + "]"]
     sim_args = (["--duration", str(a.duration)] if a.duration else []) + (["--no-faults"] if a.no_faults else [])
-    print(f"simulator {a.scenario} {' '.join(sim_args)}: latency {a.latency * 1e3:.0f} ms, written lever arm error {a.lever_error} m "
+    print(f"simulator {' '.join([a.scenario] + sim_args)}: latency {a.latency * 1e3:.0f} ms, written lever arm error {a.lever_error} m "
           f"(|{np.linalg.norm(a.lever_error):.2f}| m); calibrated runs: {' '.join(on) or 'defaults'}")
     hdr = ("seed", "td@60 ms", "dtd@60", "dL@60 m", "td end", "dtd end", "dL end", "std td", "RMSE on", "RMSE off",
            "RMSE perf", "ratio", "sm on", "sm perf", "t on s", "t off s")

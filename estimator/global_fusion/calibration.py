@@ -89,27 +89,38 @@ class OnlineCalibration:
         alive = prev >= 0 and self._keys_alive()
         self.epoch += 1
         self._epoch_t_s = t_s
-        g = self._graph
         if self.est_offset:
-            k = offset_key(self.epoch)
-            g.add_vector(k, t_s, np.array([self.time_offset_s]), np.array([self.time_offset_sigma_s]))
-            if alive:
-                s = max(c.time_offset_random_walk_s_per_rts * math.sqrt(max(t_s - prev_t, 0.0)), 1e-6)
-                g.add_factor(gtsam.BetweenFactorVector(offset_key(prev), k, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, s)))
-            else:  # first epoch (or the chain was lost): the prior, or the current estimate and its std
-                mean = c.time_offset_prior_s if prev < 0 else self.time_offset_s
-                sig = c.time_offset_prior_sigma_s if prev < 0 else max(self.time_offset_sigma_s, 1e-4)
-                g.add_factor(gtsam.PriorFactorVector(k, np.array([mean]), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
+            # first epoch (or the chain was lost): the prior, or the current estimate and its std
+            mean = c.time_offset_prior_s if prev < 0 else self.time_offset_s
+            sig = c.time_offset_prior_sigma_s if prev < 0 else max(self.time_offset_sigma_s, 1e-4)
+            self._add_epoch_key(offset_key(self.epoch), t_s, np.array([self.time_offset_s]),
+                                np.array([self.time_offset_sigma_s]), offset_key(prev) if alive else None,
+                                t_s - prev_t, c.time_offset_random_walk_s_per_rts,
+                                np.array([mean]), gtsam.noiseModel.Isotropic.Sigma(1, sig))
         if self.est_lever:
-            k = lever_key(self.epoch)
-            g.add_vector(k, t_s, self.lever_arm_m, self.lever_arm_sigma_m)
-            if alive:
-                s = max(c.lever_arm_random_walk_m_per_rts * math.sqrt(max(t_s - prev_t, 0.0)), 1e-6)
-                g.add_factor(gtsam.BetweenFactorVector(lever_key(prev), k, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, s)))
-            else:
-                mean = self.lever_configured_m if prev < 0 else self.lever_arm_m
-                sig = self._lever_prior_sigma() if prev < 0 else np.maximum(self.lever_arm_sigma_m, 1e-4)
-                g.add_factor(gtsam.PriorFactorVector(k, mean, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            mean = self.lever_configured_m if prev < 0 else self.lever_arm_m
+            sig = self._lever_prior_sigma() if prev < 0 else np.maximum(self.lever_arm_sigma_m, 1e-4)
+            self._add_epoch_key(lever_key(self.epoch), t_s, self.lever_arm_m, self.lever_arm_sigma_m,
+                                lever_key(prev) if alive else None, t_s - prev_t, c.lever_arm_random_walk_m_per_rts,
+                                mean, gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+    def _add_epoch_key(self, k: int, t_s: float, value: np.ndarray, sigma: np.ndarray, prev_k: int | None,
+                       dt_s: float, random_walk_per_rts: float, prior_mean: np.ndarray,
+                       prior_noise: gtsam.noiseModel.Base) -> None:
+        """A new epoch's vector key ``k`` (estimate ``value``, std ``sigma``), tied to the previous
+        epoch's ``prev_k`` by a random walk over ``dt_s``, or, without one, under the prior."""
+        g = self._graph
+        g.add_vector(k, t_s, value, sigma)
+        if prev_k is not None:
+            n = np.asarray(value).size
+            s = max(random_walk_per_rts * math.sqrt(max(dt_s, 0.0)), 1e-6)
+            g.add_factor(gtsam.BetweenFactorVector(prev_k, k, np.zeros(n), gtsam.noiseModel.Isotropic.Sigma(n, s)))
+        else:
+            g.add_factor(gtsam.PriorFactorVector(k, prior_mean, prior_noise))
+
+    def _scale_key(self) -> int | None:
+        """The newest odometry-scale key (None before the first)."""
+        return scale_key(self._scale_n) if self._scale_n >= 0 else None
 
     def _current_keys(self) -> list[int]:
         keys = [offset_key(self.epoch)] if self.est_offset else []
@@ -155,7 +166,7 @@ class OnlineCalibration:
         """
         c = self.config
         g = self._graph
-        k = scale_key(self._scale_n) if self._scale_n >= 0 else None
+        k = self._scale_key()
         alive = k is not None and g.has_vector(k)
         new_piece = piece != self._scale_piece
         if new_piece or not alive or t_s - self._scale_t_s >= c.epoch_s:
@@ -166,13 +177,11 @@ class OnlineCalibration:
             if new_piece:
                 self._scale_piece = piece
                 self.odom_scale_error, self.odom_scale_sigma = 0.0, c.odom_scale_prior_sigma
-            g.add_vector(k, t_s, np.array([self.odom_scale_error]), np.array([self.odom_scale_sigma]))
-            if alive and not new_piece:  # the next epoch of the same piece: the random walk
-                sig = max(c.odom_scale_random_walk_per_rts * math.sqrt(max(t_s - prev_t, 0.0)), 1e-6)
-                g.add_factor(gtsam.BetweenFactorVector(prev, k, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, sig)))
-            else:
-                g.add_factor(gtsam.PriorFactorVector(k, np.array([self.odom_scale_error]),
-                                                     gtsam.noiseModel.Isotropic.Sigma(1, max(self.odom_scale_sigma, 1e-4))))
+            # the next epoch of the same piece: the random walk; else the prior
+            self._add_epoch_key(k, t_s, np.array([self.odom_scale_error]), np.array([self.odom_scale_sigma]),
+                                prev if alive and not new_piece else None, t_s - prev_t,
+                                c.odom_scale_random_walk_per_rts, np.array([self.odom_scale_error]),
+                                gtsam.noiseModel.Isotropic.Sigma(1, max(self.odom_scale_sigma, 1e-4)))
         else:
             g.touch_vector(k, t_s)
         g.add_factor(scaled_between_factor(key_of(i), key_of(j), k, T_i_j, gaussian(cov)))
@@ -203,7 +212,7 @@ class OnlineCalibration:
             if g.has_vector(k):
                 self.lever_arm_m = np.asarray(g.vector_estimate(k), dtype=float).copy()
                 keys.append(k)
-        k_s = scale_key(self._scale_n) if self._scale_n >= 0 else None
+        k_s = self._scale_key()
         if k_s is not None and g.has_vector(k_s):
             self.odom_scale_error = float(g.vector_estimate(k_s)[0])
             keys.append(k_s)
