@@ -3,12 +3,15 @@
     python benchmarks/bench_calibration.py --seeds 1 2 3
     python benchmarks/bench_calibration.py --seeds 1 --comma /work/data_converted/comma2k19_example1.mcap --plot cal.png
     python benchmarks/bench_calibration.py --seeds 1 2 3 --scenario tiny --duration 150 --no-faults   # turns, few speed changes
+    python benchmarks/bench_calibration.py --seeds 1 2 3 4 5 6 7 8 --scenario calibration_figure8   # the calibration drive
+    python benchmarks/bench_calibration.py --seeds 1 2 --scenario calibration_figure8 --sim-set "gnss.sigma_enu_m=[0.05,0.05,0.1]"
 
 Simulator part: for each seed, two ``urban_loop`` logs (``gvio simulate --no-images``, cached in
 ``--cache``): one with a GNSS latency (``gnss.latency_s``) and an error in the written lever arm
 (``gnss.lever_arm_error_m``), one with perfect calibration. Each is re-fused from its cached
 odometry and fixes (``estimator.pipeline.refuse``), the latency log with the estimation on and
-off. Scored with evo against the ground truth (ENU, no alignment). The estimates are read from
+off. ``--sim-set`` passes simulator overrides to both logs (another receiver, other odometry noise).
+Scored with evo against the ground truth (ENU, no alignment). The estimates are read from
 the estimator's history ``--at`` seconds after the first estimate and at the end, and compared
 with what the simulator recorded in the log's metadata (``gnss_time_offset_s``,
 ``p_body_gnss_true_m``).
@@ -21,6 +24,7 @@ time (first seed of the simulator, and comma2k19 when given).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import pickle
 import subprocess
@@ -155,6 +159,8 @@ def main() -> int:
     ap.add_argument("--scenario", default="urban_loop")
     ap.add_argument("--duration", type=float, default=None, help="drive length (s; gvio simulate --duration: more laps)")
     ap.add_argument("--no-faults", action="store_true", help="without the scenario's scripted faults (gvio simulate --no-faults)")
+    ap.add_argument("--sim-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="simulator override for both logs (gvio simulate --set), e.g. gnss.sigma_enu_m=[0.5,0.5,1.0]")
     ap.add_argument("--latency", type=float, default=0.15, help="simulated GNSS latency t_d (s)")
     ap.add_argument("--lever-error", type=float, nargs=3, default=[0.4, -0.3, 0.0], help="error in the written lever arm (m)")
     ap.add_argument("--at", type=float, default=60.0, help="report the estimates this long after the first one (s)")
@@ -172,6 +178,8 @@ def main() -> int:
         on = ["global_fusion.calibration.time_offset_prior_sigma_s=0.2", "global_fusion.calibration.lever_arm_prior_sigma_m=0.5"] + on
     err_sets = [f"gnss.latency_s={a.latency}", "gnss.lever_arm_error_m=[" + ",".join(str(v) for v in a.lever_error) + "]"]
     sim_args = (["--duration", str(a.duration)] if a.duration else []) + (["--no-faults"] if a.no_faults else [])
+    for kv in a.sim_set:
+        sim_args += ["--set", kv]
     print(f"simulator {' '.join([a.scenario] + sim_args)}: latency {a.latency * 1e3:.0f} ms, written lever arm error {a.lever_error} m "
           f"(|{np.linalg.norm(a.lever_error):.2f}| m); calibrated runs: {' '.join(on) or 'defaults'}")
     hdr = ("seed", "td@60 ms", "dtd@60", "dL@60 m", "td end", "dtd end", "dL end", "std td", "RMSE on", "RMSE off",
@@ -179,6 +187,8 @@ def main() -> int:
     print(" ".join(f"{h:>9}" for h in hdr))
     rows, plots = [], []
     name = a.scenario + (f"_d{a.duration:g}" if a.duration else "") + ("_nofaults" if a.no_faults else "")
+    if a.sim_set:  # a short digest of the overrides keeps the cache apart
+        name += "_" + hashlib.sha1("\n".join(a.sim_set).encode()).hexdigest()[:8]
     for seed in a.seeds:
         lat = cached_log(cache, f"{name}_{seed}_lat{int(a.latency * 1e3)}", err_sets, seed, a.scenario, sim_args)
         perf = cached_log(cache, f"{name}_{seed}_perfect", [], seed, a.scenario, sim_args)
@@ -203,6 +213,9 @@ def main() -> int:
         print(" ".join(f"{v:>9}" if isinstance(v, int) else f"{v:9.3f}" for v in vals))
         print(f"          odometry scale @60 s {e60.odom_scale:.4f} +- {e60.odom_scale_sigma:.4f}, end {eend.odom_scale:.4f}"
               f" +- {eend.odom_scale_sigma:.4f}; true {md_scale(lat[6])}")
+        row["std_td60"] = e60.time_offset_sigma_s
+        print(f"          t_d @60 s {e60.time_offset_s * 1e3:.1f} +- {e60.time_offset_sigma_s * 1e3:.1f} ms "
+              f"(error {d60 / max(e60.time_offset_sigma_s, 1e-12):+.2f} std); true {float(lat[6]['gnss_time_offset_s']) * 1e3:.1f} ms")
         print(f"          lever @60 s {np.round(e60.lever_arm_m, 3)} +- {np.round(e60.lever_arm_sigma_m, 3)}; end "
               f"{np.round(eend.lever_arm_m, 3)} +- {np.round(eend.lever_arm_sigma_m, 3)}; true {json.loads(lat[6]['p_body_gnss_true_m'])}")
         if not plots:
@@ -220,6 +233,18 @@ def main() -> int:
               f"{'PASS' if m['dtd60'] <= 0.010 else 'FAIL'}; at the end {m['dtdend'] * 1e3:.1f} ms")
         print(f"mean |lever arm error| @{a.at:.0f} s {m['dL60']:.3f} m (horizontal {h60:.3f} m; target <= 0.15) "
               f"{'PASS' if m['dL60'] <= 0.15 else 'FAIL'}; at the end {m['dLend']:.3f} m")
+        n = len(rows)
+        ok_td = [abs(r["dtd60"]) <= 0.010 for r in rows]
+        ok_L = [r["dL60"] <= 0.15 for r in rows]
+        z_td = np.array([r["dtd60"] / max(r["std_td60"], 1e-12) for r in rows])
+        z_L = np.array([np.linalg.norm((np.array(r["lever60"][:2]) - np.array(json.loads(lat[6]["p_body_gnss_true_m"])[:2]))
+                                       / np.maximum(np.array(r["lever_std60"][:2]), 1e-12)) for r in rows])
+        print(f"seeds within target @{a.at:.0f} s: t_d {sum(ok_td)} of {n}, lever arm {sum(ok_L)} of {n}, both "
+              f"{sum(x and y for x, y in zip(ok_td, ok_L))} of {n}; reported std @{a.at:.0f} s (mean): t_d "
+              f"{np.mean([r['std_td60'] for r in rows]) * 1e3:.1f} ms, lever x/y "
+              f"{np.mean([r['lever_std60'][0] for r in rows]):.3f} / {np.mean([r['lever_std60'][1] for r in rows]):.3f} m")
+        print(f"errors in reported stds @{a.at:.0f} s (consistent estimates: t_d RMS ~1, lever horizontal RMS ~1.4): "
+              f"t_d RMS {np.sqrt(np.mean(z_td ** 2)):.2f}, lever RMS {np.sqrt(np.mean(z_L ** 2)):.2f}")
         ratio_on = m["rmse_on"] / m["rmse_perfect_on"]
         print(f"causal RMSE: calibrated {m['rmse_on']:.3f} m; the same run on the perfectly calibrated log "
               f"{m['rmse_perfect_on']:.3f} m (ratio {ratio_on:.3f}, target <= 1.10 {'PASS' if ratio_on <= 1.10 else 'FAIL'}); "

@@ -117,6 +117,9 @@ class GlobalFusionConfig(_Section):
     factorization: Literal["CHOLESKY", "QR"] = "QR"
     align_min_distance_m: float = Field(20.0, gt=0)  # travel before the first yaw estimate
     align_min_fixes: int = Field(5, ge=3)
+    # floor on the fix sigma in the initial (re-)alignment fit: the odometry track's drift over
+    # align_min_distance_m and an unknown latency or lever arm, not a precise receiver's few cm, limit it
+    align_min_sigma_m: float = Field(0.5, gt=0)
     gnss_timeout_s: float = Field(2.0, gt=0)  # Psi -> 0 without an accepted fix for this long
     psi_recover_fixes: int = Field(3, ge=1)  # consecutive accepted fixes before Psi -> 1
     max_extrapolation_s: float = Field(0.3, ge=0)  # a fix may lie this far past the last odometry

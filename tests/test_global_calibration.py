@@ -322,3 +322,30 @@ def test_odometry_scale_restarts_with_a_new_odometry_segment():
     after = res.calibration
     assert abs(after.odom_scale - 1.0 / 1.02) < 0.005  # the second piece's own scale
     assert abs(after.time_offset_s - 0.1) < 0.015
+
+
+def from_standstill(t):  # 2 s standing, then 2 m/s^2 up to the city speed
+    return 0.0 if t < 2.0 else min(2.0 * (t - 2.0), city_speed(t))
+
+
+@pytest.mark.parametrize("align_min_sigma_m", [0.5, 1e-3])
+def test_precise_receiver_with_rough_calibration_aligns_and_calibrates(align_min_sigma_m):
+    """RTK-like fixes (3 cm) on a rough calibration, starting from standstill: the initial alignment
+    must not weigh the fixes by their own few cm (the latency times a changing speed and the
+    lever-arm error are decimetres), or it finds too few inliers and nothing is ever fused.
+    1e-3 m is the old behaviour, kept as the control."""
+    odo, fixes, cal, truth = drive(60.0, from_standstill, city_turns, lambda t: 0.15, LEVER_WRITTEN, seed=2, sigma_m=0.03)
+    c = rough_config()
+    c.align_min_sigma_m = align_min_sigma_m
+    res = refuse(c, odo, fixes, cal)
+    if align_min_sigma_m < 0.01:
+        assert not res.poses and res.calibration is None  # the failure this floor fixes
+        return
+    assert sum(d.accepted for d in res.decisions) > 0.95 * len(fixes)
+    est = res.calibration
+    assert abs(est.time_offset_s - 0.15) < 0.01
+    assert np.linalg.norm(est.lever_arm_m[:2] - LEVER_TRUE[:2]) < 0.1
+    o = np.array(pymap3d.geodetic2enu(*res.enu_origin_lla, LAT0, LON0, ALT0))  # the estimator's ENU origin
+    late = [np.linalg.norm(p.T_enu_body[:2, 3] + o[:2] - truth[p.t_ns][:2]) for p in res.poses
+            if p.t_ns in truth and p.t_ns > 40 * NS]
+    assert np.sqrt(np.mean(np.square(late))) < 0.1

@@ -73,7 +73,7 @@ def test_tiny_has_what_unit_tests_need():
 
 
 def test_unknown_scenario_lists_valid_ones():
-    with pytest.raises(UserError, match="valid scenarios: calibration_loop, long_drive, sample, tiny, urban_canyon, urban_loop"):
+    with pytest.raises(UserError, match="valid scenarios: calibration_figure8, calibration_loop, long_drive, sample, tiny, urban_canyon, urban_loop"):
         get_scenario("carla")
 
 
@@ -103,3 +103,22 @@ def test_calibration_loop_turns_and_changes_speed_in_every_minute():
         assert v[w].max() > 7.0 and v[w].min() < 0.5  # a stop and cruising
         h = heading[w & moving]
         assert abs(h[-1] - h[0]) > np.radians(4 * 90 - 20)  # at least four 90 deg turns
+
+
+def test_calibration_figure8_turns_both_ways_and_stops_in_every_minute():
+    """Left and right turns (a lateral lever arm then no longer looks like an odometry scale error,
+    nor an along-track one like a rotation of the track) and 0-13 m/s (the time offset)."""
+    d = _drive("calibration_figure8")
+    assert not d.faults
+    t = np.arange(0.0, d.duration_s, 0.1)
+    st = d.trajectory.state(t)
+    v = np.linalg.norm(st.v_world_mps[:, :2], axis=1)
+    dyaw = np.diff(np.unwrap(st.euler_zyx_rad[:, 0]))
+    for t0 in (5.0, 65.0):  # each minute after the initial standstill
+        w = (t[1:] >= t0) & (t[1:] < t0 + 60.0)
+        assert v[1:][w].max() > 12.0 and v[1:][w].min() < 0.1  # a stop and fast driving
+        assert np.sum(np.abs(dyaw[w])) > np.radians(3 * 90 - 10)  # at least three 90 deg turns
+        assert np.sum(dyaw[w][dyaw[w] > 0]) > np.radians(80) and -np.sum(dyaw[w][dyaw[w] < 0]) > np.radians(45)
+    first = t[1:] < 100.0  # the first figure eight: three quarter turns each way
+    assert np.sum(dyaw[first][dyaw[first] > 0]) == pytest.approx(np.radians(270), abs=np.radians(10))
+    assert -np.sum(dyaw[first][dyaw[first] < 0]) == pytest.approx(np.radians(270), abs=np.radians(10))

@@ -56,7 +56,11 @@ CANYON = replace(_CANYON_BASE, zones=(street_zone(_CANYON_BASE, (3, 1), (0, 1), 
 TINY = TownLayout(n_blocks_x=1, n_blocks_y=1, block_size_m=40.0, street_width_m=10.0, pavement_m=2.0,
                   building_height_range_m=(8.0, 20.0))
 
+TINY_2X2 = replace(TINY, n_blocks_x=2, n_blocks_y=2)
+
 LOOP_NODES = ((0, 0), (4, 0), (4, 2), (2, 2), (2, 3), (0, 3))
+# A figure eight through a 2 x 2 grid: left, right, right, right, left, left (it crosses itself at (1, 1)).
+FIGURE_EIGHT_NODES = ((0, 0), (1, 0), (1, 2), (2, 2), (2, 1), (0, 1))
 
 
 def _long_drive_faults(duration_s: float = 3600.0) -> tuple[FaultSpec, ...]:
@@ -170,6 +174,19 @@ SCENARIOS: dict[str, Scenario] = {
             start_offset_m=12.0,
             stops_per_lap=(Stop(1, 0.5, 4.0), Stop(3, 0.5, 4.0)),
             config={"vehicle": {"v_cruise_mps": 10.0, "turn_length_m": 20.0}},
+        ),
+        Scenario(
+            name="calibration_figure8",
+            description="Figure eights through a 2 x 2 grid of 40 m blocks with a stop on every leg (~150 s): left "
+                        "and right turns and 0-14 m/s, the calibration drive for the GNSS lever arm and time offset",
+            layout=TINY_2X2,
+            nodes=FIGURE_EIGHT_NODES,
+            laps=None,
+            duration_s=150.0,
+            start_offset_m=12.0,
+            stops_per_lap=tuple(Stop(i, 0.6, 4.0) for i in range(len(FIGURE_EIGHT_NODES))),
+            config={"vehicle": {"v_cruise_mps": 14.0, "speed_variation": 0.0, "a_accel_mps2": 3.0,
+                                "a_brake_mps2": 4.0, "turn_length_m": 20.0}},
         ),
         Scenario(
             name="sample",

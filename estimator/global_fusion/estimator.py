@@ -540,13 +540,16 @@ class GlobalEstimator:
 
         From the source's covariance when it has one (``odom_covariance``), plus the per-metre
         terms ``odom_sigma_*_per_m`` for what sources do not report (scale error); otherwise the
-        configured floors plus the per-metre terms.
+        configured floors plus the per-metre terms. While the odometry scale is a state of the
+        graph (``calibration.estimate_odom_scale``) the translation per-metre term is left out of
+        the source's covariance: it stood for that scale error, and counted twice it let the track
+        bend to the fixes (with 3 cm fixes it doubled the time-offset and lever-arm stds).
         """
         a, b = self._kfs[i], self._kfs[j]
         rel = relative_T(a.T_odom_body, b.T_odom_body)
         c = self.config
         dist = float(np.linalg.norm(rel[:3, 3]))
-        st_m = c.odom_sigma_translation_per_m * dist
+        st_m = 0.0 if self._scale_in_graph else c.odom_sigma_translation_per_m * dist
         sr_m = c.odom_sigma_rotation_rad_per_m * dist
         ft, fr = c.odom_min_sigma_translation_m, c.odom_min_sigma_rotation_rad
         extra = np.diag([sr_m * sr_m + fr * fr] * 3 + [st_m * st_m + ft * ft] * 3)
@@ -569,7 +572,7 @@ class GlobalEstimator:
             d = 0.5 * (d + d.T)
             if is_pd(d):
                 return d + extra
-        st = math.hypot(c.odom_sigma_translation_m, st_m)
+        st = math.hypot(c.odom_sigma_translation_m, c.odom_sigma_translation_per_m * dist)
         sr = math.hypot(c.odom_sigma_rotation_rad, sr_m)
         return np.diag([sr * sr] * 3 + [st * st] * 3)
 
@@ -733,8 +736,12 @@ class GlobalEstimator:
         return float(np.max(np.linalg.norm(p_odom[:, :2] - p_odom[0, :2], axis=1)))
 
     def _fit_track(self, p_odom: np.ndarray, p_enu: list, sigma_m: list, R_level_odom: np.ndarray | None):
-        """Robust odometry -> ENU fit of a GNSS track (``fit_alignment``); None when too few inliers."""
-        fit = fit_alignment(p_odom, np.array(p_enu), np.array(sigma_m), R_level_odom)
+        """Robust odometry -> ENU fit of a GNSS track (``fit_alignment``); None when too few inliers.
+        Each fix counts with at least ``align_min_sigma_m``: with a precise receiver (RTK, a few cm)
+        the odometry's drift and the calibration's error are the larger part of the residual, and
+        fixes weighted by their own sigma alone were nearly all outliers (no alignment, ever)."""
+        sig = np.maximum(np.array(sigma_m, dtype=float), self.config.align_min_sigma_m)
+        fit = fit_alignment(p_odom, np.array(p_enu), sig, R_level_odom)
         if fit.inliers.sum() < self.config.align_min_fixes or fit.inliers.mean() < 0.6:
             return None
         return fit
