@@ -178,7 +178,7 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario(
             name="calibration_figure8",
             description="Figure eights through a 2 x 2 grid of 40 m blocks with a stop on every leg (~150 s): left "
-                        "and right turns and 0-14 m/s, the calibration drive for the GNSS lever arm and time offset",
+                        "and right turns and 0-13 m/s, the calibration drive for the GNSS lever arm and time offset",
             layout=TINY_2X2,
             nodes=FIGURE_EIGHT_NODES,
             laps=None,
