@@ -203,7 +203,7 @@ def main() -> int:
         row = dict(seed=seed, td60=e60.time_offset_s, dtd60=d60, dL60=L60, tdend=eend.time_offset_s, dtdend=dend,
                    dLend=Lend, std_td=eend.time_offset_sigma_s, rmse_on=c_on["rmse_m"], rmse_off=c_off["rmse_m"],
                    rmse_perfect=c_pf["rmse_m"], rmse_perfect_on=c_pn["rmse_m"], smooth_perfect_on=s_pn["rmse_m"], smooth_on=s_on["rmse_m"], smooth_perfect=s_pf["rmse_m"], wall_on=w_on,
-                   wall_off=w_off, h_on=c_on["horizontal_rmse_m"], h_off=c_off["horizontal_rmse_m"],
+                   wall_off=w_off, h_on=c_on["horizontal_rmse_m"], h_off=c_off["horizontal_rmse_m"], std_td60=e60.time_offset_sigma_s,
                    h_perfect=c_pf["horizontal_rmse_m"], lever_end=eend.lever_arm_m.tolist(), lever_std_end=eend.lever_arm_sigma_m.tolist(),
                    lever60=e60.lever_arm_m.tolist(), lever_std60=e60.lever_arm_sigma_m.tolist())
         rows.append(row)
@@ -213,7 +213,6 @@ def main() -> int:
         print(" ".join(f"{v:>9}" if isinstance(v, int) else f"{v:9.3f}" for v in vals))
         print(f"          odometry scale @60 s {e60.odom_scale:.4f} +- {e60.odom_scale_sigma:.4f}, end {eend.odom_scale:.4f}"
               f" +- {eend.odom_scale_sigma:.4f}; true {md_scale(lat[6])}")
-        row["std_td60"] = e60.time_offset_sigma_s
         print(f"          t_d @60 s {e60.time_offset_s * 1e3:.1f} +- {e60.time_offset_sigma_s * 1e3:.1f} ms "
               f"(error {d60 / max(e60.time_offset_sigma_s, 1e-12):+.2f} std); true {float(lat[6]['gnss_time_offset_s']) * 1e3:.1f} ms")
         print(f"          lever @60 s {np.round(e60.lever_arm_m, 3)} +- {np.round(e60.lever_arm_sigma_m, 3)}; end "
@@ -227,8 +226,9 @@ def main() -> int:
              for k in ("dtd60", "dL60", "dtdend", "dLend", "rmse_on", "rmse_off", "rmse_perfect", "smooth_on", "smooth_perfect",
                        "rmse_perfect_on", "smooth_perfect_on")}
         ratio = m["rmse_on"] / m["rmse_perfect"]
-        h60 = float(np.mean([np.linalg.norm(np.array(r["lever60"][:2]) - np.array(json.loads(lat[6]["p_body_gnss_true_m"])[:2]))
-                             for r in rows]))
+        L_true_h = np.array(json.loads(lat[6]["p_body_gnss_true_m"])[:2])
+        dL60_h = [np.array(r["lever60"][:2]) - L_true_h for r in rows]  # horizontal lever-arm error per seed
+        h60 = float(np.mean([np.linalg.norm(d) for d in dL60_h]))
         print(f"mean |t_d error| @{a.at:.0f} s {m['dtd60'] * 1e3:.1f} ms (target <= 10) "
               f"{'PASS' if m['dtd60'] <= 0.010 else 'FAIL'}; at the end {m['dtdend'] * 1e3:.1f} ms")
         print(f"mean |lever arm error| @{a.at:.0f} s {m['dL60']:.3f} m (horizontal {h60:.3f} m; target <= 0.15) "
@@ -237,8 +237,7 @@ def main() -> int:
         ok_td = [abs(r["dtd60"]) <= 0.010 for r in rows]
         ok_L = [r["dL60"] <= 0.15 for r in rows]
         z_td = np.array([r["dtd60"] / max(r["std_td60"], 1e-12) for r in rows])
-        z_L = np.array([np.linalg.norm((np.array(r["lever60"][:2]) - np.array(json.loads(lat[6]["p_body_gnss_true_m"])[:2]))
-                                       / np.maximum(np.array(r["lever_std60"][:2]), 1e-12)) for r in rows])
+        z_L = np.array([np.linalg.norm(d / np.maximum(np.array(r["lever_std60"][:2]), 1e-12)) for d, r in zip(dL60_h, rows)])
         print(f"seeds within target @{a.at:.0f} s: t_d {sum(ok_td)} of {n}, lever arm {sum(ok_L)} of {n}, both "
               f"{sum(x and y for x, y in zip(ok_td, ok_L))} of {n}; reported std @{a.at:.0f} s (mean): t_d "
               f"{np.mean([r['std_td60'] for r in rows]) * 1e3:.1f} ms, lever x/y "

@@ -549,10 +549,11 @@ class GlobalEstimator:
         rel = relative_T(a.T_odom_body, b.T_odom_body)
         c = self.config
         dist = float(np.linalg.norm(rel[:3, 3]))
-        st_m = 0.0 if self._scale_in_graph else c.odom_sigma_translation_per_m * dist
+        st_m = c.odom_sigma_translation_per_m * dist
         sr_m = c.odom_sigma_rotation_rad_per_m * dist
         ft, fr = c.odom_min_sigma_translation_m, c.odom_min_sigma_rotation_rad
-        extra = np.diag([sr_m * sr_m + fr * fr] * 3 + [st_m * st_m + ft * ft] * 3)
+        st_src = 0.0 if self._scale_in_graph else st_m  # on a source covariance
+        extra = np.diag([sr_m * sr_m + fr * fr] * 3 + [st_src * st_src + ft * ft] * 3)
         mode = c.odom_covariance
         if mode in ("auto", "absolute") and a.cov_ros is not None and b.cov_ros is not None:
             # a growing (dead-reckoning) covariance: the increment's covariance is the difference,
@@ -572,7 +573,7 @@ class GlobalEstimator:
             d = 0.5 * (d + d.T)
             if is_pd(d):
                 return d + extra
-        st = math.hypot(c.odom_sigma_translation_m, c.odom_sigma_translation_per_m * dist)
+        st = math.hypot(c.odom_sigma_translation_m, st_m)
         sr = math.hypot(c.odom_sigma_rotation_rad, sr_m)
         return np.diag([sr * sr] * 3 + [st * st] * 3)
 
