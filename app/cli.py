@@ -1,4 +1,5 @@
 """``gvio`` command line: one sub-command per module, each exposing ``add_arguments`` and ``main``."""
+
 from __future__ import annotations
 
 import argparse
@@ -8,14 +9,20 @@ import sys
 
 #: sub-command -> module implementing it (``HELP``, ``add_arguments(parser)``, ``main(args) -> int``)
 COMMANDS: dict[str, str] = {
-    "simulate": "app.sim.cli",
-    "info": "app.info",
-    "import": "app.importer",
-    "run": "app.run",
-    "eval": "app.evaluate",
-    "serve": "app.viewer.serve",
-    "bench": "app.bench",
+    "simulate": "gvio.app.sim.cli",
+    "info": "gvio.app.info",
+    "import": "gvio.app.importer",
+    "run": "gvio.app.run",
+    "eval": "gvio.app.evaluate",
+    "serve": "gvio.app.viewer.serve",
 }
+
+
+def _version_string() -> str:
+    import gvio
+
+    sha = gvio.commit()
+    return f"gvio {gvio.__version__}" + (f" (commit {sha})" if sha else "")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Camera + IMU + GNSS localisation for land vehicles: simulate, inspect, run, evaluate, serve.",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--version", action="version", version=_version_string())
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in COMMANDS.items():
         try:
@@ -48,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_module", None):
         parser.print_help()
         return 2
-    from app.errors import UserError
+    from gvio.app.errors import UserError
 
     try:
         return int(args._module.main(args) or 0)

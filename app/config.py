@@ -3,6 +3,7 @@
 Defaults live in the pydantic models; a YAML file overrides them, then ``--set a.b=value``
 flags override that. ``save_config`` writes the effective tree next to every result.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,10 +12,8 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from estimator.config import EstimatorConfig
-
-
-from app.errors import UserError
+from gvio.app.errors import UserError
+from gvio.estimator.config import EstimatorConfig
 
 
 class ConfigError(UserError):

@@ -1,11 +1,12 @@
 """``gvio eval DIR...``: the paper's Table 1 and Table 2 layout for one or more ``gvio run`` outputs."""
+
 from __future__ import annotations
 
 import argparse
 import json
 from pathlib import Path
 
-from app.errors import UserError
+from gvio.app.errors import UserError
 
 HELP = "print the paper's Table 1 / Table 2 for one or more gvio run output directories"
 
@@ -40,17 +41,41 @@ def tables(runs: list[tuple[str, dict]]) -> tuple[list[list[str]], list[list[str
         g = m.get("ape_global") or {}
         gs = m.get("ape_global_smoothed") or {}
         ttfp = m.get("time_to_first_global_pose_s")
-        t1.append([f"{name} relative", _f((loc.get("se3") or {}).get("rmse_m")), "NA",
-                   _f(loc.get("scale_error_pct"), "{:.2f}%")])
-        t1.append([f"{name} absolute", _f(g.get("rmse_m")), _f(ttfp * 1e3 if ttfp is not None else None, "{:.1f}"), "NA"])
+        t1.append(
+            [
+                f"{name} relative",
+                _f((loc.get("se3") or {}).get("rmse_m")),
+                "NA",
+                _f(loc.get("scale_error_pct"), "{:.2f}%"),
+            ]
+        )
+        t1.append(
+            [f"{name} absolute", _f(g.get("rmse_m")), _f(ttfp * 1e3 if ttfp is not None else None, "{:.1f}"), "NA"]
+        )
         t1.append([f"{name} absolute (smoothed)", _f(gs.get("rmse_m")), "NA", "NA"])
         if not truth_done and "ground_truth" in m.get("length_m", {}):
-            t2.append(["truth_traj", _f(m.get("ground_truth_duration_s"), "{:.2f}"), _f(m["length_m"]["ground_truth"], "{:.2f}"),
-                       "NA", "NA", "NA"])
+            t2.append(
+                [
+                    "truth_traj",
+                    _f(m.get("ground_truth_duration_s"), "{:.2f}"),
+                    _f(m["length_m"]["ground_truth"], "{:.2f}"),
+                    "NA",
+                    "NA",
+                    "NA",
+                ]
+            )
             truth_done = True
         rate = m.get("gnss_available_rate_pct")
-        t2.append([f"{name} ({m.get('fusion')})", _f(m.get("duration_s"), "{:.2f}"), _f(m["length_m"].get("global"), "{:.2f}"),
-                   str(m.get("vio_collapses_detected", "NA")), _f(rate, "{:.2f}"), _f(g.get("rmse_m"))])
+        t2.append(
+            [
+                f"{name} ({m.get('fusion')})",
+                _f(m.get("duration_s"), "{:.2f}"),
+                _f(m["length_m"].get("global"), "{:.2f}"),
+                str(m.get("vio_collapses_detected", "NA")),
+                _f(rate, "{:.2f}"),
+                _f(g.get("rmse_m")),
+            ]
+        )
     return t1, t2
 
 
@@ -78,23 +103,52 @@ def main(args: argparse.Namespace) -> int:
 
 def calibration_table(runs: list[tuple[str, dict]]) -> list[list[str]]:
     """Rows of the online calibration: time offset (ms) and lever arm (m) with std, truth when known."""
-    t = [["", "Time offset (ms)", "Lever arm x y z (m)", "Lever arm std (m)", "Odometry scale", "Truth offset (ms)",
-          "Lever arm error (m)"]]
+    t = [
+        [
+            "",
+            "Time offset (ms)",
+            "Lever arm x y z (m)",
+            "Lever arm std (m)",
+            "Odometry scale",
+            "Truth offset (ms)",
+            "Lever arm error (m)",
+        ]
+    ]
     for name, m in runs:
         c = m.get("gnss_calibration")
         if not c:
             continue
         td, sd = c.get("time_offset_s"), c.get("time_offset_sigma_s")
-        off = "not estimated" if not c.get("estimating_time_offset") else (
-            f"{_f(td * 1e3 if td is not None else None, '{:.1f}')} +- {_f(sd * 1e3 if sd is not None else None, '{:.1f}')}"
-            + ("" if c.get("time_offset_trusted") else " *"))
+        off = (
+            "not estimated"
+            if not c.get("estimating_time_offset")
+            else (
+                f"{_f(td * 1e3 if td is not None else None, '{:.1f}')} +- {_f(sd * 1e3 if sd is not None else None, '{:.1f}')}"
+                + ("" if c.get("time_offset_trusted") else " *")
+            )
+        )
         L = c.get("lever_arm_m") or [None] * 3
         sl = c.get("lever_arm_sigma_m") or [None] * 3
-        lev = "not estimated" if not c.get("estimating_lever_arm") else (
-            " ".join(_f(v) for v in L) + ("" if c.get("lever_arm_trusted") else " *"))
+        lev = (
+            "not estimated"
+            if not c.get("estimating_lever_arm")
+            else (" ".join(_f(v) for v in L) + ("" if c.get("lever_arm_trusted") else " *"))
+        )
         tr = (c.get("truth") or {}).get("time_offset_s")
-        scale = (f"{_f(c.get('odom_scale'), '{:.4f}')} +- {_f(c.get('odom_scale_sigma'), '{:.4f}')}"
-                 if c.get("estimating_odom_scale") else "not estimated")
-        t.append([name, off, lev, " ".join(_f(v) for v in sl), scale, _f(tr * 1e3 if tr is not None else None, "{:.1f}"),
-                  _f(c.get("lever_arm_error_m"))])
+        scale = (
+            f"{_f(c.get('odom_scale'), '{:.4f}')} +- {_f(c.get('odom_scale_sigma'), '{:.4f}')}"
+            if c.get("estimating_odom_scale")
+            else "not estimated"
+        )
+        t.append(
+            [
+                name,
+                off,
+                lev,
+                " ".join(_f(v) for v in sl),
+                scale,
+                _f(tr * 1e3 if tr is not None else None, "{:.1f}"),
+                _f(c.get("lever_arm_error_m")),
+            ]
+        )
     return t

@@ -2,16 +2,17 @@
 
 ``T`` arguments are 4x4 ``T_enu_body``; times are ``t_ns`` written as seconds of log time.
 """
+
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 import pymap3d
 
-from app.logio.schema import quat_xyzw_from_R
-from estimator.types import GlobalPose, GnssDecision, ModeChange
+from gvio.app.logio.schema import quat_xyzw_from_R
+from gvio.estimator.types import GlobalPose, GnssDecision, ModeChange
 
 
 def _t(t_ns: int) -> str:
@@ -45,8 +46,11 @@ def position_cov_enu(pose: GlobalPose) -> np.ndarray | None:
 LLA_HEADER = "t,lat_deg,lon_deg,alt_m,cov_ee_m2,cov_en_m2,cov_eu_m2,cov_nn_m2,cov_nu_m2,cov_uu_m2"
 
 
-def lla_lines(poses: Sequence[tuple[int, np.ndarray]], covs: Sequence[np.ndarray | None] | None,
-              origin_lla: tuple[float, float, float]) -> list[str]:
+def lla_lines(
+    poses: Sequence[tuple[int, np.ndarray]],
+    covs: Sequence[np.ndarray | None] | None,
+    origin_lla: tuple[float, float, float],
+) -> list[str]:
     """WGS84 rows with the ENU position covariance (empty fields when unknown)."""
     if not poses:
         return [LLA_HEADER]
@@ -56,13 +60,21 @@ def lla_lines(poses: Sequence[tuple[int, np.ndarray]], covs: Sequence[np.ndarray
     rows = [LLA_HEADER]
     for i, (t_ns, _) in enumerate(poses):
         c = covs[i] if covs is not None else None
-        cs = ",".join(f"{c[a, b]:.6g}" for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))) if c is not None else ",,,,,"
+        cs = (
+            ",".join(f"{c[a, b]:.6g}" for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+            if c is not None
+            else ",,,,,"
+        )
         rows.append(f"{_t(t_ns)},{lat[i]:.9f},{lon[i]:.9f},{alt[i]:.4f},{cs}")
     return rows
 
 
-def write_lla_csv(path: str | Path, poses: Sequence[tuple[int, np.ndarray]], covs: Sequence[np.ndarray | None] | None,
-                  origin_lla: tuple[float, float, float]) -> None:
+def write_lla_csv(
+    path: str | Path,
+    poses: Sequence[tuple[int, np.ndarray]],
+    covs: Sequence[np.ndarray | None] | None,
+    origin_lla: tuple[float, float, float],
+) -> None:
     """Write ``t,lat_deg,lon_deg,alt_m`` plus the position covariance."""
     Path(path).write_text("\n".join(lla_lines(poses, covs, origin_lla)) + "\n")
 
@@ -77,7 +89,9 @@ def write_gnss_csv(path: str | Path, decisions: Iterable[GnssDecision]) -> None:
         e, n, u = (f"{v:.4f}" if np.isfinite(v) else "" for v in d.p_enu_m)
         f = lambda v: f"{v:.4f}" if np.isfinite(v) else ""  # noqa: E731
         reason = d.reason.replace('"', "'")
-        rows.append(f'{_t(d.t_ns)},{e},{n},{u},{f(d.sigma_rms_m)},{f(d.chi2_stat)},{f(d.chi2_threshold)},{int(d.accepted)},"{reason}"')
+        rows.append(
+            f'{_t(d.t_ns)},{e},{n},{u},{f(d.sigma_rms_m)},{f(d.chi2_stat)},{f(d.chi2_threshold)},{int(d.accepted)},"{reason}"'
+        )
     Path(path).write_text("\n".join(rows) + "\n")
 
 
@@ -112,8 +126,14 @@ def _json_scalar(v):
     return str(v)
 
 
-def geojson_text(name: str, t_ns: Sequence[int], p_enu_m: np.ndarray, origin_lla: tuple[float, float, float],
-                 points: bool = False, properties: dict[str, Sequence] | None = None) -> str:
+def geojson_text(
+    name: str,
+    t_ns: Sequence[int],
+    p_enu_m: np.ndarray,
+    origin_lla: tuple[float, float, float],
+    points: bool = False,
+    properties: dict[str, Sequence] | None = None,
+) -> str:
     """GeoJSON FeatureCollection (RFC 7946 order: lon, lat, alt).
 
     A trajectory is one ``LineString`` whose properties hold the times (``t``, seconds of log
@@ -127,52 +147,90 @@ def geojson_text(name: str, t_ns: Sequence[int], p_enu_m: np.ndarray, origin_lla
     coords = [[round(float(lo), 9), round(float(la), 9), round(float(al), 4)] for la, lo, al in lla]
     props = {k: list(v) for k, v in (properties or {}).items()}
     if points:
-        feats = [{"type": "Feature", "geometry": {"type": "Point", "coordinates": c},
-                  "properties": {"t": _t(t[i]), "t_ns": t[i], **{k: _json_scalar(v[i]) for k, v in props.items()}}}
-                 for i, c in enumerate(coords)]
+        feats = [
+            {
+                "type": "Feature",
+                "geometry": {"type": "Point", "coordinates": c},
+                "properties": {"t": _t(t[i]), "t_ns": t[i], **{k: _json_scalar(v[i]) for k, v in props.items()}},
+            }
+            for i, c in enumerate(coords)
+        ]
     else:
-        line_props = {"name": name, "t": [_t(x) for x in t], **{k: [_json_scalar(x) for x in v] for k, v in props.items()}}
-        feats = [{"type": "Feature", "geometry": {"type": "LineString", "coordinates": coords}, "properties": line_props}]
+        line_props = {
+            "name": name,
+            "t": [_t(x) for x in t],
+            **{k: [_json_scalar(x) for x in v] for k, v in props.items()},
+        }
+        feats = [
+            {"type": "Feature", "geometry": {"type": "LineString", "coordinates": coords}, "properties": line_props}
+        ]
     return json.dumps({"type": "FeatureCollection", "name": name, "features": feats}, separators=(",", ":"))
 
 
-def kml_text(name: str, t_ns: Sequence[int], p_enu_m: np.ndarray, origin_lla: tuple[float, float, float],
-             points: bool = False, properties: dict[str, Sequence] | None = None) -> str:
+def kml_text(
+    name: str,
+    t_ns: Sequence[int],
+    p_enu_m: np.ndarray,
+    origin_lla: tuple[float, float, float],
+    points: bool = False,
+    properties: dict[str, Sequence] | None = None,
+) -> str:
     """KML 2.2 document: one absolute-altitude ``LineString`` placemark, or (``points``) one
     ``Point`` placemark per pose named by its log time, with ``properties`` as ExtendedData."""
     from xml.sax.saxutils import escape
 
     lla = enu_to_lla(p_enu_m, origin_lla)
     t = [int(x) for x in t_ns]
-    out = ['<?xml version="1.0" encoding="UTF-8"?>', '<kml xmlns="http://www.opengis.net/kml/2.2">',
-           f"<Document><name>{escape(name)}</name>"]
+    out = [
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        '<kml xmlns="http://www.opengis.net/kml/2.2">',
+        f"<Document><name>{escape(name)}</name>",
+    ]
     if points:
         cols = {k: list(v) for k, v in (properties or {}).items()}
         for i, (la, lo, al) in enumerate(lla):
-            data = "".join(f'<Data name="{escape(k)}"><value>{escape(str(_json_scalar(v[i])))}</value></Data>'
-                           for k, v in cols.items())
-            out.append(f"<Placemark><name>{_t(t[i])}</name><ExtendedData>{data}</ExtendedData><Point>"
-                       f"<altitudeMode>absolute</altitudeMode><coordinates>{lo:.9f},{la:.9f},{al:.4f}</coordinates>"
-                       "</Point></Placemark>")
+            data = "".join(
+                f'<Data name="{escape(k)}"><value>{escape(str(_json_scalar(v[i])))}</value></Data>'
+                for k, v in cols.items()
+            )
+            out.append(
+                f"<Placemark><name>{_t(t[i])}</name><ExtendedData>{data}</ExtendedData><Point>"
+                f"<altitudeMode>absolute</altitudeMode><coordinates>{lo:.9f},{la:.9f},{al:.4f}</coordinates>"
+                "</Point></Placemark>"
+            )
     else:
         span = f"log time {_t(t[0])} .. {_t(t[-1])} s" if t else "empty"
         coords = " ".join(f"{lo:.9f},{la:.9f},{al:.4f}" for la, lo, al in lla)
-        out.append(f"<Placemark><name>{escape(name)}</name><description>{span}</description><LineString>"
-                   f"<altitudeMode>absolute</altitudeMode><coordinates>{coords}</coordinates></LineString></Placemark>")
+        out.append(
+            f"<Placemark><name>{escape(name)}</name><description>{span}</description><LineString>"
+            f"<altitudeMode>absolute</altitudeMode><coordinates>{coords}</coordinates></LineString></Placemark>"
+        )
     out.append("</Document></kml>")
     return "\n".join(out) + "\n"
 
 
-def write_geojson(path: str | Path, name: str, t_ns: Sequence[int], p_enu_m: np.ndarray,
-                  origin_lla: tuple[float, float, float], points: bool = False,
-                  properties: dict[str, Sequence] | None = None) -> None:
+def write_geojson(
+    path: str | Path,
+    name: str,
+    t_ns: Sequence[int],
+    p_enu_m: np.ndarray,
+    origin_lla: tuple[float, float, float],
+    points: bool = False,
+    properties: dict[str, Sequence] | None = None,
+) -> None:
     """Write ``geojson_text`` to ``path``."""
     Path(path).write_text(geojson_text(name, t_ns, p_enu_m, origin_lla, points, properties))
 
 
-def write_kml(path: str | Path, name: str, t_ns: Sequence[int], p_enu_m: np.ndarray,
-              origin_lla: tuple[float, float, float], points: bool = False,
-              properties: dict[str, Sequence] | None = None) -> None:
+def write_kml(
+    path: str | Path,
+    name: str,
+    t_ns: Sequence[int],
+    p_enu_m: np.ndarray,
+    origin_lla: tuple[float, float, float],
+    points: bool = False,
+    properties: dict[str, Sequence] | None = None,
+) -> None:
     """Write ``kml_text`` to ``path``."""
     Path(path).write_text(kml_text(name, t_ns, p_enu_m, origin_lla, points, properties))
 

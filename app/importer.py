@@ -12,6 +12,7 @@ z up). A bag's IMU is often mounted rotated; its mounting comes from the bag's `
 odometry and the sensor extrinsics are re-expressed in that body frame. Output is deterministic:
 the metadata record holds the source and the command, never a wall-clock time.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,11 +29,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from app.config import TopicsConfig
-from app.errors import UserError
-from app.logio import schema as S
-from app.logio.writer import LogWriter
-from estimator.types import CameraIntrinsics, GnssFix, ImuSample, OdometrySample
+from gvio.app.config import TopicsConfig
+from gvio.app.errors import UserError
+from gvio.app.logio import schema as S
+from gvio.app.logio.writer import LogWriter
+from gvio.estimator.types import CameraIntrinsics, GnssFix, ImuSample, OdometrySample
 
 log = logging.getLogger(__name__)
 
@@ -61,25 +62,49 @@ REORDER_WINDOW_NS = 2_000_000_000  # bags are in receive order; header stamps ma
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("source", help="ROS 1 .bag, ROS 2 bag directory, comma2k19 segment or KITTI clip directory")
     p.add_argument("out", help="output .mcap")
-    p.add_argument("--format", choices=("auto", "rosbag", "comma2k19", "kitti"), default="auto",
-                   help="input format (default: detected from the source)")
-    p.add_argument("--map", action="append", default=[], metavar="SRC=DST",
-                   help="topic mapping, repeatable; SRC=gt marks an Odometry topic as ground truth "
-                        "(default: " + ", ".join(f"{a}={b}" for a, b in DEFAULT_MAP.items()) + ")")
-    p.add_argument("--imu-tf", metavar="'X Y Z YAW PITCH ROLL' | 'X Y Z QX QY QZ QW'",
-                   help="base frame -> IMU frame, as static_transform_publisher takes it (when the bag has no TF for it)")
+    p.add_argument(
+        "--format",
+        choices=("auto", "rosbag", "comma2k19", "kitti"),
+        default="auto",
+        help="input format (default: detected from the source)",
+    )
+    p.add_argument(
+        "--map",
+        action="append",
+        default=[],
+        metavar="SRC=DST",
+        help="topic mapping, repeatable; SRC=gt marks an Odometry topic as ground truth "
+        "(default: " + ", ".join(f"{a}={b}" for a, b in DEFAULT_MAP.items()) + ")",
+    )
+    p.add_argument(
+        "--imu-tf",
+        metavar="'X Y Z YAW PITCH ROLL' | 'X Y Z QX QY QZ QW'",
+        help="base frame -> IMU frame, as static_transform_publisher takes it (when the bag has no TF for it)",
+    )
     p.add_argument("--lever-arm", metavar="X,Y,Z", help="GNSS antenna position in the base frame (m), overrides TF")
-    p.add_argument("--camera-tf", metavar="'X Y Z YAW PITCH ROLL' | 'X Y Z QX QY QZ QW'",
-                   help="base frame -> camera optical frame, overrides TF")
+    p.add_argument(
+        "--camera-tf",
+        metavar="'X Y Z YAW PITCH ROLL' | 'X Y Z QX QY QZ QW'",
+        help="base frame -> camera optical frame, overrides TF",
+    )
     p.add_argument("--base-frame", default="base_link", help="the bag's vehicle frame (default base_link)")
     p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality for images that are (re)encoded")
     p.add_argument("--raw-images", action="store_true", help="keep raw images raw (sensor_msgs/Image) instead of JPEG")
     # dataset options
     p.add_argument("--seed", type=int, default=0, help="seed of the noise added to simulated GNSS (kitti)")
-    p.add_argument("--gnss-sigma-m", type=float, default=None,
-                   help="kitti: horizontal sigma of the noise added to the OXTS position (default 1.0 m)")
-    p.add_argument("--gnss-outage", action="append", default=[], metavar="START:END",
-                   help="kitti: leave out the fixes in this interval (s after the first stamp), repeatable")
+    p.add_argument(
+        "--gnss-sigma-m",
+        type=float,
+        default=None,
+        help="kitti: horizontal sigma of the noise added to the OXTS position (default 1.0 m)",
+    )
+    p.add_argument(
+        "--gnss-outage",
+        action="append",
+        default=[],
+        metavar="START:END",
+        help="kitti: leave out the fixes in this interval (s after the first stamp), repeatable",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -152,7 +177,9 @@ def detect_format(src: Path) -> str:
             return "kitti"
     if src.is_file():
         return "rosbag"
-    raise UserError(f"{src}: cannot tell the format (not a .bag, ROS 2 bag, comma2k19 segment or KITTI clip): use --format")
+    raise UserError(
+        f"{src}: cannot tell the format (not a .bag, ROS 2 bag, comma2k19 segment or KITTI clip): use --format"
+    )
 
 
 def command_line(args: argparse.Namespace) -> str:
@@ -204,25 +231,36 @@ def main(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     if fmt == "rosbag":
         report = import_rosbag(
-            src, out,
+            src,
+            out,
             topic_map=parse_map(args.map) if args.map else None,
             T_base_imu=parse_tf(args.imu_tf, "--imu-tf") if args.imu_tf else None,
             p_base_gnss_m=parse_vec3(args.lever_arm, "--lever-arm") if args.lever_arm else None,
             T_base_camera=parse_tf(args.camera_tf, "--camera-tf") if args.camera_tf else None,
-            base_frame=args.base_frame, jpeg_quality=args.jpeg_quality, raw_images=args.raw_images,
-            command=cmd, progress=progress,
+            base_frame=args.base_frame,
+            jpeg_quality=args.jpeg_quality,
+            raw_images=args.raw_images,
+            command=cmd,
+            progress=progress,
         )
     elif fmt == "comma2k19":
-        from app.datasets import comma2k19
+        from gvio.app.datasets import comma2k19
 
         report = comma2k19.convert(src, out, command=cmd, progress=progress)
     else:
-        from app.datasets import kitti
+        from gvio.app.datasets import kitti
 
-        report = kitti.convert(src, out, seed=args.seed, gnss_sigma_m=args.gnss_sigma_m,
-                               gnss_outages_s=[parse_interval(x, "--gnss-outage") for x in args.gnss_outage],
-                               jpeg_quality=args.jpeg_quality, raw_images=args.raw_images, command=cmd,
-                               progress=progress)
+        report = kitti.convert(
+            src,
+            out,
+            seed=args.seed,
+            gnss_sigma_m=args.gnss_sigma_m,
+            gnss_outages_s=[parse_interval(x, "--gnss-outage") for x in args.gnss_outage],
+            jpeg_quality=args.jpeg_quality,
+            raw_images=args.raw_images,
+            command=cmd,
+            progress=progress,
+        )
     print(report.text())
     return 0
 
@@ -321,11 +359,20 @@ def _normalise_type(msgtype: str) -> str:
 
 
 # ------------------------------------------------------------------------------------ rosbag
-def import_rosbag(src: Path, out: Path, *, topic_map: dict[str, str] | None = None,
-                  T_base_imu: np.ndarray | None = None, p_base_gnss_m: np.ndarray | None = None,
-                  T_base_camera: np.ndarray | None = None, base_frame: str = "base_link",
-                  jpeg_quality: int = 90, raw_images: bool = False, command: str = "",
-                  progress: bool = True) -> ImportReport:
+def import_rosbag(
+    src: Path,
+    out: Path,
+    *,
+    topic_map: dict[str, str] | None = None,
+    T_base_imu: np.ndarray | None = None,
+    p_base_gnss_m: np.ndarray | None = None,
+    T_base_camera: np.ndarray | None = None,
+    base_frame: str = "base_link",
+    jpeg_quality: int = 90,
+    raw_images: bool = False,
+    command: str = "",
+    progress: bool = True,
+) -> ImportReport:
     """Convert a ROS 1 ``.bag`` or a ROS 2 bag directory with ``rosbags``.
 
     The output body frame has the base frame's axes and the IMU's origin (so body = IMU, as the
@@ -337,9 +384,15 @@ def import_rosbag(src: Path, out: Path, *, topic_map: dict[str, str] | None = No
 
     report = ImportReport(src, out)
     topics_cfg = TopicsConfig()
-    kind_dst = {"imu": topics_cfg.imu, "gnss": topics_cfg.gnss, "odom": topics_cfg.odom,
-                "image": topics_cfg.image_compressed, "image_raw": topics_cfg.image_raw,
-                "camera_info": topics_cfg.camera_info, "gt": topics_cfg.ground_truth}
+    kind_dst = {
+        "imu": topics_cfg.imu,
+        "gnss": topics_cfg.gnss,
+        "odom": topics_cfg.odom,
+        "image": topics_cfg.image_compressed,
+        "image_raw": topics_cfg.image_raw,
+        "camera_info": topics_cfg.camera_info,
+        "gt": topics_cfg.ground_truth,
+    }
     try:
         reader = AnyReader([src], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
@@ -354,8 +407,9 @@ def import_rosbag(src: Path, out: Path, *, topic_map: dict[str, str] | None = No
         mapping = dict(topic_map) if explicit else {k: v for k, v in DEFAULT_MAP.items() if k in by_topic}
         for a in mapping:
             if a not in by_topic:
-                raise UserError(f"--map {a}={mapping[a]}: the bag has no topic {a}; it has: "
-                                + ", ".join(sorted(by_topic)))
+                raise UserError(
+                    f"--map {a}={mapping[a]}: the bag has no topic {a}; it has: " + ", ".join(sorted(by_topic))
+                )
         # which input topic feeds which output kind
         feed: dict[str, str] = {}  # input topic -> kind
         for topic, cs in by_topic.items():
@@ -378,7 +432,8 @@ def import_rosbag(src: Path, out: Path, *, topic_map: dict[str, str] | None = No
                     dst = topic
                 else:
                     report.skipped[f"{topic} ({cs[0].msgtype}): not mapped (use --map {topic}=...)"] += sum(
-                        c.msgcount for c in cs)
+                        c.msgcount for c in cs
+                    )
                     continue
             if kind == "image_raw" and dst in images:  # raw images may be kept raw or JPEG-encoded
                 raw_images = dst == kind_dst["image_raw"]
@@ -390,8 +445,10 @@ def import_rosbag(src: Path, out: Path, *, topic_map: dict[str, str] | None = No
                 raise UserError(f"{src}: both {clash[0]} and {topic} map to {dst}: map only one")
             feed[topic] = kind
         if not any(k != "tf" for k in feed.values()):
-            raise UserError(f"{src}: no convertible topic (Imu, NavSatFix, Odometry, Image, CompressedImage, CameraInfo); "
-                            "topics: " + ", ".join(f"{t} ({cs[0].msgtype})" for t, cs in sorted(by_topic.items())))
+            raise UserError(
+                f"{src}: no convertible topic (Imu, NavSatFix, Odometry, Image, CompressedImage, CameraInfo); "
+                "topics: " + ", ".join(f"{t} ({cs[0].msgtype})" for t, cs in sorted(by_topic.items()))
+            )
 
         # ---- pass 1: static transforms and sensor frame names
         tf = TfTree()
@@ -399,9 +456,11 @@ def import_rosbag(src: Path, out: Path, *, topic_map: dict[str, str] | None = No
         first_pass = [c for c in conns if c.topic in feed]
         imu_acc: list[np.ndarray] = []
         imu_cov: tuple[float, float] | None = None
-        for c, _t, raw in reader.messages(connections=[c for c in first_pass
-                                                       if feed[c.topic] in ("tf", "imu", "gnss", "image", "image_raw",
-                                                                            "camera_info")]):
+        for c, _t, raw in reader.messages(
+            connections=[
+                c for c in first_pass if feed[c.topic] in ("tf", "imu", "gnss", "image", "image_raw", "camera_info")
+            ]
+        ):
             kind = feed[c.topic]
             if kind == "tf":
                 try:
@@ -441,8 +500,10 @@ def import_rosbag(src: Path, out: Path, *, topic_map: dict[str, str] | None = No
             if T_bi is None:
                 T_bi = np.eye(4)
                 if imu_frame and imu_frame != base:
-                    report.warn(f"no transform {base} -> {imu_frame} (frame of the IMU) in the bag and no --imu-tf: "
-                                "IMU written unrotated, body = IMU frame")
+                    report.warn(
+                        f"no transform {base} -> {imu_frame} (frame of the IMU) in the bag and no --imu-tf: "
+                        "IMU written unrotated, body = IMU frame"
+                    )
             T_base_body[:3, 3] = T_bi[:3, 3]
             R_body_imu = T_bi[:3, :3]
             if imu_acc:
@@ -450,9 +511,11 @@ def import_rosbag(src: Path, out: Path, *, topic_map: dict[str, str] | None = No
                 tilt = float(np.degrees(np.arccos(np.clip(g_body[2] / max(np.linalg.norm(g_body), 1e-9), -1, 1))))
                 report.figures["imu_start_tilt_deg"] = tilt
                 if tilt > 30:
-                    report.warn(f"the mean specific force of the first {len(imu_acc)} IMU samples in the body frame is "
-                                f"({g_body[0]:.2f}, {g_body[1]:.2f}, {g_body[2]:.2f}) m/s^2, {tilt:.0f} deg from +z: "
-                                "the IMU mounting is wrong or missing (--imu-tf)")
+                    report.warn(
+                        f"the mean specific force of the first {len(imu_acc)} IMU samples in the body frame is "
+                        f"({g_body[0]:.2f}, {g_body[1]:.2f}, {g_body[2]:.2f}) m/s^2, {tilt:.0f} deg from +z: "
+                        "the IMU mounting is wrong or missing (--imu-tf)"
+                    )
         T_body_base = np.linalg.inv(T_base_body)
 
         def extrinsic(kind: str, given: np.ndarray | None, what: str) -> np.ndarray | None:
@@ -491,7 +554,7 @@ def import_rosbag(src: Path, out: Path, *, topic_map: dict[str, str] | None = No
             "T_base_body_translation_m": ",".join(f"{v:.6g}" for v in T_base_body[:3, 3]),
             "lever_arm_source": lever_src,
             "odom_covariance": "as recorded by the source (ROS: covariance of the pose in the odometry frame), "
-                               "propagated to the IMU origin",
+            "propagated to the IMU origin",
             "odom_synthetic": "false",
             "topic_map": ",".join(f"{a}={kind_dst[k] if k != 'tf' else '/tf_static'}" for a, k in sorted(feed.items())),
         }
@@ -550,15 +613,25 @@ def import_rosbag(src: Path, out: Path, *, topic_map: dict[str, str] | None = No
             if bar is not None:
                 bar.close()
         if lever_src.startswith("unknown"):
-            report.warn("no GNSS antenna transform in the bag and no --lever-arm: lever arm unknown, written as 0 "
-                        "(antenna at the IMU); pass --lever-arm X,Y,Z (base frame) if you know it")
+            report.warn(
+                "no GNSS antenna transform in the bag and no --lever-arm: lever arm unknown, written as 0 "
+                "(antenna at the IMU); pass --lever-arm X,Y,Z (base frame) if you know it"
+            )
     finally:
         reader.close()
     return report
 
 
-def _convert(kind: str, m, R_body_imu: np.ndarray, T_base_body: np.ndarray, jpeg_quality: int,
-             raw_images: bool, topic: str, report: ImportReport) -> tuple[int, Any]:
+def _convert(
+    kind: str,
+    m,
+    R_body_imu: np.ndarray,
+    T_base_body: np.ndarray,
+    jpeg_quality: int,
+    raw_images: bool,
+    topic: str,
+    report: ImportReport,
+) -> tuple[int, Any]:
     t = _stamp_ns(m.header.stamp)
     if kind == "imu":
         w = np.array([m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z], dtype=float)
@@ -566,8 +639,15 @@ def _convert(kind: str, m, R_body_imu: np.ndarray, T_base_body: np.ndarray, jpeg
         return t, ImuSample(t, R_body_imu @ w, R_body_imu @ a)
     if kind == "gnss":
         cov = np.asarray(m.position_covariance, dtype=float).reshape(3, 3)
-        return t, GnssFix(t, float(m.latitude), float(m.longitude), float(m.altitude), cov,
-                          int(m.status.status), int(m.position_covariance_type))
+        return t, GnssFix(
+            t,
+            float(m.latitude),
+            float(m.longitude),
+            float(m.altitude),
+            cov,
+            int(m.status.status),
+            int(m.position_covariance_type),
+        )
     if kind in ("odom", "gt"):
         T = np.eye(4)
         q = m.pose.pose.orientation
@@ -587,7 +667,7 @@ def _convert(kind: str, m, R_body_imu: np.ndarray, T_base_body: np.ndarray, jpeg
         v_body = v_child + np.cross(w_child, T_base_body[:3, 3])  # rigid body: v at the IMU origin
         v_odom = T_odom_body[:3, :3] @ v_body
         if kind == "gt":
-            from estimator.types import GroundTruthPose
+            from gvio.estimator.types import GroundTruthPose
 
             return t, GroundTruthPose(t, T_odom_body, v_odom, w_child)
         seg = 0
@@ -618,10 +698,15 @@ def _convert(kind: str, m, R_body_imu: np.ndarray, T_base_body: np.ndarray, jpeg
             return t, None
         data = np.asarray(m.data, dtype=np.uint8)
         h, wd, step = int(m.height), int(m.width), int(m.step)
-        img = data[: h * step].reshape(h, step)[:, : wd * ch].reshape(h, wd, ch) if ch > 1 else \
-            data[: h * step].reshape(h, step)[:, :wd]
+        img = (
+            data[: h * step].reshape(h, step)[:, : wd * ch].reshape(h, wd, ch)
+            if ch > 1
+            else data[: h * step].reshape(h, step)[:, :wd]
+        )
         if enc in ("rgb8", "rgba8", "bgra8"):
-            img = cv2.cvtColor(img, {"rgb8": cv2.COLOR_RGB2BGR, "rgba8": cv2.COLOR_RGBA2BGR, "bgra8": cv2.COLOR_BGRA2BGR}[enc])
+            img = cv2.cvtColor(
+                img, {"rgb8": cv2.COLOR_RGB2BGR, "rgba8": cv2.COLOR_RGBA2BGR, "bgra8": cv2.COLOR_BGRA2BGR}[enc]
+            )
         return t, ("raw", np.ascontiguousarray(img))
     raise ValueError(f"unhandled kind {kind}")
 
@@ -630,8 +715,17 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], dtype=float)
 
 
-def _write(w: LogWriter, kind: str, t: int, item: Any, report: ImportReport, kind_dst: dict[str, str],
-           last: dict[str, int], raw_images: bool, jpeg_quality: int) -> None:
+def _write(
+    w: LogWriter,
+    kind: str,
+    t: int,
+    item: Any,
+    report: ImportReport,
+    kind_dst: dict[str, str],
+    last: dict[str, int],
+    raw_images: bool,
+    jpeg_quality: int,
+) -> None:
     dst = kind_dst["image"] if kind in ("image", "image_raw") else kind_dst[kind]
     if kind == "imu":
         w.write_imu(item)

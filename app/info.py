@@ -13,6 +13,7 @@ empty, none of the expected topics, no readable message) or bad usage.
 Images are not decoded unless ``--check-images`` is given: their header stamps are read straight
 from the CDR bytes, so a 300 s log with images is inspected in seconds.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
-from app.config import GvioConfig, load_config
-from app.errors import UserError
-from app.logio import schema as S
-from app.logio.reader import KINDS, LogReader, open_log
-from estimator.types import Calibration, GnssFix, GroundTruthPose, ImuSample, OdometrySample
+from gvio.app.config import GvioConfig, load_config
+from gvio.app.errors import UserError
+from gvio.app.logio import schema as S
+from gvio.app.logio.reader import KINDS, LogReader, open_log
+from gvio.estimator.types import Calibration, GnssFix, GroundTruthPose, ImuSample, OdometrySample
 
 HELP = "show topics, rates, gaps, metadata, calibration and problems of a log (exit 0 ok, 1 problems, 2 unreadable)"
 
@@ -45,9 +46,13 @@ _DECODED_KINDS = ("imu", "gnss", "odom", "ground_truth")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", nargs="?", help="MCAP file or ROS 2 bag directory (default: the bundled sample)")
     p.add_argument("--config", help="YAML config (topic names)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, e.g. topics.gnss=/fix")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="config override, e.g. topics.gnss=/fix"
+    )
     p.add_argument("--gaps", type=int, default=3, metavar="N", help="largest gaps to list per topic (default 3)")
-    p.add_argument("--check-images", action="store_true", help="also decode every image (slow) and count undecodable ones")
+    p.add_argument(
+        "--check-images", action="store_true", help="also decode every image (slow) and count undecodable ones"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON document instead of text")
 
 
@@ -159,6 +164,7 @@ def _calibration_sources(reader: LogReader, cal: Calibration, tfs: list[tuple[st
         "p_body_gnss_m": tf_topic if (fr.body, fr.gnss) in tfs else "not in the log (config default)",
         "camera": reader.topics.camera_info if cal.camera is not None else "none",
     }
+
     def in_md(name: str) -> bool:  # the reader takes ``imu_<name>`` or ``<name>``
         return ("imu_" + name) in md or name in md
 
@@ -167,19 +173,29 @@ def _calibration_sources(reader: LogReader, cal: Calibration, tfs: list[tuple[st
     else:
         cfg = reader.config.calibration
         n = cal.imu_noise
-        if (n.gyro_noise_density_radps_rthz == cfg.gyro_noise_density_radps_rthz
-                and n.accel_noise_density_mps2_rthz == cfg.accel_noise_density_mps2_rthz):
+        if (
+            n.gyro_noise_density_radps_rthz == cfg.gyro_noise_density_radps_rthz
+            and n.accel_noise_density_mps2_rthz == cfg.accel_noise_density_mps2_rthz
+        ):
             src["imu_noise"] = "config default"
         else:
             src["imu_noise"] = "Imu covariance"
-    src["imu_random_walk"] = ("metadata" if in_md("gyro_random_walk_radps2_rthz") and in_md("accel_random_walk_mps3_rthz")
-                              else "config default")
+    src["imu_random_walk"] = (
+        "metadata"
+        if in_md("gyro_random_walk_radps2_rthz") and in_md("accel_random_walk_mps3_rthz")
+        else "config default"
+    )
     src["gravity_mps2"] = "metadata" if "gravity_mps2" in md else "config default"
     return src
 
 
-def inspect_log(path: str | Path, config: GvioConfig | None = None, n_gaps: int = 3,
-                check_images: bool = False, progress: bool = False) -> LogInfo:
+def inspect_log(
+    path: str | Path,
+    config: GvioConfig | None = None,
+    n_gaps: int = 3,
+    check_images: bool = False,
+    progress: bool = False,
+) -> LogInfo:
     """Reads a log once (images undecoded unless ``check_images``) and gathers what info reports.
 
     Raises ``LogError`` (a ``UserError``) when the log cannot be used at all.
@@ -204,8 +220,12 @@ def inspect_log(path: str | Path, config: GvioConfig | None = None, n_gaps: int 
     stamps: dict[str, list[int]] = {t: [] for t in types}
     seen: Counter[str] = Counter()
     readable = 0
-    topic_of_type = {ImuSample: usable.get("imu"), GnssFix: usable.get("gnss"), OdometrySample: usable.get("odom"),
-                     GroundTruthPose: usable.get("ground_truth")}
+    topic_of_type = {
+        ImuSample: usable.get("imu"),
+        GnssFix: usable.get("gnss"),
+        OdometrySample: usable.get("odom"),
+        GroundTruthPose: usable.get("ground_truth"),
+    }
     # 1) validated measurements (NaN/inf, duplicate/backwards stamps counted by the reader)
     if decoded_topics:
         for m in reader.measurements(kinds=list(decoded_topics.values())):
@@ -323,10 +343,14 @@ def format_info(info: LogInfo) -> str:
             gaps = f"{t.n_gaps}: " + ", ".join(f"{g:.2f} s at {s - (info.start_s or 0):.2f}" for s, g in t.gaps)
         elif t.median_dt_s is not None:
             gaps = "none"
-        out.append(f"{t.topic:<{w}}  {t.msgtype:<{wt}}  {t.count:>7}  {_fmt(t.rate_hz, '.2f'):>8}  "
-                   f"{_fmt(t.first_s, '.3f'):>12}  {_fmt(t.duration_s, '.2f'):>9}  {gaps}")
-    out.append("(gaps: intervals > 3x the median interval: how many, then the longest with their start relative to the log start;"
-               " stamps are header stamps, or log time for types without a header)")
+        out.append(
+            f"{t.topic:<{w}}  {t.msgtype:<{wt}}  {t.count:>7}  {_fmt(t.rate_hz, '.2f'):>8}  "
+            f"{_fmt(t.first_s, '.3f'):>12}  {_fmt(t.duration_s, '.2f'):>9}  {gaps}"
+        )
+    out.append(
+        "(gaps: intervals > 3x the median interval: how many, then the longest with their start relative to the log start;"
+        " stamps are header stamps, or log time for types without a header)"
+    )
     out.append("")
     if not info.metadata:
         out.append("metadata:  none (no 'gvio' record: no ENU origin, scenario or noise settings)")
@@ -342,22 +366,30 @@ def format_info(info: LogInfo) -> str:
         out.append("  static transforms: " + ", ".join(f"{a} -> {b}" for a, b in info.static_transforms))
     T = cal.T_body_camera
     r, p, y = _rpy_deg(T[:3, :3])
-    out.append(f"  T_body_camera [{src['T_body_camera']}]: t = ({T[0, 3]:.4f}, {T[1, 3]:.4f}, {T[2, 3]:.4f}) m, "
-               f"rpy = ({r:.2f}, {p:.2f}, {y:.2f}) deg")
+    out.append(
+        f"  T_body_camera [{src['T_body_camera']}]: t = ({T[0, 3]:.4f}, {T[1, 3]:.4f}, {T[2, 3]:.4f}) m, "
+        f"rpy = ({r:.2f}, {p:.2f}, {y:.2f}) deg"
+    )
     g = cal.p_body_gnss_m
     out.append(f"  p_body_gnss_m (lever arm) [{src['p_body_gnss_m']}]: ({g[0]:.4f}, {g[1]:.4f}, {g[2]:.4f}) m")
     if cal.camera is not None:
         c = cal.camera
-        out.append(f"  camera [{src['camera']}]: {c.width_px}x{c.height_px}, fx {c.fx_px:.3f}, fy {c.fy_px:.3f}, "
-                   f"cx {c.cx_px:.3f}, cy {c.cy_px:.3f}, {c.distortion_model} {tuple(round(d, 6) for d in c.distortion)}")
+        out.append(
+            f"  camera [{src['camera']}]: {c.width_px}x{c.height_px}, fx {c.fx_px:.3f}, fy {c.fy_px:.3f}, "
+            f"cx {c.cx_px:.3f}, cy {c.cy_px:.3f}, {c.distortion_model} {tuple(round(d, 6) for d in c.distortion)}"
+        )
     else:
         out.append("  camera: none")
     n = cal.imu_noise
     out.append(f"  imu rate: {_fmt(cal.imu_rate_hz, '.2f')} Hz")
-    out.append(f"  imu noise [{src['imu_noise']}]: gyro {n.gyro_noise_density_radps_rthz:.3g} rad/s/rtHz, "
-               f"accel {n.accel_noise_density_mps2_rthz:.3g} m/s^2/rtHz")
-    out.append(f"  imu random walk [{src['imu_random_walk']}]: gyro {n.gyro_random_walk_radps2_rthz:.3g} rad/s^2/rtHz, "
-               f"accel {n.accel_random_walk_mps3_rthz:.3g} m/s^3/rtHz")
+    out.append(
+        f"  imu noise [{src['imu_noise']}]: gyro {n.gyro_noise_density_radps_rthz:.3g} rad/s/rtHz, "
+        f"accel {n.accel_noise_density_mps2_rthz:.3g} m/s^2/rtHz"
+    )
+    out.append(
+        f"  imu random walk [{src['imu_random_walk']}]: gyro {n.gyro_random_walk_radps2_rthz:.3g} rad/s^2/rtHz, "
+        f"accel {n.accel_random_walk_mps3_rthz:.3g} m/s^3/rtHz"
+    )
     out.append(f"  gravity [{src['gravity_mps2']}]: {cal.gravity_mps2:.5f} m/s^2")
     out.append("")
     if info.problems:
@@ -381,24 +413,42 @@ def info_to_json(info: LogInfo) -> dict[str, Any]:
         "end_s": info.end_s,
         "readable_messages": info.readable_messages,
         "topics": [
-            {"topic": t.topic, "type": t.msgtype, "count": t.count, "rate_hz": t.rate_hz, "first_s": t.first_s,
-             "duration_s": t.duration_s, "stamps": t.stamps, "n_gaps": t.n_gaps,
-             "gaps": [{"start_s": s, "length_s": g} for s, g in t.gaps]}
+            {
+                "topic": t.topic,
+                "type": t.msgtype,
+                "count": t.count,
+                "rate_hz": t.rate_hz,
+                "first_s": t.first_s,
+                "duration_s": t.duration_s,
+                "stamps": t.stamps,
+                "n_gaps": t.n_gaps,
+                "gaps": [{"start_s": s, "length_s": g} for s, g in t.gaps],
+            }
             for t in info.topics
         ],
         "metadata": info.metadata,
         "calibration": {
             "T_body_camera": np.asarray(cal.T_body_camera).tolist(),
             "p_body_gnss_m": np.asarray(cal.p_body_gnss_m).tolist(),
-            "camera": None if cal.camera is None else {
-                "width_px": cal.camera.width_px, "height_px": cal.camera.height_px, "fx_px": cal.camera.fx_px,
-                "fy_px": cal.camera.fy_px, "cx_px": cal.camera.cx_px, "cy_px": cal.camera.cy_px,
-                "distortion_model": cal.camera.distortion_model, "distortion": list(cal.camera.distortion)},
+            "camera": None
+            if cal.camera is None
+            else {
+                "width_px": cal.camera.width_px,
+                "height_px": cal.camera.height_px,
+                "fx_px": cal.camera.fx_px,
+                "fy_px": cal.camera.fy_px,
+                "cx_px": cal.camera.cx_px,
+                "cy_px": cal.camera.cy_px,
+                "distortion_model": cal.camera.distortion_model,
+                "distortion": list(cal.camera.distortion),
+            },
             "imu_rate_hz": cal.imu_rate_hz,
-            "imu_noise": {"gyro_noise_density_radps_rthz": n.gyro_noise_density_radps_rthz,
-                          "accel_noise_density_mps2_rthz": n.accel_noise_density_mps2_rthz,
-                          "gyro_random_walk_radps2_rthz": n.gyro_random_walk_radps2_rthz,
-                          "accel_random_walk_mps3_rthz": n.accel_random_walk_mps3_rthz},
+            "imu_noise": {
+                "gyro_noise_density_radps_rthz": n.gyro_noise_density_radps_rthz,
+                "accel_noise_density_mps2_rthz": n.accel_noise_density_mps2_rthz,
+                "gyro_random_walk_radps2_rthz": n.gyro_random_walk_radps2_rthz,
+                "accel_random_walk_mps3_rthz": n.accel_random_walk_mps3_rthz,
+            },
             "gravity_mps2": cal.gravity_mps2,
             "sources": info.calibration_sources,
             "static_transforms": [list(p) for p in info.static_transforms],
@@ -408,19 +458,24 @@ def info_to_json(info: LogInfo) -> dict[str, Any]:
 
 
 def main(args: argparse.Namespace) -> int:
-    from app import SAMPLE_LOG
+    from gvio.app import SAMPLE_LOG
 
     path = Path(args.log) if args.log else SAMPLE_LOG
     if args.gaps < 0:
         raise UserError("--gaps must be >= 0")
     config = load_config(args.config, args.set) if (args.config or args.set) else None
-    reader_log = logging.getLogger("app.logio.reader")
+    reader_log = logging.getLogger("gvio.app.logio.reader")
     level = reader_log.level
     if not getattr(args, "verbose", False):
         reader_log.setLevel(logging.ERROR)  # every problem is printed once in the report below
     try:
-        info = inspect_log(path, config=config, n_gaps=args.gaps, check_images=args.check_images,
-                           progress=not args.json and sys.stderr.isatty())
+        info = inspect_log(
+            path,
+            config=config,
+            n_gaps=args.gaps,
+            check_images=args.check_images,
+            progress=not args.json and sys.stderr.isatty(),
+        )
     finally:
         reader_log.setLevel(level)
     if args.json:

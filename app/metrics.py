@@ -1,10 +1,11 @@
 """Trajectory metrics with evo (APE, alignment, lengths) for ``gvio run`` / ``gvio eval``."""
+
 from __future__ import annotations
 
 import copy
 import logging
 import os
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -16,7 +17,7 @@ from evo.core.metrics import PoseRelation  # noqa: E402
 from evo.core.trajectory import Plane, PoseTrajectory3D  # noqa: E402
 from evo.main_ape import ape  # noqa: E402
 
-from app.logio.schema import quat_xyzw_from_R  # noqa: E402
+from gvio.app.logio.schema import quat_xyzw_from_R  # noqa: E402
 
 
 def to_evo(poses: Sequence[tuple[int, np.ndarray]]) -> PoseTrajectory3D:
@@ -29,11 +30,17 @@ def to_evo(poses: Sequence[tuple[int, np.ndarray]]) -> PoseTrajectory3D:
 
 def _stats(res) -> dict[str, float]:
     s = res.stats
-    return {"rmse_m": float(s["rmse"]), "mean_m": float(s["mean"]), "max_m": float(s["max"]), "median_m": float(s["median"])}
+    return {
+        "rmse_m": float(s["rmse"]),
+        "mean_m": float(s["mean"]),
+        "max_m": float(s["max"]),
+        "median_m": float(s["median"]),
+    }
 
 
-def ape_metrics(gt: Sequence[tuple[int, np.ndarray]], est: Sequence[tuple[int, np.ndarray]],
-                max_diff_s: float = 0.02) -> dict | None:
+def ape_metrics(
+    gt: Sequence[tuple[int, np.ndarray]], est: Sequence[tuple[int, np.ndarray]], max_diff_s: float = 0.02
+) -> dict | None:
     """APE (translation) without alignment: 3D and horizontal (evo's XY projection)."""
     if len(gt) < 2 or len(est) < 2:
         return None
@@ -47,8 +54,9 @@ def ape_metrics(gt: Sequence[tuple[int, np.ndarray]], est: Sequence[tuple[int, n
     return out
 
 
-def aligned_ape_metrics(gt: Sequence[tuple[int, np.ndarray]], est: Sequence[tuple[int, np.ndarray]],
-                        max_diff_s: float = 0.02) -> dict | None:
+def aligned_ape_metrics(
+    gt: Sequence[tuple[int, np.ndarray]], est: Sequence[tuple[int, np.ndarray]], max_diff_s: float = 0.02
+) -> dict | None:
     """APE after SE(3) and after Sim(3) Umeyama alignment, with the Sim(3) scale error (%)."""
     if len(gt) < 3 or len(est) < 3:
         return None
@@ -59,8 +67,13 @@ def aligned_ape_metrics(gt: Sequence[tuple[int, np.ndarray]], est: Sequence[tupl
     e_sim = copy.deepcopy(e)
     _, _, s = e_sim.align(ref, correct_scale=True)
     sim3 = _stats(ape(copy.deepcopy(ref), e_sim, PoseRelation.translation_part))
-    return {"se3": se3, "sim3": sim3, "sim3_scale": float(s), "scale_error_pct": float(abs(1.0 - s) * 100.0),
-            "n_poses": int(ref.num_poses)}
+    return {
+        "se3": se3,
+        "sim3": sim3,
+        "sim3_scale": float(s),
+        "scale_error_pct": float(abs(1.0 - s) * 100.0),
+        "n_poses": int(ref.num_poses),
+    }
 
 
 def path_length_m(poses: Sequence[tuple[int, np.ndarray]]) -> float:

@@ -24,6 +24,7 @@ Model (body = IMU frame, FLU):
 * When the speed stays below ``stationary_speed_mps`` for ``stationary_min_s``, the gyro bias is
   re-estimated from the samples at rest (zero-velocity update of the bias).
 """
+
 from __future__ import annotations
 
 import math
@@ -33,7 +34,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from estimator.types import ImuSample, OdometrySample
+from gvio.estimator.types import ImuSample, OdometrySample
 
 
 class SpeedGyroOdometryConfig(BaseModel):
@@ -42,21 +43,33 @@ class SpeedGyroOdometryConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     rate_hz: float = Field(20.0, gt=0, description="output rate")
-    gyro_noise_density_radps_rthz: float = Field(2.0e-3, gt=0, description="white noise of the yaw rate, incl. vibration")
-    gyro_bias_sigma_radps: float = Field(1.0e-3, ge=0, description="residual yaw-rate bias after the source's calibration")
+    gyro_noise_density_radps_rthz: float = Field(
+        2.0e-3, gt=0, description="white noise of the yaw rate, incl. vibration"
+    )
+    gyro_bias_sigma_radps: float = Field(
+        1.0e-3, ge=0, description="residual yaw-rate bias after the source's calibration"
+    )
     gyro_bias_walk_radps2_rthz: float = Field(1.0e-5, ge=0)
     speed_noise_density_mps_rthz: float = Field(0.02, gt=0)
     speed_scale_sigma: float = Field(0.01, ge=0, description="relative scale error of the speed signal")
-    mount_yaw_sigma_rad: float = Field(0.02, ge=0, description="yaw misalignment of the IMU mount against the "
-                                       "direction of travel (not estimated): a sideways error of each step")
+    mount_yaw_sigma_rad: float = Field(
+        0.02,
+        ge=0,
+        description="yaw misalignment of the IMU mount against the "
+        "direction of travel (not estimated): a sideways error of each step",
+    )
     tilt_sigma_rad: float = Field(0.02, gt=0, description="initial roll/pitch uncertainty of the gravity direction")
-    tilt_walk_rad_rts: float = Field(0.005, gt=0, description="random walk of the tilt error (grade changes, accelerations)")
+    tilt_walk_rad_rts: float = Field(
+        0.005, gt=0, description="random walk of the tilt error (grade changes, accelerations)"
+    )
     grade_sigma: float = Field(0.03, ge=0, description="unknown road grade: z sigma per metre travelled")
     z_walk_m_rts: float = Field(0.001, gt=0, description="random walk of z at standstill")
     gravity_tau_s: float = Field(10.0, gt=0, description="time constant of the up-direction low-pass")
     covariance: Literal["per-step", "absolute"] = Field(
-        "per-step", description="per-step: covariance of each pose relative to the previous output, in the previous "
-                                "body frame (the simulator's convention); absolute: of the pose in the odometry frame (ROS)")
+        "per-step",
+        description="per-step: covariance of each pose relative to the previous output, in the previous "
+        "body frame (the simulator's convention); absolute: of the pose in the odometry frame (ROS)",
+    )
     stationary_speed_mps: float = Field(0.05, ge=0)
     stationary_min_s: float = Field(1.0, gt=0)
 
@@ -105,7 +118,7 @@ class SpeedGyroOdometry:
         self._accel_long = 0.0  # dv/dt of the speed signal (m/s^2)
         self._x = np.zeros(3)  # x, y (m), yaw (rad) in the odometry frame
         # error state: x, y, yaw, residual yaw-rate bias, speed scale
-        self._P = np.diag([0.0, 0.0, 0.0, self.cfg.gyro_bias_sigma_radps ** 2, self.cfg.speed_scale_sigma ** 2])
+        self._P = np.diag([0.0, 0.0, 0.0, self.cfg.gyro_bias_sigma_radps**2, self.cfg.speed_scale_sigma**2])
         self._P_step = self._P.copy()  # the same error state, reset at every output (per-step covariance)
         self._step_dist_m = 0.0
         self._step_s = 0.0
@@ -165,12 +178,12 @@ class SpeedGyroOdometry:
         F[1, 4] = v * sn * dt
         F[2, 3] = -dt
         Q = np.zeros((5, 5))
-        qv = cfg.speed_noise_density_mps_rthz ** 2 * dt
+        qv = cfg.speed_noise_density_mps_rthz**2 * dt
         Q[0, 0] = qv * c * c
         Q[1, 1] = qv * sn * sn
         Q[0, 1] = Q[1, 0] = qv * c * sn
-        Q[2, 2] = cfg.gyro_noise_density_radps_rthz ** 2 * dt
-        Q[3, 3] = cfg.gyro_bias_walk_radps2_rthz ** 2 * dt
+        Q[2, 2] = cfg.gyro_noise_density_radps_rthz**2 * dt
+        Q[3, 3] = cfg.gyro_bias_walk_radps2_rthz**2 * dt
         self._P = F @ self._P @ F.T + Q
         self._P_step = F @ self._P_step @ F.T + Q
         # nominal state (midpoint heading)
@@ -199,11 +212,14 @@ class SpeedGyroOdometry:
                 self._still_rates = []
             self._still_rates.append(rate)
             return
-        if self._still_since is not None and (t_ns - self._still_since) * 1e-9 >= cfg.stationary_min_s \
-                and len(self._still_rates) >= 10:
+        if (
+            self._still_since is not None
+            and (t_ns - self._still_since) * 1e-9 >= cfg.stationary_min_s
+            and len(self._still_rates) >= 10
+        ):
             self._bias = float(np.mean(self._still_rates))
             # variance of the mean of white noise over the time at rest
-            var = cfg.gyro_noise_density_radps_rthz ** 2 / max((t_ns - self._still_since) * 1e-9, 1e-3)
+            var = cfg.gyro_noise_density_radps_rthz**2 / max((t_ns - self._still_since) * 1e-9, 1e-3)
             for P in (self._P, self._P_step):
                 P[3, :] = 0.0
                 P[:, 3] = 0.0
@@ -215,8 +231,11 @@ class SpeedGyroOdometry:
     def absolute_cov(self) -> np.ndarray:
         """6x6 covariance (ROS order) of the current pose in the odometry frame."""
         cfg = self.cfg
-        return self._cov6(self._P[:3, :3], (cfg.grade_sigma * self._dist_m) ** 2 + cfg.z_walk_m_rts ** 2 * self._elapsed_s
-                          + 1e-4, cfg.tilt_sigma_rad ** 2 + cfg.tilt_walk_rad_rts ** 2 * self._elapsed_s)
+        return self._cov6(
+            self._P[:3, :3],
+            (cfg.grade_sigma * self._dist_m) ** 2 + cfg.z_walk_m_rts**2 * self._elapsed_s + 1e-4,
+            cfg.tilt_sigma_rad**2 + cfg.tilt_walk_rad_rts**2 * self._elapsed_s,
+        )
 
     @staticmethod
     def _cov6(P3: np.ndarray, var_z: float, var_tilt: float) -> np.ndarray:
@@ -247,8 +266,11 @@ class SpeedGyroOdometry:
             # the unknown mount yaw moves the step sideways by (distance x delta); a constant, it only
             # rotates the absolute track, which is why it enters the per-step form alone
             P3[1, 1] += (cfg.mount_yaw_sigma_rad * self._step_dist_m) ** 2
-            cov = self._cov6(P3, (cfg.grade_sigma * self._step_dist_m) ** 2 + cfg.z_walk_m_rts ** 2 * self._step_s,
-                             cfg.tilt_walk_rad_rts ** 2 * self._step_s)
+            cov = self._cov6(
+                P3,
+                (cfg.grade_sigma * self._step_dist_m) ** 2 + cfg.z_walk_m_rts**2 * self._step_s,
+                cfg.tilt_walk_rad_rts**2 * self._step_s,
+            )
         # restart the step: pose errors relative to this output; bias and scale keep their marginals
         self._P_step = np.zeros((5, 5))
         self._P_step[3:, 3:] = self._P[3:, 3:]
@@ -259,7 +281,9 @@ class SpeedGyroOdometry:
         return OdometrySample(t_ns, T, self.segment_id, 0.5 * (cov + cov.T), v_odom, False)
 
     # -------------------------------------------------------------------------- batch
-    def run(self, imu: Iterable[ImuSample], speed_t_ns: Sequence[int], speed_mps: Sequence[float]) -> Iterator[OdometrySample]:
+    def run(
+        self, imu: Iterable[ImuSample], speed_t_ns: Sequence[int], speed_mps: Sequence[float]
+    ) -> Iterator[OdometrySample]:
         """Merges IMU and speed streams in time order (speed first on ties) and yields poses."""
         st = np.asarray(speed_t_ns, dtype=np.int64)
         sv = np.asarray(speed_mps, dtype=float)

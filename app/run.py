@@ -1,4 +1,5 @@
 """``gvio run LOG --out DIR``: fuse a log headless and write trajectories, decisions and metrics."""
+
 from __future__ import annotations
 
 import argparse
@@ -11,8 +12,8 @@ import numpy as np
 import pymap3d
 from tqdm import tqdm
 
-from app.config import load_config, save_config
-from app.errors import UserError
+from gvio.app.config import load_config, save_config
+from gvio.app.errors import UserError
 
 HELP = "fuse a log (odometry + GNSS) and write global trajectories, GNSS decisions, modes and metrics"
 FUSION_MODES = ("adaptive", "always", "odom-only", "gnss-only", "batch")
@@ -21,23 +22,39 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", nargs="?", default=None,
-                   help="MCAP log (or ROS 2 bag directory); default: the bundled sample drive")
+    p.add_argument(
+        "log", nargs="?", default=None, help="MCAP log (or ROS 2 bag directory); default: the bundled sample drive"
+    )
     p.add_argument("--out", default=None, help="output directory (created); default: runs/<log name>")
     p.add_argument("--config", help="YAML configuration overriding the defaults")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one setting, e.g. --set global_fusion.gating.chi2_confidence=0.99")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one setting, e.g. --set global_fusion.gating.chi2_confidence=0.99",
+    )
     p.add_argument("--fusion", choices=FUSION_MODES, help="fusion mode (default from the config: adaptive)")
-    p.add_argument("--odom-source", choices=("auto", "log", "vio"), default="auto",
-                   help="local odometry: the log's /odom, our VIO on the IMU and camera, or auto "
-                        "(the VIO when the log has images and IMU, else /odom)")
-    p.add_argument("--no-gnss-calibration", action="store_true",
-                   help="do not estimate the GNSS time offset, lever arm and odometry scale (use the log's calibration as it is)")
+    p.add_argument(
+        "--odom-source",
+        choices=("auto", "log", "vio"),
+        default="auto",
+        help="local odometry: the log's /odom, our VIO on the IMU and camera, or auto "
+        "(the VIO when the log has images and IMU, else /odom)",
+    )
+    p.add_argument(
+        "--no-gnss-calibration",
+        action="store_true",
+        help="do not estimate the GNSS time offset, lever arm and odometry scale (use the log's calibration as it is)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-NO_CALIBRATION = ["global_fusion.calibration.estimate_time_offset=false", "global_fusion.calibration.estimate_lever_arm=false",
-                  "global_fusion.calibration.estimate_odom_scale=false"]
+NO_CALIBRATION = [
+    "global_fusion.calibration.estimate_time_offset=false",
+    "global_fusion.calibration.estimate_lever_arm=false",
+    "global_fusion.calibration.estimate_odom_scale=false",
+]
 
 
 def reexpress_enu(poses, from_origin, to_origin):
@@ -64,25 +81,26 @@ def reexpress_enu(poses, from_origin, to_origin):
 
 
 def main(args: argparse.Namespace) -> int:
-    from app.logio.reader import open_log
-    from app import export, metrics
-    from estimator.pipeline import OdometrySourceUnavailable, Pipeline
-    from estimator.types import CameraFrame, GnssFix, GroundTruthPose, ImuSample
+    from gvio.app import export, metrics
+    from gvio.app.logio.reader import open_log
+    from gvio.estimator.pipeline import OdometrySourceUnavailable, Pipeline
+    from gvio.estimator.types import CameraFrame, GnssFix, GroundTruthPose, ImuSample
 
     cfg = load_config(args.config, list(args.set) + (NO_CALIBRATION if args.no_gnss_calibration else []))
     if args.fusion:
         cfg.global_fusion.fusion = args.fusion
     if args.log is None:
-        from app import SAMPLE_LOG
+        from gvio.app import SAMPLE_LOG
 
         args.log = str(SAMPLE_LOG)
     out_dir = Path(args.out) if args.out else Path("runs") / Path(args.log).stem
     reader = open_log(args.log, config=cfg)
     if args.odom_source == "auto":
-        from app.odometry_sources import resolve_odom_source
+        from gvio.app.odometry_sources import resolve_odom_source
 
-        args.odom_source = resolve_odom_source("auto", has_odom=reader.has("odom"), has_images=reader.has("image"),
-                                               has_imu=reader.has("imu"))
+        args.odom_source = resolve_odom_source(
+            "auto", has_odom=reader.has("odom"), has_images=reader.has("image"), has_imu=reader.has("imu")
+        )
         log.info("%s: odometry source %s", args.log, args.odom_source)
     if args.odom_source == "log" and not reader.has("odom"):
         raise UserError(f"{args.log}: no usable odometry topic {cfg.topics.odom}; try --odom-source vio")
@@ -97,8 +115,13 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(str(e)) from None
     kinds = ["imu", "gnss", "ground_truth"] + (["odom"] if args.odom_source == "log" else ["image"])
     counts = {t.topic: t.count for t in reader.summary().topics}
-    topics = {"imu": cfg.topics.imu, "gnss": cfg.topics.gnss, "ground_truth": cfg.topics.ground_truth,
-              "odom": cfg.topics.odom, "image": cfg.topics.image_compressed}
+    topics = {
+        "imu": cfg.topics.imu,
+        "gnss": cfg.topics.gnss,
+        "ground_truth": cfg.topics.ground_truth,
+        "odom": cfg.topics.odom,
+        "image": cfg.topics.image_compressed,
+    }
     total = sum(counts.get(topics[k], 0) for k in kinds) or None
 
     poses, local, gt, fixes_seen = [], [], [], 0
@@ -163,14 +186,19 @@ def main(args: argparse.Namespace) -> int:
         "enu_origin_lla": list(origin) if origin else None,
         "duration_s": metrics.duration_s(causal),
         "log_duration_s": log_duration_s,
-        "length_m": {"global": metrics.path_length_m(causal), "global_smoothed": metrics.path_length_m(smoothed),
-                     "local": metrics.path_length_m([(o.t_ns, o.T_odom_body) for o in local])},
+        "length_m": {
+            "global": metrics.path_length_m(causal),
+            "global_smoothed": metrics.path_length_m(smoothed),
+            "local": metrics.path_length_m([(o.t_ns, o.T_odom_body) for o in local]),
+        },
         "gnss_fixes": fixes_seen,
         "gnss_accepted": n_acc,
         "gnss_available_rate_pct": 100.0 * n_acc / fixes_seen if fixes_seen else None,
         "vio_collapses_detected": ge.collapses,
         "mode_changes": len(ge.mode_history),
-        "time_to_first_global_pose_s": ge.time_to_first_pose_ns * 1e-9 if ge.time_to_first_pose_ns is not None else None,
+        "time_to_first_global_pose_s": ge.time_to_first_pose_ns * 1e-9
+        if ge.time_to_first_pose_ns is not None
+        else None,
         "run_time_s": run_time_s,
         "real_time_factor": log_duration_s / run_time_s if run_time_s > 0 else None,
         "run_cpu_s": run_cpu_s,
@@ -255,48 +283,72 @@ def _print_summary(out_dir: Path, m: dict) -> None:
     def rm(key):
         v = m.get(key)
         return f"{v['rmse_m']:.3f} m" if v else "n/a"
+
     rate = m["gnss_available_rate_pct"]
     print(f"gvio run: {m['fusion']} -> {out_dir}")
-    print(f"  APE RMSE causal {rm('ape_global')}, smoothed {rm('ape_global_smoothed')}; "
-          f"GNSS available {rate:.1f} %" if rate is not None else "  no GNSS fixes")
-    print(f"  collapses detected {m['vio_collapses_detected']}, mode changes {m['mode_changes']}, "
-          f"run time {m['run_time_s']:.2f} s (x{m['real_time_factor'] or 0:.1f} real time)")
+    print(
+        f"  APE RMSE causal {rm('ape_global')}, smoothed {rm('ape_global_smoothed')}; GNSS available {rate:.1f} %"
+        if rate is not None
+        else "  no GNSS fixes"
+    )
+    print(
+        f"  collapses detected {m['vio_collapses_detected']}, mode changes {m['mode_changes']}, "
+        f"run time {m['run_time_s']:.2f} s (x{m['real_time_factor'] or 0:.1f} real time)"
+    )
     st = m.get("stage_time_ms") or {}
     if "vio_frontend" in st:
-        print("  per frame (median / p99 ms): " + ", ".join(
-            f"{k.replace('_', ' ')} {st[k]['median']:.1f} / {st[k]['p99']:.1f}"
-            for k in ("read_decode_image", "vio_frontend", "vio_backend", "global") if k in st))
+        print(
+            "  per frame (median / p99 ms): "
+            + ", ".join(
+                f"{k.replace('_', ' ')} {st[k]['median']:.1f} / {st[k]['p99']:.1f}"
+                for k in ("read_decode_image", "vio_frontend", "vio_backend", "global")
+                if k in st
+            )
+        )
     c = m.get("gnss_calibration")
     if c:
         print("  " + calibration_line(c))
     elif m.get("odom_source") == "vio":
-        print("  GNSS time offset, lever arm and odometry scale not estimated on the VIO's odometry "
-              "(--set global_fusion.calibration.with_vio=true estimates them; docs/global-estimator.md)")
+        print(
+            "  GNSS time offset, lever arm and odometry scale not estimated on the VIO's odometry "
+            "(--set global_fusion.calibration.with_vio=true estimates them; docs/global-estimator.md)"
+        )
 
 
 def calibration_line(c: dict) -> str:
     """One line with the estimated GNSS time offset and lever arm (+- std) for a user's calibration."""
+
     def num(v, fmt):
         return "n/a" if v is None else fmt.format(v)
+
     parts = []
     if c.get("estimating_time_offset"):
         td, sd = c.get("time_offset_s"), c.get("time_offset_sigma_s")
-        parts.append(f"GNSS time offset {num(td and td * 1e3, '{:.1f}')} +- {num(sd and sd * 1e3, '{:.1f}')} ms"
-                     + ("" if c.get("time_offset_trusted") else " (not yet trustworthy)"))
+        parts.append(
+            f"GNSS time offset {num(td and td * 1e3, '{:.1f}')} +- {num(sd and sd * 1e3, '{:.1f}')} ms"
+            + ("" if c.get("time_offset_trusted") else " (not yet trustworthy)")
+        )
     if c.get("estimating_lever_arm"):
         L, sl = c.get("lever_arm_m") or [None] * 3, c.get("lever_arm_sigma_m") or [None] * 3
-        parts.append("lever arm p_body_gnss [" + ", ".join(num(v, "{:.3f}") for v in L) + "] +- ["
-                     + ", ".join(num(v, "{:.3f}") for v in sl) + "] m"
-                     + ("" if c.get("lever_arm_trusted") else " (not yet trustworthy)"))
+        parts.append(
+            "lever arm p_body_gnss ["
+            + ", ".join(num(v, "{:.3f}") for v in L)
+            + "] +- ["
+            + ", ".join(num(v, "{:.3f}") for v in sl)
+            + "] m"
+            + ("" if c.get("lever_arm_trusted") else " (not yet trustworthy)")
+        )
     if c.get("estimating_odom_scale"):
-        parts.append(f"odometry scale {num(c.get('odom_scale'), '{:.4f}')} +- {num(c.get('odom_scale_sigma'), '{:.4f}')}")
+        parts.append(
+            f"odometry scale {num(c.get('odom_scale'), '{:.4f}')} +- {num(c.get('odom_scale_sigma'), '{:.4f}')}"
+        )
     return "; ".join(parts) if parts else "GNSS calibration not estimated"
 
 
 def load_streams(path, config=None):
     """Read a log into lists: (odometry, fixes, imu, ground truth (t_ns, T) in the log's ENU, reader)."""
-    from app.logio.reader import open_log
-    from estimator.types import GnssFix, GroundTruthPose, ImuSample, OdometrySample
+    from gvio.app.logio.reader import open_log
+    from gvio.estimator.types import GnssFix, GroundTruthPose, ImuSample, OdometrySample
 
     reader = open_log(path, config=config)
     odo, fixes, imu, gt = [], [], [], []

@@ -31,9 +31,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from estimator.config import VioConfig
-from estimator.types import CameraFrame, CameraIntrinsics
-from estimator.vio.frontend import FeatureTracker, TrackedFrame
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import CameraFrame, CameraIntrinsics
+from gvio.estimator.vio.frontend import FeatureTracker, TrackedFrame
 
 DEFAULT_KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_seq06_clip"
 
@@ -115,10 +115,7 @@ def report(name: str, frames: list[TrackedFrame], wall: np.ndarray, cpu: np.ndar
         )
     print(f"parallax vs keyframe px : median {np.median(par):.1f}  max {par.max():.1f}")
     print("survival of new corners : " + "  ".join(f"{h} frames {v:.3f}" for h, v in s.items()))
-    print(
-        "survival of all features: "
-        + "  ".join(f"{h} frames {v:.3f}" for h, v in survival_all(frames).items())
-    )
+    print("survival of all features: " + "  ".join(f"{h} frames {v:.3f}" for h, v in survival_all(frames).items()))
     print(f"time per frame wall ms  : {stats(wall)}")
     print(f"time per frame CPU ms   : {stats(cpu)}")
 
@@ -186,9 +183,9 @@ def kitti(args) -> int:
 
 def synthetic(args) -> int:
     try:
-        from app.sim.render import Renderer, camera_pose_looking
-        from app.sim.town import TownLayout
-        from app.sim.world import World
+        from gvio.app.sim.render import Renderer, camera_pose_looking
+        from gvio.app.sim.town import TownLayout
+        from gvio.app.sim.world import World
     except ImportError as exc:  # the simulator is another part of the project
         print(f"synthetic part skipped: {exc}")
         return 0
@@ -202,13 +199,9 @@ def synthetic(args) -> int:
     images = []
     for k in range(args.frames):
         yaw = 0.03 * math.sin(0.05 * k)
-        T = camera_pose_looking(
-            [x0 + step * k, y, 1.5], yaw, 0.01 * math.sin(0.07 * k), 0.005 * math.sin(0.031 * k)
-        )
+        T = camera_pose_looking([x0 + step * k, y, 1.5], yaw, 0.01 * math.sin(0.07 * k), 0.005 * math.sin(0.031 * k))
         images.append(renderer.render(T))
-    print(
-        f"\nsynthetic town: {len(images)} frames 800x600 grey at 20 Hz, {args.speed} m/s ({step:.2f} m per frame)"
-    )
+    print(f"\nsynthetic town: {len(images)} frames 800x600 grey at 20 Hz, {args.speed} m/s ({step:.2f} m per frame)")
     frames, wall, cpu = run_tracker(FeatureTracker(intr, VioConfig()), images, 50_000_000)
     report("synthetic town 800x600", frames, wall, cpu)
     budget = 1000.0 / 20.0 / 3.0 * 2  # 2 cores, 3x real time at 20 Hz

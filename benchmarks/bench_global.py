@@ -9,6 +9,7 @@ and scores the trajectories against the ground truth with evo (no alignment: all
 Fault intervals and magnitudes come from the log's ``gvio`` metadata (what the simulator corrupted).
 Prints per-seed rows, the means, and the targets with PASS/FAIL.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,11 +24,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.metrics import ape_metrics  # noqa: E402
-from app.run import load_streams, reexpress_enu  # noqa: E402
-from app.config import load_config  # noqa: E402
-from estimator.pipeline import refuse  # noqa: E402
-from estimator.types import FusionMode  # noqa: E402
+from gvio.app.config import load_config  # noqa: E402
+from gvio.app.metrics import ape_metrics  # noqa: E402
+from gvio.app.run import load_streams, reexpress_enu  # noqa: E402
+from gvio.estimator.pipeline import refuse  # noqa: E402
+from gvio.estimator.types import FusionMode  # noqa: E402
 
 MODES = ("adaptive", "always", "batch", "odom-only", "gnss-only")
 
@@ -37,8 +38,23 @@ def cached_log(cache: Path, scenario: str, seed: int) -> tuple:
     log = cache / f"{scenario}_{seed}.mcap"
     if not log.exists():
         tmp = log.with_name(f"{scenario}_{seed}_partial.mcap")  # a killed simulation leaves no truncated entry
-        subprocess.run([sys.executable, "-m", "app.cli", "simulate", "--scenario", scenario, "--seed", str(seed),
-                        "--no-images", "--no-progress", "--out", str(tmp)], check=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "gvio.app.cli",
+                "simulate",
+                "--scenario",
+                scenario,
+                "--seed",
+                str(seed),
+                "--no-images",
+                "--no-progress",
+                "--out",
+                str(tmp),
+            ],
+            check=True,
+        )
         tmp.rename(log)
     pk = log.with_suffix(".pkl")
     if pk.exists() and pk.stat().st_mtime > log.stat().st_mtime:
@@ -67,16 +83,25 @@ def score(scenario: str, seed: int, data, overrides: list[str], modes=MODES) -> 
         causal = [(p.t_ns, p.T_enu_body) for p in r.poses]
         a = ape_metrics(g, causal)
         s = ape_metrics(g, r.smoothed)
-        row[mode] = {"causal_rmse_m": a["rmse_m"], "causal_max_m": a["max_m"], "smoothed_rmse_m": s["rmse_m"],
-                     "refuse_wall_s": r.wall_time_s, "accepted_pct": 100.0 * np.mean([d.accepted for d in r.decisions]),
-                     "collapses": r.collapses, "refuse_cpu_s": cpu_s, "solver_failures": r.solver_failures}
+        row[mode] = {
+            "causal_rmse_m": a["rmse_m"],
+            "causal_max_m": a["max_m"],
+            "smoothed_rmse_m": s["rmse_m"],
+            "refuse_wall_s": r.wall_time_s,
+            "accepted_pct": 100.0 * np.mean([d.accepted for d in r.decisions]),
+            "collapses": r.collapses,
+            "refuse_cpu_s": cpu_s,
+            "solver_failures": r.solver_failures,
+        }
         if mode != "adaptive":
             continue
         ut = np.asarray(r.update_times_s) * 1e3
         row[mode]["update_ms_median"] = float(np.median(ut))
         row[mode]["update_ms_p99"] = float(np.percentile(ut, 99))
         # gating against what the simulator corrupted
-        mp5 = [(f["t_start_ns"], f["t_end_ns"]) for f in faults if f["kind"] == "gnss_multipath" and f["magnitude"] >= 5.0]
+        mp5 = [
+            (f["t_start_ns"], f["t_end_ns"]) for f in faults if f["kind"] == "gnss_multipath" and f["magnitude"] >= 5.0
+        ]
         mp_all = [(f["t_start_ns"], f["t_end_ns"]) for f in faults if f["kind"] == "gnss_multipath"]
         bad = mp_all + [(f["t_start_ns"], f["t_end_ns"]) for f in faults if f["kind"] in ("gnss_no_fix", "gnss_outage")]
         corrupted = [d for d in r.decisions if in_any(d.t_ns, mp5)]
@@ -95,8 +120,13 @@ def score(scenario: str, seed: int, data, overrides: list[str], modes=MODES) -> 
                 lat.append((det[0] - f["t_start_ns"]) * 1e-9 if det else float("inf"))
         row[mode]["collapse_latency_s"] = lat
         row[mode]["scripted_collapses"] = len(lat)
-        row[mode]["gnss_only_s"] = float(sum(
-            (b.t_ns - a.t_ns) * 1e-9 for a, b in zip(r.mode_changes, r.mode_changes[1:]) if a.mode == FusionMode.GNSS_ONLY))
+        row[mode]["gnss_only_s"] = float(
+            sum(
+                (b.t_ns - a.t_ns) * 1e-9
+                for a, b in zip(r.mode_changes, r.mode_changes[1:])
+                if a.mode == FusionMode.GNSS_ONLY
+            )
+        )
     return row
 
 
@@ -105,7 +135,9 @@ def main() -> int:
     ap.add_argument("--scenario", default="urban_loop")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     ap.add_argument("--cache", default="/tmp/gvio_bench")
-    ap.add_argument("--set", action="append", default=[], help="config override, e.g. global_fusion.gating.chi2_window=1")
+    ap.add_argument(
+        "--set", action="append", default=[], help="config override, e.g. global_fusion.gating.chi2_window=1"
+    )
     ap.add_argument("--json", help="write all rows to this file")
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     args = ap.parse_args()
@@ -116,9 +148,13 @@ def main() -> int:
         row = score(args.scenario, seed, data, args.set, modes)
         rows.append(row)
         ad = row["adaptive"]
-        print(f"seed {seed}: " + "  ".join(f"{m} {row[m]['causal_rmse_m']:.3f}/{row[m]['smoothed_rmse_m']:.3f}" for m in modes)
-              + f"  | refuse {ad['refuse_wall_s']:.2f} s wall / {ad['refuse_cpu_s']:.2f} s CPU, recall {ad['gating_recall_5m']}, clean rej {ad['clean_rejected']:.3f},"
-              f" mp max {ad['max_err_multipath_m']}, collapse latency {ad['collapse_latency_s']}", flush=True)
+        print(
+            f"seed {seed}: "
+            + "  ".join(f"{m} {row[m]['causal_rmse_m']:.3f}/{row[m]['smoothed_rmse_m']:.3f}" for m in modes)
+            + f"  | refuse {ad['refuse_wall_s']:.2f} s wall / {ad['refuse_cpu_s']:.2f} s CPU, recall {ad['gating_recall_5m']}, clean rej {ad['clean_rejected']:.3f},"
+            f" mp max {ad['max_err_multipath_m']}, collapse latency {ad['collapse_latency_s']}",
+            flush=True,
+        )
 
     def mean(mode, key):
         v = [r[mode][key] for r in rows if r[mode].get(key) is not None]
@@ -126,26 +162,38 @@ def main() -> int:
 
     print(f"\n{args.scenario}, seeds {args.seeds}: mean APE RMSE causal / smoothed (m)")
     for m in modes:
-        print(f"  {m:10s} {mean(m, 'causal_rmse_m'):.3f} / {mean(m, 'smoothed_rmse_m'):.3f}   max {mean(m, 'causal_max_m'):.2f}"
-              f"   accepted {mean(m, 'accepted_pct'):.1f} %   refuse {mean(m, 'refuse_wall_s'):.2f} s wall,"
-              f" {mean(m, 'refuse_cpu_s'):.2f} s CPU   solver failures {mean(m, 'solver_failures'):.1f}")
+        print(
+            f"  {m:10s} {mean(m, 'causal_rmse_m'):.3f} / {mean(m, 'smoothed_rmse_m'):.3f}   max {mean(m, 'causal_max_m'):.2f}"
+            f"   accepted {mean(m, 'accepted_pct'):.1f} %   refuse {mean(m, 'refuse_wall_s'):.2f} s wall,"
+            f" {mean(m, 'refuse_cpu_s'):.2f} s CPU   solver failures {mean(m, 'solver_failures'):.1f}"
+        )
     ad = lambda k: mean("adaptive", k)  # noqa: E731
     lat = [x for r in rows for x in r["adaptive"]["collapse_latency_s"]]
     print(f"  adaptive update median {ad('update_ms_median'):.2f} ms, p99 {ad('update_ms_p99'):.2f} ms")
     checks = []
     if args.scenario == "urban_loop":
-        checks = [("smoothed <= 0.45 m", ad("smoothed_rmse_m") <= 0.45),
-                  ("causal <= 0.6 m", ad("causal_rmse_m") <= 0.6)]
+        checks = [
+            ("smoothed <= 0.45 m", ad("smoothed_rmse_m") <= 0.45),
+            ("causal <= 0.6 m", ad("causal_rmse_m") <= 0.6),
+        ]
         if "batch" in modes:
-            checks.append(("smoothed within 15 % of batch", ad("smoothed_rmse_m") <= 1.15 * mean("batch", "smoothed_rmse_m")))
+            checks.append(
+                ("smoothed within 15 % of batch", ad("smoothed_rmse_m") <= 1.15 * mean("batch", "smoothed_rmse_m"))
+            )
     if args.scenario == "urban_canyon":
-        checks = [("adaptive <= 0.8 x always", "always" in modes and ad("causal_rmse_m") <= 0.8 * mean("always", "causal_rmse_m")),
-                  ("max error in multipath <= 3 m", (ad("max_err_multipath_m") or 0) <= 3.0),
-                  ("gating recall >= 90 % (jumps >= 5 m)", (ad("gating_recall_5m") or 0) >= 0.9),
-                  ("clean rejected <= 5 %", ad("clean_rejected") <= 0.05),
-                  ("collapses detected within 0.5 s", bool(lat) and max(lat) <= 0.5)]
-    checks.append(("re-fusion of the log < 2 s (CPU time; wall time depends on the machine's load)",
-                   ad("refuse_cpu_s") < 2.0))
+        checks = [
+            (
+                "adaptive <= 0.8 x always",
+                "always" in modes and ad("causal_rmse_m") <= 0.8 * mean("always", "causal_rmse_m"),
+            ),
+            ("max error in multipath <= 3 m", (ad("max_err_multipath_m") or 0) <= 3.0),
+            ("gating recall >= 90 % (jumps >= 5 m)", (ad("gating_recall_5m") or 0) >= 0.9),
+            ("clean rejected <= 5 %", ad("clean_rejected") <= 0.05),
+            ("collapses detected within 0.5 s", bool(lat) and max(lat) <= 0.5),
+        ]
+    checks.append(
+        ("re-fusion of the log < 2 s (CPU time; wall time depends on the machine's load)", ad("refuse_cpu_s") < 2.0)
+    )
     for name, ok in checks:
         print(f"  {'PASS' if ok else 'FAIL'}  {name}")
     if lat:

@@ -7,6 +7,7 @@ measurement by measurement, recording the wall time of every pose-graph update (
 time), of every feed call, and the process RSS every 5 minutes of log time.
 Target (issue 3): p99 update time over the last 5 minutes within 2x that of the first 5 minutes.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,9 +22,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_global import cached_log  # noqa: E402
-from estimator.config import GlobalFusionConfig  # noqa: E402
-from estimator.global_fusion.estimator import GlobalEstimator  # noqa: E402
-from estimator.types import OdometrySample  # noqa: E402
+
+from gvio.estimator.config import GlobalFusionConfig  # noqa: E402
+from gvio.estimator.global_fusion.estimator import GlobalEstimator  # noqa: E402
+from gvio.estimator.types import OdometrySample  # noqa: E402
 
 
 def rss_mb() -> float:
@@ -71,12 +73,18 @@ def main() -> int:
     first, last = us < w, us > T - w
     ff, fl = ft < w, ft > T - w
     p99 = lambda a: float(np.percentile(a, 99))  # noqa: E731
-    print(f"{args.scenario} seed {args.seed}: {T:.0f} s of log, {len(odo)} odometry, {len(fixes)} fixes, "
-          f"{len(ut)} graph updates, CPU {cpu:.1f} s (x{T / cpu:.0f} real time), solver failures {ge.solver_failures}")
-    print(f"  graph update ms: first {w:.0f} s median {np.median(ut[first]):.2f} p99 {p99(ut[first]):.2f}; "
-          f"last {w:.0f} s median {np.median(ut[last]):.2f} p99 {p99(ut[last]):.2f}; ratio p99 {p99(ut[last]) / p99(ut[first]):.2f}")
-    print(f"  feed call ms:    first median {np.median(fd[ff]):.3f} p99 {p99(fd[ff]):.2f}; "
-          f"last median {np.median(fd[fl]):.3f} p99 {p99(fd[fl]):.2f}; ratio p99 {p99(fd[fl]) / p99(fd[ff]):.2f}")
+    print(
+        f"{args.scenario} seed {args.seed}: {T:.0f} s of log, {len(odo)} odometry, {len(fixes)} fixes, "
+        f"{len(ut)} graph updates, CPU {cpu:.1f} s (x{T / cpu:.0f} real time), solver failures {ge.solver_failures}"
+    )
+    print(
+        f"  graph update ms: first {w:.0f} s median {np.median(ut[first]):.2f} p99 {p99(ut[first]):.2f}; "
+        f"last {w:.0f} s median {np.median(ut[last]):.2f} p99 {p99(ut[last]):.2f}; ratio p99 {p99(ut[last]) / p99(ut[first]):.2f}"
+    )
+    print(
+        f"  feed call ms:    first median {np.median(fd[ff]):.3f} p99 {p99(fd[ff]):.2f}; "
+        f"last median {np.median(fd[fl]):.3f} p99 {p99(fd[fl]):.2f}; ratio p99 {p99(fd[fl]) / p99(fd[ff]):.2f}"
+    )
     edges = np.arange(0.0, T + w, w)
     rows = []
     for a, b in zip(edges[:-1], edges[1:]):
@@ -86,7 +94,9 @@ def main() -> int:
     print("  graph update p99 ms per window (faults differ between windows): " + ", ".join(rows))
     print("  RSS MB by log time: " + ", ".join(f"{t:.0f}s {r:.0f}" for t, r in rss))
     growth = (rss[-1][1] - rss[1][1]) / max(rss[-1][0] - rss[1][0], 1.0) * 3600.0 if len(rss) > 2 else float("nan")
-    print(f"  memory growth after the first {w:.0f} s: {growth:.1f} MB per hour (the causal/smoothed trajectory is kept)")
+    print(
+        f"  memory growth after the first {w:.0f} s: {growth:.1f} MB per hour (the causal/smoothed trajectory is kept)"
+    )
     ok = p99(ut[last]) <= 2.0 * p99(ut[first])
     print(f"  {'PASS' if ok else 'FAIL'}  p99 update time last {w:.0f} s <= 2x first {w:.0f} s")
     return 0

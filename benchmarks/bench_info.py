@@ -7,6 +7,7 @@ Writes a synthetic 300 s log (IMU and ground truth at 100 Hz, 800x600 JPEG and o
 
 usage: python benchmarks/bench_info.py [LOG] [--runs N]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,16 +20,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.info import inspect_log
-from app.logio.writer import LogWriter
-from estimator.types import CameraIntrinsics, GnssFix, GroundTruthPose, ImuSample, OdometrySample
+from gvio.app.info import inspect_log
+from gvio.app.logio.writer import LogWriter
+from gvio.estimator.types import CameraIntrinsics, GnssFix, GroundTruthPose, ImuSample, OdometrySample
 
 
 def make_log(path: Path, duration_s: float = 300.0) -> None:
     rng = np.random.default_rng(0)
     img = cv2.GaussianBlur(rng.integers(0, 255, (600, 800), dtype=np.uint8), (5, 5), 0)
-    jpgs = [cv2.imencode(".jpg", np.roll(img, 7 * i, axis=1), [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
-            for i in range(10)]
+    jpgs = [
+        cv2.imencode(".jpg", np.roll(img, 7 * i, axis=1), [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
+        for i in range(10)
+    ]
     n = int(duration_s * 100)
     with LogWriter(path) as w:
         w.add_metadata({"enu_origin_lat_deg": 48.0, "enu_origin_lon_deg": 11.0, "enu_origin_alt_m": 500.0})
@@ -64,8 +67,10 @@ def main(argv: list[str]) -> int:
             cpu.append(time.process_time() - c)
         n_img = sum(t.count for t in info.topics if "image" in t.topic)
         print(f"log {info.duration_s:.0f} s, {info.readable_messages} messages ({n_img} images)")
-        print(f"inspect_log: median {statistics.median(times):.2f} s wall, {statistics.median(cpu):.2f} s CPU; "
-              f"worst {max(times):.2f} s wall ({a.runs} runs)")
+        print(
+            f"inspect_log: median {statistics.median(times):.2f} s wall, {statistics.median(cpu):.2f} s CPU; "
+            f"worst {max(times):.2f} s wall ({a.runs} runs)"
+        )
         t = time.perf_counter()
         inspect_log(path, check_images=True)
         print(f"inspect_log --check-images (every JPEG decoded): {time.perf_counter() - t:.2f} s wall")

@@ -8,6 +8,7 @@ may be shared: CPU time is the fairer figure, gtsam may use both cores), the tim
 (median / p99 per call, and the total per second of log), and the accuracy of the global
 trajectory against the ground truth. Target: at least 3x faster than real time.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,7 +22,18 @@ STAGES = ("read_decode_image", "vio_frontend", "vio_backend", "vio_imu", "global
 
 
 def run_one(log: Path, out: Path, extra: list[str]) -> dict:
-    cmd = [sys.executable, "-m", "app.cli", "run", str(log), "--odom-source", "vio", "--out", str(out), "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "gvio.app.cli",
+        "run",
+        str(log),
+        "--odom-source",
+        "vio",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     for s in extra:
         cmd += ["--set", s]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
@@ -47,19 +59,25 @@ def main() -> int:
         aps = m.get("ape_global_smoothed") or {}
         rt_cpu = dur / m["run_cpu_s"] if m.get("run_cpu_s") else float("nan")
         rows.append((log.stem, m["real_time_factor"], rt_cpu))
-        print(f"{log.stem}: {dur:.1f} s of log, run {m['run_time_s']:.1f} s wall / {m['run_cpu_s']:.1f} s CPU -> "
-              f"x{m['real_time_factor']:.2f} real time (wall), x{rt_cpu:.2f} (CPU); "
-              f"global APE causal {ape.get('rmse_m', float('nan')):.3f} m, smoothed {aps.get('rmse_m', float('nan')):.3f} m; "
-              f"VIO collapses detected {m['vio_collapses_detected']}")
+        print(
+            f"{log.stem}: {dur:.1f} s of log, run {m['run_time_s']:.1f} s wall / {m['run_cpu_s']:.1f} s CPU -> "
+            f"x{m['real_time_factor']:.2f} real time (wall), x{rt_cpu:.2f} (CPU); "
+            f"global APE causal {ape.get('rmse_m', float('nan')):.3f} m, smoothed {aps.get('rmse_m', float('nan')):.3f} m; "
+            f"VIO collapses detected {m['vio_collapses_detected']}"
+        )
         print(f"  {'stage':18s} {'calls':>7s} {'median ms':>10s} {'p99 ms':>8s} {'max ms':>8s} {'s per s of log':>15s}")
         for k in STAGES:
             if k in st:
                 s = st[k]
-                print(f"  {k:18s} {s['n']:7d} {s['median']:10.2f} {s['p99']:8.2f} {s['max']:8.1f} {s['total_s'] / dur:15.3f}")
+                print(
+                    f"  {k:18s} {s['n']:7d} {s['median']:10.2f} {s['p99']:8.2f} {s['max']:8.1f} {s['total_s'] / dur:15.3f}"
+                )
     ok = all(r[1] >= 3.0 for r in rows)
-    print(f"whole pipeline >= 3x real time on the wall clock: {'PASS' if ok else 'FAIL'} "
-          f"({', '.join(f'{n} x{w:.2f}' for n, w, _ in rows)}); in CPU time: "
-          f"{', '.join(f'{n} x{c:.2f}' for n, _, c in rows)}")
+    print(
+        f"whole pipeline >= 3x real time on the wall clock: {'PASS' if ok else 'FAIL'} "
+        f"({', '.join(f'{n} x{w:.2f}' for n, w, _ in rows)}); in CPU time: "
+        f"{', '.join(f'{n} x{c:.2f}' for n, _, c in rows)}"
+    )
     print(f"run directories: {root}")
     return 0
 

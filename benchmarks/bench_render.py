@@ -20,15 +20,13 @@ import time
 import cv2
 import numpy as np
 
-from app.sim.render import Renderer, camera_pose_looking
-from app.sim.town import TownLayout, Zone
-from app.sim.world import World
-from estimator.types import CameraIntrinsics
+from gvio.app.sim.render import Renderer, camera_pose_looking
+from gvio.app.sim.town import TownLayout, Zone
+from gvio.app.sim.world import World
+from gvio.estimator.types import CameraIntrinsics
 
 
-def drive(
-    layout: TownLayout, n_frames: int, step_m: float = 0.75, lane_m: float = 3.5, nodes=None
-) -> list[np.ndarray]:
+def drive(layout: TownLayout, n_frames: int, step_m: float = 0.75, lane_m: float = 3.5, nodes=None) -> list[np.ndarray]:
     """Camera poses along a closed loop of streets through ``nodes`` (intersection indices;
     default: interior and boundary streets), right-hand lane, rounded corners."""
     X, Y = layout.street_x, layout.street_y
@@ -83,7 +81,7 @@ def main() -> int:
     cv2.setNumThreads(args.threads)
     nodes = None
     if args.scenario:
-        from app.sim.scenarios import get_scenario
+        from gvio.app.sim.scenarios import get_scenario
 
         scn = get_scenario(args.scenario)
         layout, nodes = scn.layout, list(scn.nodes)

@@ -5,6 +5,7 @@ usage: python benchmarks/bench_simulate.py [--quick] [--only NAME ...] [--out-di
 Runs in this process, one scenario after the other (one core). ``--quick`` skips the runs with
 images. The target from the foundation issue: urban_loop at 800x600 with images in < 300 s.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,13 +17,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.sim.simulate import simulate
+from gvio.app.sim.simulate import simulate
 
 RUNS = [  # (scenario, images)
-    ("tiny", False), ("tiny", True),
+    ("tiny", False),
+    ("tiny", True),
     ("sample", True),
-    ("urban_loop", False), ("urban_loop", True),
-    ("urban_canyon", False), ("urban_canyon", True),
+    ("urban_loop", False),
+    ("urban_loop", True),
+    ("urban_canyon", False),
+    ("urban_canyon", True),
     ("long_drive", False),
 ]
 
@@ -38,8 +42,11 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = Path(args.out_dir or tmp.name)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
-    print(f"{'scenario':<13} {'images':<6} {'drive_s':>8} {'wall_s':>8} {'cpu_s':>8} {'x_real':>7} {'MB':>8} "
-          f"{'ms/frame':>9} {'length_m':>9}", flush=True)
+    print(
+        f"{'scenario':<13} {'images':<6} {'drive_s':>8} {'wall_s':>8} {'cpu_s':>8} {'x_real':>7} {'MB':>8} "
+        f"{'ms/frame':>9} {'length_m':>9}",
+        flush=True,
+    )
     for name, images in RUNS:
         if args.only and name not in args.only:
             continue
@@ -51,14 +58,24 @@ def main(argv: list[str] | None = None) -> int:
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
         mb = path.stat().st_size / 1e6
         frames = res.counts.get("image", 0)
-        row = {"scenario": name, "images": images, "drive_s": round(res.duration_s, 1), "wall_s": round(wall, 1),
-               "cpu_s": round(cpu, 1), "realtime_factor": round(res.duration_s / wall, 1), "size_mb": round(mb, 2),
-               "ms_per_frame": round(1000 * wall / frames, 1) if frames else None,
-               "length_m": res.metadata["trajectory_length_m"], "counts": res.counts}
+        row = {
+            "scenario": name,
+            "images": images,
+            "drive_s": round(res.duration_s, 1),
+            "wall_s": round(wall, 1),
+            "cpu_s": round(cpu, 1),
+            "realtime_factor": round(res.duration_s / wall, 1),
+            "size_mb": round(mb, 2),
+            "ms_per_frame": round(1000 * wall / frames, 1) if frames else None,
+            "length_m": res.metadata["trajectory_length_m"],
+            "counts": res.counts,
+        }
         rows.append(row)
-        print(f"{name:<13} {images!s:<6} {row['drive_s']:>8} {row['wall_s']:>8} {row['cpu_s']:>8} "
-              f"{row['realtime_factor']:>7} {row['size_mb']:>8} {row['ms_per_frame']!s:>9} {row['length_m']:>9}",
-              flush=True)
+        print(
+            f"{name:<13} {images!s:<6} {row['drive_s']:>8} {row['wall_s']:>8} {row['cpu_s']:>8} "
+            f"{row['realtime_factor']:>7} {row['size_mb']:>8} {row['ms_per_frame']!s:>9} {row['length_m']:>9}",
+            flush=True,
+        )
     print(json.dumps(rows))
     if tmp is not None:
         tmp.cleanup()

@@ -14,6 +14,7 @@ C. Long log: one hour of global poses (10 Hz), local poses and GNSS fixes (5 Hz)
 D. Export of a 300 s drive (simulated, no images, replayed through the real estimator): wall
    time of GET /api/trajectories/{name}?format=... for every trajectory and format (target < 1 s).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 CHROMIUM = "/usr/bin/chromium"
-FLAGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+FLAGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 
 def pct(xs, q):
@@ -44,11 +53,13 @@ class Served:
     def __init__(self, log: Path, speed: float = 1.0):
         import uvicorn
 
-        from app.viewer.server import ViewerApp, free_port
+        from gvio.app.viewer.server import ViewerApp, free_port
 
         self.viewer = ViewerApp(log, speed=speed)
         self.port = free_port()
-        self.server = uvicorn.Server(uvicorn.Config(self.viewer.app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.server = uvicorn.Server(
+            uvicorn.Config(self.viewer.app, host="127.0.0.1", port=self.port, log_level="warning")
+        )
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.thread.start()
         while not self.server.started:
@@ -67,7 +78,9 @@ def decode_frame(data: bytes) -> list[dict]:
     import zstandard
 
     n_comp = int.from_bytes(data[8:16], "little")
-    inner = zstandard.ZstdDecompressor().decompress(data[16:16 + n_comp], max_output_size=int.from_bytes(data[:8], "little"))
+    inner = zstandard.ZstdDecompressor().decompress(
+        data[16 : 16 + n_comp], max_output_size=int.from_bytes(data[:8], "little")
+    )
     return msgspec.msgpack.decode(inner)["messages"]
 
 
@@ -109,8 +122,13 @@ def bench_first_render(log: Path, n: int) -> dict:
     conn, panel = [], []
     try:
         with sync_playwright() as p:
-            ctx = p.chromium.launch_persistent_context(tempfile.mkdtemp(prefix="gvio-bench-"), executable_path=CHROMIUM,
-                                                       headless=True, args=FLAGS, viewport={"width": 1600, "height": 1000})
+            ctx = p.chromium.launch_persistent_context(
+                tempfile.mkdtemp(prefix="gvio-bench-"),
+                executable_path=CHROMIUM,
+                headless=True,
+                args=FLAGS,
+                viewport={"width": 1600, "height": 1000},
+            )
             ctx.add_init_script(init)
             for _ in range(n):
                 page = ctx.new_page()
@@ -149,14 +167,20 @@ def bench_live_updates(log: Path, seconds: float = 10.0) -> dict:
     for f in frames:
         if f[2]:
             per_s[min(int(f[0] - frames[0][0]), len(per_s) - 1)] += f[2]
-    return {"frames_per_s": len(frames) / span, "vehicle_updates_per_s": veh / span, "min_updates_in_a_second": min(per_s[:-1] or per_s),
-            "bytes_median": pct(sizes, 50), "bytes_p99": pct(sizes, 99), "rtf": st["figures"]["real_time_factor"]}
+    return {
+        "frames_per_s": len(frames) / span,
+        "vehicle_updates_per_s": veh / span,
+        "min_updates_in_a_second": min(per_s[:-1] or per_s),
+        "bytes_median": pct(sizes, 50),
+        "bytes_p99": pct(sizes, 99),
+        "rtf": st["figures"]["real_time_factor"],
+    }
 
 
 def bench_long_log(log: Path, hours: float, accel: float) -> dict:
     """Push `hours` of synthetic results through the live scene at `accel` x real time."""
-    from app.viewer.state import GnssRecord, RunResults, mode_code
-    from estimator.types import FusionMode
+    from gvio.app.viewer.state import GnssRecord, RunResults, mode_code
+    from gvio.estimator.types import FusionMode
 
     s = Served(log)
     sess = s.viewer.session
@@ -209,17 +233,24 @@ def bench_long_log(log: Path, hours: float, accel: float) -> dict:
         s.close()
     early = [b for t, b in sizes if 10.0 < t <= 300.0]
     late = [b for t, b in sizes if t > total_s - 300.0]
-    return {"early_median": pct(early, 50), "early_p99": pct(early, 99), "late_median": pct(late, 50),
-            "late_p99": pct(late, 99), "frames": len(sizes), "frozen_chunks": n_chunks,
-            "ratio_median": pct(late, 50) / pct(early, 50), "ratio_p99": pct(late, 99) / pct(early, 99)}
+    return {
+        "early_median": pct(early, 50),
+        "early_p99": pct(early, 99),
+        "late_median": pct(late, 50),
+        "late_p99": pct(late, 99),
+        "frames": len(sizes),
+        "frozen_chunks": n_chunks,
+        "ratio_median": pct(late, 50) / pct(early, 50),
+        "ratio_p99": pct(late, 99) / pct(early, 99),
+    }
 
 
 def bench_export(log300: Path, repeats: int = 5) -> dict:
     from fastapi.testclient import TestClient
 
-    from app.viewer import exports
-    from app.viewer.exports import FORMATS, TRAJECTORIES
-    from app.viewer.server import ViewerApp
+    from gvio.app.viewer import exports
+    from gvio.app.viewer.exports import FORMATS, TRAJECTORIES
+    from gvio.app.viewer.server import ViewerApp
 
     v = ViewerApp(log300, speed=float("inf"))
     out = {}
@@ -250,7 +281,7 @@ def bench_export(log300: Path, repeats: int = 5) -> dict:
 
 
 def main() -> int:
-    from app import SAMPLE_LOG
+    from gvio.app import SAMPLE_LOG
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--log", type=Path, default=SAMPLE_LOG, help="log for A and B (default: the bundled sample)")
@@ -269,36 +300,44 @@ def main() -> int:
     sec = args.sections.upper()
     if "A" in sec and not args.skip_browser and Path(CHROMIUM).exists():
         a = bench_first_render(args.log, args.loads)
-        print(f"A first render ({args.loads} loads): connected median {statistics.median(a['connected_s']):.2f} s, "
-              f"panel+badge median {statistics.median(a['panel_s']):.2f} s, max {max(a['panel_s']):.2f} s "
-              f"(target <= 3 s) {'OK' if max(a['panel_s']) <= 3.0 else 'SLOW'}")
+        print(
+            f"A first render ({args.loads} loads): connected median {statistics.median(a['connected_s']):.2f} s, "
+            f"panel+badge median {statistics.median(a['panel_s']):.2f} s, max {max(a['panel_s']):.2f} s "
+            f"(target <= 3 s) {'OK' if max(a['panel_s']) <= 3.0 else 'SLOW'}"
+        )
     elif "A" in sec:
         print("A first render: skipped (no chromium or --skip-browser)")
 
     if "B" in sec:
         b = bench_live_updates(args.log)
-        print(f"B live 1x: vehicle updates {b['vehicle_updates_per_s']:.1f}/s (min {b['min_updates_in_a_second']} in any second; "
-              f"target >= 10), frames {b['frames_per_s']:.1f}/s, bytes/frame median {b['bytes_median']:.0f} "
-              f"p99 {b['bytes_p99']:.0f}, real-time factor {b['rtf']:.2f}")
+        print(
+            f"B live 1x: vehicle updates {b['vehicle_updates_per_s']:.1f}/s (min {b['min_updates_in_a_second']} in any second; "
+            f"target >= 10), frames {b['frames_per_s']:.1f}/s, bytes/frame median {b['bytes_median']:.0f} "
+            f"p99 {b['bytes_p99']:.0f}, real-time factor {b['rtf']:.2f}"
+        )
     if "C" in sec:
         c = bench_long_log(args.log, args.hours, args.accel)
-        print(f"C long log ({args.hours:g} h at {args.accel:g}x, {c['frames']} frames, {c['frozen_chunks']} frozen chunks): "
-              f"bytes/frame first 5 min median {c['early_median']:.0f} p99 {c['early_p99']:.0f}; last 5 min median "
-              f"{c['late_median']:.0f} p99 {c['late_p99']:.0f}; ratio median {c['ratio_median']:.2f} "
-              f"p99 {c['ratio_p99']:.2f}")
+        print(
+            f"C long log ({args.hours:g} h at {args.accel:g}x, {c['frames']} frames, {c['frozen_chunks']} frozen chunks): "
+            f"bytes/frame first 5 min median {c['early_median']:.0f} p99 {c['early_p99']:.0f}; last 5 min median "
+            f"{c['late_median']:.0f} p99 {c['late_p99']:.0f}; ratio median {c['ratio_median']:.2f} "
+            f"p99 {c['ratio_p99']:.2f}"
+        )
     if "D" not in sec:
         return 0
 
     log300 = args.export_log
     tmp = None
     if log300 is None:
-        from app.sim.simulate import simulate
+        from gvio.app.sim.simulate import simulate
 
         tmp = tempfile.TemporaryDirectory(prefix="gvio-bench-")
         log300 = Path(tmp.name) / "drive300.mcap"
         simulate("urban_loop", 1, log300, duration_s=300.0, images=False, progress=False)
     d = bench_export(log300)  # every request uncached (cache cleared before each)
-    print(f"D export ({d['duration_s']:.0f} s log, {d['poses']} global poses; replay at max speed {d['replay_wall_s']:.1f} s):")
+    print(
+        f"D export ({d['duration_s']:.0f} s log, {d['poses']} global poses; replay at max speed {d['replay_wall_s']:.1f} s):"
+    )
     worst = 0.0
     for k, v in d.items():
         if not isinstance(k, tuple):

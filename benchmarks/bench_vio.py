@@ -20,6 +20,7 @@ For each log: feeds the IMU and the images to ``VioEstimator`` in log order and 
 same window and reports the median and minimum CPU time of the solve (one measurement moves
 by +-30 % on a shared machine).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from app.logio import open_log
-from estimator.config import VioConfig
-from estimator.types import NS_PER_S, CameraFrame, GroundTruthPose, ImuSample
-from estimator.vio.vio import VioEstimator
+from gvio.app.logio import open_log
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import NS_PER_S, CameraFrame, GroundTruthPose, ImuSample
+from gvio.estimator.vio.vio import VioEstimator
 
 
 def _umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
@@ -102,8 +103,9 @@ class _RepeatedInitVio(VioEstimator):
         return report, why
 
 
-def run_log(path: Path, config: VioConfig, max_seconds: float | None, traj_dir: Path | None = None,
-            init_repeats: int = 0) -> dict:
+def run_log(
+    path: Path, config: VioConfig, max_seconds: float | None, traj_dir: Path | None = None, init_repeats: int = 0
+) -> dict:
     reader = open_log(path)
     calib = reader.calibration
     vio = _RepeatedInitVio(calib, config, init_repeats)
@@ -206,27 +208,33 @@ def run_log(path: Path, config: VioConfig, max_seconds: float | None, traj_dir: 
         # Scale of the first 3 s (the init window and right after).
         first3 = t_s - t_s[0] <= 3.0
         s3 = _umeyama(pe[first3], pr[first3], True)[2] if first3.sum() > 10 else float("nan")
-        seg_res.append({
-            "segment": sid,
-            "t0_s": round(t_s[0] - t_first / NS_PER_S, 2),
-            "duration_s": round(float(t_s[-1] - t_s[0]), 2),
-            "distance_m": round(dist, 1),
-            "ape_se3_rmse_m": round(ape, 3),
-            "ape_pct_of_distance": round(100 * ape / dist, 3) if dist > 0 else float("nan"),
-            "scale_err_first3s_pct": round(100 * (1 / s3 - 1), 3) if np.isfinite(s3) else None,
-            "scale_err_first10s_pct": round(100 * (1 / s10 - 1), 3) if np.isfinite(s10) else None,
-            "scale_err_segment_pct": round(100 * (1 / s_all - 1), 3),
-        })
+        seg_res.append(
+            {
+                "segment": sid,
+                "t0_s": round(t_s[0] - t_first / NS_PER_S, 2),
+                "duration_s": round(float(t_s[-1] - t_s[0]), 2),
+                "distance_m": round(dist, 1),
+                "ape_se3_rmse_m": round(ape, 3),
+                "ape_pct_of_distance": round(100 * ape / dist, 3) if dist > 0 else float("nan"),
+                "scale_err_first3s_pct": round(100 * (1 / s3 - 1), 3) if np.isfinite(s3) else None,
+                "scale_err_first10s_pct": round(100 * (1 / s10 - 1), 3) if np.isfinite(s10) else None,
+                "scale_err_segment_pct": round(100 * (1 / s_all - 1), 3),
+            }
+        )
     res["segments"] = seg_res
     fe = [o.frontend_ms for o in outs]
     be = [o.backend_ms for o in outs]
     bk = [o.backend_ms for o in outs if o.is_keyframe and o.status == "tracking" and o.init_report is None]
     res["timing_ms"] = {
-        "decode_median": round(_pct(decode_ms, 50), 2), "decode_p99": round(_pct(decode_ms, 99), 2),
-        "frontend_median": round(_pct(fe, 50), 2), "frontend_p99": round(_pct(fe, 99), 2),
-        "backend_per_frame_median": round(_pct(be, 50), 2), "backend_per_frame_p99": round(_pct(be, 99), 2),
+        "decode_median": round(_pct(decode_ms, 50), 2),
+        "decode_p99": round(_pct(decode_ms, 99), 2),
+        "frontend_median": round(_pct(fe, 50), 2),
+        "frontend_p99": round(_pct(fe, 99), 2),
+        "backend_per_frame_median": round(_pct(be, 50), 2),
+        "backend_per_frame_p99": round(_pct(be, 99), 2),
         "backend_per_frame_mean": round(float(np.mean(be)) if be else float("nan"), 2),
-        "backend_keyframe_median": round(_pct(bk, 50), 2), "backend_keyframe_p99": round(_pct(bk, 99), 2),
+        "backend_keyframe_median": round(_pct(bk, 50), 2),
+        "backend_keyframe_p99": round(_pct(bk, 99), 2),
         "keyframes": len(bk),
     }
     res["wall_s"] = round(wall, 2)
@@ -244,8 +252,12 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], help="vio.key=value (VioConfig field)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--traj-dir", type=Path, default=None, help="write TUM trajectories per segment (evo_ape tum ...)")
-    ap.add_argument("--init-repeats", type=int, default=10,
-                    help="re-solve each successful initialisation N more times for its median CPU time (0: off)")
+    ap.add_argument(
+        "--init-repeats",
+        type=int,
+        default=10,
+        help="re-solve each successful initialisation N more times for its median CPU time (0: off)",
+    )
     ap.add_argument("-v", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO if args.v else logging.WARNING, stream=sys.stderr)
@@ -253,7 +265,7 @@ def main() -> int:
     for kv in args.set:
         k, v = kv.split("=", 1)
         k = k.removeprefix("vio.")
-        overrides[k] = json.loads(v) if v[:1] in "0123456789-[{tfn\"" and v not in ("t", "f") else v
+        overrides[k] = json.loads(v) if v[:1] in '0123456789-[{tfn"' and v not in ("t", "f") else v
     config = VioConfig(**overrides)
     results = []
     for p in args.logs:
@@ -265,15 +277,23 @@ def main() -> int:
         apes = [s["ape_pct_of_distance"] for r in results for s in r["segments"]]
         inits = [i["total_ms"] for r in results for i in r["inits"]]
         inits_cpu = [i["total_cpu_ms"] for r in results for i in r["inits"]]
-        first_rep = [r["inits"][0]["repeat_cpu_ms_median"] for r in results
-                     if r["inits"] and "repeat_cpu_ms_median" in r["inits"][0]]
+        first_rep = [
+            r["inits"][0]["repeat_cpu_ms_median"]
+            for r in results
+            if r["inits"] and "repeat_cpu_ms_median" in r["inits"][0]
+        ]
         apes_m = [s["ape_se3_rmse_m"] for r in results for s in r["segments"]]
-        print(f"summary over {len(results)} logs: APE m mean {np.mean(apes_m):.3f} max {np.max(apes_m):.3f}; "
-              f"APE % of distance median {np.median(apes):.3f} max {np.max(apes):.3f}; "
-              f"init ms median {np.median(inits):.1f} max {np.max(inits):.1f} (CPU ms median "
-              f"{np.median(inits_cpu):.1f} max {np.max(inits_cpu):.1f})"
-              + (f"; first init, median of repeats, CPU ms: mean {np.mean(first_rep):.1f} max {np.max(first_rep):.1f}"
-                 if first_rep else ""))
+        print(
+            f"summary over {len(results)} logs: APE m mean {np.mean(apes_m):.3f} max {np.max(apes_m):.3f}; "
+            f"APE % of distance median {np.median(apes):.3f} max {np.max(apes):.3f}; "
+            f"init ms median {np.median(inits):.1f} max {np.max(inits):.1f} (CPU ms median "
+            f"{np.median(inits_cpu):.1f} max {np.max(inits_cpu):.1f})"
+            + (
+                f"; first init, median of repeats, CPU ms: mean {np.mean(first_rep):.1f} max {np.max(first_rep):.1f}"
+                if first_rep
+                else ""
+            )
+        )
     if args.json:
         args.json.write_text(json.dumps(results, indent=1, default=float))
     return 0

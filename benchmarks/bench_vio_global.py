@@ -20,6 +20,7 @@ how long until the next segment started. Targets printed with PASS/FAIL: urban_l
 smoothed <= 0.45 m; every scripted collapse detected and re-initialised; adaptive RMSE below
 ``always``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,12 +36,12 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.config import load_config  # noqa: E402
-from app.logio.reader import open_log  # noqa: E402
-from app.metrics import ape_metrics  # noqa: E402
-from app.run import reexpress_enu  # noqa: E402
-from estimator.pipeline import Pipeline, refuse  # noqa: E402
-from estimator.types import GnssFix, GroundTruthPose, ImuSample  # noqa: E402
+from gvio.app.config import load_config  # noqa: E402
+from gvio.app.logio.reader import open_log  # noqa: E402
+from gvio.app.metrics import ape_metrics  # noqa: E402
+from gvio.app.run import reexpress_enu  # noqa: E402
+from gvio.estimator.pipeline import Pipeline, refuse  # noqa: E402
+from gvio.estimator.types import GnssFix, GroundTruthPose, ImuSample  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CAMERA_FAULTS = ("camera_blackout", "textureless", "aggressive_manoeuvre")
@@ -65,8 +66,11 @@ def vio_run(log: Path, cfg, cache: Path) -> dict:
     rd = open_log(log, config=cfg)
     pipe = Pipeline(cfg, rd.calibration, odom_source="vio")
     odo, fixes, imu, gt = [], [], [], []
-    total = sum(t.count for t in rd.summary().topics if t.topic in (cfg.topics.imu, cfg.topics.image_compressed,
-                                                                     cfg.topics.gnss, cfg.topics.ground_truth))
+    total = sum(
+        t.count
+        for t in rd.summary().topics
+        if t.topic in (cfg.topics.imu, cfg.topics.image_compressed, cfg.topics.gnss, cfg.topics.ground_truth)
+    )
     w0, c0 = time.perf_counter(), time.process_time()
     with tqdm(total=total, unit="msg", desc=log.stem, mininterval=1.0) as bar:
         for m in rd.measurements(("imu", "image", "gnss", "ground_truth")):
@@ -81,9 +85,17 @@ def vio_run(log: Path, cfg, cache: Path) -> dict:
             step = pipe.feed(m)
             if step.odom is not None:
                 odo.append(step.odom)
-    data = {"odometry": odo, "fixes": fixes, "imu": imu, "gt": gt, "calibration": rd.calibration,
-            "origin": rd.enu_origin, "metadata": dict(rd.metadata),
-            "pipeline_wall_s": time.perf_counter() - w0, "pipeline_cpu_s": time.process_time() - c0}
+    data = {
+        "odometry": odo,
+        "fixes": fixes,
+        "imu": imu,
+        "gt": gt,
+        "calibration": rd.calibration,
+        "origin": rd.enu_origin,
+        "metadata": dict(rd.metadata),
+        "pipeline_wall_s": time.perf_counter() - w0,
+        "pipeline_cpu_s": time.process_time() - c0,
+    }
     pk.write_bytes(pickle.dumps(data))
     return data
 
@@ -121,8 +133,12 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/gvio_bench_vio_global"))
     ap.add_argument("--set", action="append", default=[], help="config override (VIO and global)")
     ap.add_argument("--grace", type=float, default=1.0, help="a failure up to this long after a fault counts (s)")
-    ap.add_argument("--lookahead", type=float, default=3.0,
-                    help="a failure up to this long before a texture-less zone counts: the camera sees it coming (s)")
+    ap.add_argument(
+        "--lookahead",
+        type=float,
+        default=3.0,
+        help="a failure up to this long before a texture-less zone counts: the camera sees it coming (s)",
+    )
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     cfg = load_config(None, a.set)
@@ -140,8 +156,12 @@ def main() -> int:
             g = reexpress_enu(d["gt"], d["origin"], r.enu_origin_lla)
             ca = ape_metrics(g, [(p.t_ns, p.T_enu_body) for p in r.poses]) or {}
             sm = ape_metrics(g, r.smoothed) or {}
-            row[mode] = {"causal_rmse_m": ca.get("rmse_m"), "causal_max_m": ca.get("max_m"),
-                         "smoothed_rmse_m": sm.get("rmse_m"), "n_poses": len(r.poses)}
+            row[mode] = {
+                "causal_rmse_m": ca.get("rmse_m"),
+                "causal_max_m": ca.get("max_m"),
+                "smoothed_rmse_m": sm.get("rmse_m"),
+                "n_poses": len(r.poses),
+            }
         failed, starts = vio_events(d["odometry"])
         t0 = d["gt"][0][0] if d["gt"] else 0
         checks = []
@@ -149,33 +169,51 @@ def main() -> int:
             before = a.lookahead if kind == "textureless" else a.grace
             det = [t for t in failed if s - int(before * 1e9) <= t <= e + int(a.grace * 1e9)]
             re = [t for t in starts if det and t > det[0]]
-            checks.append({"kind": kind, "t_s": (s - t0) * 1e-9, "detected_s": (det[0] - t0) * 1e-9 if det else None,
-                           "reinit_s": (re[0] - t0) * 1e-9 if re else None})
+            checks.append(
+                {
+                    "kind": kind,
+                    "t_s": (s - t0) * 1e-9,
+                    "detected_s": (det[0] - t0) * 1e-9 if det else None,
+                    "reinit_s": (re[0] - t0) * 1e-9 if re else None,
+                }
+            )
         row["failures_s"] = [(t - t0) * 1e-9 for t in failed]
         row["reinit_s"] = [(t - t0) * 1e-9 for t in starts]
         row["scripted"] = checks
         rows.append(row)
         dur = (d["gt"][-1][0] - d["gt"][0][0]) * 1e-9 if d["gt"] else float("nan")
-        print(f"{log.stem}: pipeline {row['pipeline_wall_s']:.0f} s wall / {row['pipeline_cpu_s']:.0f} s CPU for "
-              f"{dur:.0f} s of log; " + "; ".join(
-                  f"{m} {row[m]['causal_rmse_m']:.3f} / {row[m]['smoothed_rmse_m']:.3f} m (max {row[m]['causal_max_m']:.1f})"
-                  for m in a.modes if row[m]["causal_rmse_m"] is not None))
-        print(f"  VIO failures at {[round(x, 2) for x in row['failures_s']]} s, new segments at "
-              f"{[round(x, 2) for x in row['reinit_s']]} s")
+        print(
+            f"{log.stem}: pipeline {row['pipeline_wall_s']:.0f} s wall / {row['pipeline_cpu_s']:.0f} s CPU for "
+            f"{dur:.0f} s of log; "
+            + "; ".join(
+                f"{m} {row[m]['causal_rmse_m']:.3f} / {row[m]['smoothed_rmse_m']:.3f} m (max {row[m]['causal_max_m']:.1f})"
+                for m in a.modes
+                if row[m]["causal_rmse_m"] is not None
+            )
+        )
+        print(
+            f"  VIO failures at {[round(x, 2) for x in row['failures_s']]} s, new segments at "
+            f"{[round(x, 2) for x in row['reinit_s']]} s"
+        )
         for ch in checks:
             if ch["detected_s"] is None:
                 what = "no VIO failure reported (it kept tracking or had already failed)"
             else:
                 what = f"failure at {ch['detected_s']:.2f} s, " + (
-                    f"re-initialised at {ch['reinit_s']:.2f} s" if ch["reinit_s"] is not None else "not re-initialised")
+                    f"re-initialised at {ch['reinit_s']:.2f} s" if ch["reinit_s"] is not None else "not re-initialised"
+                )
             print(f"  scripted {ch['kind']:20s} at {ch['t_s']:7.2f} s: {what}")
 
     def mean(mode, key):
         v = [r[mode][key] for r in rows if mode in r and r[mode][key] is not None]
         return float(np.mean(v)) if v else float("nan")
 
-    print("\nmean over the logs: " + "; ".join(
-        f"{m} causal {mean(m, 'causal_rmse_m'):.3f} / smoothed {mean(m, 'smoothed_rmse_m'):.3f} m" for m in a.modes))
+    print(
+        "\nmean over the logs: "
+        + "; ".join(
+            f"{m} causal {mean(m, 'causal_rmse_m'):.3f} / smoothed {mean(m, 'smoothed_rmse_m'):.3f} m" for m in a.modes
+        )
+    )
     if all("urban_loop" in r["log"] for r in rows) and "adaptive" in a.modes:
         s = mean("adaptive", "smoothed_rmse_m")
         print(f"  {'PASS' if s <= 0.45 else 'FAIL'}  urban_loop adaptive smoothed {s:.3f} m <= 0.45 m")
@@ -186,8 +224,10 @@ def main() -> int:
     if sc:
         det = sum(c["detected_s"] is not None for c in sc)
         rei = sum(c["reinit_s"] is not None for c in sc)
-        print(f"  scripted camera faults / collapses: {len(sc)}, VIO failure reported for {det}, re-initialised after {rei} "
-              f"(every reported failure re-initialised: {'PASS' if det == rei else 'FAIL'})")
+        print(
+            f"  scripted camera faults / collapses: {len(sc)}, VIO failure reported for {det}, re-initialised after {rei} "
+            f"(every reported failure re-initialised: {'PASS' if det == rei else 'FAIL'})"
+        )
     if a.json:
         a.json.write_text(json.dumps(rows, indent=2))
     return 0

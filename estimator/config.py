@@ -4,6 +4,7 @@ Each component owns one section; ``app.config.GvioConfig`` composes these with t
 sections (topics, viewer) into the single tree that YAML files and ``--set`` flags override.
 Every field carries its unit in its name.
 """
+
 from __future__ import annotations
 
 from typing import Literal
@@ -127,7 +128,9 @@ class GlobalFusionConfig(_Section):
     coast_after_s: float = Field(0.3, gt=0)  # GNSS_ONLY and no odometry-driven output this long: a pose per fix
     reanchor_after_s: float = Field(12.0, gt=0)  # consistent chi2 rejections this long: we are wrong, re-anchor
     reanchor_sigma_m: float = Field(3.0, gt=0)  # prior on the first keyframe of a new segment
-    realign_after_gap_s: float = Field(5.0, gt=0)  # a segment starting this long after the last fused pose is aligned afresh
+    realign_after_gap_s: float = Field(
+        5.0, gt=0
+    )  # a segment starting this long after the last fused pose is aligned afresh
     reanchor_sigma_yaw_rad: float = Field(0.2, gt=0)
     reanchor_sigma_tilt_rad: float = Field(0.05, gt=0)
     estimate_odom_scale: bool = True  # correct the odometry's scale from the GNSS track (not in 'always')
@@ -208,7 +211,9 @@ class VioConfig(_Section):
     init_max_scale_sigma_rel: float = Field(0.08, gt=0)  # reject an alignment whose scale is this uncertain
     init_max_scale_sigma_rel_static: float = Field(0.015, gt=0)  # ... when gravity comes from stage 1 (tight)
     init_stage1_force_factor: bool = True  # first window: stage 1's specific force, tilt / horizontal bias free
-    init_static_gate_max_age_s: float = Field(10.0, ge=0)  # ... for init windows starting this soon after the standstill
+    init_static_gate_max_age_s: float = Field(
+        10.0, ge=0
+    )  # ... for init windows starting this soon after the standstill
     gravity_prior_min_sigma_rad: float = Field(0.001, gt=0)  # floor on the stage-1 tilt sigma
     gravity_prior_vio_sigma_rad: float = Field(0.02, gt=0)  # tilt from the previous segment
     gravity_prior_max_age_s: float = Field(30.0, gt=0)  # older gravity references are not used

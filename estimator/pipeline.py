@@ -11,19 +11,21 @@ Like kiss-icp's orchestrator, each step is one line calling a named part::
 IMU and camera and fuses its output. ``refuse()`` re-runs the global fusion over cached
 odometry and fixes (the viewer's "re-fuse" button, ``gvio run``).
 """
+
 from __future__ import annotations
 
 import heapq
 import time
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
-from estimator.config import EstimatorConfig, GlobalFusionConfig
-from estimator.global_fusion.estimator import GlobalEstimator
-from estimator.types import (
+from gvio.estimator.config import EstimatorConfig, GlobalFusionConfig
+from gvio.estimator.global_fusion.estimator import GlobalEstimator
+from gvio.estimator.types import (
     Calibration,
     CameraFrame,
     GlobalPose,
@@ -87,13 +89,14 @@ def fusion_config_for(config: GlobalFusionConfig, odom_source: str) -> GlobalFus
     cal = config.calibration
     if not cal.with_vio and (cal.estimate_time_offset or cal.estimate_lever_arm or cal.estimate_odom_scale):
         update["calibration"] = cal.model_copy(
-            update={"estimate_time_offset": False, "estimate_lever_arm": False, "estimate_odom_scale": False})
+            update={"estimate_time_offset": False, "estimate_lever_arm": False, "estimate_odom_scale": False}
+        )
     return config.model_copy(update=update) if update else config
 
 
 def _make_vio(config: EstimatorConfig, calibration: Calibration):
     try:
-        from estimator.vio import VioEstimator  # lazy: the VIO is optional for log odometry
+        from gvio.estimator.vio import VioEstimator  # lazy: the VIO is optional for log odometry
     except ImportError as e:
         raise OdometrySourceUnavailable(
             f"odometry source 'vio' is not available ({e}); use odom_source='log' with a log that has /odom"
@@ -114,13 +117,23 @@ def _vio_result(res: Any) -> tuple[OdometrySample | None, Any, Any]:
     status = getattr(res, "status", None)
     tracks = None
     if hasattr(res, "track_ids"):
-        tracks = {"ids": res.track_ids, "uv_px": getattr(res, "track_uv_px", None), "ages": getattr(res, "track_ages", None)}
+        tracks = {
+            "ids": res.track_ids,
+            "uv_px": getattr(res, "track_uv_px", None),
+            "ages": getattr(res, "track_ages", None),
+        }
     odom = getattr(res, "odometry", None)
     if odom is None and hasattr(res, "T_odom_body"):
         failed = bool(getattr(res, "failed", False)) or status == "failed"
         if status == "tracking" or failed:
-            odom = OdometrySample(int(res.t_ns), res.T_odom_body, int(res.segment_id), getattr(res, "cov_pose", None),
-                                  getattr(res, "v_odom_mps", None), failed)
+            odom = OdometrySample(
+                int(res.t_ns),
+                res.T_odom_body,
+                int(res.segment_id),
+                getattr(res, "cov_pose", None),
+                getattr(res, "v_odom_mps", None),
+                failed,
+            )
     return odom, status, tracks
 
 
@@ -237,6 +250,18 @@ def refuse(
     if progress is not None:
         progress(n % 2000)
     smoothed = ge.smoothed_trajectory()
-    return FusionResult(poses, smoothed, list(ge.decisions), ge.mode_history, ge.enu_origin_lla, ge.collapses,
-                        Counter(ge.skipped), list(ge.update_times_s), ge.time_to_first_pose_ns,
-                        time.perf_counter() - t0, ge.solver_failures, ge.calibration_estimate, ge.calibration_history)
+    return FusionResult(
+        poses,
+        smoothed,
+        list(ge.decisions),
+        ge.mode_history,
+        ge.enu_origin_lla,
+        ge.collapses,
+        Counter(ge.skipped),
+        list(ge.update_times_s),
+        ge.time_to_first_pose_ns,
+        time.perf_counter() - t0,
+        ge.solver_failures,
+        ge.calibration_estimate,
+        ge.calibration_history,
+    )

@@ -16,6 +16,7 @@ Conventions (see docs/log-format.md for the full statement):
 Everything here is a frozen dataclass holding numpy arrays; arrays are not copied, callers
 must not mutate them after construction.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -54,9 +55,7 @@ class CameraIntrinsics:
 
     @property
     def K(self) -> np.ndarray:
-        return np.array(
-            [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]]
-        )
+        return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
 
     @property
     def dist_coeffs(self) -> np.ndarray:

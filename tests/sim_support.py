@@ -1,4 +1,5 @@
 """Helpers for the simulator tests: read a log with mcap_ros2 into arrays, integrate an IMU."""
+
 from __future__ import annotations
 
 import json
@@ -18,11 +19,13 @@ def stamp_ns(h) -> int:
 
 def quat_to_R(q) -> np.ndarray:
     x, y, z, w = q.x, q.y, q.z, q.w
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 @dataclass
@@ -74,20 +77,44 @@ def read_log(path: str | Path, decode_images: bool = False, topics: list[str] | 
             L.topics[ch.topic] = L.topics.get(ch.topic, 0) + 1
             c = cols.setdefault(ch.topic, [])
             if ch.topic == "/imu":
-                c.append((stamp_ns(m.header), [m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z],
-                          [m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z]))
+                c.append(
+                    (
+                        stamp_ns(m.header),
+                        [m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z],
+                        [m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z],
+                    )
+                )
                 L.imu_cov = (list(m.angular_velocity_covariance), list(m.linear_acceleration_covariance))
             elif ch.topic in ("/ground_truth/odom", "/odom"):
                 po = m.pose.pose
-                c.append((stamp_ns(m.header), [po.position.x, po.position.y, po.position.z], quat_to_R(po.orientation),
-                          [m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z],
-                          [m.twist.twist.angular.x, m.twist.twist.angular.y, m.twist.twist.angular.z],
-                          m.header.frame_id, m.child_frame_id, np.array(m.pose.covariance).reshape(6, 6)))
+                c.append(
+                    (
+                        stamp_ns(m.header),
+                        [po.position.x, po.position.y, po.position.z],
+                        quat_to_R(po.orientation),
+                        [m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z],
+                        [m.twist.twist.angular.x, m.twist.twist.angular.y, m.twist.twist.angular.z],
+                        m.header.frame_id,
+                        m.child_frame_id,
+                        np.array(m.pose.covariance).reshape(6, 6),
+                    )
+                )
             elif ch.topic == "/gnss/fix":
-                c.append((stamp_ns(m.header), [m.latitude, m.longitude, m.altitude],
-                          np.array(m.position_covariance).reshape(3, 3), m.status.status, m.position_covariance_type))
+                c.append(
+                    (
+                        stamp_ns(m.header),
+                        [m.latitude, m.longitude, m.altitude],
+                        np.array(m.position_covariance).reshape(3, 3),
+                        m.status.status,
+                        m.position_covariance_type,
+                    )
+                )
             elif ch.topic == "/camera/image/compressed":
-                img = cv2.imdecode(np.frombuffer(bytes(m.data), np.uint8), cv2.IMREAD_UNCHANGED) if decode_images else None
+                img = (
+                    cv2.imdecode(np.frombuffer(bytes(m.data), np.uint8), cv2.IMREAD_UNCHANGED)
+                    if decode_images
+                    else None
+                )
                 c.append((stamp_ns(m.header), img))
             elif ch.topic == "/camera/camera_info":
                 L.camera_info = m
@@ -98,7 +125,13 @@ def read_log(path: str | Path, decode_images: bool = False, topics: list[str] | 
         L.imu_t, L.gyro, L.accel = np.array(t), np.array(g), np.array(a)
     if "/ground_truth/odom" in cols:
         t, p, R, v, w, *_ = zip(*cols["/ground_truth/odom"])
-        L.gt_t, L.gt_p, L.gt_R, L.gt_v_body, L.gt_w_body = np.array(t), np.array(p), np.array(R), np.array(v), np.array(w)
+        L.gt_t, L.gt_p, L.gt_R, L.gt_v_body, L.gt_w_body = (
+            np.array(t),
+            np.array(p),
+            np.array(R),
+            np.array(v),
+            np.array(w),
+        )
     if "/odom" in cols:
         t, p, R, _v, _w, fr, chd, cov = zip(*cols["/odom"])
         L.odom_t, L.odom_p, L.odom_R = np.array(t), np.array(p), np.array(R)
@@ -120,17 +153,25 @@ def _skew(w: np.ndarray) -> np.ndarray:
 def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     aw, ax, ay, az = a
     bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
 
 
 def _q2R(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _R2q(R: np.ndarray) -> np.ndarray:

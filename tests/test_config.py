@@ -1,6 +1,6 @@
 import pytest
 
-from app.config import ConfigError, GvioConfig, load_config, save_config
+from gvio.app.config import ConfigError, GvioConfig, load_config, save_config
 
 
 def test_defaults_and_yaml_and_set_override(tmp_path):

@@ -3,6 +3,7 @@
 The figures asserted here are the ones in ../shared/data/README.md, recomputed from the written
 log through our reader (pymap3d for the geodesy, numpy/evo for the errors).
 """
+
 from __future__ import annotations
 
 import copy
@@ -14,8 +15,8 @@ import numpy as np
 import pymap3d as pm
 import pytest
 
-from app import REPO_ROOT, cli
-from app.logio.reader import open_log
+from gvio.app import REPO_ROOT, cli
+from gvio.app.logio.reader import open_log
 
 DATA = REPO_ROOT.parent / "shared" / "data"
 CHECKER = REPO_ROOT.parent / "shared" / "tools" / "check_log.py"
@@ -54,15 +55,16 @@ def test_comma2k19_fixes_against_truth(comma_log, capsys):
     gt = list(r.measurements(kinds=("ground_truth",)))
     assert len(fixes) == 579 and len(gt) == 1200
     assert all(f.covariance_type == 0 for f in fixes)  # no accuracy in the processed log: said, not invented
-    e, n, u = pm.geodetic2enu([f.lat_deg for f in fixes], [f.lon_deg for f in fixes], [f.alt_m for f in fixes],
-                              lat0, lon0, alt0)
+    e, n, u = pm.geodetic2enu(
+        [f.lat_deg for f in fixes], [f.lon_deg for f in fixes], [f.alt_m for f in fixes], lat0, lon0, alt0
+    )
     tg = np.array([g.t_ns for g in gt], dtype=float)
     P = np.array([g.T_enu_body[:3, 3] for g in gt])
     np.testing.assert_allclose(P[0], 0.0, atol=1e-6)  # ENU origin = first ground-truth position
     tf = np.array([f.t_ns for f in fixes], dtype=float)
     ref = np.stack([np.interp(tf, tg, P[:, i]) for i in range(3)], axis=1)
     h = np.hypot(e - ref[:, 0], n - ref[:, 1])
-    hrmse = float(np.sqrt(np.mean(h ** 2)))
+    hrmse = float(np.sqrt(np.mean(h**2)))
     vrmse = float(np.sqrt(np.mean((u - ref[:, 2]) ** 2)))
     assert hrmse == pytest.approx(1.47, abs=0.01)  # README: 1.47 m
     assert vrmse == pytest.approx(1.14, abs=0.01)  # README: 1.14 m
@@ -113,9 +115,9 @@ def test_comma2k19_odometry_and_its_covariance(comma_log):
     from evo.core.trajectory import PoseTrajectory3D
     from evo.main_ape import ape
 
-    from app.datasets.comma2k19 import R_FLU_FRD, load_segment
-    from app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
-    from estimator.types import ImuSample
+    from gvio.app.datasets.comma2k19 import R_FLU_FRD, load_segment
+    from gvio.app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
+    from gvio.estimator.types import ImuSample
 
     r = open_log(comma_log)
     odom = list(r.measurements(kinds=("odom",)))
@@ -137,8 +139,10 @@ def test_comma2k19_odometry_and_its_covariance(comma_log):
         Rt = np.array([[np.cos(ya), np.sin(ya)], [-np.sin(ya), np.cos(ya)]])
         (pa, ga), (pb, gb) = at(a.t_ns), at(b.t_ns)
         Gt = np.array([[np.cos(ga), np.sin(ga)], [-np.sin(ga), np.cos(ga)]])
-        e = np.r_[Rt @ (b.T_odom_body[:2, 3] - a.T_odom_body[:2, 3]) - Gt @ (pb - pa)[:2],
-                  np.angle(np.exp(1j * ((yb - ya) - (gb - ga))))]
+        e = np.r_[
+            Rt @ (b.T_odom_body[:2, 3] - a.T_odom_body[:2, 3]) - Gt @ (pb - pa)[:2],
+            np.angle(np.exp(1j * ((yb - ya) - (gb - ga)))),
+        ]
         C = b.cov_pose[np.ix_([0, 1, 5], [0, 1, 5])]
         nees.append(float(e @ np.linalg.solve(C, e)))
     assert 0.5 < np.median(nees) < 10.0  # 3 dof: 2.37 for a consistent estimate (measured 1.1)
@@ -148,8 +152,13 @@ def test_comma2k19_odometry_and_its_covariance(comma_log):
     t_imu = np.round(seg.imu_t_s * 1e9).astype(np.int64)
     acc, gyr = seg.accel_frd_mps2 @ R_FLU_FRD.T, seg.gyro_frd_radps @ R_FLU_FRD.T
     odo = SpeedGyroOdometry(SpeedGyroOdometryConfig(covariance="absolute"))
-    absolute = list(odo.run([ImuSample(int(t), gyr[i], acc[i]) for i, t in enumerate(t_imu)],
-                            np.round(seg.speed_t_s * 1e9).astype(np.int64), seg.speed_mps))
+    absolute = list(
+        odo.run(
+            [ImuSample(int(t), gyr[i], acc[i]) for i, t in enumerate(t_imu)],
+            np.round(seg.speed_t_s * 1e9).astype(np.int64),
+            seg.speed_mps,
+        )
+    )
     np.testing.assert_allclose(absolute[-1].T_odom_body, odom[-1].T_odom_body, atol=1e-9)  # same poses
     A = np.array([p[:2, 3] for p in est.poses_se3])
     B = np.array([p[:2, 3] for p in ref.poses_se3])
@@ -183,7 +192,7 @@ def kitti_log(tmp_path_factory) -> Path:
 
 def test_kitti_contents_and_path_lengths(kitti_log, capsys):
     capsys.readouterr()
-    from app.datasets.kitti import LAT, LON, ALT, load_clip, path_lengths
+    from gvio.app.datasets.kitti import ALT, LAT, LON, load_clip, path_lengths
 
     r = open_log(kitti_log)
     assert not r.problems
@@ -193,7 +202,9 @@ def test_kitti_contents_and_path_lengths(kitti_log, capsys):
     c = cal.camera
     # the clip's own P0 (sequence 06 = 2011_09_30): 707.0912, not sequence 00's 718.856
     assert (c.width_px, c.height_px) == (1226, 370)
-    assert c.fx_px == pytest.approx(707.0912) and c.cx_px == pytest.approx(601.8873) and c.cy_px == pytest.approx(183.1104)
+    assert (
+        c.fx_px == pytest.approx(707.0912) and c.cx_px == pytest.approx(601.8873) and c.cy_px == pytest.approx(183.1104)
+    )
     # camera looks forward: its optical z axis is the body x axis
     np.testing.assert_allclose(cal.T_body_camera[:3, 2], [1, 0, 0], atol=0.02)
     gt = list(r.measurements(kinds=("ground_truth",)))
@@ -229,14 +240,15 @@ def test_kitti_imu_and_gnss(kitti_log):
     wz = np.array([s.gyro_radps[2] for s in imu])
     assert np.sqrt(np.mean((yr - wz)[2:-2] ** 2)) < 0.02  # rad/s: body-frame gyro agrees with the truth
     # GNSS: seeded noise with the covariance it says
-    from app.datasets.kitti import LAT, LON, ALT, load_clip
+    from gvio.app.datasets.kitti import ALT, LAT, LON, load_clip
 
     clip = load_clip(KITTI)
     lat0, lon0, alt0 = r.enu_origin
     fixes = list(r.measurements(kinds=("gnss",)))
     assert len(fixes) == 51
-    e, n, u = pm.geodetic2enu([x.lat_deg for x in fixes], [x.lon_deg for x in fixes], [x.alt_m for x in fixes],
-                              lat0, lon0, alt0)
+    e, n, u = pm.geodetic2enu(
+        [x.lat_deg for x in fixes], [x.lon_deg for x in fixes], [x.alt_m for x in fixes], lat0, lon0, alt0
+    )
     e0, n0, u0 = pm.geodetic2enu(clip.oxts[:, LAT], clip.oxts[:, LON], clip.oxts[:, ALT], lat0, lon0, alt0)
     de = np.concatenate([e - e0, n - n0])
     assert 0.7 < np.std(de) < 1.3  # 1 m sigma, 102 samples
@@ -247,15 +259,32 @@ def test_kitti_imu_and_gnss(kitti_log):
 
 def test_kitti_seed_changes_only_the_noise(kitti_log, tmp_path, capsys):
     out = tmp_path / "k8.mcap"
-    assert cli.main(["import", "--no-progress", "--format", "kitti", "--seed", "8", "--gnss-sigma-m", "2",
-                     "--gnss-outage", "1:2", str(KITTI), str(out)]) == 0
+    assert (
+        cli.main(
+            [
+                "import",
+                "--no-progress",
+                "--format",
+                "kitti",
+                "--seed",
+                "8",
+                "--gnss-sigma-m",
+                "2",
+                "--gnss-outage",
+                "1:2",
+                str(KITTI),
+                str(out),
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     a, b = open_log(kitti_log), open_log(out)
     fa = [x.lat_deg for x in a.measurements(kinds=("gnss",))]
     fb = [x.lat_deg for x in b.measurements(kinds=("gnss",))]
     import json
 
-    (a0, b0), = json.loads(b.metadata["gnss_outage_intervals"])
+    ((a0, b0),) = json.loads(b.metadata["gnss_outage_intervals"])
     t_imu = [x.t_ns for x in a.measurements(kinds=("imu",))]
     assert (a0 - t_imu[0], b0 - t_imu[0]) == (1_000_000_000, 2_000_000_000)
     n_out = sum(a0 <= t < b0 for t in t_imu)  # one fix per OXTS record
@@ -289,7 +318,7 @@ def _circle_imu(duration_s=20.0, rate_hz=100.0, v=10.0, yaw_rate=0.1, tilt_rad=0
     """IMU + speed for driving a circle (after ``still_s`` at rest), optionally with a tilted mount."""
     from scipy.spatial.transform import Rotation
 
-    from estimator.types import ImuSample
+    from gvio.estimator.types import ImuSample
 
     R_body_level = Rotation.from_euler("y", tilt_rad).as_matrix().T  # body pitched by tilt
     n = int(duration_s * rate_hz)
@@ -307,7 +336,7 @@ def _circle_imu(duration_s=20.0, rate_hz=100.0, v=10.0, yaw_rate=0.1, tilt_rad=0
 
 
 def test_speed_gyro_odometry_drives_a_circle():
-    from app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
+    from gvio.app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
 
     v, w = 10.0, 0.1
     imu, st, sv = _circle_imu(v=v, yaw_rate=w, tilt_rad=np.radians(5))  # a pitched phone mount
@@ -329,7 +358,7 @@ def test_speed_gyro_odometry_drives_a_circle():
 
 
 def test_speed_gyro_odometry_per_step_and_bias_at_rest():
-    from app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
+    from gvio.app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
 
     bias = 0.01
     imu, st, sv = _circle_imu(duration_s=13.0, v=5.0, yaw_rate=0.0, bias=bias, still_s=3.0)

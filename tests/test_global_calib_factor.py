@@ -1,11 +1,12 @@
 """The GNSS time-offset / lever-arm factor: numerical Jacobians and recovery on a loop."""
+
 from __future__ import annotations
 
 import gtsam
 import numpy as np
 import pytest
 
-from estimator.global_fusion.calib import (
+from gvio.estimator.global_fusion.calib import (
     antenna_position_enu,
     gnss_calib_factor,
     native_gnss_calib_factors,
@@ -59,9 +60,15 @@ def test_jacobians_match_numerical(estimate_offset, estimate_lever):
     for _ in range(5):
         values = _values(rng)
         f = gnss_calib_factor(
-            X(0), rng.normal(size=3), gtsam.noiseModel.Isotropic.Sigma(3, 1.0), rng.normal(size=3) * 10, rng.normal(size=3),
-            offset_key=D(0) if estimate_offset else None, lever_key=L(0) if estimate_lever else None,
-            fixed_offset_s=0.1, fixed_lever_m=np.array([0.3, 0.1, 1.0]),
+            X(0),
+            rng.normal(size=3),
+            gtsam.noiseModel.Isotropic.Sigma(3, 1.0),
+            rng.normal(size=3) * 10,
+            rng.normal(size=3),
+            offset_key=D(0) if estimate_offset else None,
+            lever_key=L(0) if estimate_lever else None,
+            fixed_offset_s=0.1,
+            fixed_lever_m=np.array([0.3, 0.1, 1.0]),
         )
         lin = f.linearize(values)
         A, _b = lin.jacobian()
@@ -102,7 +109,9 @@ def _loop_problem(t_d_true, lever_true, lever_prior, rng, straight=False, n=600,
         T_true_time = T.compose(gtsam.Pose3.Expmap(np.concatenate([w, v_b]) * (-t_d_true)))
         z = T_true_time.transformFrom(lever_true) + rng.normal(size=3) * 0.3
         if native:  # what the estimator adds: C++ factors, a per-fix effective lever arm E(k)
-            fs, e0 = native_gnss_calib_factors(X(k), E(k), z, gnss_noise, v_b, w, lever_prior, offset_key=D(0), lever_key=L(0))
+            fs, e0 = native_gnss_calib_factors(
+                X(k), E(k), z, gnss_noise, v_b, w, lever_prior, offset_key=D(0), lever_key=L(0)
+            )
             values.insertPoint3(E(k), e0)
             for f in fs:
                 graph.add(f)
@@ -112,7 +121,9 @@ def _loop_problem(t_d_true, lever_true, lever_prior, rng, straight=False, n=600,
     values.insert(D(0), np.array([0.0]))
     values.insert(L(0), np.asarray(lever_prior, dtype=float))
     graph.add(gtsam.PriorFactorVector(D(0), np.array([0.0]), gtsam.noiseModel.Isotropic.Sigma(1, 0.5)))
-    graph.add(gtsam.PriorFactorVector(L(0), np.asarray(lever_prior, dtype=float), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+    graph.add(
+        gtsam.PriorFactorVector(L(0), np.asarray(lever_prior, dtype=float), gtsam.noiseModel.Isotropic.Sigma(3, 1.0))
+    )
     result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
     marg = gtsam.Marginals(graph, result)
     return result, marg
@@ -165,9 +176,12 @@ def test_native_equality_is_exact_at_its_linearisation_point():
         T_r = gtsam.Pose3(gtsam.Rot3.RzRyRx(*(rng.normal(size=3) * 0.05)), gtsam.Point3(*rng.normal(size=3))).matrix()
         z, v, w, L0 = rng.normal(size=3), rng.normal(size=3) * 10, rng.normal(size=3) * 0.3, rng.normal(size=3)
         noise = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
-        fs, e0 = native_gnss_calib_factors(X(0), E(0), z, noise, v, w, L0, offset_key=D(0), lever_key=L(0),
-                                           offset_origin_s=0.1, T_node_body=T_r)
-        ref = gnss_calib_factor(X(0), z, noise, v, w, offset_key=D(0), lever_key=L(0), offset_origin_s=0.1, T_node_body=T_r)
+        fs, e0 = native_gnss_calib_factors(
+            X(0), E(0), z, noise, v, w, L0, offset_key=D(0), lever_key=L(0), offset_origin_s=0.1, T_node_body=T_r
+        )
+        ref = gnss_calib_factor(
+            X(0), z, noise, v, w, offset_key=D(0), lever_key=L(0), offset_origin_s=0.1, T_node_body=T_r
+        )
         vals = gtsam.Values()
         vals.insert(X(0), T)
         vals.insert(D(0), np.array([0.1]))
@@ -228,7 +242,9 @@ def test_scale_error_recovered_from_positions():
     g.add(gtsam.PriorFactorVector(S(0), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, 0.05)))
     for k in range(60):
         v.insert(X(k), T)
-        g.add(gtsam.GPSFactor(X(k), T.translation() + rng.normal(size=3) * 0.5, gtsam.noiseModel.Isotropic.Sigma(3, 0.5)))
+        g.add(
+            gtsam.GPSFactor(X(k), T.translation() + rng.normal(size=3) * 0.5, gtsam.noiseModel.Isotropic.Sigma(3, 0.5))
+        )
         if k:
             meas = gtsam.Pose3(step.rotation(), step.translation() / 1.02)  # odometry 2 % short
             g.add(scaled_between_factor(X(k - 1), X(k), S(0), meas.matrix(), odo))

@@ -4,6 +4,7 @@ Synthetic drives with closed-form motion (no simulator): odometry = true increme
 noise with a per-step covariance, fixes of the antenna at the TRUE lever arm at time
 ``stamp - t_d``, and a calibration whose written lever arm is wrong.
 """
+
 from __future__ import annotations
 
 import math
@@ -13,11 +14,11 @@ import numpy as np
 import pymap3d
 import pytest
 
-from app.export import tum_lines
-from estimator.config import GlobalFusionConfig
-from estimator.global_fusion.calib import gnss_calib_factor
-from estimator.pipeline import refuse
-from estimator.types import Calibration, GnssFix, OdometrySample
+from gvio.app.export import tum_lines
+from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.global_fusion.calib import gnss_calib_factor
+from gvio.estimator.pipeline import refuse
+from gvio.estimator.types import Calibration, GnssFix, OdometrySample
 
 LAT0, LON0, ALT0 = 48.137, 11.575, 520.0
 NS = 1_000_000_000
@@ -29,8 +30,9 @@ def _rot_z(a):
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def drive(duration_s, speed, yaw_rate, t_d, lever_written, seed=0, gnss_hz=10.0, sigma_m=0.5, odom_hz=20.0,
-          odom_scale=1.0):
+def drive(
+    duration_s, speed, yaw_rate, t_d, lever_written, seed=0, gnss_hz=10.0, sigma_m=0.5, odom_hz=20.0, odom_scale=1.0
+):
     """(odometry, fixes, calibration, truth dict t_ns -> position) of one drive.
 
     ``speed(t)``, ``yaw_rate(t)`` and ``t_d(t)`` are functions of the true time (s); the odometry's
@@ -167,8 +169,10 @@ def test_drifting_offset_is_tracked(rate, with_scale):
     50 -> 185 ms over the drive) with the scale not estimated. (A drift of t_d at rate r makes
     the fixes look like odometry with a scale error of -r: with the scale estimated, a fast drift
     is partly taken as scale; docs/global-estimator.md.)"""
+
     def t_d(t):
         return 0.05 + rate * t
+
     odo, fixes, cal, _ = drive(90.0, city_speed, city_turns, t_d, LEVER_TRUE, seed=3)
     res = refuse(rough_config(time_offset_random_walk_s_per_rts=3e-3, estimate_odom_scale=with_scale), odo, fixes, cal)
     h = res.calibration_history
@@ -183,7 +187,9 @@ def test_standing_still_keeps_the_prior():
     std does not shrink (it grows with the random walk) and they are flagged as not trustworthy."""
     c = rough_config(time_offset_prior_s=0.04)
     # 6 s straight at constant speed to align (the braking at its end says a little about t_d), then at rest
-    odo, fixes, cal, _ = drive(70.0, lambda t: 8.0 if t < 6.0 else 0.0, lambda t: 0.0, lambda t: 0.04, LEVER_WRITTEN, seed=4)
+    odo, fixes, cal, _ = drive(
+        70.0, lambda t: 8.0 if t < 6.0 else 0.0, lambda t: 0.0, lambda t: 0.04, LEVER_WRITTEN, seed=4
+    )
     res = refuse(c, odo, fixes, cal)
     # once the braking at 6 s has left the 20 s window, only standstill data arrive
     rest = [e for e in res.calibration_history if e.t_ns * 1e-9 > 6.0 + c.smoother_lag_s + 1.0]
@@ -204,13 +210,23 @@ def test_all_flags_off_is_the_plain_estimator():
     """With the three estimates off the calibration settings have no effect and no variable is created."""
     odo, fixes, cal, _ = drive(40.0, city_speed, city_turns, lambda t: 0.0, LEVER_TRUE, seed=5)
     a = rough_config(**ALL_OFF)
-    b = rough_config(**ALL_OFF, time_offset_prior_s=0.3, time_offset_prior_sigma_s=0.01, lever_arm_prior_sigma_m=0.01,
-                     epoch_s=1.0, odom_scale_prior_sigma=0.5)
+    b = rough_config(
+        **ALL_OFF,
+        time_offset_prior_s=0.3,
+        time_offset_prior_sigma_s=0.01,
+        lever_arm_prior_sigma_m=0.01,
+        epoch_s=1.0,
+        odom_scale_prior_sigma=0.5,
+    )
     ra, rb = refuse(a, odo, fixes, cal), refuse(b, odo, fixes, cal)
     assert ra.calibration is None and ra.calibration_history == []
-    assert tum_lines([(p.t_ns, p.T_enu_body) for p in ra.poses]) == tum_lines([(p.t_ns, p.T_enu_body) for p in rb.poses])
+    assert tum_lines([(p.t_ns, p.T_enu_body) for p in ra.poses]) == tum_lines(
+        [(p.t_ns, p.T_enu_body) for p in rb.poses]
+    )
     on = refuse(rough_config(), odo, fixes, cal)
-    assert tum_lines([(p.t_ns, p.T_enu_body) for p in on.poses]) != tum_lines([(p.t_ns, p.T_enu_body) for p in ra.poses])
+    assert tum_lines([(p.t_ns, p.T_enu_body) for p in on.poses]) != tum_lines(
+        [(p.t_ns, p.T_enu_body) for p in ra.poses]
+    )
 
 
 def test_node_frame_and_offset_origin_jacobians():
@@ -223,8 +239,17 @@ def test_node_frame_and_offset_origin_jacobians():
         v.insert(D(0), np.array([rng.normal() * 0.2]))
         v.insert(L(0), rng.normal(size=3))
         T_r = gtsam.Pose3(gtsam.Rot3.RzRyRx(*(0.1 * rng.normal(size=3))), gtsam.Point3(*rng.normal(size=3))).matrix()
-        f = gnss_calib_factor(X(0), rng.normal(size=3), gtsam.noiseModel.Isotropic.Sigma(3, 1.0), rng.normal(size=3) * 10,
-                              rng.normal(size=3), offset_key=D(0), lever_key=L(0), offset_origin_s=0.12, T_node_body=T_r)
+        f = gnss_calib_factor(
+            X(0),
+            rng.normal(size=3),
+            gtsam.noiseModel.Isotropic.Sigma(3, 1.0),
+            rng.normal(size=3) * 10,
+            rng.normal(size=3),
+            offset_key=D(0),
+            lever_key=L(0),
+            offset_origin_s=0.12,
+            T_node_body=T_r,
+        )
         A, _ = f.linearize(v).jacobian()
         num = []
         for k, dim in ((X(0), 6), (D(0), 1), (L(0), 3)):
@@ -248,8 +273,8 @@ def test_report_line_metrics_and_eval_table(city):
     """What `gvio run` prints / writes and what `gvio eval` shows, from a real estimate."""
     from types import SimpleNamespace
 
-    from app.evaluate import calibration_table
-    from app.run import _calibration_metrics, calibration_line
+    from gvio.app.evaluate import calibration_table
+    from gvio.app.run import _calibration_metrics, calibration_line
 
     res, _ = city
     ge = SimpleNamespace(calibration_estimate=res.calibration)
@@ -270,8 +295,8 @@ def test_report_line_metrics_and_eval_table(city):
 def test_calibration_off_on_vio_odometry_unless_asked():
     """On our VIO's odometry the calibration is off by default (its scale drift is not in the
     model); ``with_vio`` turns it on; other sources keep the user's setting."""
-    from estimator.config import GlobalFusionConfig
-    from estimator.pipeline import fusion_config_for
+    from gvio.estimator.config import GlobalFusionConfig
+    from gvio.estimator.pipeline import fusion_config_for
 
     c = GlobalFusionConfig()
     assert c.calibration.estimate_time_offset and c.calibration.estimate_lever_arm
@@ -314,7 +339,8 @@ def test_odometry_scale_restarts_with_a_new_odometry_segment():
     shift[:3, 3] = [40.0, -15.0, 0.0]
     t_reset = 60 * NS
     odo = [o for o in odo_a if o.t_ns < t_reset] + [
-        dataclasses.replace(o, T_odom_body=shift @ o.T_odom_body, segment_id=1) for o in odo_b if o.t_ns >= t_reset]
+        dataclasses.replace(o, T_odom_body=shift @ o.T_odom_body, segment_id=1) for o in odo_b if o.t_ns >= t_reset
+    ]
     res = refuse(rough_config(), odo, fixes, cal)
     h = res.calibration_history
     before = [e for e in h if 50 * NS < e.t_ns < t_reset]
@@ -334,7 +360,9 @@ def test_precise_receiver_with_rough_calibration_aligns_and_calibrates(align_min
     must not weigh the fixes by their own few cm (the latency times a changing speed and the
     lever-arm error are decimetres), or it finds too few inliers and nothing is ever fused.
     1e-3 m is the old behaviour, kept as the control."""
-    odo, fixes, cal, truth = drive(60.0, from_standstill, city_turns, lambda t: 0.15, LEVER_WRITTEN, seed=2, sigma_m=0.03)
+    odo, fixes, cal, truth = drive(
+        60.0, from_standstill, city_turns, lambda t: 0.15, LEVER_WRITTEN, seed=2, sigma_m=0.03
+    )
     c = rough_config()
     c.align_min_sigma_m = align_min_sigma_m
     res = refuse(c, odo, fixes, cal)
@@ -346,6 +374,9 @@ def test_precise_receiver_with_rough_calibration_aligns_and_calibrates(align_min
     assert abs(est.time_offset_s - 0.15) < 0.01
     assert np.linalg.norm(est.lever_arm_m[:2] - LEVER_TRUE[:2]) < 0.1
     o = np.array(pymap3d.geodetic2enu(*res.enu_origin_lla, LAT0, LON0, ALT0))  # the estimator's ENU origin
-    late = [np.linalg.norm(p.T_enu_body[:2, 3] + o[:2] - truth[p.t_ns][:2]) for p in res.poses
-            if p.t_ns in truth and p.t_ns > 40 * NS]
+    late = [
+        np.linalg.norm(p.T_enu_body[:2, 3] + o[:2] - truth[p.t_ns][:2])
+        for p in res.poses
+        if p.t_ns in truth and p.t_ns > 40 * NS
+    ]
     assert np.sqrt(np.mean(np.square(late))) < 0.1

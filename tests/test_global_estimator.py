@@ -1,4 +1,5 @@
 """GlobalEstimator on synthetic drives: accuracy, outage, outlier, failures, determinism, bad input."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,11 +13,11 @@ from test_global_synth import (
     truth_in_estimator_enu,
 )
 
-from app.export import tum_lines
-from estimator.config import GlobalFusionConfig
-from estimator.global_fusion.estimator import GlobalEstimator
-from estimator.pipeline import refuse
-from estimator.types import CovarianceType, FusionMode, GnssStatus, OdometrySample
+from gvio.app.export import tum_lines
+from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.global_fusion.estimator import GlobalEstimator
+from gvio.estimator.pipeline import refuse
+from gvio.estimator.types import CovarianceType, FusionMode, GnssStatus, OdometrySample
 
 
 def rmse(x):
@@ -205,7 +206,9 @@ def test_silent_odometry_after_a_failure_gives_gnss_only_poses_at_fix_rate(drive
     assert any(p.mode == FusionMode.FUSED for p in r.poses if p.t_ns / 1e9 > 48)
     # with the odometry streaming, no extra poses appear at the fixes
     full = refuse(GlobalFusionConfig(), drive.odometry, drive.fixes, drive.calibration)
-    assert len(full.poses) == sum(1 for _ in drive.odometry) - sum(1 for p in drive.odometry if p.t_ns < full.poses[0].t_ns)
+    assert len(full.poses) == sum(1 for _ in drive.odometry) - sum(
+        1 for p in drive.odometry if p.t_ns < full.poses[0].t_ns
+    )
 
 
 def test_segment_after_a_long_gap_is_aligned_to_gnss_afresh(drive):
@@ -280,8 +283,10 @@ def test_bad_input_is_skipped_with_counted_reasons(drive):
 
 def test_live_threshold_change_applies_from_now(drive):
     ge = GlobalEstimator(GlobalFusionConfig(), drive.calibration)
-    ev = sorted([(o.t_ns, 0, o) for o in drive.odometry[:1600]] + [(f.t_ns, 1, f) for f in drive.fixes[:400]],
-                key=lambda e: e[:2])
+    ev = sorted(
+        [(o.t_ns, 0, o) for o in drive.odometry[:1600]] + [(f.t_ns, 1, f) for f in drive.fixes[:400]],
+        key=lambda e: e[:2],
+    )
     for t, kind, m in ev:
         if t > 50e9 and ge.config.gating.sigma_rms_threshold_m > 1:
             cfg = GlobalFusionConfig()

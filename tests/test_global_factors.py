@@ -1,4 +1,5 @@
 """Lever arm and Jacobians: GPSFactorArm on a turn in place, the antenna Jacobian of the gating."""
+
 from __future__ import annotations
 
 import math
@@ -7,8 +8,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimator.global_fusion.geometry import antenna_jacobian, interpolate_T, pose3
-from estimator.global_fusion.graph import PoseGraph
+from gvio.estimator.global_fusion.geometry import antenna_jacobian, interpolate_T, pose3
+from gvio.estimator.global_fusion.graph import PoseGraph
 
 
 def rz(a):
@@ -48,15 +49,19 @@ def test_turn_in_place_moves_antenna_on_a_circle_and_graph_recovers_the_centre()
     for i, a in enumerate(yaws):  # ... and the body stays at its centre, with the right heading
         T = g.estimates[i]
         assert np.linalg.norm(T[:3, 3] - centre) < 0.02
-        assert abs(math.atan2(T[1, 0], T[0, 0]) - math.atan2(math.sin(a), math.cos(a))) < 0.01 or \
-            abs(abs(math.atan2(T[1, 0], T[0, 0]) - math.atan2(math.sin(a), math.cos(a))) - 2 * math.pi) < 0.01
+        assert (
+            abs(math.atan2(T[1, 0], T[0, 0]) - math.atan2(math.sin(a), math.cos(a))) < 0.01
+            or abs(abs(math.atan2(T[1, 0], T[0, 0]) - math.atan2(math.sin(a), math.cos(a))) - 2 * math.pi) < 0.01
+        )
 
 
 def test_without_lever_arm_the_body_would_circle():
     # sanity of the test above: ignoring the lever arm puts the body on the antenna circle
     lever = np.array([1.5, 0.5, 1.2])
     T = T_of(rz(1.0), [0.0, 0.0, 0.0])
-    f = gtsam.GPSFactorArm(gtsam.symbol("x", 0), T[:3, :3] @ lever, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 1.0))
+    f = gtsam.GPSFactorArm(
+        gtsam.symbol("x", 0), T[:3, :3] @ lever, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
+    )
     v = gtsam.Values()
     v.insert(gtsam.symbol("x", 0), pose3(T))
     assert f.error(v) > 1.0

@@ -1,4 +1,5 @@
 """GNSS gating: chi-square thresholds against scipy, Eq. 21 checks, covariance sanitising, window."""
+
 from __future__ import annotations
 
 import math
@@ -7,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from estimator.config import GnssGatingConfig
-from estimator.global_fusion.gating import GnssGate, chi2_threshold, mahalanobis_sq, sanitize_covariance
-from estimator.types import CovarianceType, GnssFix, GnssStatus
+from gvio.estimator.config import GnssGatingConfig
+from gvio.estimator.global_fusion.gating import GnssGate, chi2_threshold, mahalanobis_sq, sanitize_covariance
+from gvio.estimator.types import CovarianceType, GnssFix, GnssStatus
 
 
 def fix(cov=None, status=GnssStatus.FIX, ctype=CovarianceType.DIAGONAL_KNOWN):
@@ -49,14 +50,21 @@ def test_sigma_rms_is_eq21():
     assert c.replaced_reason is None
 
 
-@pytest.mark.parametrize("cov,ctype,reason", [
-    (np.zeros((3, 3)), CovarianceType.DIAGONAL_KNOWN, "zero or negative covariance"),
-    (np.diag([-1.0, 1.0, 1.0]), CovarianceType.DIAGONAL_KNOWN, "zero or negative covariance"),
-    (np.diag([1.0, 1.0, 1.0]), CovarianceType.UNKNOWN, "covariance type UNKNOWN"),
-    (np.diag([1.0, 1.0, 1.0]), 7, "unknown covariance type 7"),
-    (np.full((3, 3), np.nan), CovarianceType.KNOWN, "non-finite covariance"),
-    (np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]), CovarianceType.KNOWN, "covariance not positive definite"),
-])
+@pytest.mark.parametrize(
+    "cov,ctype,reason",
+    [
+        (np.zeros((3, 3)), CovarianceType.DIAGONAL_KNOWN, "zero or negative covariance"),
+        (np.diag([-1.0, 1.0, 1.0]), CovarianceType.DIAGONAL_KNOWN, "zero or negative covariance"),
+        (np.diag([1.0, 1.0, 1.0]), CovarianceType.UNKNOWN, "covariance type UNKNOWN"),
+        (np.diag([1.0, 1.0, 1.0]), 7, "unknown covariance type 7"),
+        (np.full((3, 3), np.nan), CovarianceType.KNOWN, "non-finite covariance"),
+        (
+            np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]),
+            CovarianceType.KNOWN,
+            "covariance not positive definite",
+        ),
+    ],
+)
 def test_bad_covariances_get_the_default(cov, ctype, reason):
     c = sanitize_covariance(fix(cov, ctype=ctype), 2.0)
     assert c.replaced_reason == reason

@@ -1,4 +1,5 @@
 """Mode transitions (property-based): any sequence of good and bad inputs yields only legal transitions."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -6,10 +7,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_global_synth import make_drive, shift_fix
 
-from estimator.config import GlobalFusionConfig
-from estimator.global_fusion.estimator import GlobalEstimator
-from estimator.global_fusion.modes import ModeManager, PhiTracker, PsiTracker, mode_for
-from estimator.types import FusionMode, OdometrySample
+from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.global_fusion.estimator import GlobalEstimator
+from gvio.estimator.global_fusion.modes import ModeManager, PhiTracker, PsiTracker, mode_for
+from gvio.estimator.types import FusionMode, OdometrySample
 
 S = 10**9
 
@@ -29,7 +30,9 @@ def check_history(history, recovery_s=None):
         prev = ch.mode
 
 
-events = st.lists(st.sampled_from(["odo_ok", "odo_fail", "fix_ok", "fix_bad", "wait", "align"]), min_size=1, max_size=200)
+events = st.lists(
+    st.sampled_from(["odo_ok", "odo_fail", "fix_ok", "fix_bad", "wait", "align"]), min_size=1, max_size=200
+)
 
 
 @settings(max_examples=200, deadline=None)
@@ -90,8 +93,12 @@ def test_estimator_modes_are_legal_under_random_faults(faults):
             J[:3, 3] = [9.0, 0.0, 0.0]
             odo = odo[:k] + [OdometrySample(o.t_ns, J @ o.T_odom_body, o.segment_id) for o in odo[k:]]
         elif kind == "fail":
-            odo = [OdometrySample(o.t_ns, o.T_odom_body, o.segment_id, failed=True) if sec * S <= o.t_ns < (sec + 2) * S
-                   else o for o in odo]
+            odo = [
+                OdometrySample(o.t_ns, o.T_odom_body, o.segment_id, failed=True)
+                if sec * S <= o.t_ns < (sec + 2) * S
+                else o
+                for o in odo
+            ]
     fixes = [f for i, f in enumerate(fixes) if i not in drop]
     ge = GlobalEstimator(GlobalFusionConfig(), d.calibration)
     ev = sorted([(o.t_ns, 0, o) for o in odo] + [(f.t_ns, 1, f) for f in fixes], key=lambda e: e[:2])

@@ -1,4 +1,5 @@
 """``gvio run`` / ``gvio eval`` end to end on the simulator's ``tiny`` scenario."""
+
 from __future__ import annotations
 
 import json
@@ -8,17 +9,29 @@ import sys
 import numpy as np
 import pytest
 
-from app.cli import main as cli
+from gvio.app.cli import main as cli
 
-FILES = ["global.tum", "global_smoothed.tum", "global_lla.csv", "global_smoothed_lla.csv", "local.tum", "gnss.csv",
-         "modes.csv", "ground_truth.tum", "metrics.json", "config.yaml"]
+FILES = [
+    "global.tum",
+    "global_smoothed.tum",
+    "global_lla.csv",
+    "global_smoothed_lla.csv",
+    "local.tum",
+    "gnss.csv",
+    "modes.csv",
+    "ground_truth.tum",
+    "metrics.json",
+    "config.yaml",
+]
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     d = tmp_path_factory.mktemp("tiny")
     log = d / "tiny.mcap"
-    assert cli(["simulate", "--scenario", "tiny", "--seed", "3", "--no-images", "--no-progress", "--out", str(log)]) == 0
+    assert (
+        cli(["simulate", "--scenario", "tiny", "--seed", "3", "--no-images", "--no-progress", "--out", str(log)]) == 0
+    )
     return log
 
 
@@ -57,8 +70,22 @@ def test_run_is_deterministic(tiny, run_dir, tmp_path):
 
 def test_baselines_and_eval_tables(tiny, run_dir, tmp_path, capsys):
     alw = tmp_path / "always"
-    assert cli(["run", str(tiny), "--out", str(alw), "--fusion", "always", "--no-progress",
-                "--set", "global_fusion.huber_k=1.0"]) == 0
+    assert (
+        cli(
+            [
+                "run",
+                str(tiny),
+                "--out",
+                str(alw),
+                "--fusion",
+                "always",
+                "--no-progress",
+                "--set",
+                "global_fusion.huber_k=1.0",
+            ]
+        )
+        == 0
+    )
     m = json.loads((alw / "metrics.json").read_text())
     assert m["fusion"] == "always" and m["gnss_available_rate_pct"] > 90
     capsys.readouterr()
@@ -68,30 +95,42 @@ def test_baselines_and_eval_tables(tiny, run_dir, tmp_path, capsys):
 
 
 def test_user_errors_are_one_line(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "app.cli", "run", str(tmp_path / "missing.mcap"), "--out", str(tmp_path)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "gvio.app.cli", "run", str(tmp_path / "missing.mcap"), "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr and "missing.mcap" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "app.cli", "eval", str(tmp_path)], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "gvio.app.cli", "eval", str(tmp_path)], capture_output=True, text=True)
     assert r.returncode == 2 and "metrics.json" in r.stderr
 
 
 def test_odometry_sources():
     from types import SimpleNamespace
 
-    from estimator.config import EstimatorConfig
-    from estimator.pipeline import OdometrySourceUnavailable, Pipeline, _vio_result
-    from estimator.types import Calibration
+    from gvio.estimator.config import EstimatorConfig
+    from gvio.estimator.pipeline import OdometrySourceUnavailable, Pipeline, _vio_result
+    from gvio.estimator.types import Calibration
 
     try:
-        import estimator.vio  # noqa: F401
+        import gvio.estimator.vio  # noqa: F401
     except ImportError:
         with pytest.raises(OdometrySourceUnavailable, match="vio"):
             Pipeline(EstimatorConfig(), Calibration(), odom_source="vio")
     with pytest.raises(OdometrySourceUnavailable, match="unknown odometry source"):
         Pipeline(EstimatorConfig(), Calibration(), odom_source="lidar")
     # a VioOutput-like result: fed while tracking or failed, not while initialising
-    out = dict(t_ns=5, T_odom_body=np.eye(4), segment_id=2, cov_pose=None, v_odom_mps=np.zeros(3), failed=False,
-               track_ids=np.arange(3), track_uv_px=np.zeros((3, 2)), track_ages=np.ones(3))
+    out = {
+        "t_ns": 5,
+        "T_odom_body": np.eye(4),
+        "segment_id": 2,
+        "cov_pose": None,
+        "v_odom_mps": np.zeros(3),
+        "failed": False,
+        "track_ids": np.arange(3),
+        "track_uv_px": np.zeros((3, 2)),
+        "track_ages": np.ones(3),
+    }
     odom, status, tracks = _vio_result(SimpleNamespace(status="initializing_static", **out))
     assert odom is None and status == "initializing_static" and len(tracks["ids"]) == 3
     odom, status, _ = _vio_result(SimpleNamespace(status="tracking", **out))

@@ -3,6 +3,7 @@
 Helpers (imported by the other ``test_global_*`` files) plus tests of the generator itself.
 Nothing here depends on the simulator.
 """
+
 from __future__ import annotations
 
 import math
@@ -11,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pymap3d
 
-from estimator.types import Calibration, GnssFix, GroundTruthPose, OdometrySample
+from gvio.estimator.types import Calibration, GnssFix, GroundTruthPose, OdometrySample
 
 LAT0, LON0, ALT0 = 48.137, 11.575, 520.0
 NS = 1_000_000_000
@@ -50,10 +51,20 @@ def yaw_rate_profile(t: float) -> float:
     return (math.pi / 2) / 6.0 if ph >= 12.0 else 0.0
 
 
-def make_drive(duration_s: float = 120.0, speed_mps: float = 8.0, seed: int = 0, odom_hz: float = 20.0,
-               gnss_hz: float = 5.0, gnss_sigma_m: float = 1.0, lever=(0.5, 0.2, 1.2),
-               odom_scale: float = 1.01, odom_yaw_drift_radps: float = 0.002, static_s: float = 0.0,
-               yaw_rate=yaw_rate_profile, heading0_rad: float = 0.3) -> Drive:
+def make_drive(
+    duration_s: float = 120.0,
+    speed_mps: float = 8.0,
+    seed: int = 0,
+    odom_hz: float = 20.0,
+    gnss_hz: float = 5.0,
+    gnss_sigma_m: float = 1.0,
+    lever=(0.5, 0.2, 1.2),
+    odom_scale: float = 1.01,
+    odom_yaw_drift_radps: float = 0.002,
+    static_s: float = 0.0,
+    yaw_rate=yaw_rate_profile,
+    heading0_rad: float = 0.3,
+) -> Drive:
     """Deterministic drive from the seed. Odometry: true increments x scale, plus yaw drift and noise,
     expressed in an odometry frame rotated by an arbitrary yaw from ENU."""
     rng = np.random.default_rng(seed)
@@ -82,8 +93,10 @@ def make_drive(duration_s: float = 120.0, speed_mps: float = 8.0, seed: int = 0,
             d = np.linalg.inv(T_prev_true) @ T_true
             moving = np.linalg.norm(d[:3, 3]) > 1e-6
             odo_yaw_err = odom_yaw_drift_radps * dt + (rng.normal(0, 2e-4) if moving else 0.0)
-            d_noisy = T_of(rot_z(odo_yaw_err) @ d[:3, :3], d[:3, 3] * odom_scale
-                           + (rng.normal(0, 0.005, 3) * np.array([1, 1, 0.2]) if moving else 0.0))
+            d_noisy = T_of(
+                rot_z(odo_yaw_err) @ d[:3, :3],
+                d[:3, 3] * odom_scale + (rng.normal(0, 0.005, 3) * np.array([1, 1, 0.2]) if moving else 0.0),
+            )
             T_odom = T_odom @ d_noisy
         T_prev_true = T_true
         odo.append(OdometrySample(t_ns, T_odom.copy(), 0))
@@ -144,10 +157,14 @@ def test_drive_is_a_closed_loop_with_drifting_odometry():
     p_end = d.truth[-1].T_enu_body[:3, 3]
     # four sides of 12 s at 8 m/s plus four quarter turns: back near the start
     assert np.linalg.norm(p_end[:2]) < 25.0
-    path = sum(np.linalg.norm(d.truth[i].T_enu_body[:3, 3] - d.truth[i - 1].T_enu_body[:3, 3]) for i in range(1, len(d.truth)))
+    path = sum(
+        np.linalg.norm(d.truth[i].T_enu_body[:3, 3] - d.truth[i - 1].T_enu_body[:3, 3]) for i in range(1, len(d.truth))
+    )
     assert abs(path - 72.0 * 8.0) < 1.0
-    o_path = sum(np.linalg.norm(d.odometry[i].T_odom_body[:3, 3] - d.odometry[i - 1].T_odom_body[:3, 3])
-                 for i in range(1, len(d.odometry)))
+    o_path = sum(
+        np.linalg.norm(d.odometry[i].T_odom_body[:3, 3] - d.odometry[i - 1].T_odom_body[:3, 3])
+        for i in range(1, len(d.odometry))
+    )
     assert 1.005 < o_path / path < 1.02  # the 1 % scale error
     assert len(d.fixes) == 72 * 5 + 1
 

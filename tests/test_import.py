@@ -1,4 +1,5 @@
 """``gvio import`` of ROS bags: frames, topic mapping, determinism, errors, the robot_localization bag."""
+
 from __future__ import annotations
 
 import subprocess
@@ -9,10 +10,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from app import REPO_ROOT, cli
-from app.errors import UserError
-from app.importer import TfTree, parse_tf
-from app.logio.reader import open_log
+from gvio.app import REPO_ROOT, cli
+from gvio.app.errors import UserError
+from gvio.app.importer import TfTree, parse_tf
+from gvio.app.logio.reader import open_log
 
 DATA = REPO_ROOT.parent / "shared" / "data"
 CHECKER = REPO_ROOT.parent / "shared" / "tools" / "check_log.py"
@@ -33,9 +34,7 @@ P_BASE_CAM = np.array([1.2, 0.0, 0.8])
 def _ros1_bag(path: Path, *, tf: bool = True, n: int = 120, extra_topic: bool = False) -> None:
     """A ROS 1 bag like a real robot's: rotated IMU in imu_link, fix in gps, wheel odom, camera, TF."""
     from rosbags.rosbag1 import Writer
-    from rosbags.typesys import Stores, get_typestore
-
-    from rosbags.typesys import get_types_from_msg
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC)
     if "tf2_msgs/msg/TFMessage" not in ts.types:  # not in rosbags' noetic store: register its one-line definition
@@ -53,8 +52,10 @@ def _ros1_bag(path: Path, *, tf: bool = True, n: int = 120, extra_topic: bool = 
 
     def tfs(t_ns, parent, child, R, p):
         return T["geometry_msgs/msg/TransformStamped"](
-            header=hdr(t_ns, parent), child_frame_id=child,
-            transform=T["geometry_msgs/msg/Transform"](translation=V3(x=p[0], y=p[1], z=p[2]), rotation=quat(R)))
+            header=hdr(t_ns, parent),
+            child_frame_id=child,
+            transform=T["geometry_msgs/msg/Transform"](translation=V3(x=p[0], y=p[1], z=p[2]), rotation=quat(R)),
+        )
 
     with Writer(path) as w:
         c_imu = w.add_connection("/imu/data", "sensor_msgs/msg/Imu", typestore=ts)
@@ -65,12 +66,14 @@ def _ros1_bag(path: Path, *, tf: bool = True, n: int = 120, extra_topic: bool = 
         c_tf = w.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=ts) if tf else None
         c_x = w.add_connection("/rosout_like", "std_msgs/msg/String", typestore=ts) if extra_topic else None
         if tf:
-            msg = T["tf2_msgs/msg/TFMessage"](transforms=[
-                tfs(T0, "base_link", "imu_link", R_BASE_IMU, P_BASE_IMU),
-                tfs(T0, "base_link", "gps", np.eye(3), P_BASE_GPS),
-                tfs(T0, "base_link", "cam_mount", np.eye(3), P_BASE_CAM),
-                tfs(T0, "cam_mount", "cam_optical", R_BASE_CAM, np.zeros(3)),
-            ])
+            msg = T["tf2_msgs/msg/TFMessage"](
+                transforms=[
+                    tfs(T0, "base_link", "imu_link", R_BASE_IMU, P_BASE_IMU),
+                    tfs(T0, "base_link", "gps", np.eye(3), P_BASE_GPS),
+                    tfs(T0, "base_link", "cam_mount", np.eye(3), P_BASE_CAM),
+                    tfs(T0, "cam_mount", "cam_optical", R_BASE_CAM, np.zeros(3)),
+                ]
+            )
             w.write(c_tf, T0, ts.serialize_ros1(msg, "tf2_msgs/msg/TFMessage"))
         f_imu = np.array([0.2, 0.0, 9.81])  # base frame specific force
         w_base = np.array([0.0, 0.0, 0.1])  # turning left at 0.1 rad/s
@@ -79,42 +82,69 @@ def _ros1_bag(path: Path, *, tf: bool = True, n: int = 120, extra_topic: bool = 
             a_imu = R_BASE_IMU.T @ f_imu
             g_imu = R_BASE_IMU.T @ w_base
             imu = T["sensor_msgs/msg/Imu"](
-                header=hdr(t, "imu_link", i), orientation=Q(x=0, y=0, z=0, w=1),
+                header=hdr(t, "imu_link", i),
+                orientation=Q(x=0, y=0, z=0, w=1),
                 orientation_covariance=np.array([-1.0] + [0.0] * 8),
                 angular_velocity=V3(x=g_imu[0], y=g_imu[1], z=g_imu[2]),
                 angular_velocity_covariance=np.diag([4e-4] * 3).ravel(),
                 linear_acceleration=V3(x=a_imu[0], y=a_imu[1], z=a_imu[2]),
-                linear_acceleration_covariance=np.diag([1e-2] * 3).ravel())
+                linear_acceleration_covariance=np.diag([1e-2] * 3).ravel(),
+            )
             # the bag is in receive order: IMU messages arrive 3 ms after their stamp
             w.write(c_imu, t + 3_000_000, ts.serialize_ros1(imu, "sensor_msgs/msg/Imu"))
             if i % 10 == 0:
                 st = T["sensor_msgs/msg/NavSatStatus"](status=0, service=1)
                 fix = T["sensor_msgs/msg/NavSatFix"](
-                    header=hdr(t, "/gps", i), status=st, latitude=42.0 + i * 1e-7, longitude=-71.0, altitude=10.0,
-                    position_covariance=np.diag([0.81, 0.81, 3.24]).ravel(), position_covariance_type=2)
+                    header=hdr(t, "/gps", i),
+                    status=st,
+                    latitude=42.0 + i * 1e-7,
+                    longitude=-71.0,
+                    altitude=10.0,
+                    position_covariance=np.diag([0.81, 0.81, 3.24]).ravel(),
+                    position_covariance_type=2,
+                )
                 w.write(c_fix, t + 50_000_000, ts.serialize_ros1(fix, "sensor_msgs/msg/NavSatFix"))
                 yaw = 0.1 * i * 0.01
                 Rb = Rotation.from_euler("z", yaw).as_matrix()
                 pose = T["geometry_msgs/msg/PoseWithCovariance"](
                     pose=T["geometry_msgs/msg/Pose"](position=P3(x=0.01 * i, y=0.0, z=0.0), orientation=quat(Rb)),
-                    covariance=np.diag([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 0.03]).ravel())
+                    covariance=np.diag([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 0.03]).ravel(),
+                )
                 twist = T["geometry_msgs/msg/TwistWithCovariance"](
                     twist=T["geometry_msgs/msg/Twist"](linear=V3(x=1.0, y=0, z=0), angular=V3(x=0, y=0, z=0.1)),
-                    covariance=np.zeros(36))
-                od = T["nav_msgs/msg/Odometry"](header=hdr(t, "odom", i), child_frame_id="base_link", pose=pose, twist=twist)
+                    covariance=np.zeros(36),
+                )
+                od = T["nav_msgs/msg/Odometry"](
+                    header=hdr(t, "odom", i), child_frame_id="base_link", pose=pose, twist=twist
+                )
                 w.write(c_odom, t + 1_000_000, ts.serialize_ros1(od, "nav_msgs/msg/Odometry"))
             if i % 20 == 0:
                 rgb = np.zeros((24, 32, 3), np.uint8)
                 rgb[..., 0] = 200  # red
-                img = T["sensor_msgs/msg/Image"](header=hdr(t, "cam_optical", i), height=24, width=32, encoding="rgb8",
-                                                 is_bigendian=0, step=96, data=rgb.ravel())
+                img = T["sensor_msgs/msg/Image"](
+                    header=hdr(t, "cam_optical", i),
+                    height=24,
+                    width=32,
+                    encoding="rgb8",
+                    is_bigendian=0,
+                    step=96,
+                    data=rgb.ravel(),
+                )
                 w.write(c_img, t + 2_000_000, ts.serialize_ros1(img, "sensor_msgs/msg/Image"))
                 roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
                 info = T["sensor_msgs/msg/CameraInfo"](
-                    header=hdr(t, "cam_optical", i), height=24, width=32, distortion_model="plumb_bob",
-                    D=np.array([0.1, -0.02, 0.0, 0.0, 0.0]), K=np.array([30.0, 0, 16, 0, 31.0, 12, 0, 0, 1]),
-                    R=np.eye(3).ravel(), P=np.array([30.0, 0, 16, 0, 0, 31.0, 12, 0, 0, 0, 1, 0]),
-                    binning_x=0, binning_y=0, roi=roi)
+                    header=hdr(t, "cam_optical", i),
+                    height=24,
+                    width=32,
+                    distortion_model="plumb_bob",
+                    D=np.array([0.1, -0.02, 0.0, 0.0, 0.0]),
+                    K=np.array([30.0, 0, 16, 0, 31.0, 12, 0, 0, 1]),
+                    R=np.eye(3).ravel(),
+                    P=np.array([30.0, 0, 16, 0, 0, 31.0, 12, 0, 0, 0, 1, 0]),
+                    binning_x=0,
+                    binning_y=0,
+                    roi=roi,
+                )
                 w.write(c_info, t + 2_000_000, ts.serialize_ros1(info, "sensor_msgs/msg/CameraInfo"))
             if c_x is not None and i == 5:
                 w.write(c_x, t, ts.serialize_ros1(T["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String"))
@@ -127,8 +157,13 @@ def bag(tmp_path_factory) -> Path:
     return p
 
 
-MAP = ["/imu/data=/imu", "/fix=/gnss/fix", "/husky_velocity_controller/odom=/odom",
-       "/cam/image_raw=/camera/image/compressed", "/cam/camera_info=/camera/camera_info"]
+MAP = [
+    "/imu/data=/imu",
+    "/fix=/gnss/fix",
+    "/husky_velocity_controller/odom=/odom",
+    "/cam/image_raw=/camera/image/compressed",
+    "/cam/camera_info=/camera/camera_info",
+]
 
 
 def _import(bag: Path, out: Path, *extra: str) -> int:
@@ -306,7 +341,9 @@ def test_robot_localization_bag(tmp_path, capsys):
     r = open_log(out)
     imu = [m for _, m in zip(range(100), r.measurements(kinds=("imu",)))]
     f = np.mean([m.accel_mps2 for m in imu], axis=0)
-    assert f[2] > 9.7 and np.hypot(f[0], f[1]) < 0.15  # the mount from robot_localization's launch file puts gravity on +z
+    assert (
+        f[2] > 9.7 and np.hypot(f[0], f[1]) < 0.15
+    )  # the mount from robot_localization's launch file puts gravity on +z
     fixes = list(r.measurements(kinds=("gnss",)))
     assert len(fixes) == 989 and fixes[0].status == 1 and fixes[0].cov_enu_m2[0, 0] == pytest.approx(0.81)
     assert not r.problems

@@ -1,4 +1,5 @@
 """``gvio info``: counts, rates, duration, gaps, metadata, calibration, exit codes."""
+
 from __future__ import annotations
 
 import json
@@ -7,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app import cli
-from app.info import _cdr_stamp_ns, inspect_log
-from app.logio.writer import LogWriter
-from estimator.types import CameraFrame, CameraIntrinsics, GnssFix, GroundTruthPose, ImuSample, OdometrySample
+from gvio.app import cli
+from gvio.app.info import _cdr_stamp_ns, inspect_log
+from gvio.app.logio.writer import LogWriter
+from gvio.estimator.types import CameraFrame, CameraIntrinsics, GnssFix, GroundTruthPose, ImuSample, OdometrySample
 
 T0 = 5_000_000_000
 
@@ -24,9 +25,17 @@ def drive(tmp_path_factory) -> Path:
     T_bc[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
     T_bc[:3, 3] = [1.5, 0.0, 1.2]
     with LogWriter(p, chunk_size=64 * 1024) as w:
-        w.add_metadata({"enu_origin_lat_deg": 37.0, "enu_origin_lon_deg": -122.0, "enu_origin_alt_m": 10.0,
-                        "scenario": "unit", "fault_intervals": '[{"kind": "outage", "t0_s": 8.0, "t1_s": 12.0}]',
-                        "imu_gyro_noise_density_radps_rthz": 2e-4, "imu_accel_noise_density_mps2_rthz": 3e-3})
+        w.add_metadata(
+            {
+                "enu_origin_lat_deg": 37.0,
+                "enu_origin_lon_deg": -122.0,
+                "enu_origin_alt_m": 10.0,
+                "scenario": "unit",
+                "fault_intervals": '[{"kind": "outage", "t0_s": 8.0, "t1_s": 12.0}]',
+                "imu_gyro_noise_density_radps_rthz": 2e-4,
+                "imu_accel_noise_density_mps2_rthz": 3e-3,
+            }
+        )
         w.write_tf_static(T0, T_bc, np.array([0.3, -0.1, 1.4]))
         w.write_camera_info(T0, CameraIntrinsics(32, 24, 20.0, 21.0, 16.0, 12.0, distortion=(0.1, -0.01, 0, 0, 0)))
         for i in range(4000):  # 200 Hz
@@ -122,10 +131,10 @@ def test_check_images_counts_undecodable_jpeg(tmp_path, capsys):
 
 
 def test_cdr_stamp_matches_decoder(drive):
-    from app.logio.reader import open_log
+    from gvio.app.logio.reader import open_log
 
     r = open_log(drive)
-    for topic, msgtype, i, _t, data in r.iter_raw_undecoded(["/gnss/fix"]):
+    for _topic, _msgtype, i, _t, data in r.iter_raw_undecoded(["/gnss/fix"]):
         full = next(m for m in r.iter_raw(["/gnss/fix"]) if m.index == i)
         st = full.msg.header.stamp
         assert _cdr_stamp_ns(bytes(data)) == st.sec * 1_000_000_000 + st.nanosec
@@ -134,7 +143,7 @@ def test_cdr_stamp_matches_decoder(drive):
 
 
 def test_sample_log_when_present(capsys):
-    from app import SAMPLE_LOG
+    from gvio.app import SAMPLE_LOG
 
     if not SAMPLE_LOG.exists():
         pytest.skip(f"no bundled sample at {SAMPLE_LOG} yet")

@@ -1,4 +1,5 @@
 """Writer/reader round trip, checked with our reader, mcap_ros2 and rosbags (a second implementation)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -9,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from app.logio import LogWriter, open_log
-from app.logio import schema as S
-from estimator.types import (
+from gvio.app.logio import LogWriter, open_log
+from gvio.app.logio import schema as S
+from gvio.estimator.types import (
     CameraFrame,
     CameraIntrinsics,
     GnssFix,
@@ -36,8 +37,15 @@ def small_log(tmp_path):
     intr = CameraIntrinsics(64, 48, 40.0, 41.0, 32.0, 24.0, distortion=(0.01, -0.002, 0.0, 0.0, 0.0))
     T_body_camera = _pose(rng)
     with LogWriter(path) as w:
-        w.add_metadata({"enu_origin_lat_deg": 22.3, "enu_origin_lon_deg": 114.17, "enu_origin_alt_m": 5.5,
-                        "imu_gyro_random_walk_radps2_rthz": 2e-5, "gravity_mps2": 9.79})
+        w.add_metadata(
+            {
+                "enu_origin_lat_deg": 22.3,
+                "enu_origin_lon_deg": 114.17,
+                "enu_origin_alt_m": 5.5,
+                "imu_gyro_random_walk_radps2_rthz": 2e-5,
+                "gravity_mps2": 9.79,
+            }
+        )
         w.set_imu_noise(1e-6, 1e-4)
         w.write_tf_static(0, T_body_camera, np.array([0.3, -0.1, 1.2]))
         w.write_camera_info(0, intr)
@@ -54,7 +62,14 @@ def small_log(tmp_path):
                 f = GnssFix(t, 22.3 + rng.normal() * 1e-4, 114.17 + rng.normal() * 1e-4, 5 + rng.normal(), cov, 0, 2)
                 w.write_gnss(f)
                 data["gnss"].append(f)
-                o = OdometrySample(t, _pose(rng), segment_id=i // 100, cov_pose=np.eye(6) * 0.01, v_odom_mps=rng.normal(size=3), failed=(i == 150))
+                o = OdometrySample(
+                    t,
+                    _pose(rng),
+                    segment_id=i // 100,
+                    cov_pose=np.eye(6) * 0.01,
+                    v_odom_mps=rng.normal(size=3),
+                    failed=(i == 150),
+                )
                 w.write_odom(o)
                 data["odom"].append(o)
             if i % 20 == 0:
@@ -154,7 +169,7 @@ def test_ros2_bag_directory(small_log, tmp_path):
 
 def test_fast_decoders_match_the_generic_one(small_log, monkeypatch):
     """rosbags' deserialisers (standard Imu / Odometry schemas) and mcap_ros2's decoder give the same measurements."""
-    from app.logio import reader as R
+    from gvio.app.logio import reader as R
 
     path, *_ = small_log
     used = []
@@ -186,12 +201,15 @@ def test_fast_decoders_match_the_generic_one(small_log, monkeypatch):
 def test_fast_decoder_only_for_the_standard_schema():
     from mcap.records import Schema
 
-    from app.logio.reader import _fast_decoder
+    from gvio.app.logio.reader import _fast_decoder
 
     std = S.msgdef(S.IMU).encode()
     assert _fast_decoder(Schema(id=1, name=S.IMU, encoding="ros2msg", data=std)) is not None
     vendor = std.replace(b"float64[9] orientation_covariance", b"float32[9] orientation_covariance")
     assert vendor != std
     assert _fast_decoder(Schema(id=1, name=S.IMU, encoding="ros2msg", data=vendor)) is None
-    assert _fast_decoder(Schema(id=1, name=S.CAMERA_INFO, encoding="ros2msg", data=S.msgdef(S.CAMERA_INFO).encode())) is None
+    assert (
+        _fast_decoder(Schema(id=1, name=S.CAMERA_INFO, encoding="ros2msg", data=S.msgdef(S.CAMERA_INFO).encode()))
+        is None
+    )
     assert _fast_decoder(Schema(id=1, name=S.IMU, encoding="ros2idl", data=std)) is None

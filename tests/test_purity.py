@@ -1,4 +1,5 @@
 """The estimator is a pure library: no app, viser, fastapi, mcap, sockets, threads or file I/O."""
+
 from __future__ import annotations
 
 import ast
@@ -7,7 +8,18 @@ from pathlib import Path
 import pytest
 
 ESTIMATOR = Path(__file__).resolve().parent.parent / "estimator"
-FORBIDDEN_MODULES = {"app", "viser", "fastapi", "mcap", "mcap_ros2", "uvicorn", "socket", "threading", "rosbags", "starlette"}
+FORBIDDEN_MODULES = {
+    "gvio.app",
+    "viser",
+    "fastapi",
+    "mcap",
+    "mcap_ros2",
+    "uvicorn",
+    "socket",
+    "threading",
+    "rosbags",
+    "starlette",
+}
 FORBIDDEN_CALLS = {"open", "print", "exit", "quit"}
 
 
@@ -33,7 +45,7 @@ def test_no_forbidden_imports_or_calls(path: Path):
             if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in FORBIDDEN_CALLS:
                 bad.append(f"line {node.lineno}: call to {node.func.id}()")
         for n in names:
-            if n.split(".")[0] in FORBIDDEN_MODULES:
+            if n.split(".")[0] in FORBIDDEN_MODULES or ".".join(n.split(".")[:2]) in FORBIDDEN_MODULES:
                 bad.append(f"line {node.lineno}: imports {n}")
     assert not bad, f"{path}: " + "; ".join(bad)
 
@@ -42,5 +54,9 @@ def test_checker_catches_a_forbidden_import(tmp_path):
     """The check itself can fail: a module importing viser is reported."""
     src = "import numpy\nfrom viser import ViserServer\n"
     tree = ast.parse(src)
-    hits = [n for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and (n.module or "").split(".")[0] in FORBIDDEN_MODULES]
+    hits = [
+        n
+        for n in ast.walk(tree)
+        if isinstance(n, ast.ImportFrom) and (n.module or "").split(".")[0] in FORBIDDEN_MODULES
+    ]
     assert len(hits) == 1

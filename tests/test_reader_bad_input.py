@@ -5,6 +5,7 @@ with a counted warning. Never a traceback.
 All logs are synthetic, written with ``LogWriter`` (or the raw mcap writer for things LogWriter
 refuses to produce) into ``tmp_path``.
 """
+
 from __future__ import annotations
 
 import subprocess
@@ -16,22 +17,32 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer as McapWriter
 
-from app import REPO_ROOT, cli
-from app.config import TopicsConfig
-from app.errors import LogError
-from app.logio import schema as S
-from app.logio.reader import open_log
-from app.logio.writer import LogWriter
-from estimator.types import CameraFrame, CameraIntrinsics, GnssFix, GroundTruthPose, ImuSample, OdometrySample
+from gvio.app import REPO_ROOT, cli
+from gvio.app.config import TopicsConfig
+from gvio.app.errors import LogError
+from gvio.app.logio import schema as S
+from gvio.app.logio.reader import open_log
+from gvio.app.logio.writer import LogWriter
+from gvio.estimator.types import CameraFrame, CameraIntrinsics, GnssFix, GroundTruthPose, ImuSample, OdometrySample
 
 T0 = 1_000_000_000
 N_IMU = 600  # 6 s at 100 Hz
 
 
-def write_log(path: Path, *, n_imu: int = N_IMU, chunk_size: int = 16 * 1024, images: bool = True,
-              tf_static: bool = True, camera_info: bool = True, imu_stamps: list[int] | None = None,
-              imu_bad: dict[int, float] | None = None, gnss_bad: dict[int, float] | None = None,
-              odom_bad: set[int] | None = None, topics: TopicsConfig | None = None) -> dict[str, int]:
+def write_log(
+    path: Path,
+    *,
+    n_imu: int = N_IMU,
+    chunk_size: int = 16 * 1024,
+    images: bool = True,
+    tf_static: bool = True,
+    camera_info: bool = True,
+    imu_stamps: list[int] | None = None,
+    imu_bad: dict[int, float] | None = None,
+    gnss_bad: dict[int, float] | None = None,
+    odom_bad: set[int] | None = None,
+    topics: TopicsConfig | None = None,
+) -> dict[str, int]:
     """A small drive: IMU 100 Hz, images 10 Hz (64x48 JPEG), GNSS/odom/ground truth 10 Hz.
 
     ``imu_bad`` / ``gnss_bad``: message index -> value put into the first field (NaN, inf);
@@ -41,8 +52,14 @@ def write_log(path: Path, *, n_imu: int = N_IMU, chunk_size: int = 16 * 1024, im
     rng = np.random.default_rng(1)
     counts = {"imu": 0, "image": 0, "gnss": 0, "odom": 0, "ground_truth": 0}
     with LogWriter(path, topics=topics, chunk_size=chunk_size) as w:
-        w.add_metadata({"enu_origin_lat_deg": 48.1, "enu_origin_lon_deg": 11.5, "enu_origin_alt_m": 520.0,
-                        "source": "test_reader_bad_input"})
+        w.add_metadata(
+            {
+                "enu_origin_lat_deg": 48.1,
+                "enu_origin_lon_deg": 11.5,
+                "enu_origin_alt_m": 520.0,
+                "source": "test_reader_bad_input",
+            }
+        )
         if tf_static:
             T_bc = np.eye(4)
             T_bc[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
@@ -81,8 +98,13 @@ def write_log(path: Path, *, n_imu: int = N_IMU, chunk_size: int = 16 * 1024, im
 
 def count_kinds(reader) -> dict[str, int]:
     out: dict[str, int] = {}
-    names = {"ImuSample": "imu", "CameraFrame": "image", "GnssFix": "gnss", "OdometrySample": "odom",
-             "GroundTruthPose": "ground_truth"}
+    names = {
+        "ImuSample": "imu",
+        "CameraFrame": "image",
+        "GnssFix": "gnss",
+        "OdometrySample": "odom",
+        "GroundTruthPose": "ground_truth",
+    }
     for m in reader.measurements():
         k = names[type(m).__name__]
         out[k] = out.get(k, 0) + 1
@@ -179,7 +201,7 @@ def test_corrupt_bytes_in_a_chunk_skip_only_that_chunk(good_log, tmp_path, capsy
     victim = chunks[1]
     data = bytearray(path.read_bytes())
     mid = victim.chunk_start_offset + victim.chunk_length // 2
-    data[mid:mid + 32] = bytes(range(32))  # random JPEG bytes do not compress: this hits message data
+    data[mid : mid + 32] = bytes(range(32))  # random JPEG bytes do not compress: this hits message data
     bad = tmp_path / "corrupt.mcap"
     bad.write_bytes(bytes(data))
     r = open_log(bad)
@@ -204,7 +226,7 @@ def test_corrupt_compressed_chunk(tmp_path, capsys):
     data = bytearray(p.read_bytes())
     victim = chunks[1]
     start = victim.chunk_start_offset + 9 + 8 * 3 + 4 + 4 + len("zstd") + 8  # start of compressed data
-    data[start:start + 16] = b"\xff" * 16
+    data[start : start + 16] = b"\xff" * 16
     bad = tmp_path / "zstd_broken.mcap"
     bad.write_bytes(bytes(data))
     r = open_log(bad)
@@ -224,7 +246,7 @@ def test_message_numbers_survive_a_skipped_chunk(tmp_path):
     data = bytearray(p.read_bytes())
     victim = chunks[1]
     start = victim.chunk_start_offset + 9 + 8 * 3 + 4 + 4 + len("zstd") + 8
-    data[start:start + 16] = b"\xff" * 16
+    data[start : start + 16] = b"\xff" * 16
     bad = tmp_path / "nan_late_broken.mcap"
     bad.write_bytes(bytes(data))
     r = open_log(bad)
@@ -272,8 +294,18 @@ def _imu_cdr():
 # --------------------------------------------------------------------------- topics and types
 def test_no_expected_topics(tmp_path, capsys):
     p = tmp_path / "other_topics.mcap"
-    write_log(p, topics=TopicsConfig(imu="/foo/imu", gnss="/foo/fix", odom="/foo/odom", ground_truth="/foo/gt",
-                                     image_compressed="/foo/img", camera_info="/foo/info", tf_static="/foo/tf"))
+    write_log(
+        p,
+        topics=TopicsConfig(
+            imu="/foo/imu",
+            gnss="/foo/fix",
+            odom="/foo/odom",
+            ground_truth="/foo/gt",
+            image_compressed="/foo/img",
+            camera_info="/foo/info",
+            tf_static="/foo/tf",
+        ),
+    )
     with pytest.raises(LogError) as e:
         open_log(p)
     msg = str(e.value)
@@ -302,8 +334,9 @@ def test_wrong_type_on_a_topic(tmp_path, capsys):
 # --------------------------------------------------------------------------- values
 def test_nan_and_inf_values_are_counted_skips(tmp_path, capsys):
     p = tmp_path / "nan.mcap"
-    counts = write_log(p, imu_bad={7: float("nan"), 8: float("inf"), 300: float("-inf")},
-                       gnss_bad={3: float("nan")}, odom_bad={4, 5})
+    counts = write_log(
+        p, imu_bad={7: float("nan"), 8: float("inf"), 300: float("-inf")}, gnss_bad={3: float("nan")}, odom_bad={4, 5}
+    )
     r = open_log(p)
     got = count_kinds(r)
     assert got["imu"] == counts["imu"] - 3
@@ -320,10 +353,15 @@ def test_nan_and_inf_values_are_counted_skips(tmp_path, capsys):
 
 
 def _imu_msg(stamp_ns: int) -> dict:
-    return {"header": S.header(stamp_ns, "base_link"), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-            "orientation_covariance": [-1.0] + [0.0] * 8, "angular_velocity": S.vec3([0, 0, 0]),
-            "angular_velocity_covariance": [0.0] * 9, "linear_acceleration": S.vec3([0, 0, 9.81]),
-            "linear_acceleration_covariance": [0.0] * 9}
+    return {
+        "header": S.header(stamp_ns, "base_link"),
+        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        "orientation_covariance": [-1.0] + [0.0] * 8,
+        "angular_velocity": S.vec3([0, 0, 0]),
+        "angular_velocity_covariance": [0.0] * 9,
+        "linear_acceleration": S.vec3([0, 0, 9.81]),
+        "linear_acceleration_covariance": [0.0] * 9,
+    }
 
 
 def test_duplicate_and_backwards_stamps(tmp_path, capsys):
@@ -445,8 +483,8 @@ def test_ros2_bag_directory_read_correctly(tmp_path, good_log):
     r = open_log(bag)
     got = count_kinds(r)
     assert got == counts
-    ref = [m for m in open_log(path).measurements(kinds=("gnss",))]
-    bagged = [m for m in r.measurements(kinds=("gnss",))]
+    ref = list(open_log(path).measurements(kinds=("gnss",)))
+    bagged = list(r.measurements(kinds=("gnss",)))
     assert [(m.t_ns, m.lat_deg) for m in ref] == [(m.t_ns, m.lat_deg) for m in bagged]
     assert r.calibration.camera is not None and r.calibration.camera.fx_px == 50.0
 
@@ -459,7 +497,8 @@ def test_ros2_bag_directory_problems(tmp_path, capsys):
     listed = tmp_path / "listed"
     listed.mkdir()
     (listed / "metadata.yaml").write_text(
-        "rosbag2_bagfile_information:\n  version: 8\n  storage_identifier: mcap\n  relative_file_paths: [gone_0.mcap]\n")
+        "rosbag2_bagfile_information:\n  version: 8\n  storage_identifier: mcap\n  relative_file_paths: [gone_0.mcap]\n"
+    )
     rc, _, err = run_info(listed, capsys)
     assert rc == 2 and "gone_0.mcap" in err
     broken = tmp_path / "broken_yaml"
@@ -478,8 +517,13 @@ def test_console_script_never_prints_a_traceback(tmp_path, good_log):
     for name, content in cases.items():
         p = tmp_path / name
         p.write_bytes(content)
-        res = subprocess.run([sys.executable, "-m", "app.cli", "info", str(p)], capture_output=True, text=True,
-                             cwd=REPO_ROOT, timeout=120)
+        res = subprocess.run(
+            [sys.executable, "-m", "gvio.app.cli", "info", str(p)],
+            capture_output=True,
+            text=True,
+            cwd=REPO_ROOT,
+            timeout=120,
+        )
         assert "Traceback" not in res.stderr, res.stderr
         assert res.returncode in (1, 2)
         assert str(p) in res.stderr + res.stdout
@@ -489,7 +533,7 @@ def test_random_damage_never_raises_anything_but_logerror(tmp_path):
     """Seeded mutations (bit flips, bursts, zeroed runs, insertions, cuts) of a small multi-chunk log."""
     import random
 
-    from app.info import inspect_log
+    from gvio.app.info import inspect_log
 
     src = tmp_path / "src.mcap"
     write_log(src, n_imu=200, chunk_size=4096)
@@ -505,9 +549,9 @@ def test_random_damage_never_raises_anything_but_logerror(tmp_path):
                 j = rng.randrange(len(b))
                 b[j] ^= 1 << rng.randrange(8)
         elif mode == 1:
-            b[i:i + 100] = bytes(rng.randrange(256) for _ in range(100))
+            b[i : i + 100] = bytes(rng.randrange(256) for _ in range(100))
         elif mode == 2:
-            b[i:i + 64] = bytes(64)
+            b[i : i + 64] = bytes(64)
         elif mode == 3:
             b[i:i] = bytes(rng.randrange(256) for _ in range(20))
         else:
@@ -531,7 +575,9 @@ def test_broken_schema_is_one_counted_problem(tmp_path, capsys):
     with open(p, "wb") as f:
         w = McapWriter(f)
         w.start(profile="ros2", library="test")
-        sid = w.register_schema(S.IMU, "ros2msg", S.msgdef(S.IMU).replace("std_msgs/Header", "std_-sgs/Header").encode())
+        sid = w.register_schema(
+            S.IMU, "ros2msg", S.msgdef(S.IMU).replace("std_msgs/Header", "std_-sgs/Header").encode()
+        )
         cid = w.register_channel("/imu", "cdr", sid)
         good = _imu_cdr()
         for i in range(30):
@@ -539,7 +585,7 @@ def test_broken_schema_is_one_counted_problem(tmp_path, capsys):
         w.finish()
     r = open_log(p)
     assert list(r.measurements(kinds=("imu",))) == []
-    (key, n), = r.problems.items()
+    ((key, n),) = r.problems.items()
     assert key[0] == "/imu" and key[1].startswith("schema 'sensor_msgs/msg/Imu' cannot be parsed") and n == 30
     assert "/imu message 0: schema" in problem_texts(r)
     rc, out, err = run_info(p, capsys)

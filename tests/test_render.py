@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from app.sim.render import Renderer, camera_pose_looking
-from app.sim.town import TownLayout, Zone
-from app.sim.world import World
-from estimator.types import CameraIntrinsics
+from gvio.app.sim.render import Renderer, camera_pose_looking
+from gvio.app.sim.town import TownLayout, Zone
+from gvio.app.sim.world import World
+from gvio.estimator.types import CameraIntrinsics
 
 PAPER_CAMERA = CameraIntrinsics(800, 600, 400.0, 400.0, 400.0, 300.0)  # 90 deg hfov, 800x600
 CAM_HEIGHT_M = 1.5
@@ -222,9 +222,7 @@ def test_same_seed_same_bytes_and_colour(world, renderer):
 def test_near_plane_clipping_is_robust():
     w, _ = _marker_world()
     r = Renderer(w, PAPER_CAMERA)
-    background = Renderer(w, PAPER_CAMERA, far_m=0.0).render(
-        camera_pose_looking([0.0, 0.0, 3.0], math.pi / 2)
-    )
+    background = Renderer(w, PAPER_CAMERA, far_m=0.0).render(camera_pose_looking([0.0, 0.0, 3.0], math.pi / 2))
     # Very close in front of the wall, looking at it: the wall fills the whole frame.
     img = r.render(camera_pose_looking([0.0, 19.75, 3.0], math.pi / 2))
     assert np.all(np.abs(img.astype(int) - 40) <= 2)

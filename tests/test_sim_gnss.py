@@ -1,4 +1,5 @@
 """Simulated GNSS: noise statistics, lever arm, scripted faults, latency and calibration errors."""
+
 from __future__ import annotations
 
 import json
@@ -9,15 +10,21 @@ import pytest
 from scipy import stats
 from sim_support import read_log
 
-from app.sim.simulate import simulate
+from gvio.app.sim.simulate import simulate
 
 TOPICS = ["/gnss/fix", "/ground_truth/odom", "/tf_static"]
 
 
 def _enu(L):
     m = L.meta
-    e, n, u = pymap3d.geodetic2enu(L.gnss_lla[:, 0], L.gnss_lla[:, 1], L.gnss_lla[:, 2],
-                                   float(m["enu_origin_lat_deg"]), float(m["enu_origin_lon_deg"]), float(m["enu_origin_alt_m"]))
+    e, n, u = pymap3d.geodetic2enu(
+        L.gnss_lla[:, 0],
+        L.gnss_lla[:, 1],
+        L.gnss_lla[:, 2],
+        float(m["enu_origin_lat_deg"]),
+        float(m["enu_origin_lon_deg"]),
+        float(m["enu_origin_alt_m"]),
+    )
     return np.column_stack([e, n, u])
 
 
@@ -107,7 +114,7 @@ def test_corrupted_fixes_are_where_the_metadata_says(tiny):
     deg = _in(L, faults, ("gnss_degraded",))
     clean = ~bad & ~nofix & ~deg
     assert np.abs(err[clean]).max() < 5.0
-    from app.sim.faults import label_fixes
+    from gvio.app.sim.faults import label_fixes
 
     lab = label_fixes(L.meta, L.gnss_t)
     assert np.array_equal(lab == "multipath", bad)
@@ -124,8 +131,15 @@ def test_corrupted_fixes_are_where_the_metadata_says(tiny):
 
 def test_latency_and_lever_arm_error(tmp_path):
     out = tmp_path / "lat.mcap"
-    simulate("urban_loop", 5, out, duration_s=60.0, images=False, progress=False,
-             sets=["gnss.latency_s=0.15", "gnss.latency_drift_s_per_s=0.0002", "gnss.lever_arm_error_m=[0.5, 0.0, 0.0]"])
+    simulate(
+        "urban_loop",
+        5,
+        out,
+        duration_s=60.0,
+        images=False,
+        progress=False,
+        sets=["gnss.latency_s=0.15", "gnss.latency_drift_s_per_s=0.0002", "gnss.lever_arm_error_m=[0.5, 0.0, 0.0]"],
+    )
     L = read_log(out, topics=TOPICS)
     m = L.meta
     assert float(m["gnss_time_offset_s"]) == 0.15
@@ -154,10 +168,10 @@ def test_time_correlated_noise_option():
     """``gnss.noise_correlation_s``: Gauss-Markov errors with the same (honest) marginal sigma."""
     from numpy.random import PCG64, Generator
 
-    from app.sim.config import make_sim_config
-    from app.sim.scenarios import SCENARIOS
-    from app.sim.sensors import simulate_gnss
-    from app.sim.simulate import build_drive
+    from gvio.app.sim.config import make_sim_config
+    from gvio.app.sim.scenarios import SCENARIOS
+    from gvio.app.sim.sensors import simulate_gnss
+    from gvio.app.sim.simulate import build_drive
 
     s = SCENARIOS["urban_loop"]
     cfg = make_sim_config(s.config, sets=["gnss.noise_correlation_s=1.0"])

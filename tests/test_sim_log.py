@@ -1,4 +1,5 @@
 """Simulated logs: determinism, MCAP round trip (mcap_ros2 and rosbags), rates, metadata, images, CLI."""
+
 from __future__ import annotations
 
 import json
@@ -10,8 +11,8 @@ import numpy as np
 import pytest
 from sim_support import read_log
 
-from app.cli import main as gvio_main
-from app.sim.simulate import simulate
+from gvio.app.cli import main as gvio_main
+from gvio.app.sim.simulate import simulate
 
 CHECK_LOG = Path(__file__).resolve().parents[2] / "shared" / "tools" / "check_log.py"
 
@@ -53,9 +54,13 @@ def test_round_trip_with_rosbags(tiny_images):
                 gyro.append([m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z])
     assert counts == L.topics
     assert types == {
-        "/imu": "sensor_msgs/msg/Imu", "/ground_truth/odom": "nav_msgs/msg/Odometry", "/odom": "nav_msgs/msg/Odometry",
-        "/gnss/fix": "sensor_msgs/msg/NavSatFix", "/tf_static": "tf2_msgs/msg/TFMessage",
-        "/camera/camera_info": "sensor_msgs/msg/CameraInfo", "/camera/image/compressed": "sensor_msgs/msg/CompressedImage",
+        "/imu": "sensor_msgs/msg/Imu",
+        "/ground_truth/odom": "nav_msgs/msg/Odometry",
+        "/odom": "nav_msgs/msg/Odometry",
+        "/gnss/fix": "sensor_msgs/msg/NavSatFix",
+        "/tf_static": "tf2_msgs/msg/TFMessage",
+        "/camera/camera_info": "sensor_msgs/msg/CameraInfo",
+        "/camera/image/compressed": "sensor_msgs/msg/CompressedImage",
     }
     np.testing.assert_array_equal(np.array(gyro), L.gyro)
 
@@ -70,8 +75,16 @@ def test_rates_metadata_and_calibration(tiny_images):
         assert np.all(np.diff(t) > 0)
         assert np.median(np.diff(t)) == pytest.approx(1e9 / hz)
         assert len(t) == pytest.approx(dur * hz + 1, abs=1)
-    for key in ("enu_origin_lat_deg", "enu_origin_lon_deg", "enu_origin_alt_m", "gravity_mps2", "seed",
-                "gyro_random_walk_radps2_rthz", "accel_random_walk_mps3_rthz", "gnss_time_offset_s"):
+    for key in (
+        "enu_origin_lat_deg",
+        "enu_origin_lon_deg",
+        "enu_origin_alt_m",
+        "gravity_mps2",
+        "seed",
+        "gyro_random_walk_radps2_rthz",
+        "accel_random_walk_mps3_rthz",
+        "gnss_time_offset_s",
+    ):
         float(m[key])
     assert m["scenario"] == "tiny" and int(m["seed"]) == 7
     cfg = json.loads(m["sim_config"])
@@ -120,12 +133,41 @@ def test_cli(tmp_path, capsys):
     assert gvio_main(["simulate", "--scenario", "nope", "--out", str(tmp_path / "x.mcap")]) == 2
     err = capsys.readouterr().err
     assert "unknown scenario 'nope'" in err and "urban_loop" in err and "tiny" in err
-    assert gvio_main(["simulate", "--scenario", "tiny", "--set", "imu.rate_hz=-3", "--no-images",
-                      "--out", str(tmp_path / "x.mcap")]) == 2
+    assert (
+        gvio_main(
+            [
+                "simulate",
+                "--scenario",
+                "tiny",
+                "--set",
+                "imu.rate_hz=-3",
+                "--no-images",
+                "--out",
+                str(tmp_path / "x.mcap"),
+            ]
+        )
+        == 2
+    )
     assert "rate_hz" in capsys.readouterr().err
     out = tmp_path / "t.mcap"
-    assert gvio_main(["simulate", "--scenario", "tiny", "--seed", "1", "--duration", "12", "--no-images",
-                      "--no-progress", "--out", str(out)]) == 0
+    assert (
+        gvio_main(
+            [
+                "simulate",
+                "--scenario",
+                "tiny",
+                "--seed",
+                "1",
+                "--duration",
+                "12",
+                "--no-images",
+                "--no-progress",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     L = read_log(out, topics=["/imu"])
     assert float(L.meta["duration_s"]) == 12.0 and len(L.imu_t) == 1201
     assert [f["t_start_s"] for f in L.fault_list()] == sorted(f["t_start_s"] for f in L.fault_list())
@@ -155,4 +197,7 @@ def test_bundled_sample():
     assert (cfg["camera"]["width_px"], cfg["camera"]["height_px"]) == (800, 600) and not cfg["camera"]["colour"]
     assert counts["/camera/image/compressed"] == round(float(meta["duration_s"]) * 20) + 1
     assert yaml.safe_load((SAMPLE.parent / "sample.yaml").read_text()) == cfg
-    assert "gvio simulate --scenario sample --seed 1 --config sample_data/sample.yaml" in (SAMPLE.parent / "README.md").read_text()
+    assert (
+        "gvio simulate --scenario sample --seed 1 --config sample_data/sample.yaml"
+        in (SAMPLE.parent / "README.md").read_text()
+    )

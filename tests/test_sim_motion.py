@@ -1,14 +1,15 @@
 """Simulator motion: IMU consistent with the trajectory, car-like kinematics."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from sim_support import integrate_imu_rk4, read_log
 
-from app.sim.config import make_sim_config
-from app.sim.scenarios import SCENARIOS
-from app.sim.simulate import build_drive, simulate
-from app.sim.trajectory import euler_zyx_to_R
+from gvio.app.sim.config import make_sim_config
+from gvio.app.sim.scenarios import SCENARIOS
+from gvio.app.sim.simulate import build_drive, simulate
+from gvio.app.sim.trajectory import euler_zyx_to_R
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +42,15 @@ def test_imu_integration_on_urban_loop_first_30s(loop_drive):
     t = np.arange(0, 3001) * 0.01
     st = tr.state(t)
     t_ns = np.round(t * 1e9).astype(np.int64)
-    P, idx = integrate_imu_rk4(t_ns, st.omega_body_radps, st.f_body_mps2, st.p_world_m[0], st.v_world_mps[0],
-                               st.R_world_body[0], tr.gravity_mps2)
+    P, idx = integrate_imu_rk4(
+        t_ns,
+        st.omega_body_radps,
+        st.f_body_mps2,
+        st.p_world_m[0],
+        st.v_world_mps[0],
+        st.R_world_body[0],
+        tr.gravity_mps2,
+    )
     assert np.abs(np.diff(st.euler_zyx_rad[:, 0])).sum() > 1.0  # turned more than 1 rad
     assert np.linalg.norm(P - st.p_world_m[idx], axis=1).max() < 0.05
 
@@ -61,8 +69,9 @@ def test_angular_velocity_matches_attitude_derivative(loop_drive):
     # specific force: at rest +g on body z, in general R^T (a + g e_z)
     s1 = tr.state([1.0])
     np.testing.assert_allclose(s1.f_body_mps2[0], s1.R_world_body[0].T @ [0, 0, tr.gravity_mps2], atol=1e-6)
-    np.testing.assert_allclose(st.f_body_mps2, np.einsum("nji,nj->ni", st.R_world_body,
-                                                         st.a_world_mps2 + [0, 0, tr.gravity_mps2]), atol=1e-9)
+    np.testing.assert_allclose(
+        st.f_body_mps2, np.einsum("nji,nj->ni", st.R_world_body, st.a_world_mps2 + [0, 0, tr.gravity_mps2]), atol=1e-9
+    )
 
 
 def test_car_like_kinematics(clean_tiny, loop_drive):
@@ -140,14 +149,17 @@ def test_imu_integration_with_gtsam_preintegration(clean_tiny):
     assert np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1)) < 1e-4
 
 
-@pytest.mark.parametrize("nodes,closed", [
-    (((0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)), True),  # left and right turns
-    (((0, 0), (0, 3), (4, 3), (4, 0)), True),  # clockwise
-    (((0, 0), (1, 0), (3, 0), (3, 2)), False),  # straight through a node, open
-])
+@pytest.mark.parametrize(
+    "nodes,closed",
+    [
+        (((0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)), True),  # left and right turns
+        (((0, 0), (0, 3), (4, 3), (4, 0)), True),  # clockwise
+        (((0, 0), (1, 0), (3, 0), (3, 2)), False),  # straight through a node, open
+    ],
+)
 def test_route_geometry(nodes, closed):
-    from app.sim.route import build_route
-    from app.sim.town import TownLayout
+    from gvio.app.sim.route import build_route
+    from gvio.app.sim.town import TownLayout
 
     lay = TownLayout()
     r = build_route(lay, list(nodes), closed=closed, laps=2 if closed else 1)
@@ -173,10 +185,12 @@ def test_route_geometry(nodes, closed):
 
 
 def test_route_rejects_impossible_geometry():
-    from app.sim.route import build_route
-    from app.sim.town import TownLayout
+    from gvio.app.sim.route import build_route
+    from gvio.app.sim.town import TownLayout
 
     with pytest.raises(ValueError, match="U-turn"):
         build_route(TownLayout(), [(0, 0), (1, 0), (0, 0)], closed=False)
     with pytest.raises(ValueError, match="too short"):
-        build_route(TownLayout(block_size_m=10.0, street_width_m=6.0), [(0, 0), (1, 0), (1, 1), (0, 1)], turn_length_m=40.0)
+        build_route(
+            TownLayout(block_size_m=10.0, street_width_m=6.0), [(0, 0), (1, 0), (1, 1), (0, 1)], turn_length_m=40.0
+        )

@@ -1,4 +1,5 @@
 """Synthetic local odometry: VIO-like drift, honest per-step covariance, scripted collapses."""
+
 from __future__ import annotations
 
 import json
@@ -8,10 +9,10 @@ import pytest
 from numpy.random import PCG64, Generator
 from sim_support import read_log
 
-from app.sim.config import make_sim_config
-from app.sim.scenarios import SCENARIOS
-from app.sim.sensors import simulate_odometry
-from app.sim.simulate import build_drive, simulate
+from gvio.app.sim.config import make_sim_config
+from gvio.app.sim.scenarios import SCENARIOS
+from gvio.app.sim.sensors import simulate_odometry
+from gvio.app.sim.simulate import build_drive, simulate
 
 
 def _rel_drift_pct(E: np.ndarray, T: np.ndarray, dist: np.ndarray, lengths=(100.0, 200.0, 300.0, 400.0)) -> float:

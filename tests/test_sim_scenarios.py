@@ -1,15 +1,16 @@
 """Scenario registry: lengths, durations and fault scripts as the issues ask."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from numpy.random import PCG64, Generator
 
-from app.errors import UserError
-from app.sim.config import make_sim_config
-from app.sim.scenarios import SCENARIOS, get_scenario
-from app.sim.sensors import simulate_gnss
-from app.sim.simulate import build_drive
+from gvio.app.errors import UserError
+from gvio.app.sim.config import make_sim_config
+from gvio.app.sim.scenarios import SCENARIOS, get_scenario
+from gvio.app.sim.sensors import simulate_gnss
+from gvio.app.sim.simulate import build_drive
 
 
 def _drive(name, **kw):
@@ -22,12 +23,15 @@ def _length(d):
     return float(np.sum(np.linalg.norm(np.diff(st.p_world_m, axis=0), axis=1)))
 
 
-@pytest.mark.parametrize("name,dur,length", [
-    ("urban_loop", (280, 320), (2000, 2600)),
-    ("urban_canyon", (250, 310), (1000, 1400)),
-    ("tiny", (20, 30), (80, 400)),
-    ("sample", (30, 60), (150, 700)),
-])
+@pytest.mark.parametrize(
+    "name,dur,length",
+    [
+        ("urban_loop", (280, 320), (2000, 2600)),
+        ("urban_canyon", (250, 310), (1000, 1400)),
+        ("tiny", (20, 30), (80, 400)),
+        ("sample", (30, 60), (150, 700)),
+    ],
+)
 def test_durations_and_lengths(name, dur, length):
     d = _drive(name)
     assert dur[0] <= d.duration_s <= dur[1]
@@ -73,7 +77,10 @@ def test_tiny_has_what_unit_tests_need():
 
 
 def test_unknown_scenario_lists_valid_ones():
-    with pytest.raises(UserError, match="valid scenarios: calibration_figure8, calibration_loop, long_drive, sample, tiny, urban_canyon, urban_loop"):
+    with pytest.raises(
+        UserError,
+        match="valid scenarios: calibration_figure8, calibration_loop, long_drive, sample, tiny, urban_canyon, urban_loop",
+    ):
         get_scenario("carla")
 
 

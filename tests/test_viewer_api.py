@@ -4,6 +4,7 @@ Everything is read from the API or the log itself (durations, mode timeline, fix
 from the simulator's constants. The same ``ViewerApp`` also runs its viser scene, so these tests
 exercise the scene updater concurrently with the API.
 """
+
 from __future__ import annotations
 
 import json
@@ -18,8 +19,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from app.viewer.replay import ReplayClock, enu_frame_transform
-from app.viewer.scene import ChunkedPolyline
+from gvio.app.viewer.replay import ReplayClock, enu_frame_transform
+from gvio.app.viewer.scene import ChunkedPolyline
 
 
 # ------------------------------------------------------------------------------------------
@@ -27,7 +28,7 @@ from app.viewer.scene import ChunkedPolyline
 # ------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory) -> Path:
-    from app.sim.simulate import simulate
+    from gvio.app.sim.simulate import simulate
 
     d = tmp_path_factory.mktemp("viewer_logs")
     simulate("tiny", 1, d / "clean.mcap", images=False, with_faults=False, progress=False)
@@ -38,12 +39,14 @@ def logs(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def viewer(logs):
-    from app.config import load_config
-    from app.viewer.server import ViewerApp
+    from gvio.app.config import load_config
+    from gvio.app.viewer.server import ViewerApp
 
     # the online GNSS calibration (issue 6) is off by default; on here so its live readout is tested
-    cfg = load_config(None, ["global_fusion.calibration.estimate_time_offset=true",
-                             "global_fusion.calibration.estimate_lever_arm=true"])
+    cfg = load_config(
+        None,
+        ["global_fusion.calibration.estimate_time_offset=true", "global_fusion.calibration.estimate_lever_arm=true"],
+    )
     v = ViewerApp(logs / "clean.mcap", config=cfg, speed=1.0, logs_dir=logs)
     yield v
     v.close()
@@ -81,14 +84,17 @@ def _seek(client, t_s: float) -> dict:
 
 def _reset(client) -> None:
     """Back to the start with the configured thresholds (a change at t=0 replaces the schedule)."""
-    from app.config import GvioConfig
-    from app.viewer.state import GatingParams
+    from gvio.app.config import GvioConfig
+    from gvio.app.viewer.state import GatingParams
 
     client.post("/api/playback", json={"action": "pause"})
     _seek(client, 0.0)
     for o in client.get("/api/outages").json()["outages"]:
         client.delete(f"/api/outages/{o['id']}")
-    assert client.put("/api/params", json=GatingParams.from_config(GvioConfig().global_fusion).model_dump()).status_code == 200
+    assert (
+        client.put("/api/params", json=GatingParams.from_config(GvioConfig().global_fusion).model_dump()).status_code
+        == 200
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -178,8 +184,17 @@ def test_page_static_and_openapi(client):
     assert client.get("/static/favicon.svg").status_code == 200
     assert client.get("/static/../app/config.py").status_code == 404
     spec = client.get("/openapi.json").json()
-    for path in ("/api/status", "/api/playback", "/api/params", "/api/outages", "/api/gnss/cut",
-                 "/api/trajectories/{name}", "/api/logs", "/api/logs/upload", "/api/refuse"):
+    for path in (
+        "/api/status",
+        "/api/playback",
+        "/api/params",
+        "/api/outages",
+        "/api/gnss/cut",
+        "/api/trajectories/{name}",
+        "/api/logs",
+        "/api/logs/upload",
+        "/api/refuse",
+    ):
         assert path in spec["paths"], path
     assert client.get("/docs").status_code == 200
 
@@ -208,7 +223,7 @@ def test_run_to_end_produces_figures(client, viewer):
     assert any(m["mode"] == "FUSED" for m in modes)
     cal = s["gnss_calibration"]  # online GNSS time offset / lever arm (issue 6), live in the status
     assert cal is not None and cal["estimating_time_offset"] and cal["time_offset_sigma_s"] > 0
-    from app.viewer.scene import figures_html
+    from gvio.app.viewer.scene import figures_html
 
     assert "GNSS time offset" in figures_html(s) and "GNSS lever arm" in figures_html(s)
 
@@ -366,9 +381,9 @@ def test_exports_every_trajectory_and_format(client, viewer):
                 root = ET.fromstring(text.encode())
                 assert root.tag.endswith("kml")
     # ground truth export equals the log's ground truth
-    from app.logio import open_log
+    from gvio.app.logio import open_log
 
-    gt = [m for m in open_log(viewer.session.data.path).measurements(kinds=("ground_truth",))]
+    gt = list(open_log(viewer.session.data.path).measurements(kinds=("ground_truth",)))
     rows = np.loadtxt(client.get("/api/trajectories/ground_truth?format=tum").text.splitlines())
     assert len(rows) == len(gt)
     assert np.allclose(rows[:, 1:4], [g.T_enu_body[:3, 3] for g in gt], atol=1e-5)
@@ -396,7 +411,7 @@ def test_websocket_proxy_and_disconnect_keeps_replay(client, viewer):
     import uvicorn
     import websockets
 
-    from app.viewer.server import free_port
+    from gvio.app.viewer.server import free_port
 
     _reset(client)
     port = free_port()
@@ -412,7 +427,9 @@ def test_websocket_proxy_and_disconnect_keeps_replay(client, viewer):
         client.post("/api/playback", json={"action": "play"})
 
         async def connect_and_drop() -> list[bytes]:
-            async with websockets.connect(f"ws://127.0.0.1:{port}/", subprotocols=["viser-v1.1.1"], max_size=None) as ws:
+            async with websockets.connect(
+                f"ws://127.0.0.1:{port}/", subprotocols=["viser-v1.1.1"], max_size=None
+            ) as ws:
                 assert ws.subprotocol == "viser-v1.1.1"
                 return [await asyncio.wait_for(ws.recv(), 10) for _ in range(3)]
 
@@ -422,11 +439,13 @@ def test_websocket_proxy_and_disconnect_keeps_replay(client, viewer):
         time.sleep(0.6)
         s = _status(client)
         assert s["playing"] and s["t_s"] > t1
+
         # a client without viser's subprotocol is refused, the server keeps serving
         async def no_protocol():
             with pytest.raises(websockets.exceptions.InvalidHandshake):
                 async with websockets.connect(f"ws://127.0.0.1:{port}/") as ws:
                     await asyncio.wait_for(ws.recv(), 5)
+
         asyncio.run(no_protocol())
         assert _status(client)["playing"]
     finally:
@@ -480,13 +499,15 @@ def test_bad_uploads_are_rejected_and_server_keeps_serving(client, viewer, logs)
 
 def test_log_without_odometry_is_refused_with_a_clear_message(client, tmp_path):
     """A valid MCAP the replay cannot use (GNSS only: no /odom, no images) -> 422, old log kept."""
-    from app.logio import LogWriter
-    from estimator.types import GnssFix
+    from gvio.app.logio import LogWriter
+    from gvio.estimator.types import GnssFix
 
     path = tmp_path / "gnss_only.mcap"
     with LogWriter(path) as w:
         for i in range(20):
             w.write_gnss(GnssFix(1_700_000_000_000_000_000 + i * 100_000_000, 49.0, 8.4, 100.0, np.eye(3)))
-    r = client.post("/api/logs/upload", files={"file": ("gnss_only.mcap", path.read_bytes(), "application/octet-stream")})
+    r = client.post(
+        "/api/logs/upload", files={"file": ("gnss_only.mcap", path.read_bytes(), "application/octet-stream")}
+    )
     assert r.status_code == 422 and "odom" in r.json()["detail"]
     assert _status(client)["log"] == "clean.mcap"

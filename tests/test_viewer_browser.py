@@ -5,6 +5,7 @@ checks the badge says VIO-only, moves a threshold slider and checks the API repo
 value, downloads a TUM export through the GUI and checks it, and saves screenshots (path
 printed; ``GVIO_TEST_ARTIFACTS`` chooses the directory).
 """
+
 from __future__ import annotations
 
 import os
@@ -18,12 +19,22 @@ import numpy as np
 import pytest
 
 CHROMIUM = Path("/usr/bin/chromium")
-FLAGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+FLAGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 pytestmark = [
     pytest.mark.browser,
-    pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian chromium at /usr/bin/chromium (apt-get install chromium)"),
+    pytest.mark.skipif(
+        not CHROMIUM.exists(), reason="needs Debian chromium at /usr/bin/chromium (apt-get install chromium)"
+    ),
 ]
 
 
@@ -31,8 +42,8 @@ pytestmark = [
 def served(tmp_path_factory):
     import uvicorn
 
-    from app.sim.simulate import simulate
-    from app.viewer.server import ViewerApp, free_port
+    from gvio.app.sim.simulate import simulate
+    from gvio.app.viewer.server import ViewerApp, free_port
 
     d = tmp_path_factory.mktemp("viewer_browser")
     simulate("tiny", 1, d / "clean.mcap", images=False, with_faults=False, progress=False)
@@ -58,7 +69,9 @@ def _artifacts() -> Path:
 
 
 def _badge_mode(page) -> str | None:
-    return page.evaluate("() => { const b = document.querySelector('#gvio-mode-badge'); return b ? b.dataset.mode : null }")
+    return page.evaluate(
+        "() => { const b = document.querySelector('#gvio-mode-badge'); return b ? b.dataset.mode : null }"
+    )
 
 
 def _wait(pred, timeout: float, what: str) -> None:
@@ -78,13 +91,22 @@ def test_viewer_end_to_end(served):
     art = _artifacts()
     with sync_playwright() as p:
         ctx = p.chromium.launch_persistent_context(
-            tempfile.mkdtemp(prefix="gvio-chromium-"), executable_path=str(CHROMIUM), headless=True, args=FLAGS,
-            viewport={"width": 1600, "height": 1000}, accept_downloads=True)
+            tempfile.mkdtemp(prefix="gvio-chromium-"),
+            executable_path=str(CHROMIUM),
+            headless=True,
+            args=FLAGS,
+            viewport={"width": 1600, "height": 1000},
+            accept_downloads=True,
+        )
         try:
             page = ctx.new_page()
             page.goto(base + "/")
-            page.wait_for_function("() => document.body && document.body.innerText.length > 0 && "
-                                   "!document.body.innerText.includes('Connecting...')", timeout=30000, polling=100)
+            page.wait_for_function(
+                "() => document.body && document.body.innerText.length > 0 && "
+                "!document.body.innerText.includes('Connecting...')",
+                timeout=30000,
+                polling=100,
+            )
             page.wait_for_selector("#gvio-mode-badge", timeout=30000)
             assert page.title() == "gvio viewer"
             assert _badge_mode(page) == "INITIALIZING"
@@ -116,8 +138,11 @@ def test_viewer_end_to_end(served):
             thumb.focus()
             for _ in range(5):
                 thumb.press("ArrowRight")
-            _wait(lambda: api.get("/api/params").json()["params"]["sigma_rms_threshold_m"] > before + 0.25, 10,
-                  "the slider change to reach the API")
+            _wait(
+                lambda: api.get("/api/params").json()["params"]["sigma_rms_threshold_m"] > before + 0.25,
+                10,
+                "the slider change to reach the API",
+            )
             after = api.get("/api/params").json()["params"]["sigma_rms_threshold_m"]
             assert after == pytest.approx(before + 0.5, abs=1e-6)
             assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(after)

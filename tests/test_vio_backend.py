@@ -3,6 +3,7 @@
 The data come from ``tests/vio_synthetic.py`` (closed-form vehicle drive, exact IMU plus
 noise and biases, 3-D points projected through a forward camera with pixel noise).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -12,12 +13,12 @@ import numpy as np
 import pytest
 from vio_synthetic import Drive, simulate
 
-from estimator.config import VioConfig
-from estimator.types import CameraFrame, ImuSample
-from estimator.vio.alignment import align_visual_inertial, refine_gyro_bias
-from estimator.vio.preintegration import ImuBuffer, make_preintegration_params
-from estimator.vio.sfm import SfmFrame, reconstruct
-from estimator.vio.vio import VioEstimator, tangent_to_ros_covariance
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import CameraFrame, ImuSample
+from gvio.estimator.vio.alignment import align_visual_inertial, refine_gyro_bias
+from gvio.estimator.vio.preintegration import ImuBuffer, make_preintegration_params
+from gvio.estimator.vio.sfm import SfmFrame, reconstruct
+from gvio.estimator.vio.vio import VioEstimator, tangent_to_ros_covariance
 
 
 def _rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
@@ -109,8 +110,14 @@ def test_sfm_fails_cleanly_without_parallax(window_data):
 def test_alignment_recovers_scale_gravity_velocities(window_data):
     calib, kfs, truth, R_t, p_t, pre = _window_truth(window_data)
     true_scale = 3.7
-    al = align_visual_inertial(R_t, [p / true_scale for p in p_t], pre, calib.T_body_camera, calib.gravity_mps2,
-                               bias_accel0_mps2=np.array([0.05, -0.04, 0.03]))
+    al = align_visual_inertial(
+        R_t,
+        [p / true_scale for p in p_t],
+        pre,
+        calib.T_body_camera,
+        calib.gravity_mps2,
+        bias_accel0_mps2=np.array([0.05, -0.04, 0.03]),
+    )
     assert al.success, al.reason
     assert abs(al.scale / true_scale - 1.0) < 0.02
     assert abs(al.g_norm_linear_mps2 - calib.gravity_mps2) < 0.2
@@ -134,8 +141,9 @@ def test_alignment_rejects_a_mirrored_reconstruction(window_data):
 
 def test_alignment_with_gravity_prior_handles_constant_acceleration():
     """Straight line, constant acceleration: degenerate without the stage-1 gravity prior."""
-    calib, imu, frames, truth, _ = simulate(duration_s=4.0, drive=Drive(t_static_s=0.0, turn_radps=0.0),
-                                            pixel_sigma=0.0, imu_noise=False, seed=5)
+    calib, imu, frames, truth, _ = simulate(
+        duration_s=4.0, drive=Drive(t_static_s=0.0, turn_radps=0.0), pixel_sigma=0.0, imu_noise=False, seed=5
+    )
     kfs = [f for f in frames if f.is_keyframe and 0.3e9 < f.t_ns][:10]
     R_t, p_t = _camera_truth(calib, truth, kfs)
     buf = ImuBuffer()
@@ -145,10 +153,17 @@ def test_alignment_with_gravity_prior_handles_constant_acceleration():
     pre = [buf.preintegrate(a.t_ns, b.t_ns, params, bias) for a, b in zip(kfs[:-1], kfs[1:])]
     R_bc = calib.T_body_camera[:3, :3]
     g_c0 = R_bc.T @ truth[kfs[0].t_ns][0][:3, :3].T @ np.array([0, 0, -calib.gravity_mps2])
-    al = align_visual_inertial(R_t, [p / 2.0 for p in p_t], pre, calib.T_body_camera, calib.gravity_mps2,
-                               bias_gyro0_radps=np.array([0.003, -0.002, 0.004]),
-                               bias_accel0_mps2=np.array([0.05, -0.04, 0.03]),
-                               gravity_prior_c0_mps2=g_c0, gravity_prior_sigma_mps2=0.05)
+    al = align_visual_inertial(
+        R_t,
+        [p / 2.0 for p in p_t],
+        pre,
+        calib.T_body_camera,
+        calib.gravity_mps2,
+        bias_gyro0_radps=np.array([0.003, -0.002, 0.004]),
+        bias_accel0_mps2=np.array([0.05, -0.04, 0.03]),
+        gravity_prior_c0_mps2=g_c0,
+        gravity_prior_sigma_mps2=0.05,
+    )
     assert al.success, al.reason
     assert abs(al.scale / 2.0 - 1.0) < 0.01
 
@@ -227,13 +242,23 @@ def test_failure_detection_and_new_segment():
     The drive accelerates and brakes (speed +-35 % at 1 rad/s): at constant speed the scale
     is unobservable and the re-initialisation would rightly wait.
     """
-    calib, imu, frames, truth, _ = simulate(duration_s=12.0, drive=Drive(t_static_s=2.0, wobble=0.35, wobble_radps=1.0),
-                                            pixel_sigma=0.5, seed=4)
+    calib, imu, frames, truth, _ = simulate(
+        duration_s=12.0, drive=Drive(t_static_s=2.0, wobble=0.35, wobble_radps=1.0), pixel_sigma=0.5, seed=4
+    )
 
     def blackout(f):
         if 7.0e9 <= f.t_ns < 8.0e9:
-            return dataclasses.replace(f, ids=f.ids[:0], uv_px=f.uv_px[:0], xy_norm=f.xy_norm[:0], ages=f.ages[:0],
-                                       n_tracked=0, n_new=0, status="black_image", is_keyframe=True)
+            return dataclasses.replace(
+                f,
+                ids=f.ids[:0],
+                uv_px=f.uv_px[:0],
+                xy_norm=f.xy_norm[:0],
+                ages=f.ages[:0],
+                n_tracked=0,
+                n_new=0,
+                status="black_image",
+                is_keyframe=True,
+            )
         return f
 
     vio = VioEstimator(calib, VioConfig())
@@ -295,8 +320,16 @@ def test_frame_without_features_while_tracking(drive_data, drive_run):
 
     def one_empty(f):
         if abs(f.t_ns - 9.0e9) < 1e6:
-            return dataclasses.replace(f, ids=f.ids[:0], uv_px=f.uv_px[:0], xy_norm=f.xy_norm[:0], ages=f.ages[:0],
-                                       n_tracked=0, n_new=0, status="no_features")
+            return dataclasses.replace(
+                f,
+                ids=f.ids[:0],
+                uv_px=f.uv_px[:0],
+                xy_norm=f.xy_norm[:0],
+                ages=f.ages[:0],
+                n_tracked=0,
+                n_new=0,
+                status="no_features",
+            )
         return f
 
     outs = _run(vio, imu, frames, one_empty)
@@ -307,7 +340,7 @@ def test_frame_without_features_while_tracking(drive_data, drive_run):
 
 def test_solver_exception_restarts_the_smoother_in_the_same_segment(drive_data, monkeypatch):
     """An exception inside the smoother update: warm restart, no new segment, still accurate."""
-    import estimator.vio.window as window_mod
+    import gvio.estimator.vio.window as window_mod
 
     calib, imu, frames, truth, _ = drive_data
     orig = window_mod.SlidingWindow.add_keyframe
@@ -349,7 +382,7 @@ def test_gyro_bias_refinement_keeps_a_tight_stage1_seed(window_data):
 
 
 def test_nonholonomic_factor_jacobians_match_numerical_differences():
-    from estimator.vio.window import nonholonomic_factor
+    from gvio.estimator.vio.window import nonholonomic_factor
 
     xk, vk = gtsam.symbol("x", 0), gtsam.symbol("v", 0)
     f = nonholonomic_factor(xk, vk, 1.0)
@@ -376,7 +409,7 @@ def test_nonholonomic_factor_jacobians_match_numerical_differences():
 
 
 def test_static_specific_force_factor_jacobians_and_residual():
-    from estimator.vio.window import static_specific_force_factor
+    from gvio.estimator.vio.window import static_specific_force_factor
 
     xk, bk = gtsam.symbol("x", 0), gtsam.symbol("b", 0)
     R_ref_body = gtsam.Rot3.RzRyRx(0.01, 0.02, 0.5).matrix()

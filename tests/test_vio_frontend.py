@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from estimator.config import VioConfig
-from estimator.types import CameraFrame, CameraIntrinsics
-from estimator.vio.frontend import FeatureTracker, TrackedFrame, undistort_points
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import CameraFrame, CameraIntrinsics
+from gvio.estimator.vio.frontend import FeatureTracker, TrackedFrame, undistort_points
 
 W, H, F = 800, 600, 400.0  # the paper's CARLA camera: 800x600, 90 deg FOV
 INTR = CameraIntrinsics(W, H, F, F, W / 2.0, H / 2.0)
@@ -49,9 +49,7 @@ class Plane:
         denom = n[0] * gx + n[1] * gy + n[2]
         with np.errstate(divide="ignore", invalid="ignore"):
             z = d / denom
-        inside = (
-            cv2.warpPerspective(self.valid, self.H(R, t), (W, H), flags=cv2.INTER_NEAREST, borderValue=0) > 0
-        )
+        inside = cv2.warpPerspective(self.valid, self.H(R, t), (W, H), flags=cv2.INTER_NEAREST, borderValue=0) > 0
         return np.where(inside & (z > 0.1), z, np.inf)
 
 
@@ -65,9 +63,7 @@ class Scene:
         self.planes = [
             Plane(seed, np.array([-25.0, 1.5, 2.0]), ex, ez, 0.025),  # ground (y down = below)
             Plane(seed + 1, np.array([-25.0, -20.0, 14.0]), ex, ey, 0.025),  # far wall
-            Plane(
-                seed + 2, np.array([-1.2, -20.0, 4.0]) + 0.0, -ex * 0.8 + ez * 0.6, ey, 0.012
-            ),  # near left wall
+            Plane(seed + 2, np.array([-1.2, -20.0, 4.0]) + 0.0, -ex * 0.8 + ez * 0.6, ey, 0.012),  # near left wall
             Plane(seed + 3, np.array([0.6, -1.5, 7.0]), ex, ey, 0.006),  # box face 12 x 12 m... cropped below
         ]
         box = self.planes[3]
@@ -260,9 +256,7 @@ def test_undistort_inverts_plumb_bob():
     assert np.max(np.abs(back - xy)) < 1e-3  # iterative inverse: ~0.4 px at the corners
     assert np.median(np.abs(back - xy)) < 1e-5
     fish = CameraIntrinsics(W, H, F, F, 400.0, 300.0, "equidistant", (0.01, -0.002, 0.0, 0.0))
-    uvf, _ = cv2.fisheye.projectPoints(
-        pts3.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), fish.K, fish.dist_coeffs
-    )
+    uvf, _ = cv2.fisheye.projectPoints(pts3.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), fish.K, fish.dist_coeffs)
     assert np.max(np.abs(undistort_points(fish, uvf.reshape(-1, 2)) - xy)) < 1e-5
     with pytest.raises(ValueError, match="distortion model"):
         FeatureTracker(CameraIntrinsics(W, H, F, F, 400, 300, "mystery", (0.1,)), VioConfig())
@@ -276,9 +270,7 @@ def test_distorted_camera_tracks_with_small_epipolar_error(plane):
     map_x = (und[:, 0] * F + W / 2.0).reshape(H, W).astype(np.float32)
     map_y = (und[:, 1] * F + H / 2.0).reshape(H, W).astype(np.float32)
     tr = FeatureTracker(intr, VioConfig())
-    fr = [
-        tr.track(CameraFrame(k, cv2.remap(plane.render(k), map_x, map_y, cv2.INTER_LINEAR))) for k in range(2)
-    ]
+    fr = [tr.track(CameraFrame(k, cv2.remap(plane.render(k), map_x, map_y, cv2.INTER_LINEAR))) for k in range(2)]
     ia, ib = common(fr[0], fr[1])
     assert ia.size >= 100
     e = epipolar_px(essential(0, 1), fr[0].xy_norm[ia], fr[1].xy_norm[ib])
@@ -319,7 +311,7 @@ def test_bad_images_reported(plane, image, status):
 @pytest.mark.parametrize("fraction", [0.5, 0.98, 1.0])
 def test_black_and_saturated_verdicts_match_pixel_counts(fraction):
     """The mean-based shortcut decides as counting the pixels would, right at the boundary."""
-    from estimator.vio.frontend import check_image
+    from gvio.estimator.vio.frontend import check_image
 
     c = VioConfig(bad_image_fraction=fraction)
     rng = np.random.default_rng(3)

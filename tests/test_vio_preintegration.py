@@ -6,9 +6,9 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimator.config import VioConfig
-from estimator.types import ImuNoise, ImuSample
-from estimator.vio.preintegration import (
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import ImuNoise, ImuSample
+from gvio.estimator.vio.preintegration import (
     ImuBuffer,
     gap_threshold_s,
     make_bias,
@@ -203,7 +203,10 @@ def test_params_from_noise_with_floors():
     assert np.allclose(p.n_gravity, [0.0, 0.0, -9.80665])
     no_floor = VioConfig(preint_gyro_random_walk_floor_radps2_rthz=0.0)
     assert np.allclose(
-        make_preintegration_params(noise, 9.8, no_floor).getBiasOmegaCovariance(), np.eye(3) * 1e-14, rtol=1e-9, atol=0.0
+        make_preintegration_params(noise, 9.8, no_floor).getBiasOmegaCovariance(),
+        np.eye(3) * 1e-14,
+        rtol=1e-9,
+        atol=0.0,
     )
     with pytest.raises(ValueError):
         make_preintegration_params(noise, -1.0)

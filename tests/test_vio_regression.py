@@ -13,16 +13,17 @@ segment 1 1.47 m (2.7 % of 54 m; re-initialised in motion at 21.1 s instead of 2
 earlier window whose scale passed the 8 % in-motion test less precisely: a known weakness of
 re-initialising in motion, see docs/vio-backend.md), tolerances 0.4 / 2.4 m.
 """
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from app.cli import main as gvio_main
-from app.logio import open_log
-from estimator.config import VioConfig
-from estimator.types import NS_PER_S, CameraFrame, GroundTruthPose, ImuSample
-from estimator.vio.vio import VioEstimator
+from gvio.app.cli import main as gvio_main
+from gvio.app.logio import open_log
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import NS_PER_S, CameraFrame, GroundTruthPose, ImuSample
+from gvio.estimator.vio.vio import VioEstimator
 
 TOLERANCE = {
     "first_init_before_s": 8.0,
@@ -35,8 +36,22 @@ TOLERANCE = {
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("vio") / "tiny.mcap"
-    rc = gvio_main(["simulate", "--scenario", "tiny", "--seed", "1", "--set", "camera.width_px=640",
-                    "--set", "camera.height_px=480", "--no-progress", "--out", str(out)])
+    rc = gvio_main(
+        [
+            "simulate",
+            "--scenario",
+            "tiny",
+            "--seed",
+            "1",
+            "--set",
+            "camera.width_px=640",
+            "--set",
+            "camera.height_px=480",
+            "--no-progress",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     reader = open_log(out)
     vio = VioEstimator(reader.calibration, VioConfig())
@@ -68,7 +83,10 @@ def _ape_se3(outs, truth) -> tuple[float, float]:
 
 def test_tiny_regression(tiny_run):
     vio, outs, truth, t0 = tiny_run
-    rel = lambda t_ns: (t_ns - t0) / NS_PER_S
+
+    def rel(t_ns):
+        return (t_ns - t0) / NS_PER_S
+
     assert any(o.status == "initializing_static" for o in outs)
     reps = vio.init_reports
     assert reps and rel(reps[0].t_ns) < TOLERANCE["first_init_before_s"] and reps[0].static_seeded

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from estimator.config import VioConfig
-from estimator.types import ImuNoise, ImuSample
-from estimator.vio.frontend import TrackedFrame
-from estimator.vio.static_init import (
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import ImuNoise, ImuSample
+from gvio.estimator.vio.frontend import TrackedFrame
+from gvio.estimator.vio.static_init import (
     EARTH_RATE_RADPS,
     StaticInitializer,
     coherent_parallax_px,
@@ -110,10 +110,7 @@ def test_mems_biases_and_gravity_within_noise():
     # Accel bias (Eq. 14): only its component along gravity is observable.
     assert "accel_bias_horizontal_unobservable" in r.flags
     along_true = float(ba @ up_true)
-    assert (
-        abs(r.accel_bias_along_gravity_mps2 - along_true)
-        <= 3.0 * r.accel_bias_along_gravity_sigma_mps2 + 1e-3
-    )
+    assert abs(r.accel_bias_along_gravity_mps2 - along_true) <= 3.0 * r.accel_bias_along_gravity_sigma_mps2 + 1e-3
     assert np.allclose(np.cross(r.accel_bias_mps2, r.gravity_dir_body), 0.0, atol=1e-12)
     assert r.R_body_world @ np.array([0.0, 0.0, G]) + r.accel_bias_mps2 == pytest.approx(
         np.mean([s.accel_mps2 for s in samples], axis=0), abs=1e-9
@@ -178,9 +175,7 @@ def test_double_vector_refused_with_mems_gyro_even_long():
 
 def test_double_vector_refused_when_gyro_bias_drifts():
     rng = np.random.default_rng(9)
-    samples, _ = simulate(
-        rng, NAV, 30.0, bg=np.zeros(3), ba=np.zeros(3), bg_drift_radps2=np.array([2e-7, 0.0, 0.0])
-    )
+    samples, _ = simulate(rng, NAV, 30.0, bg=np.zeros(3), ba=np.zeros(3), bg_drift_radps2=np.array([2e-7, 0.0, 0.0]))
     r = estimate_static(samples, NAV, G, NAV_CFG, latitude_deg=LAT_DEG)
     assert "gyro_bias_drifting" in r.flags
     assert not r.yaw_observable
@@ -199,9 +194,7 @@ def test_gravity_magnitude_mismatch_flagged():
 # Detection
 # ---------------------------------------------------------------------------------------------
 def frame(t_ns: int, shift_px: float, n: int = 50) -> TrackedFrame:
-    grid = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 10), np.linspace(-0.3, 0.3, n // 10)), -1).reshape(
-        -1, 2
-    )
+    grid = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 10), np.linspace(-0.3, 0.3, n // 10)), -1).reshape(-1, 2)
     xy = grid + np.array([shift_px / VioConfig().virtual_focal_px, 0.0])
     return TrackedFrame(
         t_ns=t_ns,
@@ -236,11 +229,7 @@ def drive(
         init.add_imu(ImuSample(s.t_ns, s.gyro_radps, acc))
         while next_frame / frame_hz <= t:
             tf = next_frame / frame_hz
-            shift = (
-                0.0
-                if accel_onset_s is None or tf < accel_onset_s
-                else parallax_rate_pxps * (tf - accel_onset_s)
-            )
+            shift = 0.0 if accel_onset_s is None or tf < accel_onset_s else parallax_rate_pxps * (tf - accel_onset_s)
             init.add_frame(frame(round(tf * 1e9), shift))
             next_frame += 1
 
@@ -290,8 +279,19 @@ def test_vibrating_imu_is_never_stationary():
 
 
 def _black(t_ns: int) -> TrackedFrame:
-    return TrackedFrame(t_ns, np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64),
-                        0, 0, float("nan"), 0.0, False, "black_image")
+    return TrackedFrame(
+        t_ns,
+        np.zeros(0, np.int64),
+        np.zeros((0, 2)),
+        np.zeros((0, 2)),
+        np.zeros(0, np.int64),
+        0,
+        0,
+        float("nan"),
+        0.0,
+        False,
+        "black_image",
+    )
 
 
 def _feed(init: StaticInitializer, samples, frame_at) -> TrackedFrame | None:
@@ -350,17 +350,16 @@ def test_tracker_restart_during_standstill_does_not_end_the_period():
         if k < 150:
             return f
         # after a bad image the tracker hands out new ids
-        return TrackedFrame(f.t_ns, f.ids + 1000, f.uv_px, f.xy_norm, f.ages, 0, f.n_new, f.ransac_inlier_ratio,
-                            0.0, True, "ok")
+        return TrackedFrame(
+            f.t_ns, f.ids + 1000, f.uv_px, f.xy_norm, f.ages, 0, f.n_new, f.ransac_inlier_ratio, 0.0, True, "ok"
+        )
 
     f = _feed(init, samples, frame_at)
     assert init.n_motion_events == 0 and not init.motion_started
     assert init.stationary_duration_s == pytest.approx(2.99)
     # ... and motion seen against the new reference still ends it.
     init.add_frame(
-        TrackedFrame(
-            samples[-1].t_ns + 1, f.ids, f.uv_px, f.xy_norm + 0.01, f.ages, 50, 0, 1.0, 4.6, True, "ok"
-        )
+        TrackedFrame(samples[-1].t_ns + 1, f.ids, f.uv_px, f.xy_norm + 0.01, f.ages, 50, 0, 1.0, 4.6, True, "ok")
     )
     assert init.motion_started and init.last_completed.duration_s > 2.5
 
@@ -380,9 +379,7 @@ def test_coherent_parallax_ignores_pixel_noise_but_not_motion():
     assert coherent_parallax_px(xy, xy + zoom + noise, f) > 0.7 * full
     c, s_ = np.cos(0.004), np.sin(0.004)
     rot = xy @ np.array([[c, -s_], [s_, c]]).T - xy
-    assert (
-        coherent_parallax_px(xy, xy + rot + noise, f) > 0.7 * float(np.mean(np.linalg.norm(rot, axis=1))) * f
-    )
+    assert coherent_parallax_px(xy, xy + rot + noise, f) > 0.7 * float(np.mean(np.linalg.norm(rot, axis=1))) * f
     assert coherent_parallax_px(xy[:0], xy[:0], f) == 0.0
 
 
@@ -396,8 +393,19 @@ def test_noisy_tracks_at_rest_stay_stationary():
         if k % 5:
             return None
         xy = base + rng.normal(0.0, 0.5 / VioConfig().virtual_focal_px, base.shape)
-        return TrackedFrame(s.t_ns, np.arange(120, dtype=np.int64), xy * 400 + 400, xy, np.ones(120, np.int64), 120,
-                            0, 1.0, 0.0, False, "ok")
+        return TrackedFrame(
+            s.t_ns,
+            np.arange(120, dtype=np.int64),
+            xy * 400 + 400,
+            xy,
+            np.ones(120, np.int64),
+            120,
+            0,
+            1.0,
+            0.0,
+            False,
+            "ok",
+        )
 
     _feed(init, samples, frame_at)
     assert init.n_motion_events == 0

@@ -5,6 +5,7 @@ IMU samples are its exact angular velocity and specific force (plus optional whi
 constant biases); 3-D points on both sides of the road are projected through a pinhole camera
 mounted looking forward to give ``TrackedFrame``-like observations with pixel noise.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -12,8 +13,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from estimator.types import NS_PER_S, Calibration, CameraIntrinsics, ImuNoise, ImuSample
-from estimator.vio.frontend import TrackedFrame
+from gvio.estimator.types import NS_PER_S, Calibration, CameraIntrinsics, ImuNoise, ImuSample
+from gvio.estimator.vio.frontend import TrackedFrame
 
 #: camera optical axes in the body (x fwd, y left, z up): z_cam = x_body, x_cam = -y_body
 R_BODY_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -208,14 +209,15 @@ def simulate(
         keep = sorted((old + new)[:max_features])
         ages = {i: ages.get(i, 0) + 1 for i in keep}
         # Tracking error: a per-track offset (KLT errors are correlated in time) + jitter.
-        uvn = (np.stack([u[keep], v[keep]], axis=1) + 0.8 * pixel_sigma * track_offset[keep]
-               + 0.6 * pixel_sigma * rng.standard_normal((len(keep), 2)))
+        uvn = (
+            np.stack([u[keep], v[keep]], axis=1)
+            + 0.8 * pixel_sigma * track_offset[keep]
+            + 0.6 * pixel_sigma * rng.standard_normal((len(keep), 2))
+        )
         xy = np.stack([(uvn[:, 0] - cam.cx_px) / cam.fx_px, (uvn[:, 1] - cam.cy_px) / cam.fy_px], axis=1)
         cur = {int(i): xy[j] for j, i in enumerate(keep)}
         common = [i for i in cur if last_kf is not None and i in last_kf]
-        parallax = (
-            float(np.mean([np.linalg.norm(cur[i] - last_kf[i]) for i in common])) * 460.0 if common else 0.0
-        )
+        parallax = float(np.mean([np.linalg.norm(cur[i] - last_kf[i]) for i in common])) * 460.0 if common else 0.0
         is_kf = last_kf is None or parallax >= keyframe_parallax_px or len(old) < 40
         if is_kf:
             last_kf = cur

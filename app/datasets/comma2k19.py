@@ -18,6 +18,7 @@ Output:
   no camera (the segment's video is not converted).
 Times are boot-clock nanoseconds.
 """
+
 from __future__ import annotations
 
 import logging
@@ -29,11 +30,11 @@ import numpy as np
 import pymap3d as pm
 from scipy.spatial.transform import Rotation
 
-from app.errors import UserError
-from app.importer import ImportReport, file_digest
-from app.logio.writer import LogWriter
-from app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
-from estimator.types import CovarianceType, GnssFix, GnssStatus, GroundTruthPose, ImuSample
+from gvio.app.errors import UserError
+from gvio.app.importer import ImportReport, file_digest
+from gvio.app.logio.writer import LogWriter
+from gvio.app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
+from gvio.estimator.types import CovarianceType, GnssFix, GnssStatus, GroundTruthPose, ImuSample
 
 log = logging.getLogger(__name__)
 
@@ -115,8 +116,9 @@ def ground_truth_enu(seg: Comma2k19Segment) -> tuple[tuple[float, float, float],
     lat0, lon0, alt0 = (float(x) for x in pm.ecef2geodetic(P[0, 0], P[0, 1], P[0, 2]))
     e, n, u = pm.ecef2enu(P[:, 0], P[:, 1], P[:, 2], lat0, lon0, alt0)
     p_enu = np.stack([e, n, u], axis=1)
-    ve, vn, vu = pm.ecef2enuv(seg.pose_vel_ecef_mps[:, 0], seg.pose_vel_ecef_mps[:, 1], seg.pose_vel_ecef_mps[:, 2],
-                              lat0, lon0)
+    ve, vn, vu = pm.ecef2enuv(
+        seg.pose_vel_ecef_mps[:, 0], seg.pose_vel_ecef_mps[:, 1], seg.pose_vel_ecef_mps[:, 2], lat0, lon0
+    )
     v_enu = np.stack([ve, vn, vu], axis=1)
     # R_enu_ecef from pymap3d: the images of the ECEF unit vectors (enu of a direction = enuv)
     R_enu_ecef = np.stack([np.array(pm.ecef2enuv(*ax, lat0, lon0)) for ax in np.eye(3)], axis=1)
@@ -148,8 +150,14 @@ def raw_fix_errors(seg: Comma2k19Segment) -> dict[str, float]:
     }
 
 
-def convert(src: str | Path, out: str | Path, *, command: str = "", progress: bool = True,
-            odom_config: SpeedGyroOdometryConfig | None = None) -> ImportReport:
+def convert(
+    src: str | Path,
+    out: str | Path,
+    *,
+    command: str = "",
+    progress: bool = True,
+    odom_config: SpeedGyroOdometryConfig | None = None,
+) -> ImportReport:
     """Writes the segment at ``src`` as a gvio log at ``out``."""
     src, out = Path(src), Path(out)
     seg = load_segment(src)
@@ -159,7 +167,9 @@ def convert(src: str | Path, out: str | Path, *, command: str = "", progress: bo
     accel = seg.accel_frd_mps2 @ R_FLU_FRD.T
     gyro = seg.gyro_frd_radps @ R_FLU_FRD.T
     imu = [ImuSample(int(t), gyro[i], accel[i]) for i, t in enumerate(imu_ns)]
-    bad_imu = [i for i, s in enumerate(imu) if not (np.all(np.isfinite(s.accel_mps2)) and np.all(np.isfinite(s.gyro_radps)))]
+    bad_imu = [
+        i for i, s in enumerate(imu) if not (np.all(np.isfinite(s.accel_mps2)) and np.all(np.isfinite(s.gyro_radps)))
+    ]
     if bad_imu:
         report.skipped["IMU samples with NaN"] += len(bad_imu)
     speed_ns = _ns(seg.speed_t_s)
@@ -197,23 +207,29 @@ def convert(src: str | Path, out: str | Path, *, command: str = "", progress: bo
         "enu_origin_note": "first ground-truth (global_pose) position, WGS84 ellipsoidal height",
         "time_base": "device boot clock (processed_log t), nanoseconds",
         "imu_note": "phone IMU, IMU/accelerometer and IMU/gyro (Android bias-corrected), forward-right-down converted to FLU; "
-                    "noise densities unknown (reader/config defaults apply)",
+        "noise densities unknown (reader/config defaults apply)",
         "body_frame": "the phone (device) frame in FLU; the camera is in the same device",
         "gnss_note": "u-blox live fixes (live_gnss_ublox); no accuracy in the processed log: covariance type UNKNOWN, zeros",
         "lever_arm_note": "unknown (antenna-to-phone offset not published): written as 0",
         "ground_truth_note": "global_pose (comma's INS/GNSS/vision optimizer) camera pose, ECEF -> ENU with pymap3d",
         "odom_source": "app/odometry_sources.py SpeedGyroOdometry: CAN speed + gyro, planar dead reckoning, causal",
         "odom_synthetic": "false",
-        "odom_covariance": ("per-step: covariance of each pose's error relative to the previous /odom pose, in the previous "
-                            "body frame" if odo.cfg.covariance == "per-step" else
-                            "absolute: covariance of the pose in the odometry frame (ROS semantics), grows with distance"),
+        "odom_covariance": (
+            "per-step: covariance of each pose's error relative to the previous /odom pose, in the previous body frame"
+            if odo.cfg.covariance == "per-step"
+            else "absolute: covariance of the pose in the odometry frame (ROS semantics), grows with distance"
+        ),
         "odom_config": odo.cfg.model_dump_json(),
         "raw_fix_horizontal_rmse_m": round(figures["fix_horizontal_rmse_m"], 4),
         "raw_fix_vertical_rmse_m": round(figures["fix_vertical_rmse_m"], 4),
         "truth_path_length_m": round(figures["truth_path_length_m"], 3),
     }
-    streams = [("imu", s.t_ns, s) for s in imu if s.t_ns is not None] + [("gnss", f.t_ns, f) for f in fixes] \
-        + [("odom", o.t_ns, o) for o in odom] + [("gt", g.t_ns, g) for g in gt]
+    streams = (
+        [("imu", s.t_ns, s) for s in imu if s.t_ns is not None]
+        + [("gnss", f.t_ns, f) for f in fixes]
+        + [("odom", o.t_ns, o) for o in odom]
+        + [("gt", g.t_ns, g) for g in gt]
+    )
     order = {"imu": 0, "gnss": 1, "odom": 2, "gt": 3}
     streams.sort(key=lambda x: (x[1], order[x[0]]))
     bar = None

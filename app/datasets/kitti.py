@@ -25,6 +25,7 @@ Output (body = the OXTS IMU, x forward, y left, z up):
   Rz(yaw) Ry(pitch) Rx(roll) as in the KITTI devkit, yaw 0 = east).
 Times: OXTS stamps from ``oxts/timestamps.txt`` (UTC); camera stamps = first OXTS stamp + times.txt.
 """
+
 from __future__ import annotations
 
 import datetime as dt
@@ -38,19 +39,35 @@ import numpy as np
 import pymap3d as pm
 from scipy.spatial.transform import Rotation
 
-from app.errors import UserError
-from app.importer import ImportReport, file_digest
-from app.logio.writer import LogWriter
-from estimator.types import CameraIntrinsics, CovarianceType, GnssFix, GnssStatus, GroundTruthPose, ImuSample
+from gvio.app.errors import UserError
+from gvio.app.importer import ImportReport, file_digest
+from gvio.app.logio.writer import LogWriter
+from gvio.estimator.types import CameraIntrinsics, CovarianceType, GnssFix, GnssStatus, GroundTruthPose, ImuSample
 
 #: KITTI devkit calibration for sequences 04-10 (quoted in ../shared/data/README.md)
-VELO_TO_CAM0_04_10 = np.array([
-    -1.857739385241e-03, -9.999659513510e-01, -8.039975204516e-03, -4.784029760483e-03,
-    -6.481465826011e-03, 8.051860151134e-03, -9.999466081774e-01, -7.337429464231e-02,
-    9.999773098287e-01, -1.805528627661e-03, -6.496203536139e-03, -3.339968064433e-01]).reshape(3, 4)
-IMU_TO_VELO_R = np.array([[9.999976e-01, 7.553071e-04, -2.035826e-03],
-                          [-7.854027e-04, 9.998898e-01, -1.482298e-02],
-                          [2.024406e-03, 1.482454e-02, 9.998881e-01]])
+VELO_TO_CAM0_04_10 = np.array(
+    [
+        -1.857739385241e-03,
+        -9.999659513510e-01,
+        -8.039975204516e-03,
+        -4.784029760483e-03,
+        -6.481465826011e-03,
+        8.051860151134e-03,
+        -9.999466081774e-01,
+        -7.337429464231e-02,
+        9.999773098287e-01,
+        -1.805528627661e-03,
+        -6.496203536139e-03,
+        -3.339968064433e-01,
+    ]
+).reshape(3, 4)
+IMU_TO_VELO_R = np.array(
+    [
+        [9.999976e-01, 7.553071e-04, -2.035826e-03],
+        [-7.854027e-04, 9.998898e-01, -1.482298e-02],
+        [2.024406e-03, 1.482454e-02, 9.998881e-01],
+    ]
+)
 IMU_TO_VELO_T = np.array([-8.086759e-01, 3.195559e-01, -7.997231e-01])
 
 # OXTS field indices (oxts/dataformat.txt)
@@ -95,7 +112,7 @@ def _parse_stamp(line: str, path: Path, i: int) -> int:
     s = line.strip()
     try:
         date, frac = (s.split(".") + ["0"])[:2]
-        base = dt.datetime.strptime(date, "%Y-%m-%d %H:%M:%S").replace(tzinfo=dt.timezone.utc)
+        base = dt.datetime.strptime(date, "%Y-%m-%d %H:%M:%S").replace(tzinfo=dt.UTC)
     except ValueError:
         raise UserError(f"{path} line {i + 1}: bad time stamp {s!r}") from None
     ns = int((frac + "000000000")[:9])
@@ -135,8 +152,11 @@ def load_clip(d: str | Path) -> KittiClip:
     return KittiClip(images, cam_t, T, P0, (img.shape[1], img.shape[0]), oxts, oxts_t)
 
 
-def T_cam0_imu(velo_to_cam0: np.ndarray = VELO_TO_CAM0_04_10, R_velo_imu: np.ndarray = IMU_TO_VELO_R,
-               t_velo_imu: np.ndarray = IMU_TO_VELO_T) -> np.ndarray:
+def T_cam0_imu(
+    velo_to_cam0: np.ndarray = VELO_TO_CAM0_04_10,
+    R_velo_imu: np.ndarray = IMU_TO_VELO_R,
+    t_velo_imu: np.ndarray = IMU_TO_VELO_T,
+) -> np.ndarray:
     """imu -> velodyne -> cam0."""
     T_cv = np.eye(4)
     T_cv[:3, :] = velo_to_cam0
@@ -171,9 +191,18 @@ def path_lengths(clip: KittiClip, T_ci: np.ndarray | None = None) -> dict[str, f
     return {"oxts_horizontal_path_m": float(ox), "gt_horizontal_path_m": float(gt), "gt_cam0_xz_path_m": float(cam)}
 
 
-def convert(src: str | Path, out: str | Path, *, seed: int = 0, gnss_sigma_m: float | None = None,
-            gnss_outages_s: list[tuple[float, float]] | None = None, jpeg_quality: int = 90, raw_images: bool = False,
-            command: str = "", progress: bool = True) -> ImportReport:
+def convert(
+    src: str | Path,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    gnss_sigma_m: float | None = None,
+    gnss_outages_s: list[tuple[float, float]] | None = None,
+    jpeg_quality: int = 90,
+    raw_images: bool = False,
+    command: str = "",
+    progress: bool = True,
+) -> ImportReport:
     """Writes the clip at ``src`` as a gvio log at ``out``.
 
     ``gnss_outages_s``: intervals (s after the first OXTS stamp) in which no fix is written.
@@ -197,7 +226,7 @@ def convert(src: str | Path, out: str | Path, *, seed: int = 0, gnss_sigma_m: fl
     noise = rng.normal(0.0, 1.0, size=(len(clip.oxts), 3)) * np.array([sigma_h, sigma_h, sigma_v])
     e, n, u = pm.geodetic2enu(clip.oxts[:, LAT], clip.oxts[:, LON], clip.oxts[:, ALT], *origin)
     lat, lon, alt = pm.enu2geodetic(e + noise[:, 0], n + noise[:, 1], u + noise[:, 2], *origin)
-    cov = np.diag([sigma_h ** 2, sigma_h ** 2, sigma_v ** 2])
+    cov = np.diag([sigma_h**2, sigma_h**2, sigma_v**2])
     # ground-truth velocity by central differences of the positions
     p = T_enu_imu[:, :3, 3]
     tc = cam_ns * 1e-9
@@ -205,7 +234,9 @@ def convert(src: str | Path, out: str | Path, *, seed: int = 0, gnss_sigma_m: fl
     outages = [(t0 + int(round(a * 1e9)), t0 + int(round(b * 1e9))) for a, b in (gnss_outages_s or [])]
     for a, b in outages:
         if not b > a:
-            raise UserError(f"--gnss-outage: an interval must end after it starts ({(a - t0) * 1e-9}:{(b - t0) * 1e-9})")
+            raise UserError(
+                f"--gnss-outage: an interval must end after it starts ({(a - t0) * 1e-9}:{(b - t0) * 1e-9})"
+            )
     items: list[tuple[int, int, str, object]] = []
     for i, rec in enumerate(clip.oxts):
         t = int(clip.oxts_t_ns[i])
@@ -213,8 +244,22 @@ def convert(src: str | Path, out: str | Path, *, seed: int = 0, gnss_sigma_m: fl
         if any(a <= t < b for a, b in outages):
             report.skipped["fixes left out (scripted GNSS outage)"] += 1
             continue
-        items.append((t, 1, "gnss", GnssFix(t, float(lat[i]), float(lon[i]), float(alt[i]), cov, int(GnssStatus.FIX),
-                                            int(CovarianceType.DIAGONAL_KNOWN))))
+        items.append(
+            (
+                t,
+                1,
+                "gnss",
+                GnssFix(
+                    t,
+                    float(lat[i]),
+                    float(lon[i]),
+                    float(alt[i]),
+                    cov,
+                    int(GnssStatus.FIX),
+                    int(CovarianceType.DIAGONAL_KNOWN),
+                ),
+            )
+        )
     for i, path in enumerate(clip.images):
         t = int(cam_ns[i])
         items.append((t, 2, "image", path))
@@ -231,8 +276,10 @@ def convert(src: str | Path, out: str | Path, *, seed: int = 0, gnss_sigma_m: fl
         "enu_origin_alt_m": origin[2],
         "enu_origin_note": "OXTS position of the first frame",
         "imu_note": "OXTS RT3003 body-frame fields wx,wy,wz and ax,ay,az (FLU) at 10 Hz; noise unknown (defaults apply)",
-        "gnss_note": (f"OXTS INS position plus seeded Gaussian noise (numpy default_rng({seed})): sigma {sigma_h} m east/north, "
-                      f"{sigma_v} m up, covariance written as such; not a real GNSS receiver"),
+        "gnss_note": (
+            f"OXTS INS position plus seeded Gaussian noise (numpy default_rng({seed})): sigma {sigma_h} m east/north, "
+            f"{sigma_v} m up, covariance written as such; not a real GNSS receiver"
+        ),
         "gnss_noise_seed": seed,
         "gnss_noise_sigma_h_m": sigma_h,
         "gnss_noise_sigma_v_m": sigma_v,

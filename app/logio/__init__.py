@@ -3,7 +3,8 @@
 The format is specified in docs/log-format.md. ``LogWriter`` writes it, ``open_log`` /
 ``LogReader`` read it (and ROS 2 bag directories) into ``estimator.types`` measurements.
 """
-from app.logio.reader import LogReader, LogSummary, open_log
-from app.logio.writer import LogWriter
+
+from gvio.app.logio.reader import LogReader, LogSummary, open_log
+from gvio.app.logio.writer import LogWriter
 
 __all__ = ["LogReader", "LogSummary", "LogWriter", "open_log"]

@@ -6,6 +6,7 @@ duplicate or backwards stamps, unsupported encodings) are skipped and counted in
 ``problems``; each first occurrence is logged with file, topic and message index. A log that
 cannot be used at all raises ``LogError`` naming the file and what is wrong.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -31,10 +32,10 @@ from mcap.records import Channel, Chunk, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, breakup_chunk
 from mcap_ros2.decoder import DecoderFactory
 
-from app.config import GvioConfig, TopicsConfig
-from app.errors import LogError
-from app.logio import schema as S
-from estimator.types import (
+from gvio.app.config import GvioConfig, TopicsConfig
+from gvio.app.errors import LogError
+from gvio.app.logio import schema as S
+from gvio.estimator.types import (
     Calibration,
     CameraFrame,
     CameraIntrinsics,
@@ -182,8 +183,10 @@ def _scan_records(f: Path, stream, damage: dict[tuple[str, int], str]) -> Iterat
             return
         opcode, length = _HEAD.unpack(head)
         if length > size - pos - _HEAD.size:
-            damage[(str(f), pos)] = (f"truncated: the record at byte {pos} (opcode 0x{opcode:02x}, {length} bytes) "
-                                     f"runs past the end of the file ({size} bytes): it and the rest are lost")
+            damage[(str(f), pos)] = (
+                f"truncated: the record at byte {pos} (opcode 0x{opcode:02x}, {length} bytes) "
+                f"runs past the end of the file ({size} bytes): it and the rest are lost"
+            )
             return
         body = stream.read(length)
         here = pos
@@ -210,7 +213,9 @@ def _scan_records(f: Path, stream, damage: dict[tuple[str, int], str]) -> Iterat
                 else:
                     continue
         except Exception as e:  # noqa: BLE001 - one unreadable record is skipped
-            damage[(str(f), here)] = f"record at byte {here} (opcode 0x{opcode:02x}) unreadable ({_damage_text(e)}): skipped"
+            damage[(str(f), here)] = (
+                f"record at byte {here} (opcode 0x{opcode:02x}) unreadable ({_damage_text(e)}): skipped"
+            )
             continue
         for rec in records:
             if isinstance(rec, Schema):
@@ -222,7 +227,9 @@ def _scan_records(f: Path, stream, damage: dict[tuple[str, int], str]) -> Iterat
             elif isinstance(rec, Message):
                 ch = channels.get(rec.channel_id)
                 if ch is None:
-                    damage[(str(f), here)] = f"message at byte {here} refers to unknown channel {rec.channel_id}: skipped"
+                    damage[(str(f), here)] = (
+                        f"message at byte {here} refers to unknown channel {rec.channel_id}: skipped"
+                    )
                     continue
                 yield schemas.get(ch.schema_id), ch, rec
 
@@ -239,8 +246,9 @@ def _message_index_count(stream, offset: int) -> int:
         return 0
 
 
-def _iter_indexed(f: Path, stream, summary, wanted: set[str] | None,
-                  damage: dict[tuple[str, int], str]) -> Iterator[tuple[Any, Any, Any, int]]:
+def _iter_indexed(
+    f: Path, stream, summary, wanted: set[str] | None, damage: dict[tuple[str, int], str]
+) -> Iterator[tuple[Any, Any, Any, int]]:
     """Messages of an indexed file in log-time order (ties in file order), chunk by chunk."""
     chans = summary.channels
     heap: list[tuple[int, int, int, Any]] = []
@@ -267,7 +275,8 @@ def _iter_indexed(f: Path, stream, summary, wanted: set[str] | None,
         except Exception as e:  # noqa: BLE001 - skip the damaged chunk, keep the others
             damage[(str(f), ci.chunk_start_offset)] = (
                 f"chunk at byte {ci.chunk_start_offset} (log time {ci.message_start_time * 1e-9:.3f}-"
-                f"{ci.message_end_time * 1e-9:.3f} s): {_damage_text(e)}: its messages are skipped")
+                f"{ci.message_end_time * 1e-9:.3f} s): {_damage_text(e)}: its messages are skipped"
+            )
             for cid, moff in ci.message_index_offsets.items():
                 if cid in chans and (wanted is None or chans[cid].topic in wanted):
                     n = _message_index_count(stream, moff)
@@ -375,7 +384,9 @@ class LogReader:
         if not any(k in self._usable for k in MEASUREMENT_KINDS + ("image_raw",)):
             have = ", ".join(f"{t} ({ty})" for t, ty in sorted(self._channels.items()))
             want = ", ".join(f"{getattr(self.topics, KINDS[k][0])}" for k in MEASUREMENT_KINDS)
-            raise LogError(f"{self.path}: none of the expected topics ({want}) with the expected types; the log has: {have}")
+            raise LogError(
+                f"{self.path}: none of the expected topics ({want}) with the expected types; the log has: {have}"
+            )
 
     def _problem(self, topic: str, index: int | str, reason: str) -> None:
         key = (topic, reason)
@@ -478,7 +489,9 @@ class LogReader:
                                 with contextlib.redirect_stderr(io.StringIO()):  # mcap_ros2 prints parse errors
                                     dec = factory.decoder_for(channel.message_encoding, schema)
                         except Exception as e:  # noqa: BLE001 - a broken schema is a counted skip
-                            reason = f"schema {schema.name!r} cannot be parsed ({type(e).__name__}: {str(e)[:120]}): skipped"
+                            reason = (
+                                f"schema {schema.name!r} cannot be parsed ({type(e).__name__}: {str(e)[:120]}): skipped"
+                            )
                         if dec is None and reason is None:
                             reason = f"no decoder for schema {schema.name!r}: skipped"
                     if reason is not None:
@@ -562,9 +575,13 @@ class LogReader:
                 f"{self.path}: no {self.topics.tf_static}: lever arm from the config {tuple(p_body_gnss)}, camera extrinsics unknown"
             )
         elif not have_gnss_tf:
-            self.calibration_problems.append(f"{self.path}: {self.topics.tf_static} lacks {fr.body}->{fr.gnss}: lever arm from the config")
+            self.calibration_problems.append(
+                f"{self.path}: {self.topics.tf_static} lacks {fr.body}->{fr.gnss}: lever arm from the config"
+            )
         if self.has("image") and T_body_camera is None:
-            self.calibration_problems.append(f"{self.path}: images but no {fr.body}->{fr.camera} transform in {self.topics.tf_static}")
+            self.calibration_problems.append(
+                f"{self.path}: images but no {fr.body}->{fr.camera} transform in {self.topics.tf_static}"
+            )
         if self.has("image") and camera is None:
             self.calibration_problems.append(f"{self.path}: images but no usable {self.topics.camera_info}")
         for p in self.calibration_problems:
@@ -622,8 +639,10 @@ class LogReader:
         return ImuNoise(
             gyro_noise_density_radps_rthz=gyro_nd or cfg.gyro_noise_density_radps_rthz,
             accel_noise_density_mps2_rthz=accel_nd or cfg.accel_noise_density_mps2_rthz,
-            gyro_random_walk_radps2_rthz=self._imu_meta("gyro_random_walk_radps2_rthz") or cfg.gyro_random_walk_radps2_rthz,
-            accel_random_walk_mps3_rthz=self._imu_meta("accel_random_walk_mps3_rthz") or cfg.accel_random_walk_mps3_rthz,
+            gyro_random_walk_radps2_rthz=self._imu_meta("gyro_random_walk_radps2_rthz")
+            or cfg.gyro_random_walk_radps2_rthz,
+            accel_random_walk_mps3_rthz=self._imu_meta("accel_random_walk_mps3_rthz")
+            or cfg.accel_random_walk_mps3_rthz,
         )
 
     # ------------------------------------------------------------------ measurements
@@ -647,7 +666,9 @@ class LogReader:
                 self._problem(raw.topic, raw.index, f"{e}: skipped")
                 continue
             except (AttributeError, TypeError, ValueError, IndexError) as e:
-                self._problem(raw.topic, raw.index, f"malformed {raw.msgtype} ({type(e).__name__}: {_short(e)}): skipped")
+                self._problem(
+                    raw.topic, raw.index, f"malformed {raw.msgtype} ({type(e).__name__}: {_short(e)}): skipped"
+                )
                 continue
             prev = last_t.get(raw.topic)
             if prev is not None and m.t_ns <= prev:
@@ -674,8 +695,15 @@ class LogReader:
                 raise _Skip("NaN or infinite latitude/longitude/altitude")
             if not (-90.0 <= m.latitude <= 90.0 and -180.0 <= m.longitude <= 360.0):
                 raise _Skip(f"latitude/longitude out of range ({m.latitude}, {m.longitude})")
-            return GnssFix(t_ns, float(m.latitude), float(m.longitude), float(m.altitude), cov,
-                           int(m.status.status), int(m.position_covariance_type))
+            return GnssFix(
+                t_ns,
+                float(m.latitude),
+                float(m.longitude),
+                float(m.altitude),
+                cov,
+                int(m.status.status),
+                int(m.position_covariance_type),
+            )
         if kind in ("odom", "ground_truth"):
             T = S.T_from_pose(m.pose.pose)
             if not np.all(np.isfinite(T)):
@@ -697,7 +725,12 @@ class LogReader:
             failed = m.child_frame_id.endswith("_failed")
             return OdometrySample(t_ns, T, seg, cov, v_parent, failed)
         if kind == "image":
-            if m.format and "jpeg" not in m.format.lower() and "jpg" not in m.format.lower() and "png" not in m.format.lower():
+            if (
+                m.format
+                and "jpeg" not in m.format.lower()
+                and "jpg" not in m.format.lower()
+                and "png" not in m.format.lower()
+            ):
                 raise _Skip(f"compressed format {m.format!r} not supported (jpeg, png)")
             buf = np.frombuffer(bytes(m.data) if not isinstance(m.data, np.ndarray) else m.data, dtype=np.uint8)
             img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) if buf.size else None
@@ -739,7 +772,11 @@ def _short(e: Exception, n: int = 120) -> str:
 def _raw_image_gray(m) -> np.ndarray:
     enc = m.encoding.lower()
     h, w, step = int(m.height), int(m.width), int(m.step)
-    data = np.frombuffer(m.data, dtype=np.uint8) if isinstance(m.data, (bytes, bytearray, memoryview)) else np.asarray(m.data, dtype=np.uint8)
+    data = (
+        np.frombuffer(m.data, dtype=np.uint8)
+        if isinstance(m.data, (bytes, bytearray, memoryview))
+        else np.asarray(m.data, dtype=np.uint8)
+    )
     channels = {"mono8": 1, "rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4}.get(enc)
     if channels is None:
         raise _Skip(f"image encoding {m.encoding!r} not supported (mono8, rgb8, bgr8)")
@@ -749,7 +786,12 @@ def _raw_image_gray(m) -> np.ndarray:
     if channels == 1:
         return np.ascontiguousarray(rows)
     img = rows.reshape(h, w, channels)
-    code = {"rgb8": cv2.COLOR_RGB2GRAY, "bgr8": cv2.COLOR_BGR2GRAY, "rgba8": cv2.COLOR_RGBA2GRAY, "bgra8": cv2.COLOR_BGRA2GRAY}[enc]
+    code = {
+        "rgb8": cv2.COLOR_RGB2GRAY,
+        "bgr8": cv2.COLOR_BGR2GRAY,
+        "rgba8": cv2.COLOR_RGBA2GRAY,
+        "bgra8": cv2.COLOR_BGRA2GRAY,
+    }[enc]
     return cv2.cvtColor(img, code)
 
 

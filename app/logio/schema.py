@@ -1,7 +1,8 @@
 """ROS 2 message definitions (from rosbags' Humble type store) and conversions to/from dicts."""
+
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -16,7 +17,7 @@ ODOMETRY = "nav_msgs/msg/Odometry"
 ALL_TYPES = (IMU, COMPRESSED_IMAGE, IMAGE, CAMERA_INFO, NAV_SAT_FIX, TF_MESSAGE, ODOMETRY)
 
 
-@lru_cache(maxsize=None)
+@cache
 def typestore():
     """rosbags' ROS 2 Humble type store (built once per process, ~0.5 s)."""
     from rosbags.typesys import Stores, get_typestore
@@ -24,7 +25,7 @@ def typestore():
     return get_typestore(Stores.ROS2_HUMBLE)
 
 
-@lru_cache(maxsize=None)
+@cache
 def msgdef(msgtype: str) -> str:
     """Concatenated ROS 2 message definition text for ``msgtype`` (as ros2 bag writes it)."""
     text, _ = typestore().generate_msgdef(msgtype, ros_version=2)

@@ -1,4 +1,5 @@
 """``LogWriter``: writes gvio logs (MCAP, ROS 2 profile, CDR, standard message types)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,9 +10,9 @@ import numpy as np
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as McapRos2Writer
 
-from app.config import FramesConfig, TopicsConfig
-from app.logio import schema as S
-from estimator.types import (
+from gvio.app.config import FramesConfig, TopicsConfig
+from gvio.app.logio import schema as S
+from gvio.estimator.types import (
     CameraFrame,
     CameraIntrinsics,
     GnssFix,
@@ -62,7 +63,9 @@ class LogWriter:
     def _write(self, topic: str, msgtype: str, msg: dict, t_ns: int) -> None:
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
-        self._w.write_message(topic, self._schema(msgtype), msg, log_time=int(t_ns), publish_time=int(t_ns), sequence=seq)
+        self._w.write_message(
+            topic, self._schema(msgtype), msg, log_time=int(t_ns), publish_time=int(t_ns), sequence=seq
+        )
 
     def add_metadata(self, metadata: dict[str, object], name: str = METADATA_NAME) -> None:
         """A metadata record; values are stringified (floats with repr, so they round-trip)."""
@@ -148,7 +151,11 @@ class LogWriter:
         T_gnss = np.eye(4)
         T_gnss[:3, 3] = p_body_gnss_m
         transforms.append(
-            {"header": S.header(t_ns, self.frames.body), "child_frame_id": self.frames.gnss, "transform": S.transform_dict(T_gnss)}
+            {
+                "header": S.header(t_ns, self.frames.body),
+                "child_frame_id": self.frames.gnss,
+                "transform": S.transform_dict(T_gnss),
+            }
         )
         self._write(self.topics.tf_static, S.TF_MESSAGE, {"transforms": transforms}, t_ns)
 
@@ -164,14 +171,26 @@ class LogWriter:
         }
         self._write(self.topics.gnss, S.NAV_SAT_FIX, msg, fix.t_ns)
 
-    def _odometry(self, topic: str, t_ns: int, frame_id: str, T: np.ndarray, cov: np.ndarray | None,
-                  v_parent: np.ndarray | None, w_body: np.ndarray | None, extra_child: str) -> None:
+    def _odometry(
+        self,
+        topic: str,
+        t_ns: int,
+        frame_id: str,
+        T: np.ndarray,
+        cov: np.ndarray | None,
+        v_parent: np.ndarray | None,
+        w_body: np.ndarray | None,
+        extra_child: str,
+    ) -> None:
         R = T[:3, :3]
         v_body = R.T @ v_parent if v_parent is not None else np.zeros(3)  # ROS twist is in child frame
         msg = {
             "header": S.header(t_ns, frame_id),
             "child_frame_id": extra_child,
-            "pose": {"pose": S.pose_dict(T), "covariance": [float(x) for x in (np.zeros(36) if cov is None else np.asarray(cov).ravel())]},
+            "pose": {
+                "pose": S.pose_dict(T),
+                "covariance": [float(x) for x in (np.zeros(36) if cov is None else np.asarray(cov).ravel())],
+            },
             "twist": {
                 "twist": {"linear": S.vec3(v_body), "angular": S.vec3(w_body if w_body is not None else np.zeros(3))},
                 "covariance": [0.0] * 36,
@@ -186,11 +205,21 @@ class LogWriter:
         flag just writes ``base_link``).
         """
         child = self.frames.body + ("_failed" if o.failed else "")
-        self._odometry(self.topics.odom, o.t_ns, f"odom_{int(o.segment_id)}", o.T_odom_body, o.cov_pose, o.v_odom_mps, None, child)
+        self._odometry(
+            self.topics.odom, o.t_ns, f"odom_{int(o.segment_id)}", o.T_odom_body, o.cov_pose, o.v_odom_mps, None, child
+        )
 
     def write_ground_truth(self, gt: GroundTruthPose) -> None:
-        self._odometry(self.topics.ground_truth, gt.t_ns, self.frames.enu, gt.T_enu_body, None, gt.v_enu_mps,
-                       gt.omega_body_radps, self.frames.body)
+        self._odometry(
+            self.topics.ground_truth,
+            gt.t_ns,
+            self.frames.enu,
+            gt.T_enu_body,
+            None,
+            gt.v_enu_mps,
+            gt.omega_body_radps,
+            self.frames.body,
+        )
 
     def close(self) -> None:
         if self.closed:
@@ -200,7 +229,7 @@ class LogWriter:
             self._file.close()
         self.closed = True
 
-    def __enter__(self) -> "LogWriter":
+    def __enter__(self) -> LogWriter:
         return self
 
     def __exit__(self, *exc) -> None:

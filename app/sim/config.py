@@ -4,14 +4,15 @@ Defaults follow the paper's Carla set-up (camera 800x600, 90 deg hfov, 20 Hz; IM
 0.01 m/s^2 / 0.001 rad/s white noise per sample; GNSS 10 Hz with 1 m error). A scenario overrides
 some fields; a YAML file (``gvio simulate --config``) and ``--set key.sub=value`` override those.
 """
+
 from __future__ import annotations
 
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from app.config import apply_overrides, read_yaml_mapping
-from app.errors import UserError
+from gvio.app.config import apply_overrides, read_yaml_mapping
+from gvio.app.errors import UserError
 
 
 class _Section(BaseModel):
@@ -116,8 +117,9 @@ def make_sim_config(
     try:
         cfg = SimConfig.model_validate(tree)
     except ValidationError as e:
-        what = "; ".join(f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']} (got {err.get('input')!r})"
-                         for err in e.errors())
+        what = "; ".join(
+            f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']} (got {err.get('input')!r})" for err in e.errors()
+        )
         raise UserError(f"invalid simulator configuration: {what}") from None
     if cfg.odom.rate_hz is None:
         cfg = cfg.model_copy(update={"odom": cfg.odom.model_copy(update={"rate_hz": cfg.camera.rate_hz})})

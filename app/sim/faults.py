@@ -21,6 +21,7 @@ Local odometry:
 * ``odom_reset``: the source fails at ``t_start_s`` (poses frozen, failure flag set) and restarts
   at ``t_end_s`` in a new local frame with a new segment id.
 """
+
 from __future__ import annotations
 
 import json
@@ -155,8 +156,11 @@ def label_fixes(metadata: dict[str, str], t_ns) -> np.ndarray:
     ``"no_fix"`` or ``"clean"``. Multipath wins where intervals overlap."""
     t = np.asarray(t_ns, dtype=np.int64)
     out = np.full(t.shape, "clean", dtype="<U9")
-    for key, label in (("gnss_no_fix_intervals", "no_fix"), ("gnss_degraded_intervals", "degraded"),
-                       ("gnss_corrupted_intervals", "multipath")):
+    for key, label in (
+        ("gnss_no_fix_intervals", "no_fix"),
+        ("gnss_degraded_intervals", "degraded"),
+        ("gnss_corrupted_intervals", "multipath"),
+    ):
         for a, b in json.loads(metadata.get(key, "[]")):
             out[(t >= int(a)) & (t < int(b))] = label
     return out

@@ -40,8 +40,8 @@ import math
 import cv2
 import numpy as np
 
-from app.sim.world import LAYER_SORTED, LOD_ALWAYS, LOD_FAR, LOD_NEAR, World
-from estimator.types import CameraIntrinsics
+from gvio.app.sim.world import LAYER_SORTED, LOD_ALWAYS, LOD_FAR, LOD_NEAR, World
+from gvio.estimator.types import CameraIntrinsics
 
 __all__ = ["Renderer", "camera_pose_looking"]
 
@@ -50,9 +50,7 @@ _RAMP_LEN = 2048
 _RAMP_SCALE = 512.0  # ramp texels per unit of world-z of an un-normalised ray (K^-1 [u v 1])
 
 
-def camera_pose_looking(
-    p_world_m, yaw_rad: float, pitch_rad: float = 0.0, roll_rad: float = 0.0
-) -> np.ndarray:
+def camera_pose_looking(p_world_m, yaw_rad: float, pitch_rad: float = 0.0, roll_rad: float = 0.0) -> np.ndarray:
     """``T_world_camera`` for a camera at ``p_world_m`` whose optical axis points along heading
     ``yaw_rad`` (counter-clockwise from +x/east), tilted up by ``pitch_rad``, rolled by
     ``roll_rad`` (positive: clockwise as seen by the camera). Convenience for tests/benchmarks."""
@@ -140,12 +138,7 @@ class Renderer:
         blur_sigma_px: float = 0.7,
     ) -> None:
         world.check_frozen()
-        if (
-            intrinsics.width_px <= 0
-            or intrinsics.height_px <= 0
-            or intrinsics.fx_px <= 0
-            or intrinsics.fy_px <= 0
-        ):
+        if intrinsics.width_px <= 0 or intrinsics.height_px <= 0 or intrinsics.fx_px <= 0 or intrinsics.fy_px <= 0:
             raise ValueError(f"invalid camera intrinsics: {intrinsics}")
         self.world = world
         self.intrinsics = intrinsics
@@ -287,9 +280,7 @@ class Renderer:
         clipped = (cc[..., 2] < near).any(1)
 
         # ---- homographies texel(base) -> canvas pixel: H = K [R a_s, R a_t, R p0 + t]
-        A = np.stack(
-            [self._a_s[idx] @ R_wc, self._a_t[idx] @ R_wc, (self._p0[idx] - p) @ R_wc], axis=2
-        )  # (M,3,3) cols
+        A = np.stack([self._a_s[idx] @ R_wc, self._a_t[idx] @ R_wc, (self._p0[idx] - p) @ R_wc], axis=2)  # (M,3,3) cols
         H = np.einsum("ij,mjk->mik", K, A)
         # Sample point for the mip choice: centre of the visible part (texel coordinates).
         rect = self._rect[idx]
@@ -372,12 +363,7 @@ class Renderer:
         Tdst[:, 1, 2] = -by0
         Hd = Tdst @ H_roi
         dets = np.linalg.det(Hd)
-        ok = (
-            (bx1 > bx0)
-            & (by1 > by0)
-            & np.isfinite(dets)
-            & (np.abs(dets) > 1e-12 * np.abs(Hd).max(axis=(1, 2)) ** 3)
-        )
+        ok = (bx1 > bx0) & (by1 > by0) & np.isfinite(dets) & (np.abs(dets) > 1e-12 * np.abs(Hd).max(axis=(1, 2)) ** 3)
         ok &= ~clipped | np.isin(np.arange(len(idx)), list(polys.keys()))
         Hinv = np.zeros_like(Hd)
         if ok.any():
@@ -446,9 +432,7 @@ class Renderer:
             mask = np.zeros((y1_ - y0_, x1_ - x0_), np.uint8)
             cv2.fillConvexPoly(mask, pts, 255, lineType=cv2.LINE_8, shift=4)
             patch = roi.copy()
-            cv2.warpPerspective(
-                src, Hinv[m], (x1_ - x0_, y1_ - y0_), dst=patch, flags=flags, borderMode=transparent
-            )
+            cv2.warpPerspective(src, Hinv[m], (x1_ - x0_, y1_ - y0_), dst=patch, flags=flags, borderMode=transparent)
             cv2.copyTo(patch, mask, roi)
         self.stats = {
             "candidates": int(sel.sum()),
@@ -461,9 +445,7 @@ class Renderer:
     def _finish(self, canvas: np.ndarray) -> np.ndarray:
         img = canvas
         if self._maps is not None:
-            img = cv2.remap(
-                canvas, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-            )
+            img = cv2.remap(canvas, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         if self.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
         return img

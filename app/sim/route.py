@@ -15,6 +15,7 @@ sequence of four bumps that leaves the vehicle on the same centre line with the 
 The road height ``z(x, y)`` is a small smooth undulation, a function of position (not of ``s``), so
 repeated laps see the same road.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import make_interp_spline
 
-from app.sim.town import TownLayout
+from gvio.app.sim.town import TownLayout
 
 
 @dataclass(frozen=True, slots=True)

@@ -4,16 +4,17 @@
 the valid names. Times of faults are seconds since the start of the log; faults may instead be
 anchored to a route event (``manoeuvre:0``, ``zone:0``: first pass through the first zone).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from app.errors import UserError
-from app.sim.faults import FaultSpec
-from app.sim.route import Manoeuvre
-from app.sim.town import TownLayout, Zone
-from app.sim.trajectory import Stop
+from gvio.app.errors import UserError
+from gvio.app.sim.faults import FaultSpec
+from gvio.app.sim.route import Manoeuvre
+from gvio.app.sim.town import TownLayout, Zone
+from gvio.app.sim.trajectory import Stop
 
 
 @dataclass(frozen=True)
@@ -35,8 +36,15 @@ class Scenario:
     config: dict[str, Any] = field(default_factory=dict)  # SimConfig overrides
 
 
-def street_zone(layout: TownLayout, a: tuple[int, int], b: tuple[int, int], f0: float, f1: float,
-                kind: str = "blank", depth_m: float = 8.0) -> Zone:
+def street_zone(
+    layout: TownLayout,
+    a: tuple[int, int],
+    b: tuple[int, int],
+    f0: float,
+    f1: float,
+    kind: str = "blank",
+    depth_m: float = 8.0,
+) -> Zone:
     """A zone over the street from node ``a`` to node ``b`` between fractions ``f0`` and ``f1``,
     reaching ``depth_m`` into the blocks on both sides (so the facades there are affected)."""
     (xa, ya), (xb, yb) = (layout.street_x(a[0]), layout.street_y(a[1])), (layout.street_x(b[0]), layout.street_y(b[1]))
@@ -50,11 +58,23 @@ def street_zone(layout: TownLayout, a: tuple[int, int], b: tuple[int, int], f0: 
 
 # ------------------------------------------------------------------------------------ layouts
 CARLA_LIKE = TownLayout()  # 4 x 3 blocks of 70 m, 14 m streets
-_CANYON_BASE = TownLayout(n_blocks_x=3, n_blocks_y=2, block_size_m=60.0, street_width_m=12.0,
-                          pavement_m=2.5, building_height_range_m=(30.0, 90.0))
+_CANYON_BASE = TownLayout(
+    n_blocks_x=3,
+    n_blocks_y=2,
+    block_size_m=60.0,
+    street_width_m=12.0,
+    pavement_m=2.5,
+    building_height_range_m=(30.0, 90.0),
+)
 CANYON = replace(_CANYON_BASE, zones=(street_zone(_CANYON_BASE, (3, 1), (0, 1), 0.1, 0.9, "blank"),))
-TINY = TownLayout(n_blocks_x=1, n_blocks_y=1, block_size_m=40.0, street_width_m=10.0, pavement_m=2.0,
-                  building_height_range_m=(8.0, 20.0))
+TINY = TownLayout(
+    n_blocks_x=1,
+    n_blocks_y=1,
+    block_size_m=40.0,
+    street_width_m=10.0,
+    pavement_m=2.0,
+    building_height_range_m=(8.0, 20.0),
+)
 
 TINY_2X2 = replace(TINY, n_blocks_x=2, n_blocks_y=2)
 
@@ -107,7 +127,7 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario(
             name="urban_canyon",
             description="UrbanNav-like canyon: ~20 % of fixes degraded or missing, multipath, two VIO collapses "
-                        "(~270 s, ~1.1 km)",
+            "(~270 s, ~1.1 km)",
             layout=CANYON,
             nodes=((0, 0), (3, 0), (3, 1), (0, 1)),
             laps=2,
@@ -126,7 +146,9 @@ SCENARIOS: dict[str, Scenario] = {
                 FaultSpec("odom_jump", 0.5, 0.0, 8.0, anchor="manoeuvre:0", from_end=True, params={"yaw_deg": 20.0}),
             ),
             config={
-                "enu_origin_lat_deg": 22.2988, "enu_origin_lon_deg": 114.1722, "enu_origin_alt_m": 8.0,
+                "enu_origin_lat_deg": 22.2988,
+                "enu_origin_lon_deg": 114.1722,
+                "enu_origin_alt_m": 8.0,
                 "vehicle": {"v_cruise_mps": 8.0, "a_accel_mps2": 1.2, "turn_length_m": 24.0},
                 "gnss": {"sigma_enu_m": [1.5, 1.5, 2.5]},
             },
@@ -166,7 +188,7 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario(
             name="calibration_loop",
             description="Laps of one 40 m block with a stop on two of its four sides (~150 s): turns and speed "
-                        "changes in every minute, which the online GNSS time-offset and lever-arm estimates feed on",
+            "changes in every minute, which the online GNSS time-offset and lever-arm estimates feed on",
             layout=TINY,
             nodes=((0, 0), (1, 0), (1, 1), (0, 1)),
             laps=None,
@@ -178,20 +200,27 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario(
             name="calibration_figure8",
             description="Figure eights through a 2 x 2 grid of 40 m blocks with a stop on every leg (~150 s): left "
-                        "and right turns and 0-13 m/s, the calibration drive for the GNSS lever arm and time offset",
+            "and right turns and 0-13 m/s, the calibration drive for the GNSS lever arm and time offset",
             layout=TINY_2X2,
             nodes=FIGURE_EIGHT_NODES,
             laps=None,
             duration_s=150.0,
             start_offset_m=12.0,
             stops_per_lap=tuple(Stop(i, 0.6, 4.0) for i in range(len(FIGURE_EIGHT_NODES))),
-            config={"vehicle": {"v_cruise_mps": 14.0, "speed_variation": 0.0, "a_accel_mps2": 3.0,
-                                "a_brake_mps2": 4.0, "turn_length_m": 20.0}},
+            config={
+                "vehicle": {
+                    "v_cruise_mps": 14.0,
+                    "speed_variation": 0.0,
+                    "a_accel_mps2": 3.0,
+                    "a_brake_mps2": 4.0,
+                    "turn_length_m": 20.0,
+                }
+            },
         ),
         Scenario(
             name="sample",
             description="The bundled sample: 30 s Carla-like drive at 800x600 (grey JPEG q60) with an outage, a "
-                        "multipath episode and a camera blackout with an odometry reset",
+            "multipath episode and a camera blackout with an odometry reset",
             layout=CARLA_LIKE,
             nodes=((0, 0), (2, 0), (2, 2), (1, 2)),
             closed=False,

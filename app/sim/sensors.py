@@ -5,6 +5,7 @@ random stream (so switching one sensor's options never changes another sensor's 
 returns plain arrays or typed measurements. ``noise=False`` turns every random error and bias off;
 scripted faults stay (they are the scenario, not noise).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -12,10 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 import pymap3d
 
-from app.sim.config import CameraSimConfig, GnssSimConfig, ImuSimConfig, OdomSimConfig
-from app.sim.faults import Fault
-from app.sim.trajectory import Trajectory, euler_zyx_to_R
-from estimator.types import CameraIntrinsics, CovarianceType, GnssFix, GnssStatus, OdometrySample
+from gvio.app.sim.config import CameraSimConfig, GnssSimConfig, ImuSimConfig, OdomSimConfig
+from gvio.app.sim.faults import Fault
+from gvio.app.sim.trajectory import Trajectory, euler_zyx_to_R
+from gvio.estimator.types import CameraIntrinsics, CovarianceType, GnssFix, GnssStatus, OdometrySample
 
 NS = 1_000_000_000
 
@@ -37,7 +38,9 @@ class ImuData:
     accel_bias_mps2: np.ndarray
 
 
-def simulate_imu(traj: Trajectory, cfg: ImuSimConfig, duration_s: float, rng: np.random.Generator, noise: bool) -> ImuData:
+def simulate_imu(
+    traj: Trajectory, cfg: ImuSimConfig, duration_s: float, rng: np.random.Generator, noise: bool
+) -> ImuData:
     """Gyro = true body rate + bias + white noise; accel = true specific force + bias + white noise.
 
     Biases start at a random value (sigma ``*_bias_init_sigma``) and follow a random walk with the
@@ -58,9 +61,11 @@ def simulate_imu(traj: Trajectory, cfg: ImuSimConfig, duration_s: float, rng: np
         zero = np.zeros((n, 3))
         return ImuData(t_ns, st.omega_body_radps, st.f_body_mps2, zero, zero.copy())
     bg = cfg.gyro_bias_init_sigma_radps * bg0 + np.cumsum(
-        np.vstack([np.zeros(3), wg[1:] * cfg.gyro_random_walk_radps2_rthz * np.sqrt(dt)]), axis=0)
+        np.vstack([np.zeros(3), wg[1:] * cfg.gyro_random_walk_radps2_rthz * np.sqrt(dt)]), axis=0
+    )
     ba = cfg.accel_bias_init_sigma_mps2 * ba0 + np.cumsum(
-        np.vstack([np.zeros(3), wa[1:] * cfg.accel_random_walk_mps3_rthz * np.sqrt(dt)]), axis=0)
+        np.vstack([np.zeros(3), wa[1:] * cfg.accel_random_walk_mps3_rthz * np.sqrt(dt)]), axis=0
+    )
     gyro = st.omega_body_radps + bg + cfg.gyro_noise_sigma_radps * ng
     accel = st.f_body_mps2 + ba + cfg.accel_noise_sigma_mps2 * na
     return ImuData(t_ns, gyro, accel, bg, ba)
@@ -70,8 +75,11 @@ def simulate_imu(traj: Trajectory, cfg: ImuSimConfig, duration_s: float, rng: np
 def gnss_time_offset_s(cfg: GnssSimConfig, t_true_s: np.ndarray) -> np.ndarray:
     """t_d(t): constant + linear drift + slow sinusoid, evaluated at the true measurement time."""
     t = np.asarray(t_true_s, dtype=float)
-    return (cfg.latency_s + cfg.latency_drift_s_per_s * t
-            + cfg.latency_sin_amplitude_s * np.sin(2 * np.pi * t / cfg.latency_sin_period_s))
+    return (
+        cfg.latency_s
+        + cfg.latency_drift_s_per_s * t
+        + cfg.latency_sin_amplitude_s * np.sin(2 * np.pi * t / cfg.latency_sin_period_s)
+    )
 
 
 @dataclass
@@ -139,14 +147,28 @@ def simulate_gnss(
     for i in idx:
         if status[i] == GnssStatus.NO_FIX:
             pos = last if last is not None else (float(lat[i]), float(lon[i]), float(alt[i]))
-            fixes.append(GnssFix(int(stamp_ns[i]), *pos, cov_enu_m2=np.zeros((3, 3)),
-                                 status=int(GnssStatus.NO_FIX), covariance_type=int(CovarianceType.UNKNOWN)))
+            fixes.append(
+                GnssFix(
+                    int(stamp_ns[i]),
+                    *pos,
+                    cov_enu_m2=np.zeros((3, 3)),
+                    status=int(GnssStatus.NO_FIX),
+                    covariance_type=int(CovarianceType.UNKNOWN),
+                )
+            )
             continue
         # reported covariance: honest for noise (incl. degraded), nominal (optimistic) for multipath
         cov = np.diag(sigma[i] ** 2)
         last = (float(lat[i]), float(lon[i]), float(alt[i]))
-        fixes.append(GnssFix(int(stamp_ns[i]), *last, cov_enu_m2=cov, status=int(GnssStatus.FIX),
-                             covariance_type=int(CovarianceType.DIAGONAL_KNOWN)))
+        fixes.append(
+            GnssFix(
+                int(stamp_ns[i]),
+                *last,
+                cov_enu_m2=cov,
+                status=int(GnssStatus.FIX),
+                covariance_type=int(CovarianceType.DIAGONAL_KNOWN),
+            )
+        )
     valid = status[idx] != GnssStatus.NO_FIX
     return GnssData(
         fixes=fixes,
@@ -202,9 +224,16 @@ def simulate_odometry(
 
     def new_segment(k: int) -> tuple[np.ndarray, float, float]:
         scale = 1.0 + g * cfg.scale_error_sigma * float(rng.normal())
-        segments.append({"id": seg_id, "t_start_s": float(t[k]), "t_end_s": float(t[-1]),
-                         "anchor_p_enu_m": [float(x) for x in p[k]], "anchor_yaw_rad": float(yaw[k]),
-                         "scale": scale})
+        segments.append(
+            {
+                "id": seg_id,
+                "t_start_s": float(t[k]),
+                "t_end_s": float(t[-1]),
+                "anchor_p_enu_m": [float(x) for x in p[k]],
+                "anchor_yaw_rad": float(yaw[k]),
+                "scale": scale,
+            }
+        )
         return np.zeros(3), 0.0, scale
 
     p_hat, yaw_hat, scale = new_segment(0)
@@ -219,7 +248,9 @@ def simulate_odometry(
             failed_since = active_reset
             if last_T is None:
                 last_T = np.eye(4)
-            samples.append(OdometrySample(int(t_ns[k]), last_T.copy(), seg_id, _cov(cfg, 0.0, 0.0, noise), np.zeros(3), True))
+            samples.append(
+                OdometrySample(int(t_ns[k]), last_T.copy(), seg_id, _cov(cfg, 0.0, 0.0, noise), np.zeros(3), True)
+            )
             continue
         if failed_since is not None:  # restart in a new frame
             segments[-1]["t_end_s"] = float(failed_since.t_start_s)
@@ -261,8 +292,9 @@ def simulate_odometry(
 
 def _step_var(cfg: OdomSimConfig, step_m: float, dyaw_rad: float) -> tuple[float, float]:
     var_p = cfg.position_noise_m_per_rtm**2 * step_m + cfg.floor_position_sigma_m**2
-    var_yaw = (cfg.yaw_noise_rad_per_rtm**2 * step_m + (cfg.yaw_noise_rad_per_rad * dyaw_rad) ** 2
-               + cfg.floor_yaw_sigma_rad**2)
+    var_yaw = (
+        cfg.yaw_noise_rad_per_rtm**2 * step_m + (cfg.yaw_noise_rad_per_rad * dyaw_rad) ** 2 + cfg.floor_yaw_sigma_rad**2
+    )
     return var_p, var_yaw
 
 

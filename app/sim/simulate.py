@@ -13,6 +13,7 @@
 
 No wall clock anywhere: same arguments, same file, byte for byte.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -27,13 +28,13 @@ import numpy as np
 from numpy.random import PCG64, Generator, SeedSequence
 from tqdm import tqdm
 
-from app.errors import UserError
-from app.logio.writer import LogWriter
-from app.sim.config import SimConfig, make_sim_config
-from app.sim.faults import Fault, FaultSpec, faults_json, intervals, resolve_faults
-from app.sim.route import RoadSurface, Route, build_route
-from app.sim.scenarios import Scenario, get_scenario
-from app.sim.sensors import (
+from gvio.app.errors import UserError
+from gvio.app.logio.writer import LogWriter
+from gvio.app.sim.config import SimConfig, make_sim_config
+from gvio.app.sim.faults import Fault, FaultSpec, faults_json, intervals, resolve_faults
+from gvio.app.sim.route import RoadSurface, Route, build_route
+from gvio.app.sim.scenarios import Scenario, get_scenario
+from gvio.app.sim.sensors import (
     GnssData,
     ImuData,
     OdomData,
@@ -44,8 +45,8 @@ from app.sim.sensors import (
     simulate_imu,
     simulate_odometry,
 )
-from app.sim.trajectory import DrivingStyle, SpeedProfile, Stop, Trajectory, plan_speed
-from estimator.types import CameraFrame, GroundTruthPose, ImuSample
+from gvio.app.sim.trajectory import DrivingStyle, SpeedProfile, Stop, Trajectory, plan_speed
+from gvio.estimator.types import CameraFrame, GroundTruthPose, ImuSample
 
 log = logging.getLogger(__name__)
 NS = 1_000_000_000
@@ -76,10 +77,17 @@ class Drive:
 def _style(cfg: SimConfig) -> DrivingStyle:
     v = cfg.vehicle
     return DrivingStyle(
-        v_cruise_mps=v.v_cruise_mps, speed_variation=v.speed_variation, a_accel_mps2=v.a_accel_mps2,
-        a_brake_mps2=v.a_brake_mps2, a_lat_max_mps2=v.a_lat_max_mps2, v_max_mps=v.v_max_mps,
-        stationary_start_s=v.stationary_start_s, stationary_end_s=v.stationary_end_s,
-        smoothing_s=v.speed_smoothing_s, imu_height_m=v.imu_height_m, roll_per_lat_accel_rad=v.roll_per_lat_accel_rad,
+        v_cruise_mps=v.v_cruise_mps,
+        speed_variation=v.speed_variation,
+        a_accel_mps2=v.a_accel_mps2,
+        a_brake_mps2=v.a_brake_mps2,
+        a_lat_max_mps2=v.a_lat_max_mps2,
+        v_max_mps=v.v_max_mps,
+        stationary_start_s=v.stationary_start_s,
+        stationary_end_s=v.stationary_end_s,
+        smoothing_s=v.speed_smoothing_s,
+        imu_height_m=v.imu_height_m,
+        roll_per_lat_accel_rad=v.roll_per_lat_accel_rad,
     )
 
 
@@ -94,8 +102,9 @@ def _stops(scn: Scenario, laps: int) -> tuple[Stop, ...]:
     return tuple(out)
 
 
-def build_drive(scn: Scenario, cfg: SimConfig, seed: int, duration_s: float | None = None,
-                with_faults: bool = True) -> Drive:
+def build_drive(
+    scn: Scenario, cfg: SimConfig, seed: int, duration_s: float | None = None, with_faults: bool = True
+) -> Drive:
     """Route, speed profile and trajectory long enough for ``duration_s`` (or the scenario's own
     length), the route events and the resolved faults."""
     streams = _rngs(seed)
@@ -105,12 +114,21 @@ def build_drive(scn: Scenario, cfg: SimConfig, seed: int, duration_s: float | No
     laps = scn.laps if scn.laps is not None else 1
     while True:
         try:
-            route = build_route(scn.layout, list(scn.nodes), closed=scn.closed, laps=laps,
-                                turn_length_m=cfg.vehicle.turn_length_m, start_offset_m=scn.start_offset_m,
-                                manoeuvres=scn.manoeuvres, surface=surface)
+            route = build_route(
+                scn.layout,
+                list(scn.nodes),
+                closed=scn.closed,
+                laps=laps,
+                turn_length_m=cfg.vehicle.turn_length_m,
+                start_offset_m=scn.start_offset_m,
+                manoeuvres=scn.manoeuvres,
+                surface=surface,
+            )
         except ValueError as e:
-            raise UserError(f"scenario {scn.name}: cannot build the route: {e} "
-                            f"(vehicle.turn_length_m = {cfg.vehicle.turn_length_m} m)") from None
+            raise UserError(
+                f"scenario {scn.name}: cannot build the route: {e} "
+                f"(vehicle.turn_length_m = {cfg.vehicle.turn_length_m} m)"
+            ) from None
         profile = plan_speed(route, style, _stops(scn, laps), Generator(PCG64(streams["route"])))
         if target is None or profile.duration_s >= target or not scn.closed:
             break
@@ -118,8 +136,12 @@ def build_drive(scn: Scenario, cfg: SimConfig, seed: int, duration_s: float | No
         laps += max(1, math.ceil((target - profile.duration_s) / per_lap))
     duration = profile.duration_s if target is None else min(float(target), profile.duration_s)
     if target is not None and target > duration + 1e-9:
-        log.warning("scenario %s: the open route lasts only %.1f s; the drive is shorter than the %.1f s asked for",
-                    scn.name, duration, target)
+        log.warning(
+            "scenario %s: the open route lasts only %.1f s; the drive is shorter than the %.1f s asked for",
+            scn.name,
+            duration,
+            target,
+        )
     traj = Trajectory.from_profile(route, profile, style, cfg.gravity_mps2)
     events = _route_events(scn, route, profile, duration)
     specs: list[FaultSpec] = list(scn.faults) if with_faults else []
@@ -129,19 +151,34 @@ def build_drive(scn: Scenario, cfg: SimConfig, seed: int, duration_s: float | No
             m = route.manoeuvres[int(rest)][2]
             sm = traj.state(np.linspace(t0, t1, 200))
             a_body = np.einsum("nji,nj->ni", sm.R_world_body, sm.a_world_mps2)
-            specs.append(FaultSpec("aggressive_manoeuvre", t0, t1 - t0, round(float(np.abs(a_body[:, 1]).max()), 3),
-                                   params={"offset_m": m.offset_m, "brake_mps2": m.brake_mps2,
-                                           "peak_yaw_rate_radps": round(float(np.abs(sm.omega_body_radps[:, 2]).max()), 4)}))
+            specs.append(
+                FaultSpec(
+                    "aggressive_manoeuvre",
+                    t0,
+                    t1 - t0,
+                    round(float(np.abs(a_body[:, 1]).max()), 3),
+                    params={
+                        "offset_m": m.offset_m,
+                        "brake_mps2": m.brake_mps2,
+                        "peak_yaw_rate_radps": round(float(np.abs(sm.omega_body_radps[:, 2]).max()), 4),
+                    },
+                )
+            )
         elif kind == "zone" and rest.count(":") == 1:  # one fault per pass (``zone:<i>`` aliases pass 0)
             zi, npass = (int(x) for x in rest.split(":"))
             z = scn.layout.zones[zi]
-            specs.append(FaultSpec("textureless" if z.kind == "blank" else "underpass", t0, t1 - t0,
-                                   params={"zone": zi, "pass": npass}))
+            specs.append(
+                FaultSpec(
+                    "textureless" if z.kind == "blank" else "underpass", t0, t1 - t0, params={"zone": zi, "pass": npass}
+                )
+            )
     faults = resolve_faults(tuple(specs), events, duration, Generator(PCG64(streams["faults"])))
     return Drive(scn, cfg, route, profile, traj, duration, laps, events, faults)
 
 
-def _route_events(scn: Scenario, route: Route, profile: SpeedProfile, duration_s: float) -> dict[str, tuple[float, float]]:
+def _route_events(
+    scn: Scenario, route: Route, profile: SpeedProfile, duration_s: float
+) -> dict[str, tuple[float, float]]:
     """Named intervals: ``manoeuvre:<i>`` and ``zone:<i>`` (first pass) / ``zone:<i>:<pass>``."""
     ev: dict[str, tuple[float, float]] = {}
     for i, (s0, s1, _m) in enumerate(route.manoeuvres):
@@ -169,8 +206,9 @@ def _j(x) -> str:
     return json.dumps(x, separators=(",", ":"))
 
 
-def build_metadata(drive: Drive, seed: int, noise: bool, images: bool, with_faults: bool,
-                   imu: ImuData, gnss: GnssData, odom: OdomData) -> dict[str, object]:
+def build_metadata(
+    drive: Drive, seed: int, noise: bool, images: bool, with_faults: bool, imu: ImuData, gnss: GnssData, odom: OdomData
+) -> dict[str, object]:
     """The ``gvio`` metadata record (keys documented in docs/simulator.md)."""
     cfg = drive.config
     t0 = cfg.start_time_ns
@@ -216,7 +254,7 @@ def build_metadata(drive: Drive, seed: int, noise: bool, images: bool, with_faul
         "gnss_time_offset_sin_amplitude_s": float(cfg.gnss.latency_sin_amplitude_s),
         "gnss_time_offset_sin_period_s": float(cfg.gnss.latency_sin_period_s),
         "gnss_time_offset_model": "stamp = t_true + t_d(t_true), t_d(t) = offset + drift*t + amplitude*sin(2*pi*t/period), "
-                                  "t in s since start_time_ns",
+        "t in s since start_time_ns",
         "p_body_gnss_true_m": _j(list(cfg.gnss.p_body_gnss_m)),
         "p_body_gnss_written_m": _j(written_lever),
         "lever_arm_error_m": _j(list(cfg.gnss.lever_arm_error_m)),
@@ -228,12 +266,20 @@ def build_metadata(drive: Drive, seed: int, noise: bool, images: bool, with_faul
         "gnss_no_fix_intervals": iv(("gnss_no_fix",)),
         "gnss_corrupted_fixes": int(np.sum(gnss.corrupted)),
         "gnss_epochs": int(gnss.n_epochs),
-        "vio_collapse_times_ns": _j([t0 + round(f.t_start_s * NS) for f in drive.faults if f.kind in ("odom_jump", "odom_reset")]),
+        "vio_collapse_times_ns": _j(
+            [t0 + round(f.t_start_s * NS) for f in drive.faults if f.kind in ("odom_jump", "odom_reset")]
+        ),
         "odom_source": "synthetic",
         "odom_segments": _j(odom.segments),
         "odom_covariance": "per-step: covariance of each pose's error relative to the previous /odom pose",
-        "route": _j({"nodes": [list(n) for n in drive.scenario.nodes], "closed": drive.scenario.closed,
-                     "laps": drive.laps, "length_m": round(drive.route.length_m, 3)}),
+        "route": _j(
+            {
+                "nodes": [list(n) for n in drive.scenario.nodes],
+                "closed": drive.scenario.closed,
+                "laps": drive.laps,
+                "length_m": round(drive.route.length_m, 3),
+            }
+        ),
         "town_layout": _j(dataclasses.asdict(drive.scenario.layout)),
         "sim_config": drive.config.model_dump_json(),
     }
@@ -285,10 +331,12 @@ def simulate(
     streams = _rngs(seed)
     imu = simulate_imu(drive.trajectory, cfg.imu, drive.duration_s, Generator(PCG64(streams["imu"])), noise)
     origin = (cfg.enu_origin_lat_deg, cfg.enu_origin_lon_deg, cfg.enu_origin_alt_m)
-    gnss = simulate_gnss(drive.trajectory, cfg.gnss, drive.faults, drive.duration_s, origin,
-                         Generator(PCG64(streams["gnss"])), noise)
-    odom = simulate_odometry(drive.trajectory, cfg.odom, drive.faults, drive.duration_s,
-                             Generator(PCG64(streams["odom"])), noise)
+    gnss = simulate_gnss(
+        drive.trajectory, cfg.gnss, drive.faults, drive.duration_s, origin, Generator(PCG64(streams["gnss"])), noise
+    )
+    odom = simulate_odometry(
+        drive.trajectory, cfg.odom, drive.faults, drive.duration_s, Generator(PCG64(streams["odom"])), noise
+    )
     renderer = _make_renderer(drive, seed) if images else None
     meta = build_metadata(drive, seed, noise, images, with_faults, imu, gnss, odom)
     out = Path(out)
@@ -300,16 +348,25 @@ def simulate(
 
 def _make_renderer(drive: Drive, seed: int):
     try:
-        from app.sim.render import Renderer
-        from app.sim.world import World
+        from gvio.app.sim.render import Renderer
+        from gvio.app.sim.world import World
     except ImportError as e:
         raise UserError(f"the renderer is not available ({e}); run with --no-images") from None
     world = World.build(drive.scenario.layout, int(seed))
     return Renderer(world, camera_intrinsics(drive.config.camera), colour=drive.config.camera.colour)
 
 
-def _write(out: Path, drive: Drive, imu: ImuData, gnss: GnssData, odom: OdomData, renderer, meta: dict,
-           cam_rng: Generator, progress: bool) -> dict[str, int]:
+def _write(
+    out: Path,
+    drive: Drive,
+    imu: ImuData,
+    gnss: GnssData,
+    odom: OdomData,
+    renderer,
+    meta: dict,
+    cam_rng: Generator,
+    progress: bool,
+) -> dict[str, int]:
     cfg = drive.config
     t0 = int(cfg.start_time_ns)
     intr = camera_intrinsics(cfg.camera)
@@ -322,7 +379,8 @@ def _write(out: Path, drive: Drive, imu: ImuData, gnss: GnssData, odom: OdomData
     cam_T = drive.trajectory.state(cam_t / NS).T_world_body() @ T_bc if len(cam_t) else np.zeros((0, 4, 4))
     # merged event list: (t_ns, kind order, index)
     parts = [
-        (imu.t_ns, 0), (imu.t_ns, 1),
+        (imu.t_ns, 0),
+        (imu.t_ns, 1),
         (np.array([f.t_ns for f in gnss.fixes], dtype=np.int64), 2),
         (np.array([o.t_ns for o in odom.samples], dtype=np.int64), 3),
         (cam_t, 4),
@@ -333,10 +391,16 @@ def _write(out: Path, drive: Drive, imu: ImuData, gnss: GnssData, odom: OdomData
     order = np.lexsort((idx, kinds, ts))
     counts = {"imu": 0, "ground_truth": 0, "gnss": 0, "odom": 0, "image": 0}
     names = ("imu", "ground_truth", "gnss", "odom", "image")
-    var_g = cfg.imu.gyro_noise_sigma_radps ** 2
-    var_a = cfg.imu.accel_noise_sigma_mps2 ** 2
-    bar = tqdm(total=round(drive.duration_s, 1), unit="s", desc=f"simulate {drive.scenario.name}",
-               disable=not progress, file=sys.stderr, bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
+    var_g = cfg.imu.gyro_noise_sigma_radps**2
+    var_a = cfg.imu.accel_noise_sigma_mps2**2
+    bar = tqdm(
+        total=round(drive.duration_s, 1),
+        unit="s",
+        desc=f"simulate {drive.scenario.name}",
+        disable=not progress,
+        file=sys.stderr,
+        bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]",
+    )
     shown = 0.0
     with LogWriter(out) as w:
         w.add_metadata(meta)
@@ -371,8 +435,9 @@ def _write(out: Path, drive: Drive, imu: ImuData, gnss: GnssData, odom: OdomData
     return counts
 
 
-def _frame(renderer, T_world_camera: np.ndarray, t_s: float, blackout: list[Fault], cfg: SimConfig,
-           rng: Generator) -> np.ndarray:
+def _frame(
+    renderer, T_world_camera: np.ndarray, t_s: float, blackout: list[Fault], cfg: SimConfig, rng: Generator
+) -> np.ndarray:
     cam = cfg.camera
     shape = (cam.height_px, cam.width_px, 3) if cam.colour else (cam.height_px, cam.width_px)
     if any(f.t_start_s <= t_s < f.t_end_s for f in blackout):

@@ -189,9 +189,7 @@ def _window(
         cv2.rectangle(img, (x0 - fw, max(0, y0 - 2 * sh)), (x1 - 1 + fw, y0 - 1), sill, -1)
 
 
-def facade_texture(
-    rng: np.random.Generator, width_m: float, height_m: float, ppm: float = 20.0
-) -> np.ndarray:
+def facade_texture(rng: np.random.Generator, width_m: float, height_m: float, ppm: float = 20.0) -> np.ndarray:
     """A street facade (BGR): cladding, floors of windows, a ground floor of shops, a cornice."""
     W, H = _px(width_m, ppm), _px(height_m, ppm)
     wall = _WALL_PALETTE[int(rng.integers(len(_WALL_PALETTE)))] * rng.uniform(0.85, 1.1)
@@ -208,9 +206,7 @@ def facade_texture(
         tones = rng.uniform(0.82, 1.12, (rows[-1] + 1, int(cols.max()) + 1)).astype(np.float32)
         img[:] = _clip_u8(wall[None, None, :] * tones[rows[:, None], cols][..., None])
         img[::ch, :] = joint
-        img[
-            np.broadcast_to(((np.arange(W)[None, :] + (cw // 2) * (rows[:, None] % 2)) % cw) == 0, (H, W))
-        ] = joint
+        img[np.broadcast_to(((np.arange(W)[None, :] + (cw // 2) * (rows[:, None] % 2)) % cw) == 0, (H, W))] = joint
     elif material == 1:  # panels
         ph, pw = _px(rng.uniform(1.0, 1.6), ppm), _px(rng.uniform(1.2, 2.4), ppm)
         img[::ph, :] = joint
@@ -222,9 +218,7 @@ def facade_texture(
         "lintel": bool(rng.random() < 0.5),
         "sill_col": tuple(int(c) for c in _clip_u8(wall * rng.uniform(1.15, 1.4) + 15)),
     }
-    frame_col = tuple(
-        int(c) for c in (rng.integers(200, 250, 3) if rng.random() < 0.6 else rng.integers(20, 90, 3))
-    )
+    frame_col = tuple(int(c) for c in (rng.integers(200, 250, 3) if rng.random() < 0.6 else rng.integers(20, 90, 3)))
     ground_h = rng.uniform(3.8, 4.6)
     floor_h = rng.uniform(2.9, 3.6)
     win_w = rng.uniform(0.9, 1.8)
@@ -337,9 +331,7 @@ def facade_texture(
     return _clip_u8(img.astype(np.float32) + grime[..., None] * (rng.random() < 0.5))
 
 
-def side_wall_texture(
-    rng: np.random.Generator, width_m: float, height_m: float, ppm: float = 10.0
-) -> np.ndarray:
+def side_wall_texture(rng: np.random.Generator, width_m: float, height_m: float, ppm: float = 10.0) -> np.ndarray:
     """A plainer wall for building sides and backs: fewer, smaller windows, a cornice."""
     W, H = _px(width_m, ppm), _px(height_m, ppm)
     wall = _WALL_PALETTE[int(rng.integers(len(_WALL_PALETTE)))] * rng.uniform(0.8, 1.0)
@@ -385,9 +377,7 @@ def blank_texture(rng: np.random.Generator) -> np.ndarray:
     return _clip_u8(img)
 
 
-def _asphalt(
-    rng: np.random.Generator, H: int, W: int, ppm: float, base: float, contrast: float = 1.0
-) -> np.ndarray:
+def _asphalt(rng: np.random.Generator, H: int, W: int, ppm: float, base: float, contrast: float = 1.0) -> np.ndarray:
     # Grain at a few centimetres (trackable close up) rather than single-texel speckle, whose
     # corners do not survive the strong scale change of the road just ahead of the camera.
     n = (
@@ -507,16 +497,12 @@ def courtyard_texture(rng: np.random.Generator, size_m: float, ppm: float = 8.0)
     """Block interior seen through gaps between buildings: patchy grass and gravel."""
     S = _px(size_m, ppm)
     g = _noise(rng, S, S, 3.0 * ppm, 1.0)
-    base = np.where(
-        g[..., None] > 0, np.array((60, 120, 90), np.float32), np.array((120, 135, 140), np.float32)
-    )
+    base = np.where(g[..., None] > 0, np.array((60, 120, 90), np.float32), np.array((120, 135, 140), np.float32))
     img = base + (_noise(rng, S, S, 0.5, 10.0) + _noise(rng, S, S, 0.3 * ppm, 8.0))[..., None]
     return _clip_u8(img)
 
 
-def underpass_texture(
-    rng: np.random.Generator, width_m: float, height_m: float, ppm: float = 4.0
-) -> np.ndarray:
+def underpass_texture(rng: np.random.Generator, width_m: float, height_m: float, ppm: float = 4.0) -> np.ndarray:
     """Dark, nearly uniform concrete for the inside of an underpass."""
     W, H = _px(width_m, ppm), _px(height_m, ppm)
     img = np.full((H, W), rng.uniform(16.0, 24.0), np.float32) + _noise(rng, H, W, 3.0 * ppm, 1.5)

@@ -9,6 +9,7 @@ Zones mark stretches that are hard for vision: a ``Zone`` is an axis-aligned rec
 facades of buildings whose footprint intersects a ``blank`` zone are texture-less, and a
 ``underpass`` zone is covered by a low dark roof (the camera sees almost nothing).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -54,7 +55,12 @@ class TownLayout:
     def block_bounds(self, i: int, j: int) -> tuple[float, float, float, float]:
         """Footprint (x0, y0, x1, y1) of the buildable area of block (i, j), pavement excluded."""
         half = self.street_width_m / 2 + self.pavement_m
-        return (self.street_x(i) + half, self.street_y(j) + half, self.street_x(i + 1) - half, self.street_y(j + 1) - half)
+        return (
+            self.street_x(i) + half,
+            self.street_y(j) + half,
+            self.street_x(i + 1) - half,
+            self.street_y(j + 1) - half,
+        )
 
     @property
     def extent_m(self) -> tuple[float, float, float, float]:

@@ -13,6 +13,7 @@ specific force ``f_body = R_world_body^T (a_world - g_world)`` with ``g_world = 
 Velocity is along body x by construction (no side slip): yaw is the path heading and pitch its
 grade.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.interpolate import make_interp_spline
 
-from app.sim.route import Route
+from gvio.app.sim.route import Route
 
 
 @dataclass(frozen=True, slots=True)
@@ -234,9 +235,7 @@ class Trajectory:
         R = euler_zyx_to_R(yaw, pitch, roll)
         sp, cp = np.sin(pitch), np.cos(pitch)
         sr, cr = np.sin(roll), np.cos(roll)
-        omega = np.column_stack(
-            [droll - dyaw * sp, dpitch * cr + dyaw * cp * sr, -dpitch * sr + dyaw * cp * cr]
-        )
+        omega = np.column_stack([droll - dyaw * sp, dpitch * cr + dyaw * cp * sr, -dpitch * sr + dyaw * cp * cr])
         a = y2[:, :3]
         a_plus_g = a + np.array([0.0, 0.0, self.gravity_mps2])
         f = np.einsum("nji,nj->ni", R, a_plus_g)

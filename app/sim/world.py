@@ -23,10 +23,10 @@ and depth ordering good close up and the quad count low far away.
 
 Usage::
 
-    from app.sim.town import TownLayout, Zone
-    from app.sim.world import World
-    from app.sim.render import Renderer
-    from estimator.types import CameraIntrinsics
+    from gvio.app.sim.town import TownLayout, Zone
+    from gvio.app.sim.world import World
+    from gvio.app.sim.render import Renderer
+    from gvio.estimator.types import CameraIntrinsics
 
     layout = TownLayout(zones=(Zone(100, -10, 160, 10, "blank"),))
     world = World.build(layout, seed=7)          # deterministic for a seed
@@ -43,8 +43,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from app.sim import textures as tex
-from app.sim.town import TownLayout, Zone
+from gvio.app.sim import textures as tex
+from gvio.app.sim.town import TownLayout, Zone
 
 __all__ = ["World", "Building", "Enclosure", "LAYER_GROUND", "LAYER_ROAD", "LAYER_OVERLAY", "LAYER_SORTED"]
 
@@ -127,9 +127,7 @@ class World:
         """Register a texture (HxWx3 BGR or HxW grey uint8); returns its id."""
         img = np.ascontiguousarray(image_bgr)
         if img.dtype != np.uint8 or img.ndim not in (2, 3) or min(img.shape[:2]) < 1:
-            raise ValueError(
-                f"texture must be a non-empty uint8 HxW or HxWx3 image, got {img.dtype} {img.shape}"
-            )
+            raise ValueError(f"texture must be a non-empty uint8 HxW or HxWx3 image, got {img.dtype} {img.shape}")
         if img.ndim == 2:
             img = np.repeat(img[..., None], 3, axis=2)
         self.textures.append(img)
@@ -157,11 +155,7 @@ class World:
         if nn < 1e-9:
             raise ValueError("degenerate quad: e_u and e_v are parallel or zero")
         h, w = self.textures[texture_id].shape[:2]
-        rect = (
-            (0.0, 0.0, float(w), float(h))
-            if texture_rect_px is None
-            else tuple(float(v) for v in texture_rect_px)
-        )
+        rect = (0.0, 0.0, float(w), float(h)) if texture_rect_px is None else tuple(float(v) for v in texture_rect_px)
         if not (0 <= rect[0] < rect[2] <= w + 1e-6 and 0 <= rect[1] < rect[3] <= h + 1e-6):
             raise ValueError(f"texture rect {rect} outside texture {texture_id} of {w}x{h}")
         centre = o + 0.5 * eu + 0.5 * ev
@@ -302,9 +296,7 @@ def _shade(img: np.ndarray, factor: float) -> np.ndarray:
     return np.clip(img.astype(np.float32) * factor, 0, 255).astype(np.uint8)
 
 
-def _ground_quad(
-    world: World, origin, e_u, e_v, texture_id: int, layer: int, rect=None, z: float = 0.0
-) -> None:
+def _ground_quad(world: World, origin, e_u, e_v, texture_id: int, layer: int, rect=None, z: float = 0.0) -> None:
     """A horizontal quad facing up (flips the u axis if needed so that e_v x e_u points to +z)."""
     o = np.array([origin[0], origin[1], z], float)
     eu = np.array([e_u[0], e_u[1], 0.0], float)
@@ -387,9 +379,7 @@ class _TownBuilder:
         road_blank = w.add_texture(tex.road_texture(rng, piece, sw, 4.0, blank=True))
         inter_tex = [w.add_texture(tex.intersection_texture(rng, sw, ROAD_PX_PER_M)) for _ in range(2)]
         pav_len = PAVEMENT_PIECE_M
-        pav_tex = [
-            w.add_texture(tex.pavement_texture(rng, pav_len, L.pavement_m, ROAD_PX_PER_M)) for _ in range(3)
-        ]
+        pav_tex = [w.add_texture(tex.pavement_texture(rng, pav_len, L.pavement_m, ROAD_PX_PER_M)) for _ in range(3)]
         pav_blank = w.add_texture(tex.pavement_texture(rng, pav_len, L.pavement_m, 4.0, blank=True))
         inner = L.block_size_m - 2 * L.pavement_m
         court = w.add_texture(tex.courtyard_texture(rng, max(inner, 1.0)))
@@ -458,9 +448,7 @@ class _TownBuilder:
         z_split = height_m * (H - split_row) / H
         return [(w.add_texture(img[split_row:]), 0.0, z_split), (w.add_texture(upper), z_split, height_m)]
 
-    def crop_facade(
-        self, parts, facade_width_m: float, x0_m: float, width_m: float, height_m: float
-    ) -> list[tuple]:
+    def crop_facade(self, parts, facade_width_m: float, x0_m: float, width_m: float, height_m: float) -> list[tuple]:
         """Parts ``(z0_m, z1_m, texture_id, rect)`` of a wall ``width_m`` x ``height_m`` cut from a
         facade, ``x0_m`` from its left edge, bottom-aligned (shops stay at street level)."""
         out = []

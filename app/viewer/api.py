@@ -3,6 +3,7 @@
 Every route calls the same ``ReplaySession`` methods as the viewer's controls, so the GUI and
 the API always show and change one state. Errors are 4xx JSON ``{"detail": ...}``.
 """
+
 from __future__ import annotations
 
 import math
@@ -12,9 +13,9 @@ from fastapi import APIRouter, File, HTTPException, Query, Request, UploadFile
 from fastapi.responses import Response
 from pydantic import BaseModel, Field, ValidationError
 
-from app.viewer.exports import FORMATS, TRAJECTORIES, export_trajectory
-from app.viewer.state import GatingParams
-from estimator.types import NS_PER_S
+from gvio.app.viewer.exports import FORMATS, TRAJECTORIES, export_trajectory
+from gvio.app.viewer.state import GatingParams
+from gvio.estimator.types import NS_PER_S
 
 
 def _clean(v):
@@ -58,8 +59,11 @@ class Status(BaseModel):
     gnss_cut: bool
     vio_status: str | None = None
     figures: Figures
-    gnss_calibration: dict | None = Field(None, description="online GNSS time offset (s) and lever arm (m, body) "
-                                          "with marginal std, trust flags and a note (null: not estimated)")
+    gnss_calibration: dict | None = Field(
+        None,
+        description="online GNSS time offset (s) and lever arm (m, body) "
+        "with marginal std, trust flags and a note (null: not estimated)",
+    )
 
 
 class PlaybackRequest(BaseModel):
@@ -160,9 +164,15 @@ def build_router(viewer) -> APIRouter:
         st = sess.state
         start = sess.data.info.start_ns
         with st.lock:
-            items = [OutageModel(id=o.id, start_s=(o.start_ns - start) / NS_PER_S,
-                                 end_s=None if o.end_ns is None else (o.end_ns - start) / NS_PER_S, source=o.source)
-                     for o in st.outages]
+            items = [
+                OutageModel(
+                    id=o.id,
+                    start_s=(o.start_ns - start) / NS_PER_S,
+                    end_s=None if o.end_ns is None else (o.end_ns - start) / NS_PER_S,
+                    source=o.source,
+                )
+                for o in st.outages
+            ]
             cut = st.live_cut() is not None
         return OutagesResponse(gnss_cut=cut, outages=items)
 
@@ -202,8 +212,11 @@ def build_router(viewer) -> APIRouter:
             p = st.params
             sched = st.param_schedule[-1][0] if st.param_schedule else None
         start = session().data.info.start_ns
-        return ParamsResponse(params=p, bounds=GatingParams.bounds(),
-                              applies_from_t_s=None if sched is None else (sched - start) / NS_PER_S)
+        return ParamsResponse(
+            params=p,
+            bounds=GatingParams.bounds(),
+            applies_from_t_s=None if sched is None else (sched - start) / NS_PER_S,
+        )
 
     @r.put("/params", response_model=ParamsResponse, summary="Set all gating thresholds (live, from now)")
     def put_params(p: GatingParams) -> ParamsResponse:
@@ -251,11 +264,16 @@ def build_router(viewer) -> APIRouter:
 
     @r.get("/trajectories", response_model=list[TrajectoryInfo], summary="Trajectories that can be exported")
     def list_trajectories() -> list[TrajectoryInfo]:
-        return [TrajectoryInfo(name=n, description=d, formats=list(FORMATS), url=f"/api/trajectories/{n}?format=tum")
-                for n, d in TRAJECTORIES.items()]
+        return [
+            TrajectoryInfo(name=n, description=d, formats=list(FORMATS), url=f"/api/trajectories/{n}?format=tum")
+            for n, d in TRAJECTORIES.items()
+        ]
 
-    @r.get("/trajectories/{name}", summary="Export a trajectory (tum, csv, geojson, kml)",
-           responses={200: {"content": {"text/plain": {}}}, 404: {}, 400: {}, 409: {}})
+    @r.get(
+        "/trajectories/{name}",
+        summary="Export a trajectory (tum, csv, geojson, kml)",
+        responses={200: {"content": {"text/plain": {}}}, 404: {}, 400: {}, 409: {}},
+    )
     def get_trajectory(name: str, format: str = Query("tum", description="tum, csv, geojson or kml")) -> Response:
         fname, data, media = export_trajectory(session(), name, format)
         return Response(data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{fname}"'})

@@ -4,12 +4,13 @@ TUM, GeoJSON and KML come from the project's writers in ``app.export``; the view
 (ENU, quaternion, WGS84 and per-pose columns such as the fusion mode) is written here.
 A trajectory is ``t_ns`` (N,), ``p_enu_m`` (N, 3) and optionally ``wxyz`` (N, 4).
 """
+
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from app import export as E
+from gvio.app import export as E
 
 FORMATS = {
     "tum": ("txt", "text/plain"),
@@ -45,8 +46,13 @@ def to_tum(t_ns: np.ndarray, p_enu_m: np.ndarray, wxyz: np.ndarray | None = None
     return "\n".join(lines) + ("\n" if lines else "")
 
 
-def to_csv(t_ns: np.ndarray, p_enu_m: np.ndarray, wxyz: np.ndarray | None = None,
-           origin_lla: tuple[float, float, float] | None = None, extra: dict[str, np.ndarray] | None = None) -> str:
+def to_csv(
+    t_ns: np.ndarray,
+    p_enu_m: np.ndarray,
+    wxyz: np.ndarray | None = None,
+    origin_lla: tuple[float, float, float] | None = None,
+    extra: dict[str, np.ndarray] | None = None,
+) -> str:
     """CSV with a header: t_ns, t (s), east/north/up (m), qw..qz, lat/lon/alt, then extra columns."""
     t = np.asarray(t_ns, dtype=np.int64)
     p = np.asarray(p_enu_m, float).reshape(-1, 3)
@@ -78,11 +84,23 @@ def _cell(v) -> str:
     return '"' + s.replace('"', '""') + '"' if ("," in s or '"' in s or "\n" in s) else s
 
 
-def to_geojson(name: str, t_ns: np.ndarray, p_enu_m: np.ndarray, origin_lla: tuple[float, float, float],
-               points: bool = False, extra: dict[str, np.ndarray] | None = None) -> str:
+def to_geojson(
+    name: str,
+    t_ns: np.ndarray,
+    p_enu_m: np.ndarray,
+    origin_lla: tuple[float, float, float],
+    points: bool = False,
+    extra: dict[str, np.ndarray] | None = None,
+) -> str:
     return E.geojson_text(name, t_ns, p_enu_m, origin_lla, points=points, properties=extra)
 
 
-def to_kml(name: str, t_ns: np.ndarray, p_enu_m: np.ndarray, origin_lla: tuple[float, float, float],
-           points: bool = False, extra: dict[str, np.ndarray] | None = None) -> str:
+def to_kml(
+    name: str,
+    t_ns: np.ndarray,
+    p_enu_m: np.ndarray,
+    origin_lla: tuple[float, float, float],
+    points: bool = False,
+    extra: dict[str, np.ndarray] | None = None,
+) -> str:
     return E.kml_text(name, t_ns, p_enu_m, origin_lla, points=points, properties=extra)

@@ -3,6 +3,7 @@
 Both the GUI's download button and ``GET /api/trajectories/{name}?format=...`` call
 ``export_trajectory``; names and formats are checked here (unknown ones raise ``ExportError``).
 """
+
 from __future__ import annotations
 
 import threading
@@ -12,9 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from app.errors import UserError
-from app.viewer import export_formats as F
-from app.viewer.state import MODE_CODES
+from gvio.app.errors import UserError
+from gvio.app.viewer import export_formats as F
+from gvio.app.viewer.state import MODE_CODES
 
 #: name -> description (the API lists these)
 TRAJECTORIES: dict[str, str] = {

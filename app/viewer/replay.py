@@ -10,6 +10,7 @@
 * ``ReplaySession`` is the controller the GUI and the API share: every control is a method;
   the work happens on one worker thread, so a browser that disconnects changes nothing.
 """
+
 from __future__ import annotations
 
 import collections
@@ -26,9 +27,9 @@ from typing import Any
 import numpy as np
 import pymap3d
 
-from app.config import GvioConfig
-from app.errors import LogError, UserError
-from app.viewer.state import (
+from gvio.app.config import GvioConfig
+from gvio.app.errors import LogError, UserError
+from gvio.app.viewer.state import (
     MODE_STYLE,
     GatingParams,
     GnssRecord,
@@ -39,7 +40,7 @@ from app.viewer.state import (
     mode_code,
     wxyz_from_R,
 )
-from estimator.types import (
+from gvio.estimator.types import (
     NS_PER_S,
     CameraFrame,
     FusionMode,
@@ -198,7 +199,7 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
     """
     if odom_source not in ODOM_SOURCES:
         raise UserError(f"odometry source {odom_source!r}: expected one of {', '.join(ODOM_SOURCES)}")
-    from app.logio import open_log
+    from gvio.app.logio import open_log
 
     path = Path(path)
     reader = open_log(path, config=config)
@@ -216,13 +217,20 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
     has_images = reader.has("image")
     if odom_source == "auto":
         if not odometry and not (has_images and reader.has("imu")):
-            raise LogError(f"{path}: no {config.topics.odom} odometry, and no camera images with {config.topics.imu} "
-                           "for the VIO: nothing to replay")
-        from app.odometry_sources import resolve_odom_source
+            raise LogError(
+                f"{path}: no {config.topics.odom} odometry, and no camera images with {config.topics.imu} "
+                "for the VIO: nothing to replay"
+            )
+        from gvio.app.odometry_sources import resolve_odom_source
 
-        odom_source = resolve_odom_source("auto", has_odom=bool(odometry), has_images=has_images, has_imu=reader.has("imu"))
+        odom_source = resolve_odom_source(
+            "auto", has_odom=bool(odometry), has_images=has_images, has_imu=reader.has("imu")
+        )
     if odom_source == "log" and not odometry:
-        raise LogError(f"{path}: no usable {config.topics.odom} odometry" + (" (try the VIO: --odom-source vio)" if has_images else ""))
+        raise LogError(
+            f"{path}: no usable {config.topics.odom} odometry"
+            + (" (try the VIO: --odom-source vio)" if has_images else "")
+        )
     if odom_source == "vio" and not (has_images and reader.has("imu")):
         raise LogError(f"{path}: the VIO needs camera images and {config.topics.imu}; this log lacks them")
     span = _mcap_time_span(path) if path.is_file() else None
@@ -251,7 +259,9 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
         enu_origin_lla=origin,
         summary=summary,
     )
-    return LogData(path, info, calibration, GroundTruthTrack.from_poses(gt), odometry, fixes, origin, kinds, odom_source)
+    return LogData(
+        path, info, calibration, GroundTruthTrack.from_poses(gt), odometry, fixes, origin, kinds, odom_source
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -259,7 +269,7 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
 # ----------------------------------------------------------------------------------------------
 def default_pipeline_factory(config: GvioConfig, calibration, odom_source: str):
     """The real estimator pipeline."""
-    from estimator.pipeline import Pipeline
+    from gvio.estimator.pipeline import Pipeline
 
     return Pipeline(config, calibration, odom_source=odom_source)
 
@@ -308,8 +318,13 @@ def align_se3_rmse(est_p: np.ndarray, ref_p: np.ndarray) -> tuple[np.ndarray, fl
 class ReplayEngine:
     """Feeds one log through a fresh pipeline and records every output in ``state.results``."""
 
-    def __init__(self, state: ViewerState, data: LogData, config: GvioConfig,
-                 pipeline_factory: Callable[..., Any] = default_pipeline_factory) -> None:
+    def __init__(
+        self,
+        state: ViewerState,
+        data: LogData,
+        config: GvioConfig,
+        pipeline_factory: Callable[..., Any] = default_pipeline_factory,
+    ) -> None:
         self.state = state
         self.data = data
         self.config = config
@@ -327,7 +342,7 @@ class ReplayEngine:
     # ---- run control ---------------------------------------------------------------------
     def restart(self) -> None:
         """Start again from the first measurement (new results generation)."""
-        from app.logio import open_log
+        from gvio.app.logio import open_log
 
         st = self.state
         p0 = st.params_at(self.data.info.start_ns)
@@ -336,8 +351,10 @@ class ReplayEngine:
             try:
                 self.pipeline = self.pipeline_factory(cfg, self.data.calibration, self.data.odom_source)
             except Exception as e:
-                raise UserError(f"{self.data.path}: cannot start the estimator with odometry source "
-                                f"{self.data.odom_source!r}: {type(e).__name__}: {e}") from e
+                raise UserError(
+                    f"{self.data.path}: cannot start the estimator with odometry source "
+                    f"{self.data.odom_source!r}: {type(e).__name__}: {e}"
+                ) from e
         self._applied = p0
         reader = open_log(self.data.path, config=self.config)
         self._it = reader.measurements(kinds=self.data.kinds)
@@ -369,7 +386,9 @@ class ReplayEngine:
         if isinstance(m, GnssFix) and st.gnss_cut_at(m.t_ns):
             with st.lock:
                 res = st.results
-                res.gnss.append(GnssRecord(m.t_ns, self.data.fix_enu(m), m.cov_enu_m2, False, True, reason="GNSS outage (cut)"))
+                res.gnss.append(
+                    GnssRecord(m.t_ns, self.data.fix_enu(m), m.cov_enu_m2, False, True, reason="GNSS outage (cut)")
+                )
                 res.fixes_cut += 1
                 res.processed_t_ns = m.t_ns
             return True
@@ -434,14 +453,29 @@ class ReplayEngine:
             if d is not None and isinstance(m, GnssFix):
                 res.fixes_received += 1
                 res.fixes_accepted += int(bool(d.accepted))
-                res.gnss.append(GnssRecord(m.t_ns, self.data.fix_enu(m), m.cov_enu_m2, bool(d.accepted), False,
-                                           float(d.sigma_rms_m), float(d.chi2_stat), float(d.chi2_threshold), d.reason))
+                res.gnss.append(
+                    GnssRecord(
+                        m.t_ns,
+                        self.data.fix_enu(m),
+                        m.cov_enu_m2,
+                        bool(d.accepted),
+                        False,
+                        float(d.sigma_rms_m),
+                        float(d.chi2_stat),
+                        float(d.chi2_threshold),
+                        d.reason,
+                    )
+                )
             gp = getattr(out, "global_pose", None)
             if gp is not None:
                 T_gp = self.T_disp_est @ gp.T_enu_body if self.T_disp_est is not None else gp.T_enu_body
                 res.global_poses.append(gp.t_ns, T_gp, mode_code(gp.mode))
-                if (odom is not None and odom.t_ns == gp.t_ns and not odom.failed
-                        and FusionMode(gp.mode) in (FusionMode.FUSED, FusionMode.VIO_ONLY)):
+                if (
+                    odom is not None
+                    and odom.t_ns == gp.t_ns
+                    and not odom.failed
+                    and FusionMode(gp.mode) in (FusionMode.FUSED, FusionMode.VIO_ONLY)
+                ):
                     res.seg_T_enu_odom[odom.segment_id] = T_gp @ np.linalg.inv(odom.T_odom_body)
                 if not getattr(out, "mode_changes", None) and res.mode != gp.mode and not res.mode_changes:
                     res.mode = FusionMode(gp.mode)
@@ -526,9 +560,15 @@ class _Command:
 class ReplaySession:
     """One replay that every browser tab and API client shares."""
 
-    def __init__(self, log_path: str | Path, config: GvioConfig | None = None, speed: float = 1.0,
-                 pipeline_factory: Callable[..., Any] = default_pipeline_factory, autoplay: bool = False,
-                 odom_source: str = "auto") -> None:
+    def __init__(
+        self,
+        log_path: str | Path,
+        config: GvioConfig | None = None,
+        speed: float = 1.0,
+        pipeline_factory: Callable[..., Any] = default_pipeline_factory,
+        autoplay: bool = False,
+        odom_source: str = "auto",
+    ) -> None:
         self.config = config or GvioConfig()
         self.odom_source = odom_source
         self.state = ViewerState(self.config.global_fusion, speed=ReplayClock.check_speed(speed))
@@ -643,8 +683,9 @@ class ReplaySession:
         try:  # the estimator must start on it before the replay switches
             self.pipeline_factory(self.config, data.calibration, data.odom_source)
         except Exception as e:
-            raise UserError(f"{path}: cannot start the estimator with odometry source {data.odom_source!r}: "
-                            f"{type(e).__name__}: {e}") from e
+            raise UserError(
+                f"{path}: cannot start the estimator with odometry source {data.odom_source!r}: {type(e).__name__}: {e}"
+            ) from e
         self._submit(_Command("open", data), wait=True, timeout=timeout)
         return data.info
 
@@ -692,17 +733,28 @@ class ReplaySession:
                     "global_poses": res.global_poses.n,
                     "distance_m": res.err_dist_m[-1] if n_err else math.nan,
                 },
-                "gnss_calibration": res.gnss_calibration if res.gnss_calibration is not None or self.data.odom_source != "vio"
-                else {"note": "GNSS time offset, lever arm and odometry scale not estimated on the VIO's odometry "
-                              "(global_fusion.calibration.with_vio)"},
+                "gnss_calibration": res.gnss_calibration
+                if res.gnss_calibration is not None or self.data.odom_source != "vio"
+                else {
+                    "note": "GNSS time offset, lever arm and odometry scale not estimated on the VIO's odometry "
+                    "(global_fusion.calibration.with_vio)"
+                },
             }
 
     def mode_timeline(self) -> list[dict]:
         st = self.state
         with st.lock:
             start = st.log.start_ns
-            return [{"t_s": (m.t_ns - start) / NS_PER_S, "mode": FusionMode(m.mode).value, "phi": m.phi, "psi": m.psi,
-                     "reason": m.reason} for m in st.results.mode_changes]
+            return [
+                {
+                    "t_s": (m.t_ns - start) / NS_PER_S,
+                    "mode": FusionMode(m.mode).value,
+                    "phi": m.phi,
+                    "psi": m.psi,
+                    "reason": m.reason,
+                }
+                for m in st.results.mode_changes
+            ]
 
     # ---- re-fuse -------------------------------------------------------------------------
     def refuse(self) -> RefuseReport:
@@ -730,11 +782,18 @@ class ReplaySession:
                 old = (base["rmse"], base["smoothed_rmse"], p0.model_dump())
             start = data.info.start_ns
             rep = RefuseReport(
-                params=params.model_dump(), new_rmse_m=new["rmse"], old_rmse_m=old[0],
-                new_smoothed_rmse_m=new["smoothed_rmse"], old_smoothed_rmse_m=old[1], old_params=old[2],
-                n_poses=len(new["result"].poses), wall_s=new["wall_s"], collapses=int(new["result"].collapses),
+                params=params.model_dump(),
+                new_rmse_m=new["rmse"],
+                old_rmse_m=old[0],
+                new_smoothed_rmse_m=new["smoothed_rmse"],
+                old_smoothed_rmse_m=old[1],
+                old_params=old[2],
+                n_poses=len(new["result"].poses),
+                wall_s=new["wall_s"],
+                collapses=int(new["result"].collapses),
                 gnss_available_rate=new["rate"],
-                outages=[((a - start) / NS_PER_S, None if b is None else (b - start) / NS_PER_S) for a, b in outages])
+                outages=[((a - start) / NS_PER_S, None if b is None else (b - start) / NS_PER_S) for a, b in outages],
+            )
             with self.state.lock:
                 self.state.refuse = rep
                 self.state.refuse_serial += 1
@@ -747,7 +806,7 @@ class ReplaySession:
             self._refuse_lock.release()
 
     def _run_refuse(self, params: GatingParams, odometry, fixes) -> dict:
-        from estimator.pipeline import refuse as batch_refuse
+        from gvio.estimator.pipeline import refuse as batch_refuse
 
         cfg = self.state.config_for(params)
         t0 = time.perf_counter()

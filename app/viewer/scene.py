@@ -6,6 +6,7 @@ on each update, so the message size stays the same on a one-hour log. The update
 ``UPDATE_HZ`` and reads the shared state under its lock, then talks to viser outside it.
 All controls call ``ReplaySession`` methods, exactly like the API.
 """
+
 from __future__ import annotations
 
 import html
@@ -21,10 +22,10 @@ import cv2
 import numpy as np
 import viser
 
-from app.errors import UserError
-from app.viewer.exports import FORMATS, TRAJECTORIES, export_trajectory
-from app.viewer.state import MODE_CODES, MODE_STYLE, GatingParams, mode_rgb, wxyz_from_R
-from estimator.types import NS_PER_S, FusionMode
+from gvio.app.errors import UserError
+from gvio.app.viewer.exports import FORMATS, TRAJECTORIES, export_trajectory
+from gvio.app.viewer.state import MODE_CODES, MODE_STYLE, GatingParams, mode_rgb, wxyz_from_R
+from gvio.estimator.types import NS_PER_S, FusionMode
 
 log = logging.getLogger(__name__)
 # A tab that closes between our look at the client list and the send: nothing to deliver, no harm.
@@ -108,10 +109,17 @@ class ChunkedPolyline(_FrozenChunks):
         self._rgb = np.concatenate([self._rgb, np.asarray(rgb, np.uint8).reshape(-1, 3)])
         while len(self._pts) > self.chunk + 1:
             seg, col = self._segments(self._pts[: self.chunk + 1], self._rgb[: self.chunk + 1])
-            self._frozen.append(self.scene.add_line_segments(
-                f"{self.name}/c{len(self._frozen)}", seg, col, thickness=self.thickness,
-                thickness_units="screen", visible=self.visible))
-            self._pts, self._rgb = self._pts[self.chunk:], self._rgb[self.chunk:]
+            self._frozen.append(
+                self.scene.add_line_segments(
+                    f"{self.name}/c{len(self._frozen)}",
+                    seg,
+                    col,
+                    thickness=self.thickness,
+                    thickness_units="screen",
+                    visible=self.visible,
+                )
+            )
+            self._pts, self._rgb = self._pts[self.chunk :], self._rgb[self.chunk :]
         self._dirty = True
 
     @staticmethod
@@ -126,8 +134,9 @@ class ChunkedPolyline(_FrozenChunks):
             return
         seg, col = self._segments(self._pts, self._rgb)
         if self._tail is None:
-            self._tail = self.scene.add_line_segments(f"{self.name}/tail", seg, col, thickness=self.thickness,
-                                                      thickness_units="screen", visible=self.visible)
+            self._tail = self.scene.add_line_segments(
+                f"{self.name}/tail", seg, col, thickness=self.thickness, thickness_units="screen", visible=self.visible
+            )
         else:
             self._tail.points = seg
             self._tail.colors = col
@@ -151,8 +160,9 @@ class ChunkedPoints(_FrozenChunks):
         self._reset_points()
 
     def _add(self, name, p, c):
-        return self.scene.add_point_cloud(name, p, c, point_size=self.point_size, point_shape="circle",
-                                          precision="float32", point_shading="flat")
+        return self.scene.add_point_cloud(
+            name, p, c, point_size=self.point_size, point_shape="circle", precision="float32", point_shading="flat"
+        )
 
     def extend(self, p: np.ndarray, rgb: np.ndarray) -> None:
         if len(p) == 0:
@@ -160,8 +170,10 @@ class ChunkedPoints(_FrozenChunks):
         self._pts = np.concatenate([self._pts, np.asarray(p, np.float32)])
         self._rgb = np.concatenate([self._rgb, np.asarray(rgb, np.uint8).reshape(-1, 3)])
         while len(self._pts) >= self.chunk:
-            self._frozen.append(self._add(f"{self.name}/c{len(self._frozen)}", self._pts[: self.chunk], self._rgb[: self.chunk]))
-            self._pts, self._rgb = self._pts[self.chunk:], self._rgb[self.chunk:]
+            self._frozen.append(
+                self._add(f"{self.name}/c{len(self._frozen)}", self._pts[: self.chunk], self._rgb[: self.chunk])
+            )
+            self._pts, self._rgb = self._pts[self.chunk :], self._rgb[self.chunk :]
             if self._tail is not None and len(self._pts) == 0:
                 self._tail.remove()
                 self._tail = None
@@ -193,8 +205,9 @@ class ChunkedSegments(_FrozenChunks):
     def _add(self, name, items):
         seg = np.concatenate([s for s, _ in items]).astype(np.float32)
         col = np.concatenate([c for _, c in items]).astype(np.uint8)
-        return self.scene.add_line_segments(name, seg, col, thickness=self.thickness, thickness_units="screen",
-                                            visible=self.visible)
+        return self.scene.add_line_segments(
+            name, seg, col, thickness=self.thickness, thickness_units="screen", visible=self.visible
+        )
 
     def extend(self, items: list[tuple[np.ndarray, np.ndarray]]) -> None:
         if not items:
@@ -202,7 +215,7 @@ class ChunkedSegments(_FrozenChunks):
         self._items.extend(items)
         while len(self._items) >= self.per_chunk:
             self._frozen.append(self._add(f"{self.name}/c{len(self._frozen)}", self._items[: self.per_chunk]))
-            self._items = self._items[self.per_chunk:]
+            self._items = self._items[self.per_chunk :]
             if self._tail is not None and not self._items:
                 self._tail.remove()
                 self._tail = None
@@ -214,8 +227,9 @@ class ChunkedSegments(_FrozenChunks):
         seg = np.concatenate([s for s, _ in self._items]).astype(np.float32)
         col = np.concatenate([c for _, c in self._items]).astype(np.uint8)
         if self._tail is None:
-            self._tail = self.scene.add_line_segments(f"{self.name}/tail", seg, col, thickness=self.thickness,
-                                                      thickness_units="screen", visible=self.visible)
+            self._tail = self.scene.add_line_segments(
+                f"{self.name}/tail", seg, col, thickness=self.thickness, thickness_units="screen", visible=self.visible
+            )
         else:
             self._tail.points = seg
             self._tail.colors = col
@@ -264,7 +278,11 @@ def _downsample_max(x: np.ndarray, y: np.ndarray, n: int) -> tuple[np.ndarray, n
     if len(x) <= n:
         return x, y
     edges = np.linspace(0, len(x), n + 1).astype(int)
-    idx = [a + int(np.nanargmax(y[a:b])) if np.any(np.isfinite(y[a:b])) else a for a, b in itertools.pairwise(edges) if b > a]
+    idx = [
+        a + int(np.nanargmax(y[a:b])) if np.any(np.isfinite(y[a:b])) else a
+        for a, b in itertools.pairwise(edges)
+        if b > a
+    ]
     return x[idx], y[idx]
 
 
@@ -274,8 +292,14 @@ def _downsample_max(x: np.ndarray, y: np.ndarray, n: int) -> tuple[np.ndarray, n
 def badge_html(mode: FusionMode, reason: str, gnss_cut: bool) -> str:
     """The mode badge: pinned at the top centre of the window (outside the scrolling panel)."""
     label, colour = MODE_STYLE[FusionMode(mode)]
-    cut = ('<span class="gvio-cut" style="margin-left:10px;padding:2px 8px;border-radius:6px;background:#222;'
-           'color:#fff;font-size:14px;vertical-align:middle">GNSS CUT</span>') if gnss_cut else ""
+    cut = (
+        (
+            '<span class="gvio-cut" style="margin-left:10px;padding:2px 8px;border-radius:6px;background:#222;'
+            'color:#fff;font-size:14px;vertical-align:middle">GNSS CUT</span>'
+        )
+        if gnss_cut
+        else ""
+    )
     return (
         '<div id="gvio-badge-overlay" style="position:fixed;top:14px;left:50%;transform:translateX(-50%);'
         'z-index:1000;text-align:center;pointer-events:none;max-width:60vw">'
@@ -285,12 +309,17 @@ def badge_html(mode: FusionMode, reason: str, gnss_cut: bool) -> str:
         f'<span id="gvio-mode-label">{html.escape(label)}</span>{cut}</div></div>'
         '<div style="margin-top:4px"><span id="gvio-mode-reason" style="font:500 13px/1.3 system-ui,sans-serif;'
         'color:#222;background:rgba(255,255,255,.85);border-radius:6px;padding:2px 8px">'
-        f'{html.escape(reason or "waiting for the first mode change")}</span></div></div>'
+        f"{html.escape(reason or 'waiting for the first mode change')}</span></div></div>"
     )
 
 
-def timeline_html(changes: list[tuple[int, FusionMode]], start_ns: int, now_ns: int, end_ns: int,
-                  outages: list[tuple[int, int | None]]) -> str:
+def timeline_html(
+    changes: list[tuple[int, FusionMode]],
+    start_ns: int,
+    now_ns: int,
+    end_ns: int,
+    outages: list[tuple[int, int | None]],
+) -> str:
     """A bar over the log so far, one coloured stretch per mode, outages marked beneath."""
     span = max(now_ns - start_ns, 1)
     parts = []
@@ -302,18 +331,22 @@ def timeline_html(changes: list[tuple[int, FusionMode]], start_ns: int, now_ns: 
         w = 100.0 * max(t1 - t, 0) / span
         if w <= 0:
             continue
-        parts.append(f'<span title="{MODE_STYLE[m][0]} from {(t - start_ns) / NS_PER_S:.1f} s" '
-                     f'style="display:inline-block;height:100%;width:{w:.3f}%;background:{MODE_STYLE[m][1]}"></span>')
+        parts.append(
+            f'<span title="{MODE_STYLE[m][0]} from {(t - start_ns) / NS_PER_S:.1f} s" '
+            f'style="display:inline-block;height:100%;width:{w:.3f}%;background:{MODE_STYLE[m][1]}"></span>'
+        )
     cuts = []
     for a, b in outages:
         a2, b2 = max(a, start_ns), min(b if b is not None else now_ns, now_ns)
         if b2 > a2:
-            cuts.append(f'<span style="position:absolute;left:{100 * (a2 - start_ns) / span:.3f}%;'
-                        f'width:{100 * (b2 - a2) / span:.3f}%;height:100%;background:#333"></span>')
+            cuts.append(
+                f'<span style="position:absolute;left:{100 * (a2 - start_ns) / span:.3f}%;'
+                f'width:{100 * (b2 - a2) / span:.3f}%;height:100%;background:#333"></span>'
+            )
     legend = " ".join(f'<span style="color:{c}">&#9632;</span>{html.escape(lbl)}' for lbl, c in MODE_STYLE.values())
     return (
         '<div style="font-size:12px">Mode timeline (0 .. '
-        f'{(now_ns - start_ns) / NS_PER_S:.1f} s of {(end_ns - start_ns) / NS_PER_S:.1f} s)</div>'
+        f"{(now_ns - start_ns) / NS_PER_S:.1f} s of {(end_ns - start_ns) / NS_PER_S:.1f} s)</div>"
         f'<div id="gvio-timeline" style="height:14px;width:100%;background:#eee;border-radius:3px;overflow:hidden;'
         f'white-space:nowrap;font-size:0">{"".join(parts)}</div>'
         f'<div style="position:relative;height:4px;width:100%;margin-top:1px">{"".join(cuts)}</div>'
@@ -331,17 +364,24 @@ def figures_html(s: dict) -> str:
     f = s["figures"]
     rate = f["gnss_available_rate"]
     rows = [
-        ("Global error now / RMSE", f'{_fmt(f["global_error_now_m"], " m")} / <b>{_fmt(f["global_rmse_m"], " m")}</b>'),
-        ("Local error now / RMSE", f'{_fmt(f["local_error_now_m"], " m")} / <b>{_fmt(f["local_rmse_m"], " m")}</b>'),
-        ("GNSS available rate", (f'{_fmt(None if rate is None or not math.isfinite(rate) else 100 * rate, " %", 1)} '
-                                 f'({f["fixes_accepted"]}/{f["fixes_received"]}, {f["fixes_cut"]} cut)')),
+        ("Global error now / RMSE", f"{_fmt(f['global_error_now_m'], ' m')} / <b>{_fmt(f['global_rmse_m'], ' m')}</b>"),
+        ("Local error now / RMSE", f"{_fmt(f['local_error_now_m'], ' m')} / <b>{_fmt(f['local_rmse_m'], ' m')}</b>"),
+        (
+            "GNSS available rate",
+            (
+                f"{_fmt(None if rate is None or not math.isfinite(rate) else 100 * rate, ' %', 1)} "
+                f"({f['fixes_accepted']}/{f['fixes_received']}, {f['fixes_cut']} cut)"
+            ),
+        ),
         ("VIO collapses", str(f["vio_collapses"])),
         ("Real-time factor", _fmt(f["real_time_factor"], "x", 2)),
         ("Distance", _fmt(f["distance_m"], " m", 0)),
     ]
     rows += calibration_rows(s.get("gnss_calibration"))
-    body = "".join(f'<tr><td style="color:#555;padding-right:6px">{k}</td><td style="text-align:right">{v}</td></tr>'
-                   for k, v in rows)
+    body = "".join(
+        f'<tr><td style="color:#555;padding-right:6px">{k}</td><td style="text-align:right">{v}</td></tr>'
+        for k, v in rows
+    )
     return f'<table id="gvio-figures" style="width:100%;font-size:12.5px;border-collapse:collapse">{body}</table>'
 
 
@@ -352,17 +392,25 @@ def calibration_rows(c: dict | None) -> list[tuple[str, str]]:
 
     def shade(txt: str, ok: bool) -> str:
         return txt if ok else f'<span style="color:#999" title="not yet trustworthy">{txt} ?</span>'
+
     rows = []
     if c.get("estimating_time_offset") and c.get("time_offset_s") is not None:
         sd = c.get("time_offset_sigma_s")
-        rows.append(("GNSS time offset", shade(f'{1e3 * c["time_offset_s"]:.1f} &plusmn; {_fmt(None if sd is None else 1e3 * sd, " ms", 1)}',
-                                               bool(c.get("time_offset_trusted")))))
+        rows.append(
+            (
+                "GNSS time offset",
+                shade(
+                    f"{1e3 * c['time_offset_s']:.1f} &plusmn; {_fmt(None if sd is None else 1e3 * sd, ' ms', 1)}",
+                    bool(c.get("time_offset_trusted")),
+                ),
+            )
+        )
     if c.get("estimating_lever_arm") and c.get("lever_arm_m"):
         L = " ".join(_fmt(v, "", 2) for v in c["lever_arm_m"])
         sl = " ".join(_fmt(v, "", 2) for v in (c.get("lever_arm_sigma_m") or []))
         rows.append(("GNSS lever arm (m)", shade(f"{L} &plusmn; {sl}", bool(c.get("lever_arm_trusted")))))
     if c.get("estimating_odom_scale") and c.get("odom_scale") is not None:
-        rows.append(("Odometry scale", f'{c["odom_scale"]:.4f} &plusmn; {_fmt(c.get("odom_scale_sigma"), "", 4)}'))
+        rows.append(("Odometry scale", f"{c['odom_scale']:.4f} &plusmn; {_fmt(c.get('odom_scale_sigma'), '', 4)}"))
     if c.get("note"):
         rows.append(("", f'<span style="color:#777;font-size:11px">{html.escape(c["note"])}</span>'))
     return rows
@@ -370,10 +418,12 @@ def calibration_rows(c: dict | None) -> list[tuple[str, str]]:
 
 def status_html(s: dict) -> str:
     state = "finished" if s["finished"] else ("playing" if s["playing"] else "paused")
-    speed = "max" if not math.isfinite(s["speed"]) else f'{s["speed"]:g}x'
-    return (f'<div id="gvio-status" style="font-size:12.5px;padding:0 8px">'
-            f'<b>{html.escape(s["log"])}</b><br>t = <b>{s["t_s"]:.1f}</b> / {s["duration_s"]:.1f} s &middot; '
-            f'{state} &middot; {speed}</div>')
+    speed = "max" if not math.isfinite(s["speed"]) else f"{s['speed']:g}x"
+    return (
+        f'<div id="gvio-status" style="font-size:12.5px;padding:0 8px">'
+        f"<b>{html.escape(s['log'])}</b><br>t = <b>{s['t_s']:.1f}</b> / {s['duration_s']:.1f} s &middot; "
+        f"{state} &middot; {speed}</div>"
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -401,8 +451,9 @@ class ViewerScene:
         self._last_logs_refresh = 0.0
         self._last_slider_sync = 0.0
         self.ticks = 0
-        server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False,
-                                   brand_color=(30, 110, 200))
+        server.gui.configure_theme(
+            control_width="large", show_share_button=False, show_logo=False, brand_color=(30, 110, 200)
+        )
         server.scene.set_up_direction("+z")
         # Lines and points need no image-based lighting or shadows; skipping them keeps the first
         # frame cheap (software WebGL spends seconds on the environment map otherwise).
@@ -433,12 +484,20 @@ class ViewerScene:
                 (np.zeros(1), np.zeros(1)),
                 ({"label": "distance (m)"}, {"label": "global error (m)", "stroke": "#1e9e4a", "width": 2}),
                 scales={"x": {"time": False}},
-                title="Global error (m) vs distance (m)", aspect=2.0)
+                title="Global error (m) vs distance (m)",
+                aspect=2.0,
+            )
             self.chi2_plot = gui.add_uplot(
                 (np.zeros(1), np.ones(1), np.ones(1)),
-                ({"label": "t (s)"}, {"label": "chi-square", "stroke": "#2b6fd6", "width": 1.5},
-                 {"label": "threshold", "stroke": "#e6194b", "width": 1.5, "dash": [6, 4]}),
-                scales={"x": {"time": False}, "y": {"distr": 3}}, title="GNSS chi-square vs threshold (log)", aspect=2.0)
+                (
+                    {"label": "t (s)"},
+                    {"label": "chi-square", "stroke": "#2b6fd6", "width": 1.5},
+                    {"label": "threshold", "stroke": "#e6194b", "width": 1.5, "dash": [6, 4]},
+                ),
+                scales={"x": {"time": False}, "y": {"distr": 3}},
+                title="GNSS chi-square vs threshold (log)",
+                aspect=2.0,
+            )
 
         with gui.add_folder("Gating thresholds"):
             p = st.params
@@ -458,12 +517,16 @@ class ViewerScene:
                 v = getattr(p, name)
                 if isinstance(step, int):
                     lo, hi = int(lo), int(hi)
-                self.sliders[name] = gui.add_slider(label, lo, hi, step, v,
-                                                    hint=GatingParams.model_fields[name].description)
+                self.sliders[name] = gui.add_slider(
+                    label, lo, hi, step, v, hint=GatingParams.model_fields[name].description
+                )
             for name, h in self.sliders.items():
                 h.on_update(self._param_callback(name))
-            self.refuse_btn = gui.add_button("Re-fuse from start", hint="re-run the global fusion over the whole log "
-                                             "with these thresholds and outages (from cached odometry)")
+            self.refuse_btn = gui.add_button(
+                "Re-fuse from start",
+                hint="re-run the global fusion over the whole log "
+                "with these thresholds and outages (from cached odometry)",
+            )
             self.refuse_out = gui.add_html('<div id="gvio-refuse" style="font-size:12.5px">&nbsp;</div>')
 
         with gui.add_folder("GNSS outages"):
@@ -477,9 +540,12 @@ class ViewerScene:
 
         with gui.add_folder("View"):
             self.follow = gui.add_checkbox("Follow vehicle", False)
-            self.local_aligned = gui.add_checkbox("Local through alignment", True,
-                                                  hint="show the local trajectory through its segment's current "
-                                                       "VIO-to-ENU alignment (off: in its own frame)")
+            self.local_aligned = gui.add_checkbox(
+                "Local through alignment",
+                True,
+                hint="show the local trajectory through its segment's current "
+                "VIO-to-ENU alignment (off: in its own frame)",
+            )
             self.show_gt = gui.add_checkbox("Ground truth", True)
             self.show_local = gui.add_checkbox("Local trajectory", True)
             self.show_cov = gui.add_checkbox("GNSS covariance", True)
@@ -532,6 +598,7 @@ class ViewerScene:
                 return
             log.debug("slider %s -> %s from client %s", name, event.target.value, event.client.client_id)
             self._guard(event, "threshold", lambda: self.session.update_params(**{name: event.target.value}))
+
         return cb
 
     def _on_transport(self, event) -> None:
@@ -556,7 +623,9 @@ class ViewerScene:
             rep = self.session.refuse()
             self.refuse_out.content = (
                 f'<div id="gvio-refuse" style="font-size:12.5px">RMSE new <b>{_fmt(rep.new_rmse_m, " m")}</b> '
-                f'vs old {_fmt(rep.old_rmse_m, " m")} &middot; {rep.n_poses} poses in {rep.wall_s:.2f} s</div>')
+                f"vs old {_fmt(rep.old_rmse_m, ' m')} &middot; {rep.n_poses} poses in {rep.wall_s:.2f} s</div>"
+            )
+
         self._guard(event, "re-fuse", run)
 
     def _on_cut(self, event) -> None:
@@ -567,11 +636,15 @@ class ViewerScene:
                 s.cut_gnss()
             else:
                 s.restore_gnss()
+
         self._guard(event, "GNSS cut", run)
 
     def _on_outage_add(self, event) -> None:
-        self._guard(event, "add outage", lambda: self.session.add_outage(float(self.outage_start.value),
-                                                                          float(self.outage_end.value)))
+        self._guard(
+            event,
+            "add outage",
+            lambda: self.session.add_outage(float(self.outage_start.value), float(self.outage_end.value)),
+        )
 
     def _on_outage_remove(self, event) -> None:
         v = self.outage_pick.value
@@ -584,6 +657,7 @@ class ViewerScene:
             fname, data, _ = export_trajectory(self.session, self.export_name.value, self.export_fmt.value)
             if event.client is not None:
                 event.client.send_file_download(fname, data, save_immediately=True)
+
         self._guard(event, "export", run)
 
     def _on_log_open(self, event) -> None:
@@ -597,6 +671,7 @@ class ViewerScene:
             except FileNotFoundError:
                 raise UserError(f"no log named {name!r}") from None
             self.log_msg.content = f'<div style="font-size:12px;padding:0 8px">opened {html.escape(name)}</div>'
+
         self._guard(event, "open log", run)
 
     def _on_upload(self, event) -> None:
@@ -605,7 +680,10 @@ class ViewerScene:
         def run():
             buf = io.BytesIO(f.content)
             path = self.viewer.store_upload(f.name, buf.read, declared_size=len(f.content))
-            self.log_msg.content = f'<div style="font-size:12px;padding:0 8px">uploaded and opened {html.escape(path.name)}</div>'
+            self.log_msg.content = (
+                f'<div style="font-size:12px;padding:0 8px">uploaded and opened {html.escape(path.name)}</div>'
+            )
+
         self._guard(event, "upload", run)
 
     def _apply_visibility(self) -> None:
@@ -621,7 +699,11 @@ class ViewerScene:
         sc = self.scene
         sc.reset()
         gt = data.ground_truth
-        ref = gt.p_enu_m if len(gt) else np.array([T[:3, 3] for T in (o.T_odom_body for o in data.odometry[:2000])]).reshape(-1, 3)
+        ref = (
+            gt.p_enu_m
+            if len(gt)
+            else np.array([T[:3, 3] for T in (o.T_odom_body for o in data.odometry[:2000])]).reshape(-1, 3)
+        )
         if len(ref):
             lo, hi = ref.min(0), ref.max(0)
         else:
@@ -629,15 +711,31 @@ class ViewerScene:
         centre = (lo + hi) / 2
         extent = float(max(hi[0] - lo[0], hi[1] - lo[1], 40.0))
         cell = 10.0 if extent < 1500 else 100.0
-        sc.add_grid("/grid", width=extent * 1.4, height=extent * 1.4, cell_size=cell, section_size=cell * 5,
-                    position=(float(centre[0]), float(centre[1]), float(lo[2]) - 0.05), infinite_grid=False,
-                    fade_distance=extent * 3, shadow_opacity=0.0)
+        sc.add_grid(
+            "/grid",
+            width=extent * 1.4,
+            height=extent * 1.4,
+            cell_size=cell,
+            section_size=cell * 5,
+            position=(float(centre[0]), float(centre[1]), float(lo[2]) - 0.05),
+            infinite_grid=False,
+            fade_distance=extent * 3,
+            shadow_opacity=0.0,
+        )
         self.server.initial_camera.look_at = tuple(float(x) for x in centre)
-        self.server.initial_camera.position = (float(centre[0]), float(centre[1] - 0.9 * extent), float(centre[2] + 0.8 * extent))
+        self.server.initial_camera.position = (
+            float(centre[0]),
+            float(centre[1] - 0.9 * extent),
+            float(centre[2] + 0.8 * extent),
+        )
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
         for client in self.server.get_clients().values():
             client.camera.look_at = tuple(float(x) for x in centre)
-            client.camera.position = (float(centre[0]), float(centre[1] - 0.9 * extent), float(centre[2] + 0.8 * extent))
+            client.camera.position = (
+                float(centre[0]),
+                float(centre[1] - 0.9 * extent),
+                float(centre[2] + 0.8 * extent),
+            )
         self.gt_line = ChunkedPolyline(sc, "/ground_truth", thickness=2.0, chunk=2000)
         if len(gt):
             idx = _decimate_path(gt.p_enu_m, GT_MIN_SPACING_M)
@@ -649,17 +747,25 @@ class ViewerScene:
         self.local_lines: dict[int, ChunkedPolyline] = {}
         self.fix_points = ChunkedPoints(sc, "/gnss/fixes", point_size=max(0.3, extent / 500))
         self.cov = ChunkedSegments(sc, "/gnss/cov", thickness=1.0)
-        self.vehicle = sc.add_frame("/vehicle", axes_length=max(2.5, extent / 80), axes_radius=max(0.12, extent / 1600),
-                                    visible=False)  # shown with the first global pose
+        self.vehicle = sc.add_frame(
+            "/vehicle", axes_length=max(2.5, extent / 80), axes_radius=max(0.12, extent / 1600), visible=False
+        )  # shown with the first global pose
         cal = data.calibration
         self.frustum = None
         if info.has_images and cal.camera is not None:
             cam = cal.camera
             T = cal.T_body_camera
             self.frustum = sc.add_camera_frustum(
-                "/vehicle/camera", fov=2 * math.atan2(cam.height_px / 2, cam.fy_px), aspect=cam.width_px / cam.height_px,
-                scale=max(2.0, extent / 40), color=(40, 40, 40), wxyz=wxyz_from_R(T[:3, :3]), position=T[:3, 3],
-                format="jpeg", jpeg_quality=70)
+                "/vehicle/camera",
+                fov=2 * math.atan2(cam.height_px / 2, cam.fy_px),
+                aspect=cam.width_px / cam.height_px,
+                scale=max(2.0, extent / 40),
+                color=(40, 40, 40),
+                wxyz=wxyz_from_R(T[:3, :3]),
+                position=T[:3, 3],
+                format="jpeg",
+                jpeg_quality=70,
+            )
         self._local_seen = 0
         self._global_seen = 0
         self._gnss_seen = 0
@@ -709,7 +815,7 @@ class ViewerScene:
             res = st.results
             g = res.global_poses.view(self._global_seen)
             loc = res.local_poses.view(self._local_seen)
-            recs = res.gnss[self._gnss_seen:]
+            recs = res.gnss[self._gnss_seen :]
             self._global_seen += len(g[0])
             self._local_seen += len(loc[0])
             self._gnss_seen += len(recs)
@@ -778,7 +884,9 @@ class ViewerScene:
         if recs:
             pts = np.array([r.p_enu_m for r in recs], dtype=float).reshape(-1, 3)
             ok = np.all(np.isfinite(pts), axis=1)
-            cols = np.array([RGB_CUT if r.cut else (RGB_ACCEPTED if r.accepted else RGB_REJECTED) for r in recs], np.uint8)
+            cols = np.array(
+                [RGB_CUT if r.cut else (RGB_ACCEPTED if r.accepted else RGB_REJECTED) for r in recs], np.uint8
+            )
             self.fix_points.extend(pts[ok], cols[ok])
             items = []
             for r, c in zip(recs, cols):
@@ -884,10 +992,16 @@ class ViewerScene:
         for o in outages:
             end = "now (cut)" if o.end_ns is None else f"{(o.end_ns - start) / NS_PER_S:.1f} s"
             rows.append(f"#{o.id}: {(o.start_ns - start) / NS_PER_S:.1f} s &rarr; {end} ({o.source})")
-        self.outage_list.content = ('<div id="gvio-outages" style="font-size:12px;padding:0 8px">'
-                                    + ("<br>".join(rows) if rows else "no outages") + "</div>")
-        opts = [f"#{o.id}: {(o.start_ns - start) / NS_PER_S:.1f}-" + ("now" if o.end_ns is None else f"{(o.end_ns - start) / NS_PER_S:.1f}")
-                for o in outages] or ["(none)"]
+        self.outage_list.content = (
+            '<div id="gvio-outages" style="font-size:12px;padding:0 8px">'
+            + ("<br>".join(rows) if rows else "no outages")
+            + "</div>"
+        )
+        opts = [
+            f"#{o.id}: {(o.start_ns - start) / NS_PER_S:.1f}-"
+            + ("now" if o.end_ns is None else f"{(o.end_ns - start) / NS_PER_S:.1f}")
+            for o in outages
+        ] or ["(none)"]
         if tuple(opts) != tuple(self.outage_pick.options):
             self.outage_pick.options = opts
         self.cut_btn.label = "Restore GNSS" if live is not None else "Cut GNSS now"
@@ -899,7 +1013,9 @@ class ViewerScene:
             res = st.results
             d = np.asarray(res.err_dist_m, float)
             e = np.asarray(res.err_global_m, float)
-            recs = [r for r in res.gnss[-4 * CHI2_PLOT_FIXES:] if not r.cut and math.isfinite(r.chi2_stat)][-CHI2_PLOT_FIXES:]
+            recs = [r for r in res.gnss[-4 * CHI2_PLOT_FIXES :] if not r.cut and math.isfinite(r.chi2_stat)][
+                -CHI2_PLOT_FIXES:
+            ]
             start = st.log.start_ns
         if len(d) >= 2:
             x, y = _downsample_max(d, e, PLOT_MAX_POINTS)

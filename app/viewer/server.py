@@ -5,6 +5,7 @@ ASGI app, so it listens on an internal 127.0.0.1 port and this app forwards the 
 websocket (subprotocol ``viser-v<version>``) to it byte for byte. The page itself is viser's
 single-file client (``viser/client/build/index.html``) with our title, favicon and stylesheet.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -27,14 +28,13 @@ from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from app import REPO_ROOT
-from app.config import GvioConfig
-from app.errors import LogError, UserError
-from app.viewer.replay import ReplaySession, default_pipeline_factory
+from gvio.app import STATIC_DIR
+from gvio.app.config import GvioConfig
+from gvio.app.errors import LogError, UserError
+from gvio.app.viewer.replay import ReplaySession, default_pipeline_factory
 
 log = logging.getLogger(__name__)
 
-STATIC_DIR = REPO_ROOT / "static"
 VISER_INDEX = Path(viser.__file__).resolve().parent / "client" / "build" / "index.html"
 DEFAULT_MAX_UPLOAD_MB = 512
 
@@ -50,8 +50,10 @@ def _page_html() -> bytes:
     """viser's client page with our title, favicon and stylesheet."""
     html = VISER_INDEX.read_text(encoding="utf-8")
     html = re.sub(r'<link\s+rel="icon"\s+href="data:image/svg\+xml[^"]*"\s*/>', "", html, count=1)
-    head = ('<title>gvio viewer</title>\n    <link rel="icon" type="image/svg+xml" href="/static/favicon.svg" />\n'
-            '    <link rel="stylesheet" href="/static/gvio.css" />')
+    head = (
+        '<title>gvio viewer</title>\n    <link rel="icon" type="image/svg+xml" href="/static/favicon.svg" />\n'
+        '    <link rel="stylesheet" href="/static/gvio.css" />'
+    )
     html = html.replace("<title>Viser</title>", head, 1)
     return html.encode("utf-8")
 
@@ -59,11 +61,19 @@ def _page_html() -> bytes:
 class ViewerApp:
     """The running viewer: replay session, internal viser server, scene and the FastAPI app."""
 
-    def __init__(self, log_path: str | Path, config: GvioConfig | None = None, speed: float = 1.0,
-                 logs_dir: str | Path | None = None, max_upload_mb: float = DEFAULT_MAX_UPLOAD_MB,
-                 pipeline_factory=default_pipeline_factory, autoplay: bool = False, with_scene: bool = True,
-                 odom_source: str = "auto") -> None:
-        from app.viewer.scene import ViewerScene
+    def __init__(
+        self,
+        log_path: str | Path,
+        config: GvioConfig | None = None,
+        speed: float = 1.0,
+        logs_dir: str | Path | None = None,
+        max_upload_mb: float = DEFAULT_MAX_UPLOAD_MB,
+        pipeline_factory=default_pipeline_factory,
+        autoplay: bool = False,
+        with_scene: bool = True,
+        odom_source: str = "auto",
+    ) -> None:
+        from gvio.app.viewer.scene import ViewerScene
 
         self.config = config or GvioConfig()
         self.logs_dir = Path(logs_dir).resolve() if logs_dir else None
@@ -72,8 +82,9 @@ class ViewerApp:
         self.max_upload_bytes = int(max_upload_mb * 1024 * 1024)
         self.upload_dir = Path(tempfile.mkdtemp(prefix="gvio-uploads-"))
         self._upload_lock = threading.Lock()
-        self.session = ReplaySession(log_path, self.config, speed=speed, pipeline_factory=pipeline_factory,
-                                     odom_source=odom_source)
+        self.session = ReplaySession(
+            log_path, self.config, speed=speed, pipeline_factory=pipeline_factory, odom_source=odom_source
+        )
         self.viser_port = free_port()
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints its internal URL: not for users
             self.viser = viser.ViserServer(host="127.0.0.1", port=self.viser_port, label="gvio", verbose=False)
@@ -116,10 +127,12 @@ class ViewerApp:
         ``read_chunk(n) -> bytes`` reads the upload. Raises ``UploadError`` (with an HTTP status)
         for a file that is too large or not MCAP, ``LogError`` for an unreadable MCAP.
         """
-        from app.logio.reader import MCAP_MAGIC
+        from gvio.app.logio.reader import MCAP_MAGIC
 
         if declared_size is not None and declared_size > self.max_upload_bytes:
-            raise UploadError(413, f"upload {filename!r}: {declared_size} bytes exceeds the limit of {self.max_upload_bytes} bytes")
+            raise UploadError(
+                413, f"upload {filename!r}: {declared_size} bytes exceeds the limit of {self.max_upload_bytes} bytes"
+            )
         stem = re.sub(r"[^A-Za-z0-9._-]", "_", Path(filename or "upload").name).strip("._") or "upload"
         if not stem.lower().endswith(".mcap"):
             stem += ".mcap"
@@ -144,7 +157,9 @@ class ViewerApp:
                             break
                         total += len(chunk)
                         if total > self.max_upload_bytes:
-                            raise UploadError(413, f"upload {filename!r}: larger than the limit of {self.max_upload_bytes} bytes")
+                            raise UploadError(
+                                413, f"upload {filename!r}: larger than the limit of {self.max_upload_bytes} bytes"
+                            )
                         f.write(chunk)
             except BaseException:
                 dest.unlink(missing_ok=True)
@@ -173,13 +188,13 @@ class UploadError(UserError):
 
 def create_app(viewer: ViewerApp) -> FastAPI:
     """The FastAPI app: page at /, websocket proxy at /, API under /api, assets under /static."""
-    from app.viewer.api import build_router
-    from app.viewer.exports import ExportError
+    from gvio.app.viewer.api import build_router
+    from gvio.app.viewer.exports import ExportError
 
     app = FastAPI(
         title="gvio viewer API",
         description="Replay control, gating parameters, GNSS outages, trajectories and logs of the "
-                    "running gvio viewer. The 3D viewer at / acts on the same state.",
+        "running gvio viewer. The 3D viewer at / acts on the same state.",
         version="1",
     )
     app.state.viewer = viewer
@@ -206,12 +221,13 @@ def create_app(viewer: ViewerApp) -> FastAPI:
         if request.url.path == "/api/logs/upload":
             declared = request.headers.get("content-length")
             if declared and declared.isdigit() and int(declared) > viewer.max_upload_bytes + (1 << 16):
-                return JSONResponse({"detail": f"upload of {declared} bytes exceeds the limit of "
-                                               f"{viewer.max_upload_bytes} bytes"}, status_code=413)
+                return JSONResponse(
+                    {"detail": f"upload of {declared} bytes exceeds the limit of {viewer.max_upload_bytes} bytes"},
+                    status_code=413,
+                )
         return await call_next(request)
 
     app.include_router(build_router(viewer), prefix="/api")
-    STATIC_DIR.mkdir(exist_ok=True)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.get("/", include_in_schema=False)
@@ -242,8 +258,13 @@ async def proxy_websocket(ws: WebSocket, upstream_port: int) -> None:
         return
     try:
         upstream = await websockets.asyncio.client.connect(
-            f"ws://127.0.0.1:{upstream_port}", subprotocols=[proto], max_size=None, compression=None,
-            open_timeout=10, ping_interval=None)
+            f"ws://127.0.0.1:{upstream_port}",
+            subprotocols=[proto],
+            max_size=None,
+            compression=None,
+            open_timeout=10,
+            ping_interval=None,
+        )
     except (TimeoutError, OSError, websockets.exceptions.WebSocketException) as e:
         log.warning("viser upstream unavailable: %s", e)
         await ws.close(code=1011, reason="viewer backend unavailable")

@@ -8,6 +8,7 @@ concurrent slider changes cannot deadlock). Readers take copies (``snapshot``/``
 Times are integer nanoseconds of log time (``t_ns``); the API shows seconds since the start
 of the log (``t_s``).
 """
+
 from __future__ import annotations
 
 import logging
@@ -19,8 +20,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from estimator.config import GlobalFusionConfig
-from estimator.types import NS_PER_S, FusionMode, ModeChange
+from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.types import NS_PER_S, FusionMode, ModeChange
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +90,9 @@ class GatingParams(BaseModel):
             v = values[name]
             if not lo <= v <= hi:
                 values[name] = type(v)(min(max(v, lo), hi))
-                log.warning("config %s = %s is outside the viewer's range [%s, %s]: using %s", name, v, lo, hi, values[name])
+                log.warning(
+                    "config %s = %s is outside the viewer's range [%s, %s]: using %s", name, v, lo, hi, values[name]
+                )
         return cls(**values)
 
     def apply_to(self, cfg: GlobalFusionConfig) -> GlobalFusionConfig:

@@ -6,6 +6,7 @@ Yaw and translation come from a robust (Huber IRLS) weighted 4-DOF fit of the an
 {W} to the GNSS fixes in {G}, once the vehicle has moved far enough for yaw to be observable.
 The graph refines the result afterwards.
 """
+
 from __future__ import annotations
 
 import math
@@ -13,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator.global_fusion.geometry import rot_z
+from gvio.estimator.global_fusion.geometry import rot_z
 
 
 def tilt_from_gravity(f_body_mean: np.ndarray, R_odom_body: np.ndarray) -> np.ndarray:

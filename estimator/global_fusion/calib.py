@@ -22,6 +22,7 @@ Variables: ``Pose3`` (gtsam retraction: p <- p + R dp, R <- R Exp(dtheta)), the 
 1-vector (seconds) and the lever arm as a 3-vector (metres, body frame). Jacobians are
 analytic; ``tests/test_global_calib_factor.py`` checks them numerically.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -30,11 +31,15 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from estimator.global_fusion.geometry import cross3
+from gvio.estimator.global_fusion.geometry import cross3
 
 
 def antenna_position_enu(
-    T_enu_body: gtsam.Pose3, t_offset_s: float, p_body_gnss_m: np.ndarray, v_body_mps: np.ndarray, omega_body_radps: np.ndarray
+    T_enu_body: gtsam.Pose3,
+    t_offset_s: float,
+    p_body_gnss_m: np.ndarray,
+    v_body_mps: np.ndarray,
+    omega_body_radps: np.ndarray,
 ) -> np.ndarray:
     """Predicted antenna position (ENU, m) at the fix's true time (first-order in the offset)."""
     L = np.asarray(p_body_gnss_m, dtype=float)
@@ -182,7 +187,11 @@ def native_gnss_calib_factors(
 
 
 def _scaled_between_error(
-    R_m: gtsam.Rot3, d_m: np.ndarray, c_m: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values,
+    R_m: gtsam.Rot3,
+    d_m: np.ndarray,
+    c_m: np.ndarray,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
     H: list[np.ndarray] | None,
 ) -> np.ndarray:
     keys = this.keys()
@@ -251,9 +260,11 @@ class GnssCalibrationEstimate:
 
     def as_dict(self) -> dict:
         """JSON-friendly form (metrics.json, the viewer)."""
+
         def f(x):
             x = float(x)
             return x if np.isfinite(x) else None
+
         return {
             "t_s": self.t_ns * 1e-9,
             "estimating_time_offset": self.estimating_time_offset,

@@ -20,6 +20,7 @@ not observable: the offset is separable from the along-track lever arm only when
 changes (t_d * v and L_x move the antenna along the same body axis), the horizontal lever arm
 is observable only in turns, the vertical one not on level roads.
 """
+
 from __future__ import annotations
 
 import math
@@ -28,9 +29,9 @@ from collections import deque
 import gtsam
 import numpy as np
 
-from estimator.config import GnssCalibrationConfig
-from estimator.global_fusion.calib import GnssCalibrationEstimate, native_gnss_calib_factors, scaled_between_factor
-from estimator.global_fusion.graph import PoseGraph, gaussian, key_of
+from gvio.estimator.config import GnssCalibrationConfig
+from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate, native_gnss_calib_factors, scaled_between_factor
+from gvio.estimator.global_fusion.graph import PoseGraph, gaussian, key_of
 
 
 def offset_key(epoch: int) -> int:
@@ -93,20 +94,44 @@ class OnlineCalibration:
             # first epoch (or the chain was lost): the prior, or the current estimate and its std
             mean = c.time_offset_prior_s if prev < 0 else self.time_offset_s
             sig = c.time_offset_prior_sigma_s if prev < 0 else max(self.time_offset_sigma_s, 1e-4)
-            self._add_epoch_key(offset_key(self.epoch), t_s, np.array([self.time_offset_s]),
-                                np.array([self.time_offset_sigma_s]), offset_key(prev) if alive else None,
-                                t_s - prev_t, c.time_offset_random_walk_s_per_rts,
-                                np.array([mean]), gtsam.noiseModel.Isotropic.Sigma(1, sig))
+            self._add_epoch_key(
+                offset_key(self.epoch),
+                t_s,
+                np.array([self.time_offset_s]),
+                np.array([self.time_offset_sigma_s]),
+                offset_key(prev) if alive else None,
+                t_s - prev_t,
+                c.time_offset_random_walk_s_per_rts,
+                np.array([mean]),
+                gtsam.noiseModel.Isotropic.Sigma(1, sig),
+            )
         if self.est_lever:
             mean = self.lever_configured_m if prev < 0 else self.lever_arm_m
             sig = self._lever_prior_sigma() if prev < 0 else np.maximum(self.lever_arm_sigma_m, 1e-4)
-            self._add_epoch_key(lever_key(self.epoch), t_s, self.lever_arm_m, self.lever_arm_sigma_m,
-                                lever_key(prev) if alive else None, t_s - prev_t, c.lever_arm_random_walk_m_per_rts,
-                                mean, gtsam.noiseModel.Diagonal.Sigmas(sig))
+            self._add_epoch_key(
+                lever_key(self.epoch),
+                t_s,
+                self.lever_arm_m,
+                self.lever_arm_sigma_m,
+                lever_key(prev) if alive else None,
+                t_s - prev_t,
+                c.lever_arm_random_walk_m_per_rts,
+                mean,
+                gtsam.noiseModel.Diagonal.Sigmas(sig),
+            )
 
-    def _add_epoch_key(self, k: int, t_s: float, value: np.ndarray, sigma: np.ndarray, prev_k: int | None,
-                       dt_s: float, random_walk_per_rts: float, prior_mean: np.ndarray,
-                       prior_noise: gtsam.noiseModel.Base) -> None:
+    def _add_epoch_key(
+        self,
+        k: int,
+        t_s: float,
+        value: np.ndarray,
+        sigma: np.ndarray,
+        prev_k: int | None,
+        dt_s: float,
+        random_walk_per_rts: float,
+        prior_mean: np.ndarray,
+        prior_noise: gtsam.noiseModel.Base,
+    ) -> None:
         """A new epoch's vector key ``k`` (estimate ``value``, std ``sigma``), tied to the previous
         epoch's ``prev_k`` by a random walk over ``dt_s``, or, without one, under the prior."""
         g = self._graph
@@ -133,8 +158,18 @@ class OnlineCalibration:
     def _keys_alive(self) -> bool:
         return all(self._graph.has_vector(k) for k in self._current_keys())
 
-    def add_gnss(self, index: int, t_s: float, p_enu: np.ndarray, cov: np.ndarray, huber_k: float | None,
-                 T_node_body: np.ndarray, v_body_mps: np.ndarray, omega_body_radps: np.ndarray, offset_origin_s: float) -> None:
+    def add_gnss(
+        self,
+        index: int,
+        t_s: float,
+        p_enu: np.ndarray,
+        cov: np.ndarray,
+        huber_k: float | None,
+        T_node_body: np.ndarray,
+        v_body_mps: np.ndarray,
+        omega_body_radps: np.ndarray,
+        offset_origin_s: float,
+    ) -> None:
         """Add the fix on keyframe ``index`` with C++ factors only (``calib.native_gnss_calib_factors``):
         a per-fix effective-lever-arm Point3 (stamped ``t_s``, marginalised with its keyframe),
         ``GPSFactorArmCalib`` with the fix covariance and Huber kernel, and the linear equality to
@@ -145,12 +180,19 @@ class OnlineCalibration:
         self._aux += 1
         e_key = gtsam.symbol("e", self._aux)
         factors, e0 = native_gnss_calib_factors(
-            key_of(index), e_key, p_enu, model, v_body_mps, omega_body_radps,
+            key_of(index),
+            e_key,
+            p_enu,
+            model,
+            v_body_mps,
+            omega_body_radps,
             self.lever_arm_m if self.est_lever else self.lever_configured_m,
             offset_key=offset_key(self.epoch) if self.est_offset else None,
             lever_key=lever_key(self.epoch) if self.est_lever else None,
-            offset_origin_s=offset_origin_s if self.est_offset else 0.0, T_node_body=T_node_body,
-            equality_sigma_m=self.config.effective_lever_sigma_m)
+            offset_origin_s=offset_origin_s if self.est_offset else 0.0,
+            T_node_body=T_node_body,
+            equality_sigma_m=self.config.effective_lever_sigma_m,
+        )
         self._graph.add_aux_point(e_key, t_s, e0)
         for f in factors:
             self._graph.add_factor(f)
@@ -178,10 +220,17 @@ class OnlineCalibration:
                 self._scale_piece = piece
                 self.odom_scale_error, self.odom_scale_sigma = 0.0, c.odom_scale_prior_sigma
             # the next epoch of the same piece: the random walk; else the prior
-            self._add_epoch_key(k, t_s, np.array([self.odom_scale_error]), np.array([self.odom_scale_sigma]),
-                                prev if alive and not new_piece else None, t_s - prev_t,
-                                c.odom_scale_random_walk_per_rts, np.array([self.odom_scale_error]),
-                                gtsam.noiseModel.Isotropic.Sigma(1, max(self.odom_scale_sigma, 1e-4)))
+            self._add_epoch_key(
+                k,
+                t_s,
+                np.array([self.odom_scale_error]),
+                np.array([self.odom_scale_sigma]),
+                prev if alive and not new_piece else None,
+                t_s - prev_t,
+                c.odom_scale_random_walk_per_rts,
+                np.array([self.odom_scale_error]),
+                gtsam.noiseModel.Isotropic.Sigma(1, max(self.odom_scale_sigma, 1e-4)),
+            )
         else:
             g.touch_vector(k, t_s)
         g.add_factor(scaled_between_factor(key_of(i), key_of(j), k, T_i_j, gaussian(cov)))
@@ -229,8 +278,8 @@ class OnlineCalibration:
                     g.vec_sigmas[keys[0]] = sd[:1]
                     i = 1
                 if self.est_lever and i < len(keys) and keys[i] == lever_key(self.epoch):
-                    self.lever_arm_sigma_m = sd[i:i + 3].copy()
-                    g.vec_sigmas[keys[i]] = sd[i:i + 3]
+                    self.lever_arm_sigma_m = sd[i : i + 3].copy()
+                    g.vec_sigmas[keys[i]] = sd[i : i + 3]
                     if i == 1:
                         self._corr = P[0, 1:4] / (sd[0] * sd[1:4])
                 if keys[-1] == k_s:
@@ -258,14 +307,19 @@ class OnlineCalibration:
         separable = True
         if self.est_offset and self.est_lever:
             separable = corr_x < c.separability_max_corr and dv >= c.min_speed_change_mps
-        off_ok = (not self.est_offset) or (self._have_marginal and self.time_offset_sigma_s < c.trusted_time_offset_sigma_s
-                                           and separable)
-        lev_ok = (not self.est_lever) or (self._have_marginal and float(np.max(self.lever_arm_sigma_m[:2])) < c.trusted_lever_arm_sigma_m)
+        off_ok = (not self.est_offset) or (
+            self._have_marginal and self.time_offset_sigma_s < c.trusted_time_offset_sigma_s and separable
+        )
+        lev_ok = (not self.est_lever) or (
+            self._have_marginal and float(np.max(self.lever_arm_sigma_m[:2])) < c.trusted_lever_arm_sigma_m
+        )
         if self.est_offset and not off_ok:
             why = f"std {self.time_offset_sigma_s * 1e3:.0f} ms"
             if dv < c.min_speed_change_mps:
-                why += (f"; speed changed by only {dv:.1f} m/s in {c.excitation_window_s:.0f} s: t_d*v and the "
-                        "along-track lever arm are not separable")
+                why += (
+                    f"; speed changed by only {dv:.1f} m/s in {c.excitation_window_s:.0f} s: t_d*v and the "
+                    "along-track lever arm are not separable"
+                )
             elif corr_x >= c.separability_max_corr:
                 why += f"; not separable from the along-track lever arm (corr {corr_x:.2f})"
             notes.append(f"time offset not yet trustworthy ({why})")
@@ -274,10 +328,26 @@ class OnlineCalibration:
             if dh < c.min_heading_change_deg:
                 why += f"; heading changed by only {dh:.0f} deg: needs turns"
             notes.append(f"lever arm not yet trustworthy ({why})")
-        if self.est_lever and self._have_marginal and self.lever_arm_sigma_m[2] > 0.8 * c.lever_arm_vertical_prior_sigma_m:
+        if (
+            self.est_lever
+            and self._have_marginal
+            and self.lever_arm_sigma_m[2] > 0.8 * c.lever_arm_vertical_prior_sigma_m
+        ):
             notes.append("vertical lever arm unobservable on level roads (kept at its prior)")
         return GnssCalibrationEstimate(
-            t_ns, self.time_offset_s, self.time_offset_sigma_s,
-            self.lever_arm_m.copy(), self.lever_arm_sigma_m.copy(), self._corr.copy(), self.est_offset, self.est_lever,
-            bool(off_ok), bool(lev_ok), bool(separable), "; ".join(notes),
-            1.0 + self.odom_scale_error, self.odom_scale_sigma, self.est_scale)
+            t_ns,
+            self.time_offset_s,
+            self.time_offset_sigma_s,
+            self.lever_arm_m.copy(),
+            self.lever_arm_sigma_m.copy(),
+            self._corr.copy(),
+            self.est_offset,
+            self.est_lever,
+            bool(off_ok),
+            bool(lev_ok),
+            bool(separable),
+            "; ".join(notes),
+            1.0 + self.odom_scale_error,
+            self.odom_scale_sigma,
+            self.est_scale,
+        )

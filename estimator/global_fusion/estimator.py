@@ -16,6 +16,7 @@ changes. Internally (see docs/global-estimator.md):
   pulled into place by the GNSS factors;
 * gating (``gating``), failure detection (``failure``) and modes (``modes``).
 """
+
 from __future__ import annotations
 
 import bisect
@@ -29,27 +30,27 @@ import gtsam
 import numpy as np
 import pymap3d
 
-from estimator.config import GlobalFusionConfig
-from estimator.global_fusion.alignment import fit_alignment, tilt_from_gravity
-from estimator.global_fusion.calib import GnssCalibrationEstimate
-from estimator.global_fusion.calibration import OnlineCalibration
-from estimator.global_fusion.failure import FailureDetector, OdomEvent
-from estimator.global_fusion.gating import GnssGate, chi2_threshold, mahalanobis_sq, sanitize_covariance
-from estimator.global_fusion.geometry import (
+from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.global_fusion.alignment import fit_alignment, tilt_from_gravity
+from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
+from gvio.estimator.global_fusion.calibration import OnlineCalibration
+from gvio.estimator.global_fusion.failure import FailureDetector, OdomEvent
+from gvio.estimator.global_fusion.gating import GnssGate, chi2_threshold, mahalanobis_sq, sanitize_covariance
+from gvio.estimator.global_fusion.geometry import (
     antenna_jacobian,
     cross3,
     interpolate_T,
     inv_T,
     is_pd,
     level_with_yaw,
-    yaw_of,
     relative_T,
-    rotation_angle_rad,
     ros_to_tangent_cov,
+    rotation_angle_rad,
+    yaw_of,
 )
-from estimator.global_fusion.graph import PoseGraph
-from estimator.global_fusion.modes import ModeManager, PhiTracker, PsiTracker
-from estimator.types import (
+from gvio.estimator.global_fusion.graph import PoseGraph
+from gvio.estimator.global_fusion.modes import ModeManager, PhiTracker, PsiTracker
+from gvio.estimator.types import (
     Calibration,
     FusionMode,
     GlobalPose,
@@ -174,16 +175,23 @@ class GlobalEstimator:
         self._phi = PhiTracker(config.failure.recovery_s)
         self._psi = PsiTracker(config.gnss_timeout_s, config.psi_recover_fixes)
         self._modes = ModeManager()
-        self._graph = PoseGraph(config.smoother_lag_s, config.relinearize_threshold, keep_all=self._fusion == "batch",
-                                relinearize_skip=config.relinearize_skip, factorization=config.factorization)
+        self._graph = PoseGraph(
+            config.smoother_lag_s,
+            config.relinearize_threshold,
+            keep_all=self._fusion == "batch",
+            relinearize_skip=config.relinearize_skip,
+            factorization=config.factorization,
+        )
         cc = config.calibration
         # online GNSS time offset / lever arm (issue 6): in the adaptive and batch estimators; the
         # 'always' baseline stays VINS-Fusion-like. Both flags off: the code path of issue 3.
         self._rates_cache: tuple | None = None
-        self._calib = (OnlineCalibration(cc, self._lever, self._graph)
-                       if (cc.estimate_time_offset or cc.estimate_lever_arm or cc.estimate_odom_scale)
-                       and self._fusion in ("adaptive", "batch")
-                       else None)
+        self._calib = (
+            OnlineCalibration(cc, self._lever, self._graph)
+            if (cc.estimate_time_offset or cc.estimate_lever_arm or cc.estimate_odom_scale)
+            and self._fusion in ("adaptive", "batch")
+            else None
+        )
         self._scale_in_graph = self._calib is not None and self._calib.est_scale
         self.enu_origin_lla: tuple[float, float, float] | None = None
         self.skipped: Counter[str] = Counter()
@@ -204,7 +212,9 @@ class GlobalEstimator:
         self._last_odom_out_ns: int | None = None  # stamp of the last output made with an odometry sample
         self._last_cov: np.ndarray | None = None
         self._kf_since_cov = 0
-        self._gnss_track: deque[tuple[int, np.ndarray, float, np.ndarray]] = deque(maxlen=64)  # accepted (t, p_ant, sigma, cov)
+        self._gnss_track: deque[tuple[int, np.ndarray, float, np.ndarray]] = deque(
+            maxlen=64
+        )  # accepted (t, p_ant, sigma, cov)
         self._last_good: tuple[int, np.ndarray, np.ndarray] | None = None  # last fused (t, T_enu_body, v_enu)
         self._imu_f_sum = np.zeros(3)
         self._imu_n = 0
@@ -512,9 +522,11 @@ class GlobalEstimator:
         last = self._kfs[p.kfs[-1]]
         rel = relative_T(last.T_odom_body, o.T_odom_body)
         c = self.config
-        if (seconds(o.t_ns - last.t_ns) >= c.keyframe_interval_s
-                or np.linalg.norm(rel[:3, 3]) >= c.keyframe_distance_m
-                or math.degrees(rotation_angle_rad(rel[:3, :3])) >= c.keyframe_rotation_deg):
+        if (
+            seconds(o.t_ns - last.t_ns) >= c.keyframe_interval_s
+            or np.linalg.norm(rel[:3, 3]) >= c.keyframe_distance_m
+            or math.degrees(rotation_angle_rad(rel[:3, :3])) >= c.keyframe_rotation_deg
+        ):
             self._add_keyframe(p, o)
         elif not self._aligned:
             self._try_align(o.t_ns)
@@ -694,16 +706,23 @@ class GlobalEstimator:
         if fit is None:
             return
         self._aligned = True
-        self._mode_reason = (f"aligned to ENU from {int(fit.inliers.sum())}/{len(pairs)} fixes over "
-                             f"{extent:.0f} m (yaw sigma {math.degrees(fit.yaw_sigma_rad):.2f} deg)")
+        self._mode_reason = (
+            f"aligned to ENU from {int(fit.inliers.sum())}/{len(pairs)} fixes over "
+            f"{extent:.0f} m (yaw sigma {math.degrees(fit.yaw_sigma_rad):.2f} deg)"
+        )
         self._R_level_odom = R_lv
         A = fit.T_enu_odom
         p.T_enu_odom = A
         p.in_graph = True
-        log.info("aligned at %.3f s: %d/%d inliers, yaw sigma %.3f rad", seconds(t_ns), int(fit.inliers.sum()),
-                 len(pairs), fit.yaw_sigma_rad)
+        log.info(
+            "aligned at %.3f s: %d/%d inliers, yaw sigma %.3f rad",
+            seconds(t_ns),
+            int(fit.inliers.sum()),
+            len(pairs),
+            fit.yaw_sigma_rad,
+        )
         t_min = t_ns - int(0.9 * c.smoother_lag_s * 1e9)
-        first_graph = None
+        first_graph = prev = None
         for k in p.kfs:
             kf = self._kfs[k]
             if kf.t_ns < t_min:
@@ -719,11 +738,18 @@ class GlobalEstimator:
                 self._add_between(prev, k)
             prev = k
         p.kfs = [k for k in p.kfs if self._kfs[k].fixed_T_enu is None]
-        for (di, p_odom_ant, p_enu, sig, cov_fix), ok in zip(pairs, fit.inliers):
+        for (di, _p_odom_ant, p_enu, _sig, cov_fix), ok in zip(pairs, fit.inliers):
             d = self.decisions[di]
             if not ok:
-                self.decisions[di] = GnssDecision(d.t_ns, d.p_enu_m, d.sigma_rms_m, d.chi2_stat, d.chi2_threshold,
-                                                  False, "outlier of the initial alignment")
+                self.decisions[di] = GnssDecision(
+                    d.t_ns,
+                    d.p_enu_m,
+                    d.sigma_rms_m,
+                    d.chi2_stat,
+                    d.chi2_threshold,
+                    False,
+                    "outlier of the initial alignment",
+                )
                 continue
             if self._fusion != "odom-only":
                 self._attach(d.t_ns, p_enu, cov_fix)
@@ -768,8 +794,10 @@ class GlobalEstimator:
         sy = max(fit.yaw_sigma_rad * 3.0, 0.05)
         st = c.reanchor_sigma_tilt_rad
         cov = np.diag([st * st, st * st, sy * sy, 3.0**2, 3.0**2, 3.0**2])
-        self._mode_reason = (f"new segment aligned to ENU from {int(fit.inliers.sum())}/{len(pairs)} fixes over "
-                             f"{extent:.0f} m (yaw sigma {math.degrees(fit.yaw_sigma_rad):.2f} deg)")
+        self._mode_reason = (
+            f"new segment aligned to ENU from {int(fit.inliers.sum())}/{len(pairs)} fixes over "
+            f"{extent:.0f} m (yaw sigma {math.degrees(fit.yaw_sigma_rad):.2f} deg)"
+        )
         self._anchor_piece(p, o, given=(T0, cov))
 
     # ================================================================== GNSS internals
@@ -817,7 +845,12 @@ class GlobalEstimator:
             if not ok and self._fusion not in ("always", "gnss-only"):
                 self._reject_run.append((t, p_enu - p_pred, p_enu, cov))
                 self._accepted_run = 0
-                if self.config.gating.hindsight_regate and self._phi.phi and self._piece is not None and self._piece.in_graph:
+                if (
+                    self.config.gating.hindsight_regate
+                    and self._phi.phi
+                    and self._piece is not None
+                    and self._piece.in_graph
+                ):
                     self._hindsight.append((len(self.decisions), t, p_enu, cov, self._piece.id))
                     lag_ns = int(self.config.smoother_lag_s * 1e9)  # older ones cannot be fused any more
                     while self._hindsight and t - self._hindsight[0][1] > lag_ns:
@@ -836,7 +869,11 @@ class GlobalEstimator:
         reason = "accepted"
         piece = self._piece
         if not self._aligned and self._fusion != "gnss-only":
-            T_local = piece.local_pose_at(t, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s) if piece else None
+            T_local = (
+                piece.local_pose_at(t, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s)
+                if piece
+                else None
+            )
             if T_local is None:
                 return reject("no odometry near the fix time (initialising)", p_enu, chk.sigma_rms_m)
             p_odom_ant = T_local[:3, :3] @ self._lever + T_local[:3, 3]
@@ -854,8 +891,9 @@ class GlobalEstimator:
                 self._regate_in_hindsight()
             if self.config.estimate_odom_scale and self._fusion != "always" and not self._scale_in_graph:
                 t_true = t - int(round(self._td_s() * 1e9)) if self._calib is not None else t
-                T_loc = piece.local_pose_at(t_true, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s,
-                                            raw=True)
+                T_loc = piece.local_pose_at(
+                    t_true, self.config.gating.max_fix_to_odom_gap_s, self.config.max_extrapolation_s, raw=True
+                )
                 if T_loc is not None:
                     L = self._lever_now()
                     piece.scale_pairs.append((t, T_loc[:3, :3] @ L + T_loc[:3, 3], p_enu, chk.sigma_rms_m))
@@ -879,7 +917,7 @@ class GlobalEstimator:
             return False
         recent = np.array([r[1] for r in run if seconds(run[-1][0] - r[0]) <= 3.0])
         spread = float(np.sqrt(np.mean(np.sum((recent - recent.mean(axis=0)) ** 2, axis=1))))
-        sigma = float(np.sqrt(np.mean([np.trace(r[3]) for r in run[-len(recent):]])))
+        sigma = float(np.sqrt(np.mean([np.trace(r[3]) for r in run[-len(recent) :]])))
         return spread <= 2.0 * sigma
 
     def _reanchor_from_gnss(self, t_ns: int) -> None:
@@ -906,8 +944,10 @@ class GlobalEstimator:
         self._flush_and_solve(self._last_odom.t_ns)
         self._reject_run.clear()
         self.reanchors += 1
-        self._mode_reason = (f"GNSS disagreed consistently for {self.config.reanchor_after_s:.0f} s: re-anchored "
-                             f"by {np.linalg.norm(offset):.1f} m")
+        self._mode_reason = (
+            f"GNSS disagreed consistently for {self.config.reanchor_after_s:.0f} s: re-anchored "
+            f"by {np.linalg.norm(offset):.1f} m"
+        )
         log.info("re-anchored piece %d to GNSS at %.3f s (offset %.1f m)", p.id, seconds(t_ns), np.linalg.norm(offset))
 
     def _fix_keyframe(self, t_ns: int) -> tuple[int, np.ndarray, np.ndarray, int, float] | None:
@@ -964,14 +1004,16 @@ class GlobalEstimator:
         thr = [chi2_threshold(gate.chi2_confidence, 3 * n) for n in range(1, p + 1)]  # by run length
         for j, item in enumerate(items):
             # every run of up to p consecutive refused fixes that contains j (shorter at the ends)
-            wins = [stats[a: a + p] for a in range(max(0, j - p + 1), j + 1)]
+            wins = [stats[a : a + p] for a in range(max(0, j - p + 1), j + 1)]
             if stats[j] > thr[0] or not any(sum(w) <= thr[len(w) - 1] for w in wins):
                 keep.append(item)
                 continue
             if not self._attach(item[1], item[2], item[3], note_motion=False):
                 continue
             d = self.decisions[item[0]]
-            self.decisions[item[0]] = dataclasses.replace(d, accepted=True, reason=f"accepted in hindsight ({d.reason})")
+            self.decisions[item[0]] = dataclasses.replace(
+                d, accepted=True, reason=f"accepted in hindsight ({d.reason})"
+            )
             self.hindsight_accepted += 1
         self._hindsight = keep
 
@@ -1023,7 +1065,9 @@ class GlobalEstimator:
             return p_ant, np.eye(3) * s * s, None
         return None
 
-    def _predict_antenna_calibrated(self, p: _Piece, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+    def _predict_antenna_calibrated(
+        self, p: _Piece, t_ns: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
         """Antenna at the fix's true time (stamp - t_d) with the estimated lever arm; the covariance
         includes the uncertainty of both (so an unconverged offset does not reject fixes at speed)."""
         c = self.config
@@ -1039,11 +1083,11 @@ class GlobalEstimator:
         P = np.eye(3) * 25.0 if P is None else P
         R = T[:3, :3]
         if cal.est_lever:
-            P = P + R @ np.diag(cal.lever_arm_sigma_m ** 2) @ R.T
+            P = P + R @ np.diag(cal.lever_arm_sigma_m**2) @ R.T
         if cal.est_offset:
             v_b, w_b = self._body_rates(p, t_true, T_local)
             j = R @ (v_b + cross3(w_b, L))
-            P = P + np.outer(j, j) * cal.time_offset_sigma_s ** 2
+            P = P + np.outer(j, j) * cal.time_offset_sigma_s**2
         return p_ant, P, T_local
 
     def _gnss_velocity(self) -> np.ndarray | None:

@@ -5,17 +5,16 @@ reset (new ``segment_id``), or a jump between consecutive poses above the config
 thresholds (translation, vertical, rotation, implied speed; VINS-Mono's live values are the
 defaults). A jump or reset starts a new *piece*: no relative factor may span it.
 """
+
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 from enum import Enum
 
-import numpy as np
-
-from estimator.config import FailureDetectionConfig
-from estimator.global_fusion.geometry import rotation_angle_rad
-from estimator.types import OdometrySample, seconds
+from gvio.estimator.config import FailureDetectionConfig
+from gvio.estimator.global_fusion.geometry import rotation_angle_rad
+from gvio.estimator.types import OdometrySample, seconds
 
 
 class OdomEvent(str, Enum):

@@ -22,6 +22,7 @@ that reached the test (accepted or rejected by it), as in the paper: a persisten
 (multipath) is then detected with far more power than fix by fix, at the price of rejecting up
 to ``p-1`` clean fixes after an isolated outlier.
 """
+
 from __future__ import annotations
 
 import math
@@ -32,9 +33,8 @@ from functools import lru_cache
 import numpy as np
 from scipy.stats import chi2
 
-from estimator.config import GnssGatingConfig
-from estimator.types import CovarianceType, GnssFix
-
+from gvio.estimator.config import GnssGatingConfig
+from gvio.estimator.types import CovarianceType, GnssFix
 
 _COV_TYPES = frozenset(int(c) for c in CovarianceType)
 
@@ -117,7 +117,7 @@ class GnssGate:
     def window_test(self, stat_current: float) -> tuple[float, float, bool]:
         """Eq. 23 over the current fix and the previous p-1 tested ones: (E, threshold, passed)."""
         p = self.config.chi2_window
-        prev = list(self._stats)[-(p - 1):] if p > 1 else []
+        prev = list(self._stats)[-(p - 1) :] if p > 1 else []
         E = stat_current + float(sum(prev))
         dof = 3 * (len(prev) + 1)
         thr = chi2_threshold(self.config.chi2_confidence, dof)

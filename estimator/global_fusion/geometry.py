@@ -1,4 +1,5 @@
 """Small SE(3) helpers on 4x4 numpy matrices (gtsam for the Lie-group maps)."""
+
 from __future__ import annotations
 
 import math

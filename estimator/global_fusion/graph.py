@@ -7,6 +7,7 @@ the first keyframe of a piece. Keyframes older than ``lag_s`` are marginalised, 
 costs the same after an hour as after a minute; their last estimate is kept for the smoothed
 trajectory.
 """
+
 from __future__ import annotations
 
 import logging
@@ -15,7 +16,7 @@ import time
 import gtsam
 import numpy as np
 
-from estimator.global_fusion.geometry import pose3
+from gvio.estimator.global_fusion.geometry import pose3
 
 log = logging.getLogger(__name__)
 
@@ -42,8 +43,14 @@ class PoseGraph:
 
     READ_AHEAD_S = 3.0
 
-    def __init__(self, lag_s: float, relinearize_threshold: float, keep_all: bool = False,
-                 relinearize_skip: int = 1, factorization: str = "CHOLESKY") -> None:
+    def __init__(
+        self,
+        lag_s: float,
+        relinearize_threshold: float,
+        keep_all: bool = False,
+        relinearize_skip: int = 1,
+        factorization: str = "CHOLESKY",
+    ) -> None:
         self._factorization = factorization
         self.lag_s = lag_s
         self._relin = relinearize_threshold
@@ -162,13 +169,21 @@ class PoseGraph:
         except (RuntimeError, IndexError, ValueError):
             return None
 
-    def add_gnss(self, index: int, p_enu_antenna: np.ndarray, lever_body_m: np.ndarray, cov_enu_m2: np.ndarray,
-                 huber_k: float | None) -> None:
+    def add_gnss(
+        self,
+        index: int,
+        p_enu_antenna: np.ndarray,
+        lever_body_m: np.ndarray,
+        cov_enu_m2: np.ndarray,
+        huber_k: float | None,
+    ) -> None:
         """GNSS antenna position at node ``index`` with lever arm (in that node's body frame)."""
         model = gaussian(cov_enu_m2)
         if huber_k is not None:
             model = huber(huber_k, model)
-        self._add(gtsam.GPSFactorArm(key_of(index), np.asarray(p_enu_antenna, float), np.asarray(lever_body_m, float), model))
+        self._add(
+            gtsam.GPSFactorArm(key_of(index), np.asarray(p_enu_antenna, float), np.asarray(lever_body_m, float), model)
+        )
 
     # ------------------------------------------------------------------ solving
     def update(self, t_now_s: float) -> float:
@@ -228,8 +243,11 @@ class PoseGraph:
         T = self.estimates[newest]
         self._t_s = {newest: self._t_s[newest]}
         f = gtsam.NonlinearFactorGraph()
-        f.add(gtsam.PriorFactorPose3(key_of(newest), pose3(T), gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([0.05, 0.05, 0.2, 3.0, 3.0, 3.0]))))
+        f.add(
+            gtsam.PriorFactorPose3(
+                key_of(newest), pose3(T), gtsam.noiseModel.Diagonal.Sigmas(np.array([0.05, 0.05, 0.2, 3.0, 3.0, 3.0]))
+            )
+        )
         v = gtsam.Values()
         v.insert(key_of(newest), pose3(T))
         st = gtsam.FixedLagSmootherKeyTimestampMap()

@@ -17,9 +17,10 @@ GNSS_ONLY     0      0      coasting on the last GNSS velocity (degraded)
 
 INITIALIZING is left once and never re-entered.
 """
+
 from __future__ import annotations
 
-from estimator.types import FusionMode, ModeChange, seconds
+from gvio.estimator.types import FusionMode, ModeChange, seconds
 
 
 def mode_for(aligned: bool, phi: int, psi: int) -> FusionMode:

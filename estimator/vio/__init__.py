@@ -6,8 +6,8 @@ sliding window, :class:`VioEstimator`) builds on them in :mod:`.sfm`, :mod:`.ali
 :mod:`.window` and :mod:`.vio`.
 """
 
-from estimator.vio.frontend import FeatureTracker, TrackedFrame, undistort_points
-from estimator.vio.preintegration import (
+from gvio.estimator.vio.frontend import FeatureTracker, TrackedFrame, undistort_points
+from gvio.estimator.vio.preintegration import (
     ImuBuffer,
     ImuGap,
     PreintegratedImu,
@@ -16,7 +16,7 @@ from estimator.vio.preintegration import (
     make_preintegration_params,
     preintegrate,
 )
-from estimator.vio.static_init import EARTH_RATE_RADPS, StaticInitializer, StaticInitResult, estimate_static
+from gvio.estimator.vio.static_init import EARTH_RATE_RADPS, StaticInitializer, StaticInitResult, estimate_static
 
 _BACKEND = {"VioEstimator", "VioOutput", "InitReport"}
 
@@ -25,10 +25,10 @@ def __getattr__(name: str):
     """The back-end (``estimator.vio.vio``) is imported lazily, on first use, so that the
     front-end modules import on their own."""
     if name in _BACKEND:
-        from estimator.vio import vio as _vio
+        from gvio.estimator.vio import vio as _vio
 
         return getattr(_vio, name)
-    raise AttributeError(f"module 'estimator.vio' has no attribute {name!r}")
+    raise AttributeError(f"module 'gvio.estimator.vio' has no attribute {name!r}")
 
 
 __all__ = [

@@ -29,6 +29,7 @@ Steps, each solved in closed form:
 4. **Rotation into {W}**: ``R_w_c0`` turns ``g^c0`` onto ``-z``; the yaw is chosen so that the
    first keyframe's body has zero yaw, the origin is the first keyframe's body.
 """
+
 from __future__ import annotations
 
 import logging
@@ -39,7 +40,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from estimator.vio.preintegration import PreintegratedImu, make_bias
+from gvio.estimator.vio.preintegration import PreintegratedImu, make_bias
 
 log = logging.getLogger(__name__)
 
@@ -330,8 +331,12 @@ def align_visual_inertial(
     jac = [_accel_jacobians(p, ba0, bg, q) for p, q in zip(preints, base)] if estimate_accel_bias else None
 
     # 2. Linear alignment with a free 3-D gravity.
-    wk = dict(w_pos=1.0 / position_sigma_m, w_vel=1.0 / velocity_sigma_mps, g_prior=gravity_prior_c0_mps2,
-              w_g=0.0 if gravity_prior_c0_mps2 is None else 1.0 / gravity_prior_sigma_mps2)
+    wk = {
+        "w_pos": 1.0 / position_sigma_m,
+        "w_vel": 1.0 / velocity_sigma_mps,
+        "g_prior": gravity_prior_c0_mps2,
+        "w_g": 0.0 if gravity_prior_c0_mps2 is None else 1.0 / gravity_prior_sigma_mps2,
+    }
     x, _, ig, is_, ib = _solve(R_b, pbar, base, p_bc, None, None, jac, accel_bias_prior_weight, dP, dV, **wk)
     g = x[ig : ig + 3]
     s = float(x[is_])
@@ -360,7 +365,9 @@ def align_visual_inertial(
         result.time_ms = (time.perf_counter() - t0) * 1e3
         return result
     if not scale_sigma_rel <= max_scale_sigma_rel:
-        result.reason = f"scale not observable enough (sigma {100 * scale_sigma_rel:.1f} % > {100 * max_scale_sigma_rel:.1f} %)"
+        result.reason = (
+            f"scale not observable enough (sigma {100 * scale_sigma_rel:.1f} % > {100 * max_scale_sigma_rel:.1f} %)"
+        )
         result.scale_sigma_rel = scale_sigma_rel
         result.time_ms = (time.perf_counter() - t0) * 1e3
         return result

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from estimator.config import VioConfig
-from estimator.types import CameraFrame, CameraIntrinsics
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import CameraFrame, CameraIntrinsics
 
 log = logging.getLogger(__name__)
 
@@ -120,14 +120,10 @@ def undistort_points(intrinsics: CameraIntrinsics, uv_px: np.ndarray) -> np.ndar
         d[: min(4, dist.size)] = dist[:4]
         out = cv2.fisheye.undistortPoints(uv.reshape(-1, 1, 2), intrinsics.K, d)
         return out.reshape(-1, 2).astype(np.float64)
-    raise ValueError(
-        f"unsupported camera distortion model {model!r} (plumb_bob, rational_polynomial, equidistant)"
-    )
+    raise ValueError(f"unsupported camera distortion model {model!r} (plumb_bob, rational_polynomial, equidistant)")
 
 
-def check_image(
-    image: object, intrinsics: CameraIntrinsics, config: VioConfig
-) -> tuple[np.ndarray | None, str]:
+def check_image(image: object, intrinsics: CameraIntrinsics, config: VioConfig) -> tuple[np.ndarray | None, str]:
     """Validate and convert an image to 2-D uint8; returns (image or None, status)."""
     if not isinstance(image, np.ndarray):
         return None, "bad_image"
@@ -227,9 +223,7 @@ class FeatureTracker:
         small, small_mask = img, mask
         while small.shape[1] > c.detect_max_width_px and min(small.shape) >= 2 * c.min_image_size_px:
             small = cv2.pyrDown(small)
-            small_mask = cv2.resize(
-                small_mask, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST
-            )
+            small_mask = cv2.resize(small_mask, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
             scale *= 2
         corners = cv2.goodFeaturesToTrack(
             small, want, c.feature_quality_level, c.min_feature_distance_px / scale, mask=small_mask

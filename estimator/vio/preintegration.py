@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from estimator.config import VioConfig
-from estimator.types import NS_PER_S, ImuNoise, ImuSample
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import NS_PER_S, ImuNoise, ImuSample
 
 log = logging.getLogger(__name__)
 
@@ -56,8 +56,10 @@ def bias_random_walks(imu_noise: ImuNoise, config: VioConfig | None = None) -> t
     ``preint_*_random_walk_floor_*`` (what the preintegration, the window's restart priors and
     stage 1's grown gyro-bias sigma all use)."""
     cfg = config or VioConfig()
-    return (max(float(imu_noise.accel_random_walk_mps3_rthz), cfg.preint_accel_random_walk_floor_mps3_rthz),
-            max(float(imu_noise.gyro_random_walk_radps2_rthz), cfg.preint_gyro_random_walk_floor_radps2_rthz))
+    return (
+        max(float(imu_noise.accel_random_walk_mps3_rthz), cfg.preint_accel_random_walk_floor_mps3_rthz),
+        max(float(imu_noise.gyro_random_walk_radps2_rthz), cfg.preint_gyro_random_walk_floor_radps2_rthz),
+    )
 
 
 def make_preintegration_params(
@@ -379,6 +381,4 @@ class ImuBuffer:
         max_gap_s: float = 0.05,
     ) -> PreintegratedImu:
         """:func:`preintegrate` over the buffered samples."""
-        return preintegrate(
-            self.samples_between(t_start_ns, t_end_ns), t_start_ns, t_end_ns, params, bias, max_gap_s
-        )
+        return preintegrate(self.samples_between(t_start_ns, t_end_ns), t_start_ns, t_end_ns, params, bias, max_gap_s)

@@ -17,6 +17,7 @@ VINS-Mono's ``GlobalSFM`` order, on OpenCV and gtsam:
 Poses are returned in the frame of the first keyframe ``c0``: ``R_c0_cam[k]`` and the camera
 centres ``p_c0_cam[k]`` (scale arbitrary).
 """
+
 from __future__ import annotations
 
 import logging
@@ -79,9 +80,7 @@ def relative_pose(
     return R, t.reshape(3), mask2.reshape(-1) > 0
 
 
-def triangulate_multiview(
-    T_cam_c0: Sequence[np.ndarray], xy: Sequence[np.ndarray]
-) -> np.ndarray:
+def triangulate_multiview(T_cam_c0: Sequence[np.ndarray], xy: Sequence[np.ndarray]) -> np.ndarray:
     """Linear (DLT) triangulation of one point from >= 2 views.
 
     ``T_cam_c0[k]`` are 3x4 (or 4x4) projection matrices in normalised coordinates, ``xy[k]``
@@ -140,7 +139,10 @@ def reconstruct(
     """
     t_start = time.perf_counter()
     n = len(frames)
-    fail = lambda why: SfmResult(False, why, time_ms=(time.perf_counter() - t_start) * 1e3)
+
+    def fail(why: str) -> SfmResult:
+        return SfmResult(False, why, time_ms=(time.perf_counter() - t_start) * 1e3)
+
     if n < 3:
         return fail(f"need >= 3 keyframes, got {n}")
     obs = [f.as_dict() for f in frames]
@@ -231,8 +233,17 @@ def reconstruct(
         rvec0, _ = cv2.Rodrigues(R0)
         tvec0 = (-R0 @ p_w[guess]).reshape(3, 1)
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            X, m, np.eye(3), None, rvec0.copy(), tvec0.copy(), useExtrinsicGuess=True,
-            iterationsCount=100, reprojectionError=3 * thr, confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE,
+            X,
+            m,
+            np.eye(3),
+            None,
+            rvec0.copy(),
+            tvec0.copy(),
+            useExtrinsicGuess=True,
+            iterationsCount=100,
+            reprojectionError=3 * thr,
+            confidence=0.99,
+            flags=cv2.SOLVEPNP_ITERATIVE,
         )
         if not ok or inl is None or len(inl) < 8:
             return False

@@ -38,9 +38,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from estimator.config import VioConfig
-from estimator.types import NS_PER_S, ImuNoise, ImuSample
-from estimator.vio.frontend import BAD_IMAGE_STATUSES, TrackedFrame
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import NS_PER_S, ImuNoise, ImuSample
+from gvio.estimator.vio.frontend import BAD_IMAGE_STATUSES, TrackedFrame
 
 log = logging.getLogger(__name__)
 
@@ -111,9 +111,7 @@ class StaticInitResult:
         return float(math.atan2(self.R_enu_world[1, 0], self.R_enu_world[0, 0]))
 
 
-def rotation_body_world(
-    gravity_dir_body: np.ndarray, reference_body: Sequence[float] = (1.0, 0.0, 0.0)
-) -> np.ndarray:
+def rotation_body_world(gravity_dir_body: np.ndarray, reference_body: Sequence[float] = (1.0, 0.0, 0.0)) -> np.ndarray:
     """Eqs. 11-13: ``R_W^B = [X0 Y0 Z0]`` from the up direction in body and a reference vector.
 
     Falls back to body y, then z, as the reference when ``reference_body`` is within ~25 deg of
@@ -236,12 +234,8 @@ def estimate_static_arrays(
     a_std = acc.std(axis=0, ddof=1) if m > 1 else np.zeros(3)
     g_std = gyr.std(axis=0, ddof=1) if m > 1 else np.zeros(3)
     # Sigma of the mean: the configured white noise, or the observed scatter if larger.
-    sa_mean = max(
-        imu_noise.accel_noise_density_mps2_rthz / math.sqrt(t_eff), float(np.max(a_std)) / math.sqrt(m)
-    )
-    sg_mean = max(
-        imu_noise.gyro_noise_density_radps_rthz / math.sqrt(t_eff), float(np.max(g_std)) / math.sqrt(m)
-    )
+    sa_mean = max(imu_noise.accel_noise_density_mps2_rthz / math.sqrt(t_eff), float(np.max(a_std)) / math.sqrt(m))
+    sg_mean = max(imu_noise.gyro_noise_density_radps_rthz / math.sqrt(t_eff), float(np.max(g_std)) / math.sqrt(m))
     sa_rw = imu_noise.accel_random_walk_mps3_rthz * math.sqrt(t_eff / 3.0)
     sg_rw = imu_noise.gyro_random_walk_radps2_rthz * math.sqrt(t_eff / 3.0)
     s_along = math.hypot(sa_mean, sa_rw)

@@ -22,6 +22,7 @@ Statuses (``VioOutput.status``): ``"waiting_for_imu"``, ``"initializing_static"`
 ``"initializing_dynamic"``, ``"tracking"``, ``"failed"``. ``VioOutput.detail`` says why
 (e.g. the front-end status, the reason of a failed initialisation attempt or of a failure).
 """
+
 from __future__ import annotations
 
 import logging
@@ -33,11 +34,11 @@ from typing import NamedTuple
 import gtsam
 import numpy as np
 
-from estimator.config import VioConfig
-from estimator.types import NS_PER_S, Calibration, CameraFrame, ImuSample, OdometrySample
-from estimator.vio.alignment import align_visual_inertial
-from estimator.vio.frontend import FeatureTracker, TrackedFrame
-from estimator.vio.preintegration import (
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import NS_PER_S, Calibration, CameraFrame, ImuSample, OdometrySample
+from gvio.estimator.vio.alignment import align_visual_inertial
+from gvio.estimator.vio.frontend import FeatureTracker, TrackedFrame
+from gvio.estimator.vio.preintegration import (
     ImuBuffer,
     PreintegratedImu,
     bias_random_walks,
@@ -45,9 +46,9 @@ from estimator.vio.preintegration import (
     make_bias,
     make_preintegration_params,
 )
-from estimator.vio.sfm import SfmFrame, reconstruct
-from estimator.vio.static_init import StaticInitializer
-from estimator.vio.window import KeyframeState, SlidingWindow
+from gvio.estimator.vio.sfm import SfmFrame, reconstruct
+from gvio.estimator.vio.static_init import StaticInitializer
+from gvio.estimator.vio.window import KeyframeState, SlidingWindow
 
 log = logging.getLogger(__name__)
 
@@ -173,7 +174,7 @@ def _first_sentence(text: str, limit: int = 160) -> str:
     """The first sentence of an exception text (gtsam's go on with general advice)."""
     flat = " ".join(text.split())
     end = flat.find(". ")
-    return (flat[: end + 1] if 0 <= end < limit else flat[:limit])
+    return flat[: end + 1] if 0 <= end < limit else flat[:limit]
 
 
 class VioEstimator:
@@ -285,8 +286,11 @@ class VioEstimator:
         if dt_s < min_interval_s:
             return False
         par, n_common = parallax_px(tracked, last, cfg.virtual_focal_px)
-        return (par >= cfg.keyframe_parallax_px or n_common < cfg.keyframe_min_common_tracks
-                or dt_s >= cfg.max_keyframe_interval_s)
+        return (
+            par >= cfg.keyframe_parallax_px
+            or n_common < cfg.keyframe_min_common_tracks
+            or dt_s >= cfg.max_keyframe_interval_s
+        )
 
     def _reset(self, reason: str, t_ns: int) -> None:
         self.n_failures += 1
@@ -329,8 +333,9 @@ class VioEstimator:
             # Standing still: the init window starts from the newest stationary frame.
             self._init_frames, self._init_preints = [tracked], []
             self.imu.prune_before(t_ns - NS_PER_S)
-            return self._output(tracked, INIT_STATIC, f"stationary {self.static.stationary_duration_s:.1f} s",
-                                frontend_ms=frontend_ms)
+            return self._output(
+                tracked, INIT_STATIC, f"stationary {self.static.stationary_duration_s:.1f} s", frontend_ms=frontend_ms
+            )
         spacing_s = cfg.init_min_span_s / max(cfg.init_window_keyframes - 1, 1)
         if not self._is_keyframe(tracked, self._init_frames[-1] if self._init_frames else None, spacing_s):
             return self._output(tracked, INIT_DYNAMIC, "collecting keyframes", frontend_ms=frontend_ms)
@@ -345,7 +350,7 @@ class VioEstimator:
         n_max = cfg.init_window_keyframes
         if len(self._init_frames) > n_max:
             self._init_frames = self._init_frames[-n_max:]
-            self._init_preints = self._init_preints[-(n_max - 1):]
+            self._init_preints = self._init_preints[-(n_max - 1) :]
         keep_from = self._init_frames[0].t_ns
         ref = self._gravity_reference()
         if ref is not None and (keep_from - ref[0]) / NS_PER_S <= cfg.gravity_prior_max_age_s:
@@ -353,21 +358,41 @@ class VioEstimator:
         self.imu.prune_before(keep_from)
         span_s = (self._init_frames[-1].t_ns - self._init_frames[0].t_ns) / NS_PER_S
         if len(self._init_frames) < n_max or span_s < cfg.init_min_span_s:
-            return self._output(tracked, INIT_DYNAMIC,
-                                f"collecting keyframes ({len(self._init_frames)}/{n_max}, {span_s:.2f} s)",
-                                frontend_ms=frontend_ms, is_keyframe=True)
+            return self._output(
+                tracked,
+                INIT_DYNAMIC,
+                f"collecting keyframes ({len(self._init_frames)}/{n_max}, {span_s:.2f} s)",
+                frontend_ms=frontend_ms,
+                is_keyframe=True,
+            )
         report, reason = self._try_initialize(seed)
         backend_ms = (time.perf_counter() - t0) * 1e3
         if report is None:
-            return self._output(tracked, INIT_DYNAMIC, f"initialisation failed: {reason}", frontend_ms=frontend_ms,
-                                backend_ms=backend_ms, is_keyframe=True)
+            return self._output(
+                tracked,
+                INIT_DYNAMIC,
+                f"initialisation failed: {reason}",
+                frontend_ms=frontend_ms,
+                backend_ms=backend_ms,
+                is_keyframe=True,
+            )
         st = self.window.latest
         self._set_last(st, self.window.marginal_covariance())
         self._last_kf_frame = tracked
-        return self._output(tracked, TRACKING, "initialised", T=st.T_w_body, v=st.v_w_mps, bias=st.bias,
-                            cov=self._last_cov, is_keyframe=True, init_report=report, frontend_ms=frontend_ms,
-                            backend_ms=backend_ms,
-                            n_tracked_landmarks=self.window.n_tracked_landmarks(tracked))
+        return self._output(
+            tracked,
+            TRACKING,
+            "initialised",
+            T=st.T_w_body,
+            v=st.v_w_mps,
+            bias=st.bias,
+            cov=self._last_cov,
+            is_keyframe=True,
+            init_report=report,
+            frontend_ms=frontend_ms,
+            backend_ms=backend_ms,
+            n_tracked_landmarks=self.window.n_tracked_landmarks(tracked),
+        )
 
     def _gravity_reference(self) -> tuple[int, np.ndarray, float, str] | None:
         """(t_ns, gravity in the body at t_ns, sigma m/s^2, source) from stage 1 or the last segment."""
@@ -465,8 +490,10 @@ class VioEstimator:
         cfg = self.config
         if strict_scale:
             return (cfg.landmark_prior_sigma_m, cfg.landmark_prior_depth_fraction), cfg.max_keyframe_landmarks
-        return ((cfg.reinit_landmark_prior_sigma_m, cfg.reinit_landmark_prior_depth_fraction),
-                cfg.reinit_max_keyframe_landmarks)
+        return (
+            (cfg.reinit_landmark_prior_sigma_m, cfg.reinit_landmark_prior_depth_fraction),
+            cfg.reinit_max_keyframe_landmarks,
+        )
 
     def _since_standstill_s(self, t_ns: int) -> float:
         """Seconds from the end of stage 1's stationary period to ``t_ns`` (0 while standing)."""
@@ -527,15 +554,26 @@ class VioEstimator:
             # horizontal part was absorbed into (the prior's sigma); with the factor, the window
             # leaves the bias to static_accel_bias_prior_mps2 and ignores this.
             ba_sigma = g_prior.sigma_mps2 if static_g else None
-            info = window.initialize(frames, al.R_w_body, al.p_w_body_m, al.v_w_mps, bias, al.preintegrations, landmarks,
-                                     accel_bias_prior_sigma_mps2=ba_sigma, gyro_bias_prior_sigma_radps=bg_sigma,
-                                     stage1_force=stage1_force)
+            info = window.initialize(
+                frames,
+                al.R_w_body,
+                al.p_w_body_m,
+                al.v_w_mps,
+                bias,
+                al.preintegrations,
+                landmarks,
+                accel_bias_prior_sigma_mps2=ba_sigma,
+                gyro_bias_prior_sigma_radps=bg_sigma,
+                stage1_force=stage1_force,
+            )
         except RuntimeError as exc:
             return None, f"window: {type(exc).__name__}: {exc}"
         t3 = time.perf_counter()
         st = window.latest
-        if (np.linalg.norm(st.bias_accel_mps2) > cfg.fail_max_accel_bias_mps2
-                or np.linalg.norm(st.bias_gyro_radps) > cfg.fail_max_gyro_bias_radps):
+        if (
+            np.linalg.norm(st.bias_accel_mps2) > cfg.fail_max_accel_bias_mps2
+            or np.linalg.norm(st.bias_gyro_radps) > cfg.fail_max_gyro_bias_radps
+        ):
             return None, "window: bias out of range after the initial BA"
         self.window = window
         self.segment_id += 1
@@ -576,8 +614,9 @@ class VioEstimator:
             self._last_cov = tangent_to_ros_covariance(self._last_cov_tangent, st.T_w_body[:3, :3])
         self._last_good_bias = st.bias
 
-    def _restart_window(self, tracked: TrackedFrame, latest: KeyframeState, pred: gtsam.NavState,
-                        old: SlidingWindow) -> SlidingWindow:
+    def _restart_window(
+        self, tracked: TrackedFrame, latest: KeyframeState, pred: gtsam.NavState, old: SlidingWindow
+    ) -> SlidingWindow:
         state = KeyframeState(
             index=0,
             t_ns=int(tracked.t_ns),
@@ -595,10 +634,21 @@ class VioEstimator:
         if self.window is not None and not reason.startswith(("bias", "rotation", "non-finite")):
             st = self.window.latest
             G = self.calibration.gravity_mps2
-            self._gravity_ref = (int(st.t_ns), st.T_w_body[:3, :3].T @ np.array([0.0, 0.0, -G]),
-                                 G * self.config.gravity_prior_vio_sigma_rad, "previous_segment")
-        out = self._output(tracked, FAILED, reason, frontend_ms=frontend_ms, backend_ms=backend_ms,
-                           cov=self._last_cov, bias=self._last_good_bias)
+            self._gravity_ref = (
+                int(st.t_ns),
+                st.T_w_body[:3, :3].T @ np.array([0.0, 0.0, -G]),
+                G * self.config.gravity_prior_vio_sigma_rad,
+                "previous_segment",
+            )
+        out = self._output(
+            tracked,
+            FAILED,
+            reason,
+            frontend_ms=frontend_ms,
+            backend_ms=backend_ms,
+            cov=self._last_cov,
+            bias=self._last_good_bias,
+        )
         self._reset(reason, tracked.t_ns)
         # Biases that diverged are not a good seed for the next segment.
         if reason.startswith("bias"):
@@ -631,9 +681,18 @@ class VioEstimator:
             T = np.asarray(nav.pose().matrix(), float)
             backend_ms = (time.perf_counter() - t0) * 1e3
             self._last_pose, self._last_vel = T, np.asarray(nav.velocity(), float)
-            return self._output(tracked, TRACKING, "propagated", T=T, v=self._last_vel, bias=latest.bias,
-                                cov=self._last_cov, frontend_ms=frontend_ms, backend_ms=backend_ms,
-                                n_tracked_landmarks=win.n_tracked_landmarks(tracked))
+            return self._output(
+                tracked,
+                TRACKING,
+                "propagated",
+                T=T,
+                v=self._last_vel,
+                bias=latest.bias,
+                cov=self._last_cov,
+                frontend_ms=frontend_ms,
+                backend_ms=backend_ms,
+                n_tracked_landmarks=win.n_tracked_landmarks(tracked),
+            )
         # Keyframe: solve the window.
         pred = pre.predict(latest.nav_state, latest.bias)
         prev_pos_before = latest.T_w_body[:3, 3].copy()
@@ -660,8 +719,11 @@ class VioEstimator:
         reason = None
         dp = st.T_w_body[:3, 3] - np.asarray(pred.pose().translation(), float)
         dR = np.asarray(pred.pose().rotation().matrix(), float).T @ st.T_w_body[:3, :3]
-        prev_shift = (np.linalg.norm(win.states[prev_index].T_w_body[:3, 3] - prev_pos_before)
-                      if prev_index in win.states and not restarted else 0.0)
+        prev_shift = (
+            np.linalg.norm(win.states[prev_index].T_w_body[:3, 3] - prev_pos_before)
+            if prev_index in win.states and not restarted
+            else 0.0
+        )
         if np.linalg.norm(st.bias_accel_mps2) > cfg.fail_max_accel_bias_mps2:
             reason = f"bias: accel bias norm {np.linalg.norm(st.bias_accel_mps2):.2f} m/s^2"
         elif np.linalg.norm(st.bias_gyro_radps) > cfg.fail_max_gyro_bias_radps:
@@ -687,6 +749,17 @@ class VioEstimator:
         self._set_last(st, cov)
         self._last_kf_frame = tracked
         self.imu.prune_before(st.t_ns)
-        return self._output(tracked, TRACKING, "keyframe (smoother restarted)" if restarted else "keyframe", T=st.T_w_body, v=st.v_w_mps, bias=st.bias,
-                            cov=self._last_cov, is_keyframe=True, frontend_ms=frontend_ms, backend_ms=backend_ms,
-                            n_tracked_landmarks=n_lm, timings_ms={"smoother_ms": win.last_update_ms})
+        return self._output(
+            tracked,
+            TRACKING,
+            "keyframe (smoother restarted)" if restarted else "keyframe",
+            T=st.T_w_body,
+            v=st.v_w_mps,
+            bias=st.bias,
+            cov=self._last_cov,
+            is_keyframe=True,
+            frontend_ms=frontend_ms,
+            backend_ms=backend_ms,
+            n_tracked_landmarks=n_lm,
+            timings_ms={"smoother_ms": win.last_update_ms},
+        )

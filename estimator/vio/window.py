@@ -21,6 +21,7 @@ visual-inertial bundle adjustment that refines the scale found by the linear ali
 hands it to the smoother. Exceptions from gtsam propagate to the caller, which must discard
 this object (after an exception inside ``update()`` the smoother is inconsistent).
 """
+
 from __future__ import annotations
 
 import logging
@@ -31,10 +32,10 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from estimator.config import VioConfig
-from estimator.types import NS_PER_S, Calibration
-from estimator.vio.frontend import TrackedFrame
-from estimator.vio.preintegration import PreintegratedImu, bias_random_walks
+from gvio.estimator.config import VioConfig
+from gvio.estimator.types import NS_PER_S, Calibration
+from gvio.estimator.vio.frontend import TrackedFrame
+from gvio.estimator.vio.preintegration import PreintegratedImu, bias_random_walks
 
 log = logging.getLogger(__name__)
 
@@ -78,8 +79,9 @@ def nonholonomic_factor(pose_key: int, vel_key: int, sigma_mps: float) -> gtsam.
     d(R^T v)/dtheta = [R^T v]x, d/dt = 0, d/dv = R^T.
     """
     # Huber: the constraint holds at the rear axle; an IMU ahead of it slides sideways in turns.
-    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
-                                           gtsam.noiseModel.Isotropic.Sigma(2, sigma_mps))
+    noise = gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Huber.Create(1.345), gtsam.noiseModel.Isotropic.Sigma(2, sigma_mps)
+    )
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
         pose = values.atPose3(this.keys()[0])
@@ -96,8 +98,9 @@ def nonholonomic_factor(pose_key: int, vel_key: int, sigma_mps: float) -> gtsam.
     return gtsam.CustomFactor(noise, [pose_key, vel_key], error)
 
 
-def static_specific_force_factor(pose_key: int, bias_key: int, R_ref_body: np.ndarray, f_ref_mps2: np.ndarray,
-                                 gravity_mps2: float, sigma_mps2: float) -> gtsam.CustomFactor:
+def static_specific_force_factor(
+    pose_key: int, bias_key: int, R_ref_body: np.ndarray, f_ref_mps2: np.ndarray, gravity_mps2: float, sigma_mps2: float
+) -> gtsam.CustomFactor:
     """Stage 1's measurement, kept whole: the specific force at the standstill.
 
     At rest the accelerometer reads ``R_s^T g_up + b_a``; stage 1 measured it (``f_ref``, in
@@ -132,8 +135,13 @@ def static_specific_force_factor(pose_key: int, bias_key: int, R_ref_body: np.nd
 class SlidingWindow:
     """Fixed-lag visual-inertial smoother (see module docstring)."""
 
-    def __init__(self, calibration: Calibration, config: VioConfig,
-                 landmark_prior: tuple[float, float] | None = None, max_keyframe_landmarks: int | None = None) -> None:
+    def __init__(
+        self,
+        calibration: Calibration,
+        config: VioConfig,
+        landmark_prior: tuple[float, float] | None = None,
+        max_keyframe_landmarks: int | None = None,
+    ) -> None:
         """``landmark_prior`` = (sigma floor m, fraction of the depth) of the prior on a new
         landmark, default ``(landmark_prior_sigma_m, landmark_prior_depth_fraction)``; new
         landmarks are added while a keyframe sees fewer than ``max_keyframe_landmarks``
@@ -154,7 +162,9 @@ class SlidingWindow:
         self._fxy = (float(cam.fx_px), float(cam.fy_px), float(cam.cx_px), float(cam.cy_px))
         self._cam_cache: dict[int, tuple[KeyframeState, np.ndarray, np.ndarray]] = {}
         base = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma_px)
-        self.pixel_noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(config.huber_k), base)
+        self.pixel_noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(config.huber_k), base
+        )
         isam = gtsam.ISAM2Params()
         isam.setRelinearizeThreshold(config.smoother_relinearize_threshold)
         isam.relinearizeSkip = 1
@@ -187,7 +197,6 @@ class SlidingWindow:
         self.n_rejected = 0
         self.rejected: set[int] = set()  # track ids no longer used (outliers)
 
-
     # ----------------------------------------------------------------------------------------
     def _pixels(self, frame: TrackedFrame) -> np.ndarray:
         xy = np.asarray(frame.xy_norm, dtype=float)
@@ -198,8 +207,9 @@ class SlidingWindow:
             np.asarray(uv, float), self.pixel_noise, X(k), L(track), self.K, False, False, self.body_P_cam
         )
 
-    def _landmark_prior(self, track: int, p_w: np.ndarray, depth_m: float,
-                        prior: tuple[float, float] | None = None) -> gtsam.PriorFactorPoint3:
+    def _landmark_prior(
+        self, track: int, p_w: np.ndarray, depth_m: float, prior: tuple[float, float] | None = None
+    ) -> gtsam.PriorFactorPoint3:
         """Weak prior on a new landmark at ``p_w`` in {W}: isotropic sigma max(floor, fraction x
         depth), ``prior`` = (floor m, fraction), default the segment's ``landmark_prior``."""
         floor_m, fraction = prior or self.landmark_prior
@@ -320,13 +330,29 @@ class SlidingWindow:
             values.insert(B(k), bias)
             for key in (X(k), V(k), B(k)):
                 stamps[key] = float(k)
-        sg = cfg.init_prior_gyro_bias_sigma_radps if gyro_bias_prior_sigma_radps is None else gyro_bias_prior_sigma_radps
+        sg = (
+            cfg.init_prior_gyro_bias_sigma_radps if gyro_bias_prior_sigma_radps is None else gyro_bias_prior_sigma_radps
+        )
         if stage1_force is None:
-            graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)), gtsam.noiseModel.Diagonal.Sigmas(
-                np.array([cfg.init_prior_rot_sigma_rad] * 3 + [cfg.init_prior_pos_sigma_m] * 3))))
-            sa = cfg.init_prior_accel_bias_sigma_mps2 if accel_bias_prior_sigma_mps2 is None else accel_bias_prior_sigma_mps2
-            graph.add(gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Diagonal.Sigmas(
-                np.array([sa] * 3 + [sg] * 3))))
+            graph.add(
+                gtsam.PriorFactorPose3(
+                    X(0),
+                    values.atPose3(X(0)),
+                    gtsam.noiseModel.Diagonal.Sigmas(
+                        np.array([cfg.init_prior_rot_sigma_rad] * 3 + [cfg.init_prior_pos_sigma_m] * 3)
+                    ),
+                )
+            )
+            sa = (
+                cfg.init_prior_accel_bias_sigma_mps2
+                if accel_bias_prior_sigma_mps2 is None
+                else accel_bias_prior_sigma_mps2
+            )
+            graph.add(
+                gtsam.PriorFactorConstantBias(
+                    B(0), bias, gtsam.noiseModel.Diagonal.Sigmas(np.array([sa] * 3 + [sg] * 3))
+                )
+            )
         else:
             R_ref_body, f_ref, sigma_f = stage1_force
             up = np.asarray(R_w_body[0], float).T @ np.array([0.0, 0.0, 1.0])  # up in the first body
@@ -338,11 +364,17 @@ class SlidingWindow:
             cov[:3, :3] = s_yaw**2 * P_up + s_tilt**2 * (np.eye(3) - P_up)
             cov[3:, 3:] = cfg.init_prior_pos_sigma_m**2 * np.eye(3)
             graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)), gtsam.noiseModel.Gaussian.Covariance(cov)))
-            graph.add(gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Diagonal.Sigmas(
-                np.array([sh] * 3 + [sg] * 3))))
+            graph.add(
+                gtsam.PriorFactorConstantBias(
+                    B(0), bias, gtsam.noiseModel.Diagonal.Sigmas(np.array([sh] * 3 + [sg] * 3))
+                )
+            )
             graph.add(static_specific_force_factor(X(0), B(0), R_ref_body, f_ref, self.gravity_mps2, sigma_f))
-        graph.add(gtsam.PriorFactorVector(V(0), np.asarray(v_w_mps[0], float),
-                                          gtsam.noiseModel.Isotropic.Sigma(3, cfg.init_prior_vel_sigma_mps)))
+        graph.add(
+            gtsam.PriorFactorVector(
+                V(0), np.asarray(v_w_mps[0], float), gtsam.noiseModel.Isotropic.Sigma(3, cfg.init_prior_vel_sigma_mps)
+            )
+        )
         for k, p in enumerate(preints):
             graph.add(p.factor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1)))
         pix = [self._pixels(f) for f in frames]
@@ -434,8 +466,11 @@ class SlidingWindow:
         values.insert(V(0), np.asarray(state.v_w_mps, float))
         values.insert(B(0), state.bias)
         graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Diagonal.Sigmas(sig)))
-        graph.add(gtsam.PriorFactorVector(V(0), np.asarray(state.v_w_mps, float),
-                                          gtsam.noiseModel.Isotropic.Sigma(3, cfg.restart_vel_sigma_mps)))
+        graph.add(
+            gtsam.PriorFactorVector(
+                V(0), np.asarray(state.v_w_mps, float), gtsam.noiseModel.Isotropic.Sigma(3, cfg.restart_vel_sigma_mps)
+            )
+        )
         bias_sig = np.array([cfg.init_prior_accel_bias_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3)
         if bias_marginal is not None and np.all(np.isfinite(bias_marginal[1])):
             dt_s = max(int(frame.t_ns) - int(bias_marginal[0]), 0) / NS_PER_S
@@ -460,7 +495,6 @@ class SlidingWindow:
             self.landmark_points[t] = np.asarray(p_w, float)
         self.smoother.update(graph, values, stamps)
         self._read_states(self.smoother.calculateEstimate(), [0])
-
 
     # ----------------------------------------------------------------------------------------
     def add_keyframe(self, frame: TrackedFrame, preint: PreintegratedImu, stationary: bool = False) -> KeyframeState:
@@ -495,10 +529,22 @@ class SlidingWindow:
         if cfg.nonholonomic_sigma_mps > 0:
             graph.add(nonholonomic_factor(X(k), V(k), cfg.nonholonomic_sigma_mps))
         if stationary and cfg.zupt_velocity_sigma_mps > 0:
-            graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, cfg.zupt_velocity_sigma_mps)))
+            graph.add(
+                gtsam.PriorFactorVector(
+                    V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, cfg.zupt_velocity_sigma_mps)
+                )
+            )
             if self._prev_stationary:
-                graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(
-                    np.array([cfg.zupt_rotation_sigma_rad] * 3 + [cfg.zupt_translation_sigma_m] * 3))))
+                graph.add(
+                    gtsam.BetweenFactorPose3(
+                        X(k - 1),
+                        X(k),
+                        gtsam.Pose3(),
+                        gtsam.noiseModel.Diagonal.Sigmas(
+                            np.array([cfg.zupt_rotation_sigma_rad] * 3 + [cfg.zupt_translation_sigma_m] * 3)
+                        ),
+                    )
+                )
         self._prev_stationary = bool(stationary and cfg.zupt_velocity_sigma_mps > 0)
         pix = self._pixels(frame)
         T_c_w_pred = np.linalg.inv(self.states[k].T_w_body @ self.T_body_camera)
@@ -633,8 +679,10 @@ class SlidingWindow:
             return None
         self.last_marginal_cov = cov
         try:
-            self.last_bias_marginal = (self.kf_t_ns[self.index],
-                                       np.asarray(self.smoother.marginalCovariance(B(self.index)), float))
+            self.last_bias_marginal = (
+                self.kf_t_ns[self.index],
+                np.asarray(self.smoother.marginalCovariance(B(self.index)), float),
+            )
         except RuntimeError as exc:
             log.debug("bias marginal failed: %s", exc)
         return cov

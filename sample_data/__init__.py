@@ -1,0 +1,2 @@
+"""The bundled sample drive (``gvio.sample_data``): ``sample.mcap``, the log every command uses
+when none is given, and ``sample.yaml``, the simulator settings that made it."""

@@ -1,0 +1,1 @@
+"""The viewer's assets (``gvio.static``): served under ``/static`` by ``gvio serve``."""
