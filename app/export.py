@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pymap3d
 
-from gvio.app.logio.schema import quat_xyzw_from_R
+from gvio.estimator.geometry import quat_xyzw_from_R
 from gvio.estimator.types import GlobalPose, GnssDecision, ModeChange
 
 

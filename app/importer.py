@@ -33,6 +33,7 @@ from gvio.app.config import TopicsConfig
 from gvio.app.errors import UserError
 from gvio.app.logio import schema as S
 from gvio.app.logio.writer import LogWriter
+from gvio.estimator.geometry import R_from_quat_xyzw, skew
 from gvio.estimator.types import CameraIntrinsics, GnssFix, ImuSample, OdometrySample
 
 log = logging.getLogger(__name__)
@@ -121,7 +122,7 @@ def parse_tf(text: str, what: str) -> np.ndarray:
         T[:3, :3] = Rotation.from_euler("ZYX", v[3:6]).as_matrix()  # yaw about z, then pitch, then roll
     elif len(v) == 7:
         try:
-            T[:3, :3] = S.R_from_quat_xyzw(v[3:7])
+            T[:3, :3] = R_from_quat_xyzw(v[3:7])
         except ValueError as e:
             raise UserError(f"{what} {text!r}: {e}") from None
     else:
@@ -651,7 +652,7 @@ def _convert(
     if kind in ("odom", "gt"):
         T = np.eye(4)
         q = m.pose.pose.orientation
-        T[:3, :3] = S.R_from_quat_xyzw((q.x, q.y, q.z, q.w))
+        T[:3, :3] = R_from_quat_xyzw((q.x, q.y, q.z, q.w))
         T[:3, 3] = [m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z]
         T_odom_body = T @ T_base_body
         cov = np.asarray(m.pose.covariance, dtype=float).reshape(6, 6)
@@ -659,7 +660,7 @@ def _convert(
         if np.any(d):
             # p_body = p_base + R d: a rotation error dtheta (odom frame) moves it by -[R d]x dtheta
             J = np.eye(6)
-            J[:3, 3:] = -_skew(d)
+            J[:3, 3:] = -skew(d)
             cov = J @ cov @ J.T
         tw = m.twist.twist
         v_child = np.array([tw.linear.x, tw.linear.y, tw.linear.z], dtype=float)
@@ -709,10 +710,6 @@ def _convert(
             )
         return t, ("raw", np.ascontiguousarray(img))
     raise ValueError(f"unhandled kind {kind}")
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], dtype=float)
 
 
 def _write(

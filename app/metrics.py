@@ -17,7 +17,7 @@ from evo.core.metrics import PoseRelation  # noqa: E402
 from evo.core.trajectory import Plane, PoseTrajectory3D  # noqa: E402
 from evo.main_ape import ape  # noqa: E402
 
-from gvio.app.logio.schema import quat_xyzw_from_R  # noqa: E402
+from gvio.estimator.geometry import quat_xyzw_from_R  # noqa: E402
 
 
 def to_evo(poses: Sequence[tuple[int, np.ndarray]]) -> PoseTrajectory3D:

@@ -9,11 +9,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pymap3d
 from tqdm import tqdm
 
 from gvio.app.config import load_config, save_config
 from gvio.app.errors import UserError
+from gvio.estimator.geometry import reexpress_enu
 
 HELP = "fuse a log (odometry + GNSS) and write global trajectories, GNSS decisions, modes and metrics"
 FUSION_MODES = ("adaptive", "always", "odom-only", "gnss-only", "batch")
@@ -55,29 +55,6 @@ NO_CALIBRATION = [
     "global_fusion.calibration.estimate_lever_arm=false",
     "global_fusion.calibration.estimate_odom_scale=false",
 ]
-
-
-def reexpress_enu(poses, from_origin, to_origin):
-    """(t_ns, T_enuA_body) in the ENU frame at ``from_origin`` -> ENU at ``to_origin`` (pymap3d)."""
-    if not poses:
-        return []
-    if tuple(from_origin) == tuple(to_origin):
-        return list(poses)
-    P = np.array([T[:3, 3] for _, T in poses])
-    lat, lon, alt = pymap3d.enu2geodetic(P[:, 0], P[:, 1], P[:, 2], *from_origin)
-    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *to_origin)
-    cols = []
-    for axis in np.eye(3):  # rotation between the two tangent frames, through ECEF
-        x, y, z = pymap3d.enu2uvw(axis[0], axis[1], axis[2], from_origin[0], from_origin[1])
-        cols.append(pymap3d.uvw2enu(x, y, z, to_origin[0], to_origin[1]))
-    R_to_from = np.array(cols, dtype=float).T
-    out = []
-    for i, (t_ns, T) in enumerate(poses):
-        T2 = np.eye(4)
-        T2[:3, :3] = R_to_from @ T[:3, :3]
-        T2[:3, 3] = (e[i], n[i], u[i])
-        out.append((t_ns, T2))
-    return out
 
 
 def main(args: argparse.Namespace) -> int:

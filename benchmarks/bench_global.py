@@ -26,7 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gvio.app.config import load_config  # noqa: E402
 from gvio.app.metrics import ape_metrics  # noqa: E402
-from gvio.app.run import load_streams, reexpress_enu  # noqa: E402
+from gvio.app.run import load_streams  # noqa: E402
+from gvio.estimator.geometry import reexpress_enu  # noqa: E402
 from gvio.estimator.pipeline import refuse  # noqa: E402
 from gvio.estimator.types import FusionMode  # noqa: E402
 

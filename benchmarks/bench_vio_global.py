@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gvio.app.config import load_config  # noqa: E402
 from gvio.app.logio.reader import open_log  # noqa: E402
 from gvio.app.metrics import ape_metrics  # noqa: E402
-from gvio.app.run import reexpress_enu  # noqa: E402
+from gvio.estimator.geometry import reexpress_enu  # noqa: E402
 from gvio.estimator.pipeline import Pipeline, refuse  # noqa: E402
 from gvio.estimator.types import GnssFix, GroundTruthPose, ImuSample  # noqa: E402
 

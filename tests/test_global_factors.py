@@ -8,7 +8,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from gvio.estimator.global_fusion.geometry import antenna_jacobian, interpolate_T, pose3
+from gvio.estimator.geometry import antenna_jacobian, interpolate_T, pose3
 from gvio.estimator.global_fusion.graph import PoseGraph
 
 

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from gvio.app.logio import LogWriter, open_log
 from gvio.app.logio import schema as S
+from gvio.estimator import geometry
 from gvio.estimator.types import (
     CameraFrame,
     CameraIntrinsics,
@@ -149,8 +150,8 @@ def test_jpeg_frames_decode_to_grey(tmp_path):
 def test_quaternion_conversion_matches_scipy(q):
     q = np.asarray(q) / np.linalg.norm(q)
     R = Rotation.from_quat(q).as_matrix()
-    np.testing.assert_allclose(S.R_from_quat_xyzw(q), R, atol=1e-9)
-    q2 = S.quat_xyzw_from_R(R)
+    np.testing.assert_allclose(geometry.R_from_quat_xyzw(q), R, atol=1e-9)
+    q2 = geometry.quat_xyzw_from_R(R)
     assert q2[3] >= 0
     np.testing.assert_allclose(Rotation.from_quat(q2).as_matrix(), R, atol=1e-9)
 

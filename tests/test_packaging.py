@@ -1,4 +1,5 @@
 """The distribution: one ``gvio`` namespace over the repository's folders, with its data."""
+
 from __future__ import annotations
 
 import tomllib

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gvio.estimator.global_fusion.geometry import rot_z
+from gvio.estimator.geometry import rot_z
 
 
 def tilt_from_gravity(f_body_mean: np.ndarray, R_odom_body: np.ndarray) -> np.ndarray:

@@ -31,7 +31,7 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from gvio.estimator.global_fusion.geometry import cross3
+from gvio.estimator.geometry import cross3
 
 
 def antenna_position_enu(

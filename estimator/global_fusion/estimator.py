@@ -31,12 +31,7 @@ import numpy as np
 import pymap3d
 
 from gvio.estimator.config import GlobalFusionConfig
-from gvio.estimator.global_fusion.alignment import fit_alignment, tilt_from_gravity
-from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
-from gvio.estimator.global_fusion.calibration import OnlineCalibration
-from gvio.estimator.global_fusion.failure import FailureDetector, OdomEvent
-from gvio.estimator.global_fusion.gating import GnssGate, chi2_threshold, mahalanobis_sq, sanitize_covariance
-from gvio.estimator.global_fusion.geometry import (
+from gvio.estimator.geometry import (
     antenna_jacobian,
     cross3,
     interpolate_T,
@@ -48,6 +43,11 @@ from gvio.estimator.global_fusion.geometry import (
     rotation_angle_rad,
     yaw_of,
 )
+from gvio.estimator.global_fusion.alignment import fit_alignment, tilt_from_gravity
+from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
+from gvio.estimator.global_fusion.calibration import OnlineCalibration
+from gvio.estimator.global_fusion.failure import FailureDetector, OdomEvent
+from gvio.estimator.global_fusion.gating import GnssGate, chi2_threshold, mahalanobis_sq, sanitize_covariance
 from gvio.estimator.global_fusion.graph import PoseGraph
 from gvio.estimator.global_fusion.modes import ModeManager, PhiTracker, PsiTracker
 from gvio.estimator.types import (

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from enum import Enum
 
 from gvio.estimator.config import FailureDetectionConfig
-from gvio.estimator.global_fusion.geometry import rotation_angle_rad
+from gvio.estimator.geometry import rotation_angle_rad
 from gvio.estimator.types import OdometrySample, seconds
 
 

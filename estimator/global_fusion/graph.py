@@ -16,7 +16,7 @@ import time
 import gtsam
 import numpy as np
 
-from gvio.estimator.global_fusion.geometry import pose3
+from gvio.estimator.geometry import pose3
 
 log = logging.getLogger(__name__)
 

@@ -35,6 +35,7 @@ import gtsam
 import numpy as np
 
 from gvio.estimator.config import VioConfig
+from gvio.estimator.geometry import rotation_angle_deg
 from gvio.estimator.types import NS_PER_S, Calibration, CameraFrame, ImuSample, OdometrySample
 from gvio.estimator.vio.alignment import align_visual_inertial
 from gvio.estimator.vio.frontend import FeatureTracker, TrackedFrame
@@ -144,11 +145,6 @@ def parallax_px(a: TrackedFrame, b: TrackedFrame, focal_px: float) -> tuple[floa
         return 0.0, 0
     d = np.linalg.norm(np.asarray(a.xy_norm)[ia] - np.asarray(b.xy_norm)[ib], axis=1)
     return float(np.mean(d)) * focal_px, int(ia.size)
-
-
-def _rotation_angle_deg(R: np.ndarray) -> float:
-    c = (np.trace(R) - 1.0) / 2.0
-    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
 def tangent_to_ros_covariance(cov_tangent: np.ndarray, R_odom_body: np.ndarray) -> np.ndarray:
@@ -435,10 +431,10 @@ class VioEstimator:
         g_b0 = R_ref_b0.T @ g_ref
         ref_sigma = sigma
         if source == "static":
-            R, theta = R_ref_b0, _rotation_angle_deg(R_ref_b0)
+            R, theta = R_ref_b0, rotation_angle_deg(R_ref_b0)
             for p in self._init_preints:
                 R = R @ p.pim.deltaRij().matrix()
-                theta = max(theta, _rotation_angle_deg(R))
+                theta = max(theta, rotation_angle_deg(R))
             sigma = math.hypot(sigma, self.config.static_accel_bias_prior_mps2 * math.radians(theta))
         R_bc = np.asarray(self.calibration.T_body_camera, float)[:3, :3]
         return GravityPrior(R_bc.T @ g_b0, sigma, source, R_ref_b0, ref_sigma)
@@ -732,8 +728,8 @@ class VioEstimator:
             reason = f"pose jump {max(np.linalg.norm(dp), prev_shift):.2f} m"
         elif abs(dp[2]) > cfg.fail_vertical_jump_m:
             reason = f"vertical jump {dp[2]:.2f} m"
-        elif _rotation_angle_deg(dR) > cfg.fail_rotation_jump_deg:
-            reason = f"rotation jump {_rotation_angle_deg(dR):.1f} deg"
+        elif rotation_angle_deg(dR) > cfg.fail_rotation_jump_deg:
+            reason = f"rotation jump {rotation_angle_deg(dR):.1f} deg"
         elif np.linalg.norm(st.v_w_mps) > cfg.fail_max_speed_mps:
             reason = f"speed {np.linalg.norm(st.v_w_mps):.1f} m/s"
         elif not np.all(np.isfinite(st.T_w_body)):
