@@ -16,13 +16,10 @@ the metadata record holds the source and the command, never a wall-clock time.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import heapq
 import logging
 import shlex
 import sys
-from collections import Counter
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +27,7 @@ import cv2
 import numpy as np
 
 from gvio.app.config import TopicsConfig
+from gvio.app.datasets.report import ImportReport, file_digest
 from gvio.app.errors import UserError
 from gvio.app.logio import schema as S
 from gvio.app.logio.writer import LogWriter
@@ -205,19 +203,6 @@ def command_line(args: argparse.Namespace) -> str:
     return " ".join(shlex.quote(p) for p in parts)
 
 
-def file_digest(path: Path) -> str:
-    """sha256 of a file or of a directory's files (names and contents), for provenance."""
-    h = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    for f in files:
-        if path.is_dir():
-            h.update(str(f.relative_to(path)).encode())
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
-
-
 def main(args: argparse.Namespace) -> int:
     src = Path(args.source)
     out = Path(args.out)
@@ -264,35 +249,6 @@ def main(args: argparse.Namespace) -> int:
         )
     print(report.text())
     return 0
-
-
-# ------------------------------------------------------------------------------------ report
-@dataclass
-class ImportReport:
-    """What an import wrote and what it had to guess or skip."""
-
-    source: Path
-    out: Path
-    written: Counter = field(default_factory=Counter)  # output topic -> messages
-    skipped: Counter = field(default_factory=Counter)  # reason -> count
-    warnings: list[str] = field(default_factory=list)
-    figures: dict[str, float] = field(default_factory=dict)
-
-    def warn(self, text: str) -> None:
-        self.warnings.append(text)  # printed with the report
-        log.debug("%s", text)
-
-    def text(self) -> str:
-        lines = [f"wrote {self.out} from {self.source}"]
-        for t, n in sorted(self.written.items()):
-            lines.append(f"  {t}: {n} messages")
-        for r, n in sorted(self.skipped.items()):
-            lines.append(f"  skipped {n} x {r}")
-        for k, v in self.figures.items():
-            lines.append(f"  {k}: {v:.6g}")
-        for w in self.warnings:
-            lines.append(f"  warning: {w}")
-        return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------ TF tree

@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from gvio.app.config import load_config, save_config
+from gvio.app.config import GvioConfig, load_config, save_config
 from gvio.app.errors import UserError
+from gvio.app.odometry_sources import effective_config, resolve_odom_source
 from gvio.estimator.geometry import reexpress_enu
 
 HELP = "fuse a log (odometry + GNSS) and write global trajectories, GNSS decisions, modes and metrics"
@@ -58,39 +59,80 @@ NO_CALIBRATION = [
 
 
 def main(args: argparse.Namespace) -> int:
-    from gvio.app import export, metrics
-    from gvio.app.logio.reader import open_log
-    from gvio.estimator.pipeline import OdometrySourceUnavailable, Pipeline
-    from gvio.estimator.types import CameraFrame, GnssFix, GroundTruthPose, ImuSample
+    """Parse, build the pipeline, run it, write the outputs, print a summary."""
+    from gvio.estimator.run import run
 
     cfg = load_config(args.config, list(args.set) + (NO_CALIBRATION if args.no_gnss_calibration else []))
     if args.fusion:
         cfg.global_fusion.fusion = args.fusion
-    if args.log is None:
-        from gvio.app import SAMPLE_LOG
+    log_path = str(args.log) if args.log is not None else str(_sample_log())
+    out_dir = Path(args.out) if args.out else Path("runs") / Path(log_path).stem
+    reader, odom_source = open_run_log(log_path, cfg, args.odom_source)
+    cfg = effective_config(cfg, odom_source, reader.metadata)
+    pipeline = build_pipeline(cfg, reader.calibration, odom_source)
+    timer = StageTimer(vio=pipeline.vio is not None)
+    kinds = run_kinds(odom_source)
+    with tqdm(
+        total=_message_total(reader, cfg, kinds),
+        unit="msg",
+        desc="gvio run",
+        disable=args.no_progress,
+        mininterval=0.5,
+    ) as bar:
+        result = run(pipeline, timer.timed(reader.measurements(kinds)), on_step=timer.on_step(bar))
+    timer.stop()
+    metrics = run_metrics(
+        result,
+        reader,
+        log_path=log_path,
+        fusion=cfg.global_fusion.fusion,
+        odom_source=odom_source,
+        timing=timer.metrics(result),
+    )
+    write_run(result, out_dir, pipeline.config, metrics, reader.enu_origin)
+    _print_summary(out_dir, metrics)
+    return 0
 
-        args.log = str(SAMPLE_LOG)
-    out_dir = Path(args.out) if args.out else Path("runs") / Path(args.log).stem
-    reader = open_log(args.log, config=cfg)
-    if args.odom_source == "auto":
-        from gvio.app.odometry_sources import resolve_odom_source
 
-        args.odom_source = resolve_odom_source(
-            "auto", has_odom=reader.has("odom"), has_images=reader.has("image"), has_imu=reader.has("imu")
-        )
-        log.info("%s: odometry source %s", args.log, args.odom_source)
-    if args.odom_source == "log" and not reader.has("odom"):
-        raise UserError(f"{args.log}: no usable odometry topic {cfg.topics.odom}; try --odom-source vio")
+def _sample_log() -> Path:
+    from gvio.app import SAMPLE_LOG
+
+    return SAMPLE_LOG
+
+
+def open_run_log(path: str, cfg: GvioConfig, requested_source: str = "auto"):
+    """Open a log for a run and choose its odometry source: (reader, ``log`` or ``vio``)."""
+    from gvio.app.logio.reader import open_log
+
+    reader = open_log(path, config=cfg)
+    source = resolve_odom_source(
+        requested_source, has_odom=reader.has("odom"), has_images=reader.has("image"), has_imu=reader.has("imu")
+    )
+    if requested_source == "auto":
+        log.info("%s: odometry source %s", path, source)
+    if source == "log" and not reader.has("odom"):
+        raise UserError(f"{path}: no usable odometry topic {cfg.topics.odom}; try --odom-source vio")
     if not reader.has("gnss"):
-        log.warning("%s: no GNSS topic %s: no global output possible", args.log, cfg.topics.gnss)
-    calib = reader.calibration
-    if args.odom_source == "log":  # the metadata describes the log's /odom, not our VIO
-        _odom_covariance_from_metadata(cfg, reader.metadata)
+        log.warning("%s: no GNSS topic %s: no global output possible", path, cfg.topics.gnss)
+    return reader, source
+
+
+def build_pipeline(cfg: GvioConfig, calibration, odom_source: str):
+    """The estimator pipeline for a run; ``UserError`` when the odometry source is not available."""
+    from gvio.estimator.pipeline import OdometrySourceUnavailable, Pipeline
+
     try:
-        pipe = Pipeline(cfg, calib, odom_source=args.odom_source)
+        return Pipeline(cfg, calibration, odom_source=odom_source)
     except OdometrySourceUnavailable as e:
         raise UserError(str(e)) from None
-    kinds = ["imu", "gnss", "ground_truth"] + (["odom"] if args.odom_source == "log" else ["image"])
+
+
+def run_kinds(odom_source: str) -> list[str]:
+    """The log streams a run reads: IMU, GNSS, ground truth and the odometry or the images."""
+    return ["imu", "gnss", "ground_truth"] + (["odom"] if odom_source == "log" else ["image"])
+
+
+def _message_total(reader, cfg: GvioConfig, kinds: list[str]) -> int | None:
     counts = {t.topic: t.count for t in reader.summary().topics}
     topics = {
         "imu": cfg.topics.imu,
@@ -99,98 +141,122 @@ def main(args: argparse.Namespace) -> int:
         "odom": cfg.topics.odom,
         "image": cfg.topics.image_compressed,
     }
-    total = sum(counts.get(topics[k], 0) for k in kinds) or None
+    return sum(counts.get(topics[k], 0) for k in kinds) or None
 
-    poses, local, gt, fixes_seen = [], [], [], 0
-    stages: dict[str, list[float]] = {k: [] for k in STAGES}  # wall seconds per call, by stage
-    clock = time.perf_counter
-    t_wall, t_cpu = clock(), time.process_time()
-    t_first = t_last = None
-    with tqdm(total=total, unit="msg", desc="gvio run", disable=args.no_progress, mininterval=0.5) as bar:
-        it = iter(reader.measurements(kinds))
+
+# per-call wall time recorded by `gvio run` (metrics.json "stage_time_ms"): reading + decoding an
+# image from the log, the VIO front-end and back-end per frame, the VIO's IMU handling per
+# sample, the global estimator per odometry sample or fix
+STAGES = ("read_decode_image", "vio_frontend", "vio_backend", "vio_imu", "global")
+
+
+class StageTimer:
+    """Wall time per stage of a run (``STAGES``), the run's wall and CPU time.
+
+    ``timed`` wraps the log's measurement iterator (to time reading and decoding), ``on_step``
+    is the run loop's callback; ``metrics`` gives the figures of metrics.json.
+    """
+
+    def __init__(self, vio: bool) -> None:
+        self.vio = vio
+        self.stages: dict[str, list[float]] = {k: [] for k in STAGES}  # wall seconds per call
+        self._read_s = 0.0
+        self._t_wall, self._t_cpu = time.perf_counter(), time.process_time()
+        self.run_time_s = self.run_cpu_s = 0.0
+
+    def timed(self, measurements):
+        it = iter(measurements)
+        clock = time.perf_counter
         while True:
             t0 = clock()
             m = next(it, None)
             if m is None:
-                break
-            t_read = clock() - t0
-            bar.update(1)
-            t_first = m.t_ns if t_first is None else t_first
-            t_last = m.t_ns
-            if isinstance(m, GroundTruthPose):
-                gt.append((m.t_ns, m.T_enu_body))
-                continue
-            step = pipe.feed(m)
+                return
+            self._read_s = clock() - t0
+            yield m
+
+    def on_step(self, bar=None):
+        from gvio.estimator.types import CameraFrame, GnssFix, ImuSample
+
+        stages = self.stages
+
+        def record(m, step) -> None:
+            if bar is not None:
+                bar.update(1)
+            if step is None:
+                return
             if isinstance(m, CameraFrame):
-                stages["read_decode_image"].append(t_read)
+                stages["read_decode_image"].append(self._read_s)
                 stages["vio_frontend"].append(step.vio_frontend_ms * 1e-3)
                 stages["vio_backend"].append((step.vio_ms - step.vio_frontend_ms) * 1e-3)
-            elif isinstance(m, ImuSample) and pipe.vio is not None:
+            elif isinstance(m, ImuSample) and self.vio:
                 stages["vio_imu"].append(step.vio_ms * 1e-3)
             if step.odom is not None or isinstance(m, GnssFix):
                 stages["global"].append(step.global_ms * 1e-3)
-            if isinstance(m, GnssFix):
-                fixes_seen += 1
-            if step.odom is not None:
-                local.append(step.odom)
-            if step.global_pose is not None:
-                poses.append(step.global_pose)
-    ge = pipe.global_estimator
-    ge.finish()
-    smoothed = ge.smoothed_trajectory()
-    run_time_s = clock() - t_wall
-    run_cpu_s = time.process_time() - t_cpu
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    origin = ge.enu_origin_lla
-    causal = [(p.t_ns, p.T_enu_body) for p in poses]
-    export.write_tum(out_dir / "global.tum", causal)
-    export.write_tum(out_dir / "global_smoothed.tum", smoothed)
-    export.write_tum(out_dir / "local.tum", [(o.t_ns, o.T_odom_body) for o in local])
-    export.write_gnss_csv(out_dir / "gnss.csv", ge.decisions)
-    export.write_modes_csv(out_dir / "modes.csv", ge.mode_history)
-    if origin is not None:
-        export.write_lla_csv(out_dir / "global_lla.csv", causal, [export.position_cov_enu(p) for p in poses], origin)
-        export.write_lla_csv(out_dir / "global_smoothed_lla.csv", smoothed, None, origin)
-    save_config(cfg, out_dir / "config.yaml")
+        return record
 
-    log_duration_s = (t_last - t_first) * 1e-9 if t_first is not None else 0.0
-    n_acc = sum(d.accepted for d in ge.decisions)
+    def stop(self) -> None:
+        self.run_time_s = time.perf_counter() - self._t_wall
+        self.run_cpu_s = time.process_time() - self._t_cpu
+
+    def metrics(self, result) -> dict:
+        rt = self.run_time_s
+        return {
+            "run_time_s": rt,
+            "real_time_factor": result.log_duration_s / rt if rt > 0 else None,
+            "run_cpu_s": self.run_cpu_s,
+            "stage_time_ms": {k: dict(_percentiles(v), total_s=float(np.sum(v))) for k, v in self.stages.items() if v},
+            "update_time_ms": _percentiles(result.update_times_s),
+        }
+
+
+def ground_truth_in_run_enu(result, gt_origin) -> list[tuple[int, np.ndarray]] | None:
+    """The run's ground truth re-expressed in the estimator's ENU frame (None: no ground truth,
+    no estimator origin, or no origin of the log's ENU frame)."""
+    if not result.ground_truth or result.enu_origin_lla is None or gt_origin is None:
+        return None
+    return reexpress_enu(result.ground_truth, gt_origin, result.enu_origin_lla)
+
+
+def run_metrics(result, reader, *, log_path: str, fusion: str, odom_source: str, timing: dict | None = None) -> dict:
+    """The figures of metrics.json for a run of the log ``reader`` read; ``timing``: the wall and
+    CPU figures (``StageTimer.metrics``), placed after the time to the first pose."""
+    from gvio.app import metrics
+
+    origin = result.enu_origin_lla
+    causal, smoothed, local = result.causal, result.smoothed, result.local
+    n_acc = sum(d.accepted for d in result.decisions)
+    fixes = result.fixes_fed
     m: dict = {
-        "log": str(args.log),
-        "fusion": cfg.global_fusion.fusion,
-        "odom_source": args.odom_source,
+        "log": log_path,
+        "fusion": fusion,
+        "odom_source": odom_source,
         "enu_origin_lla": list(origin) if origin else None,
         "duration_s": metrics.duration_s(causal),
-        "log_duration_s": log_duration_s,
+        "log_duration_s": result.log_duration_s,
         "length_m": {
             "global": metrics.path_length_m(causal),
             "global_smoothed": metrics.path_length_m(smoothed),
-            "local": metrics.path_length_m([(o.t_ns, o.T_odom_body) for o in local]),
+            "local": metrics.path_length_m(result.local_poses),
         },
-        "gnss_fixes": fixes_seen,
+        "gnss_fixes": fixes,
         "gnss_accepted": n_acc,
-        "gnss_available_rate_pct": 100.0 * n_acc / fixes_seen if fixes_seen else None,
-        "vio_collapses_detected": ge.collapses,
-        "mode_changes": len(ge.mode_history),
-        "time_to_first_global_pose_s": ge.time_to_first_pose_ns * 1e-9
-        if ge.time_to_first_pose_ns is not None
+        "gnss_available_rate_pct": 100.0 * n_acc / fixes if fixes else None,
+        "vio_collapses_detected": result.collapses,
+        "mode_changes": len(result.mode_changes),
+        "time_to_first_global_pose_s": result.time_to_first_pose_ns * 1e-9
+        if result.time_to_first_pose_ns is not None
         else None,
-        "run_time_s": run_time_s,
-        "real_time_factor": log_duration_s / run_time_s if run_time_s > 0 else None,
-        "run_cpu_s": run_cpu_s,
-        "stage_time_ms": {k: dict(_percentiles(v), total_s=float(np.sum(v))) for k, v in stages.items() if v},
-        "update_time_ms": _percentiles(ge.update_times_s),
-        "skipped": {k: int(v) for k, v in sorted(ge.skipped.items())},
+        **(timing or {}),
+        "skipped": {k: int(v) for k, v in sorted(result.skipped.items())},
         "log_problems": {f"{t}: {r}": int(n) for (t, r), n in sorted(reader.problems.items())},
-        "gnss_calibration": _calibration_metrics(ge, calib, reader.metadata),
+        "gnss_calibration": _calibration_metrics(result, reader.calibration, reader.metadata),
     }
-    gt_origin = reader.enu_origin
-    if gt and origin is not None and gt_origin is None:
-        log.warning("%s: ground truth present but no ENU origin in the metadata: no metrics", args.log)
-    if gt and origin is not None and gt_origin is not None:
-        gt_enu = reexpress_enu(gt, gt_origin, origin)
-        export.write_tum(out_dir / "ground_truth.tum", gt_enu)
+    if result.ground_truth and origin is not None and reader.enu_origin is None:
+        log.warning("%s: ground truth present but no ENU origin in the metadata: no metrics", log_path)
+    gt_enu = ground_truth_in_run_enu(result, reader.enu_origin)
+    if gt_enu is not None:
         m["length_m"]["ground_truth"] = metrics.path_length_m(gt_enu)
         m["ground_truth_duration_s"] = metrics.duration_s(gt_enu)
         m["ape_global"] = metrics.ape_metrics(gt_enu, causal)
@@ -203,14 +269,41 @@ def main(args: argparse.Namespace) -> int:
             if m["ape_local"] is not None:
                 m["ape_local"]["segment_id"] = best
                 m["ape_local"]["segments"] = len(set(seg_ids))
-    (out_dir / "metrics.json").write_text(json.dumps(m, indent=2, sort_keys=False) + "\n")
-    _print_summary(out_dir, m)
-    return 0
+    return m
 
 
-def _calibration_metrics(ge, calib, metadata: dict) -> dict | None:
-    """Online GNSS time offset / lever arm: final estimate with std, configured value, truth when the log has it."""
-    est = ge.calibration_estimate
+def write_run(result, out_dir: Path, config, metrics: dict | None = None, gt_origin=None) -> None:
+    """Write a run's outputs into ``out_dir`` (created): the global, smoothed and local
+    trajectories (TUM; WGS84 CSV once there is an ENU origin), gnss.csv, modes.csv, the config it
+    ran with, the ground truth in the run's ENU frame (with ``gt_origin``, the log's ENU origin)
+    and metrics.json (with ``metrics``, ``run_metrics``)."""
+    from gvio.app import export
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    origin = result.enu_origin_lla
+    causal = result.causal
+    export.write_tum(out_dir / "global.tum", causal)
+    export.write_tum(out_dir / "global_smoothed.tum", result.smoothed)
+    export.write_tum(out_dir / "local.tum", result.local_poses)
+    export.write_gnss_csv(out_dir / "gnss.csv", result.decisions)
+    export.write_modes_csv(out_dir / "modes.csv", result.mode_changes)
+    if origin is not None:
+        covs = [export.position_cov_enu(p) for p in result.poses]
+        export.write_lla_csv(out_dir / "global_lla.csv", causal, covs, origin)
+        export.write_lla_csv(out_dir / "global_smoothed_lla.csv", result.smoothed, None, origin)
+    save_config(config, out_dir / "config.yaml")
+    gt_enu = ground_truth_in_run_enu(result, gt_origin)
+    if gt_enu is not None:
+        export.write_tum(out_dir / "ground_truth.tum", gt_enu)
+    if metrics is not None:
+        (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=False) + "\n")
+
+
+def _calibration_metrics(result, calib, metadata: dict) -> dict | None:
+    """Online GNSS time offset / lever arm: final estimate with std, configured value, truth when
+    the log has it. ``result``: a ``RunResult`` (or anything with ``calibration``)."""
+    est = result.calibration
     if est is None:
         return None
     out = est.as_dict()
@@ -230,23 +323,6 @@ def _calibration_metrics(ge, calib, metadata: dict) -> dict | None:
         if "lever_arm_m" in truth:
             out["lever_arm_error_m"] = float(np.linalg.norm(np.asarray(est.lever_arm_m) - truth["lever_arm_m"]))
     return out
-
-
-def _odom_covariance_from_metadata(cfg, metadata: dict) -> None:
-    """With ``odom_covariance: auto``, follow what the log says its odometry covariance means."""
-    if cfg.global_fusion.odom_covariance != "auto":
-        return
-    note = str(metadata.get("odom_covariance", "")).lower()
-    if note.startswith("per-step"):
-        cfg.global_fusion.odom_covariance = "per-step"
-    elif "odometry frame" in note or "absolute" in note:
-        cfg.global_fusion.odom_covariance = "absolute"
-
-
-# per-call wall time recorded by `gvio run` (metrics.json "stage_time_ms"): reading + decoding an
-# image from the log, the VIO front-end and back-end per frame, the VIO's IMU handling per
-# sample, the global estimator per odometry sample or fix
-STAGES = ("read_decode_image", "vio_frontend", "vio_backend", "vio_imu", "global")
 
 
 def _percentiles(xs) -> dict | None:
@@ -322,20 +398,10 @@ def calibration_line(c: dict) -> str:
     return "; ".join(parts) if parts else "GNSS calibration not estimated"
 
 
-def load_streams(path, config=None):
-    """Read a log into lists: (odometry, fixes, imu, ground truth (t_ns, T) in the log's ENU, reader)."""
+def load_streams(path, config=None, kinds=("imu", "gnss", "odom", "ground_truth")):
+    """Read a log's streams into lists: (``estimator.run.Streams``, reader)."""
     from gvio.app.logio.reader import open_log
-    from gvio.estimator.types import GnssFix, GroundTruthPose, ImuSample, OdometrySample
+    from gvio.estimator.run import Streams
 
     reader = open_log(path, config=config)
-    odo, fixes, imu, gt = [], [], [], []
-    for m in reader.measurements(("imu", "gnss", "odom", "ground_truth")):
-        if isinstance(m, OdometrySample):
-            odo.append(m)
-        elif isinstance(m, GnssFix):
-            fixes.append(m)
-        elif isinstance(m, ImuSample):
-            imu.append(m)
-        elif isinstance(m, GroundTruthPose):
-            gt.append((m.t_ns, m.T_enu_body))
-    return odo, fixes, imu, gt, reader
+    return Streams.split(reader.measurements(kinds)), reader

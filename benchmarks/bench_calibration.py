@@ -9,7 +9,7 @@
 Simulator part: for each seed, two ``urban_loop`` logs (``gvio simulate --no-images``, cached in
 ``--cache``): one with a GNSS latency (``gnss.latency_s``) and an error in the written lever arm
 (``gnss.lever_arm_error_m``), one with perfect calibration. Each is re-fused from its cached
-odometry and fixes (``estimator.pipeline.refuse``), the latency log with the estimation on and
+odometry and fixes (``estimator.run.refusion``), the latency log with the estimation on and
 off. ``--sim-set`` passes simulator overrides to both logs (another receiver, other odometry noise).
 Scored with evo against the ground truth (ENU, no alignment). The estimates are read from
 the estimator's history ``--at`` seconds after the first estimate and at the end, and compared
@@ -43,7 +43,7 @@ from gvio.app.metrics import ape_metrics  # noqa: E402
 from gvio.app.run import NO_CALIBRATION as OFF  # noqa: E402  (what --no-gnss-calibration sets)
 from gvio.app.run import load_streams  # noqa: E402
 from gvio.estimator.geometry import reexpress_enu  # noqa: E402
-from gvio.estimator.pipeline import refuse  # noqa: E402
+from gvio.estimator.run import refusion  # noqa: E402
 
 
 def cached_log(
@@ -78,8 +78,8 @@ def read_cached(log: Path) -> tuple:
     pk = log.with_suffix(".pkl")
     if pk.exists() and pk.stat().st_mtime > log.stat().st_mtime:
         return pickle.loads(pk.read_bytes())
-    odo, fixes, imu, gt, rd = load_streams(log)
-    data = (odo, fixes, imu, gt, rd.calibration, rd.enu_origin, dict(rd.metadata))
+    s, rd = load_streams(log)
+    data = (s.odometry, s.fixes, s.imu, s.ground_truth_poses, rd.calibration, rd.enu_origin, dict(rd.metadata))
     pk.write_bytes(pickle.dumps(data))
     return data
 
@@ -88,7 +88,7 @@ def fuse(data, overrides: list[str]):
     odo, fixes, imu, gt, cal, origin, md = data
     cfg = load_config(None, overrides)
     t0 = time.perf_counter()
-    res = refuse(cfg, odo, fixes, cal, imu=imu)
+    res = refusion(cfg, odo, fixes, cal, imu=imu)
     wall = time.perf_counter() - t0
     gt_enu = reexpress_enu(gt, origin, res.enu_origin_lla)
     causal = ape_metrics(gt_enu, [(p.t_ns, p.T_enu_body) for p in res.poses])

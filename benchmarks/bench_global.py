@@ -4,7 +4,7 @@
     python benchmarks/bench_global.py --scenario urban_canyon --seeds 1 2 3 4 5
 
 Simulates each log once (``gvio simulate --no-images``, cached in ``--cache``), reads it, then
-re-fuses it from the cached odometry and fixes with every fusion mode (``estimator.pipeline.refuse``)
+re-fuses it from the cached odometry and fixes with every fusion mode (``estimator.run.refusion``)
 and scores the trajectories against the ground truth with evo (no alignment: all in ENU).
 Fault intervals and magnitudes come from the log's ``gvio`` metadata (what the simulator corrupted).
 Prints per-seed rows, the means, and the targets with PASS/FAIL.
@@ -28,7 +28,7 @@ from gvio.app.config import load_config  # noqa: E402
 from gvio.app.metrics import ape_metrics  # noqa: E402
 from gvio.app.run import load_streams  # noqa: E402
 from gvio.estimator.geometry import reexpress_enu  # noqa: E402
-from gvio.estimator.pipeline import refuse  # noqa: E402
+from gvio.estimator.run import refusion  # noqa: E402
 from gvio.estimator.types import FusionMode  # noqa: E402
 
 MODES = ("adaptive", "always", "batch", "odom-only", "gnss-only")
@@ -60,8 +60,15 @@ def cached_log(cache: Path, scenario: str, seed: int) -> tuple:
     pk = log.with_suffix(".pkl")
     if pk.exists() and pk.stat().st_mtime > log.stat().st_mtime:
         return pickle.loads(pk.read_bytes())
-    odo, fixes, imu, gt, rd = load_streams(log)
-    data = (odo, fixes, gt, rd.calibration, rd.enu_origin, dict(rd.metadata))
+    streams, rd = load_streams(log)
+    data = (
+        streams.odometry,
+        streams.fixes,
+        streams.ground_truth_poses,
+        rd.calibration,
+        rd.enu_origin,
+        dict(rd.metadata),
+    )
     pk.write_bytes(pickle.dumps(data))
     return data
 
@@ -78,7 +85,7 @@ def score(scenario: str, seed: int, data, overrides: list[str], modes=MODES) -> 
     for mode in modes:
         cfg.global_fusion.fusion = mode
         c0 = time.process_time()
-        r = refuse(cfg, odo, fixes, cal)
+        r = refusion(cfg, odo, fixes, cal)
         cpu_s = time.process_time() - c0
         g = reexpress_enu(gt, origin, r.enu_origin_lla)
         causal = [(p.t_ns, p.T_enu_body) for p in r.poses]
@@ -88,10 +95,10 @@ def score(scenario: str, seed: int, data, overrides: list[str], modes=MODES) -> 
             "causal_rmse_m": a["rmse_m"],
             "causal_max_m": a["max_m"],
             "smoothed_rmse_m": s["rmse_m"],
-            "refuse_wall_s": r.wall_time_s,
+            "refusion_wall_s": r.wall_time_s,
             "accepted_pct": 100.0 * np.mean([d.accepted for d in r.decisions]),
             "collapses": r.collapses,
-            "refuse_cpu_s": cpu_s,
+            "refusion_cpu_s": cpu_s,
             "solver_failures": r.solver_failures,
         }
         if mode != "adaptive":
@@ -152,7 +159,7 @@ def main() -> int:
         print(
             f"seed {seed}: "
             + "  ".join(f"{m} {row[m]['causal_rmse_m']:.3f}/{row[m]['smoothed_rmse_m']:.3f}" for m in modes)
-            + f"  | refuse {ad['refuse_wall_s']:.2f} s wall / {ad['refuse_cpu_s']:.2f} s CPU, recall {ad['gating_recall_5m']}, clean rej {ad['clean_rejected']:.3f},"
+            + f"  | refusion {ad['refusion_wall_s']:.2f} s wall / {ad['refusion_cpu_s']:.2f} s CPU, recall {ad['gating_recall_5m']}, clean rej {ad['clean_rejected']:.3f},"
             f" mp max {ad['max_err_multipath_m']}, collapse latency {ad['collapse_latency_s']}",
             flush=True,
         )
@@ -165,8 +172,8 @@ def main() -> int:
     for m in modes:
         print(
             f"  {m:10s} {mean(m, 'causal_rmse_m'):.3f} / {mean(m, 'smoothed_rmse_m'):.3f}   max {mean(m, 'causal_max_m'):.2f}"
-            f"   accepted {mean(m, 'accepted_pct'):.1f} %   refuse {mean(m, 'refuse_wall_s'):.2f} s wall,"
-            f" {mean(m, 'refuse_cpu_s'):.2f} s CPU   solver failures {mean(m, 'solver_failures'):.1f}"
+            f"   accepted {mean(m, 'accepted_pct'):.1f} %   refusion {mean(m, 'refusion_wall_s'):.2f} s wall,"
+            f" {mean(m, 'refusion_cpu_s'):.2f} s CPU   solver failures {mean(m, 'solver_failures'):.1f}"
         )
     ad = lambda k: mean("adaptive", k)  # noqa: E731
     lat = [x for r in rows for x in r["adaptive"]["collapse_latency_s"]]
@@ -193,7 +200,7 @@ def main() -> int:
             ("collapses detected within 0.5 s", bool(lat) and max(lat) <= 0.5),
         ]
     checks.append(
-        ("re-fusion of the log < 2 s (CPU time; wall time depends on the machine's load)", ad("refuse_cpu_s") < 2.0)
+        ("re-fusion of the log < 2 s (CPU time; wall time depends on the machine's load)", ad("refusion_cpu_s") < 2.0)
     )
     for name, ok in checks:
         print(f"  {'PASS' if ok else 'FAIL'}  {name}")

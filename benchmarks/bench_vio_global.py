@@ -7,7 +7,7 @@ For each log (rendered by ``gvio simulate``, with images), the pipeline runs onc
 the odometry source (``estimator.pipeline.Pipeline(odom_source="vio")``, a progress bar on
 stderr); the VIO's odometry samples, the fixes and the IMU are cached in ``--cache`` (keyed by
 the log, the VIO config and the source of ``estimator/vio``), then every fusion mode is
-re-fused from that cache (``estimator.pipeline.refuse``: the same VIO output for each mode) and
+re-fused from that cache (``estimator.run.refusion``: the same VIO output for each mode) and
 scored with evo against the ground truth (ENU, no alignment).
 
 Per log: global APE RMSE causal / smoothed / max per mode; the VIO's failures (its ``failed``
@@ -40,8 +40,9 @@ from gvio.app.config import load_config  # noqa: E402
 from gvio.app.logio.reader import open_log  # noqa: E402
 from gvio.app.metrics import ape_metrics  # noqa: E402
 from gvio.estimator.geometry import reexpress_enu  # noqa: E402
-from gvio.estimator.pipeline import Pipeline, refuse  # noqa: E402
-from gvio.estimator.types import GnssFix, GroundTruthPose, ImuSample  # noqa: E402
+from gvio.estimator.pipeline import Pipeline  # noqa: E402
+from gvio.estimator.run import refusion, run  # noqa: E402
+from gvio.estimator.types import GnssFix, ImuSample  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CAMERA_FAULTS = ("camera_blackout", "textureless", "aggressive_manoeuvre")
@@ -65,7 +66,7 @@ def vio_run(log: Path, cfg, cache: Path) -> dict:
         return pickle.loads(pk.read_bytes())
     rd = open_log(log, config=cfg)
     pipe = Pipeline(cfg, rd.calibration, odom_source="vio")
-    odo, fixes, imu, gt = [], [], [], []
+    fixes, imu = [], []
     total = sum(
         t.count
         for t in rd.summary().topics
@@ -73,23 +74,20 @@ def vio_run(log: Path, cfg, cache: Path) -> dict:
     )
     w0, c0 = time.perf_counter(), time.process_time()
     with tqdm(total=total, unit="msg", desc=log.stem, mininterval=1.0) as bar:
-        for m in rd.measurements(("imu", "image", "gnss", "ground_truth")):
+
+        def keep(m, step) -> None:  # the fixes and IMU, for the re-fusions
             bar.update(1)
-            if isinstance(m, GroundTruthPose):
-                gt.append((m.t_ns, m.T_enu_body))
-                continue
             if isinstance(m, GnssFix):
                 fixes.append(m)
             elif isinstance(m, ImuSample):
                 imu.append(m)
-            step = pipe.feed(m)
-            if step.odom is not None:
-                odo.append(step.odom)
+
+        res = run(pipe, rd.measurements(("imu", "image", "gnss", "ground_truth")), on_step=keep)
     data = {
-        "odometry": odo,
+        "odometry": res.local,
         "fixes": fixes,
         "imu": imu,
-        "gt": gt,
+        "gt": res.ground_truth,
         "calibration": rd.calibration,
         "origin": rd.enu_origin,
         "metadata": dict(rd.metadata),
@@ -152,7 +150,7 @@ def main() -> int:
         for mode in a.modes:
             c = load_config(None, a.set)
             c.global_fusion.fusion = mode
-            r = refuse(c, d["odometry"], d["fixes"], d["calibration"], imu=d["imu"], odom_source="vio")
+            r = refusion(c, d["odometry"], d["fixes"], d["calibration"], imu=d["imu"], odom_source="vio")
             g = reexpress_enu(d["gt"], d["origin"], r.enu_origin_lla)
             ca = ape_metrics(g, [(p.t_ns, p.T_enu_body) for p in r.poses]) or {}
             sm = ape_metrics(g, r.smoothed) or {}

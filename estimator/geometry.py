@@ -157,25 +157,38 @@ def R_from_quat_xyzw(q) -> np.ndarray:
     )
 
 
+def enu_rotation(from_origin, to_origin) -> np.ndarray:
+    """``R_to_from``: the rotation between the ENU tangent frames at two WGS84 origins
+    (lat, lon, alt), through ECEF."""
+    cols = []
+    for axis in np.eye(3):
+        x, y, z = pymap3d.enu2uvw(axis[0], axis[1], axis[2], from_origin[0], from_origin[1])
+        cols.append(pymap3d.uvw2enu(x, y, z, to_origin[0], to_origin[1]))
+    return np.array(cols, dtype=float).T
+
+
+def reexpress_enu_points(p_from_m, from_origin, to_origin) -> np.ndarray:
+    """(N, 3) positions in the ENU frame at ``from_origin`` -> the ENU frame at ``to_origin``,
+    through geodetic coordinates (pymap3d)."""
+    P = np.asarray(p_from_m, dtype=float).reshape(-1, 3)
+    lat, lon, alt = pymap3d.enu2geodetic(P[:, 0], P[:, 1], P[:, 2], *from_origin)
+    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *to_origin)
+    return np.column_stack([e, n, u])
+
+
 def reexpress_enu(poses, from_origin, to_origin) -> list[tuple[int, np.ndarray]]:
     """``(t_ns, T_enuA_body)`` in the ENU frame at ``from_origin`` (lat, lon, alt) -> the ENU
-    frame at ``to_origin``, through geodetic coordinates (pymap3d); rotations through ECEF."""
+    frame at ``to_origin``: positions through geodetic coordinates, rotations through ECEF."""
     if not poses:
         return []
     if tuple(from_origin) == tuple(to_origin):
         return list(poses)
-    P = np.array([T[:3, 3] for _, T in poses])
-    lat, lon, alt = pymap3d.enu2geodetic(P[:, 0], P[:, 1], P[:, 2], *from_origin)
-    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *to_origin)
-    cols = []
-    for axis in np.eye(3):  # rotation between the two tangent frames, through ECEF
-        x, y, z = pymap3d.enu2uvw(axis[0], axis[1], axis[2], from_origin[0], from_origin[1])
-        cols.append(pymap3d.uvw2enu(x, y, z, to_origin[0], to_origin[1]))
-    R_to_from = np.array(cols, dtype=float).T
+    p_to = reexpress_enu_points([T[:3, 3] for _, T in poses], from_origin, to_origin)
+    R_to_from = enu_rotation(from_origin, to_origin)
     out = []
     for i, (t_ns, T) in enumerate(poses):
         T2 = np.eye(4)
         T2[:3, :3] = R_to_from @ T[:3, :3]
-        T2[:3, 3] = (e[i], n[i], u[i])
+        T2[:3, 3] = p_to[i]
         out.append((t_ns, T2))
     return out

@@ -8,20 +8,18 @@ Like kiss-icp's orchestrator, each step is one line calling a named part::
 
 ``odom_source="log"`` fuses the log's own ``/odom`` (any ``nav_msgs/Odometry`` source);
 ``odom_source="vio"`` runs our visual-inertial odometry (``estimator.vio.VioEstimator``) on the
-IMU and camera and fuses its output. ``refuse()`` re-runs the global fusion over cached
-odometry and fixes (the viewer's "re-fuse" button, ``gvio run``).
+IMU and camera and fuses its output. The loop that feeds a whole stream and collects the
+results is ``estimator.run`` (``run``, ``Run``, ``refusion``).
+
+The config a pipeline runs with is ``effective_config(config, odom_source)``, resolved once when
+it is built (``Pipeline.config``): that is what a run saves.
 """
 
 from __future__ import annotations
 
-import heapq
 import time
-from collections import Counter
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
-
-import numpy as np
 
 from gvio.estimator.config import EstimatorConfig, GlobalFusionConfig
 from gvio.estimator.global_fusion.estimator import GlobalEstimator
@@ -71,9 +69,9 @@ def fusion_config_for(config: GlobalFusionConfig, odom_source: str) -> GlobalFus
     Our VIO's pose covariance is the marginal of its newest pose in the sliding window: absolute
     in its odometry frame (0.2-1.5 m, gauge-dependent), neither growing like a dead-reckoning
     covariance nor the covariance of one step. Read as per-step (what ``odom_covariance: auto``
-    falls back to when the difference of two is not positive definite) it made every relative
-    factor metres loose, so the graph followed the fixes, multipath included (urban_loop seed 1:
-    smoothed 1.25 m against 0.62 m). So with ``odom_source="vio"`` an ``auto`` setting becomes
+    falls back to when the difference of two is not positive definite) it makes every relative
+    factor metres loose, so the graph follows the fixes, multipath included
+    (docs/global-estimator.md). So with ``odom_source="vio"`` an ``auto`` setting becomes
     ``ignore``: the relative factors use the configured drift sigmas (``odom_sigma_*``).
 
     The online GNSS calibration (time offset, lever arm) is off on the VIO's odometry unless
@@ -92,6 +90,13 @@ def fusion_config_for(config: GlobalFusionConfig, odom_source: str) -> GlobalFus
             update={"estimate_time_offset": False, "estimate_lever_arm": False, "estimate_odom_scale": False}
         )
     return config.model_copy(update=update) if update else config
+
+
+def effective_config(config: EstimatorConfig, odom_source: str) -> EstimatorConfig:
+    """``config`` with its global fusion set for ``odom_source`` (``fusion_config_for``); the
+    same object when nothing changes. Applying it twice changes nothing more."""
+    gf = fusion_config_for(config.global_fusion, odom_source)
+    return config if gf is config.global_fusion else config.model_copy(update={"global_fusion": gf})
 
 
 def _make_vio(config: EstimatorConfig, calibration: Calibration):
@@ -138,15 +143,20 @@ def _vio_result(res: Any) -> tuple[OdometrySample | None, Any, Any]:
 
 
 class Pipeline:
-    """Odometry source (log ``/odom`` or the VIO) + ``GlobalEstimator``."""
+    """Odometry source + ``GlobalEstimator``.
+
+    ``odom_source="log"`` fuses the ``OdometrySample`` measurements it is fed (a log's /odom, or
+    cached odometry); ``"vio"`` runs the VIO on the IMU and camera frames and fuses its output.
+    ``config`` is the effective config (``effective_config``) it runs with.
+    """
 
     def __init__(self, config: EstimatorConfig, calibration: Calibration, odom_source: str = "log") -> None:
         if odom_source not in ODOM_SOURCES:
             raise OdometrySourceUnavailable(f"unknown odometry source {odom_source!r} (expected one of {ODOM_SOURCES})")
-        self.config = config
+        self.config = effective_config(config, odom_source)
         self.odom_source = odom_source
-        self.vio = _make_vio(config, calibration) if odom_source == "vio" else None
-        self.global_estimator = GlobalEstimator(fusion_config_for(config.global_fusion, odom_source), calibration)
+        self.vio = _make_vio(self.config, calibration) if odom_source == "vio" else None
+        self.global_estimator = GlobalEstimator(self.config.global_fusion, calibration)
 
     def feed(self, m: Measurement) -> StepOutput:
         """Route one measurement; returns what it produced."""
@@ -182,86 +192,5 @@ class Pipeline:
 
     def set_config(self, config: EstimatorConfig) -> None:
         """Live threshold change (applies from the next measurement)."""
-        self.config = config
-        self.global_estimator.set_config(fusion_config_for(config.global_fusion, self.odom_source))
-
-
-@dataclass
-class FusionResult:
-    """Everything a full (re-)fusion produced."""
-
-    poses: list[GlobalPose]  # causal, at odometry rate
-    smoothed: list[tuple[int, np.ndarray]]  # (t_ns, T_enu_body) after the whole input
-    decisions: list[GnssDecision]
-    mode_changes: list[ModeChange]
-    enu_origin_lla: tuple[float, float, float] | None
-    collapses: int
-    skipped: Counter
-    update_times_s: list[float]
-    time_to_first_pose_ns: int | None
-    wall_time_s: float
-    solver_failures: int = 0
-    calibration: Any | None = None  # GnssCalibrationEstimate at the end (None: not estimated)
-    calibration_history: list = field(default_factory=list)  # the estimates over time
-
-
-def _kind_order(m: Measurement) -> int:
-    return 0 if isinstance(m, ImuSample) else 1 if isinstance(m, OdometrySample) else 2
-
-
-def refuse(
-    config: EstimatorConfig | GlobalFusionConfig,
-    odometry: Iterable[OdometrySample],
-    fixes: Iterable[GnssFix],
-    calibration: Calibration,
-    imu: Iterable[ImuSample] | None = None,
-    progress: Any | None = None,
-    odom_source: str = "log",
-) -> FusionResult:
-    """Full global fusion from cached odometry and fixes (deterministic; no VIO re-run).
-
-    Streams are merged by stamp (IMU, then odometry, then GNSS at equal stamps). ``progress``
-    is an optional callable taking the number of measurements processed since its last call.
-    ``odom_source``: where the odometry came from (``fusion_config_for``).
-    """
-    gcfg = fusion_config_for(config.global_fusion if isinstance(config, EstimatorConfig) else config, odom_source)
-    t0 = time.perf_counter()
-    ge = GlobalEstimator(gcfg, calibration)
-    streams = [iter(odometry), iter(fixes)] + ([iter(imu)] if imu is not None else [])
-    merged = heapq.merge(*streams, key=lambda m: (m.t_ns, _kind_order(m)))
-    poses: list[GlobalPose] = []
-    n = 0
-    for m in merged:
-        if isinstance(m, OdometrySample):
-            g = ge.feed_odometry(m)
-            if g is not None:
-                poses.append(g)
-        elif isinstance(m, GnssFix):
-            ge.feed_gnss(m)
-            g = ge.coast(m.t_ns)
-            if g is not None:
-                poses.append(g)
-        else:
-            ge.feed_imu(m)
-        n += 1
-        if progress is not None and n % 2000 == 0:
-            progress(2000)
-    ge.finish()
-    if progress is not None:
-        progress(n % 2000)
-    smoothed = ge.smoothed_trajectory()
-    return FusionResult(
-        poses,
-        smoothed,
-        list(ge.decisions),
-        ge.mode_history,
-        ge.enu_origin_lla,
-        ge.collapses,
-        Counter(ge.skipped),
-        list(ge.update_times_s),
-        ge.time_to_first_pose_ns,
-        time.perf_counter() - t0,
-        ge.solver_failures,
-        ge.calibration_estimate,
-        ge.calibration_history,
-    )
+        self.config = effective_config(config, self.odom_source)
+        self.global_estimator.set_config(self.config.global_fusion)

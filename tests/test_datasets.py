@@ -116,7 +116,7 @@ def test_comma2k19_odometry_and_its_covariance(comma_log):
     from evo.main_ape import ape
 
     from gvio.app.datasets.comma2k19 import R_FLU_FRD, load_segment
-    from gvio.app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
+    from gvio.estimator.odometry import SpeedGyroOdometry, SpeedGyroOdometryConfig
     from gvio.estimator.types import ImuSample
 
     r = open_log(comma_log)
@@ -336,7 +336,7 @@ def _circle_imu(duration_s=20.0, rate_hz=100.0, v=10.0, yaw_rate=0.1, tilt_rad=0
 
 
 def test_speed_gyro_odometry_drives_a_circle():
-    from gvio.app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
+    from gvio.estimator.odometry import SpeedGyroOdometry, SpeedGyroOdometryConfig
 
     v, w = 10.0, 0.1
     imu, st, sv = _circle_imu(v=v, yaw_rate=w, tilt_rad=np.radians(5))  # a pitched phone mount
@@ -358,7 +358,7 @@ def test_speed_gyro_odometry_drives_a_circle():
 
 
 def test_speed_gyro_odometry_per_step_and_bias_at_rest():
-    from gvio.app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
+    from gvio.estimator.odometry import SpeedGyroOdometry, SpeedGyroOdometryConfig
 
     bias = 0.01
     imu, st, sv = _circle_imu(duration_s=13.0, v=5.0, yaw_rate=0.0, bias=bias, still_s=3.0)

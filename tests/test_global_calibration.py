@@ -17,7 +17,7 @@ import pytest
 from gvio.app.export import tum_lines
 from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.global_fusion.calib import gnss_calib_factor
-from gvio.estimator.pipeline import refuse
+from gvio.estimator.run import refusion
 from gvio.estimator.types import Calibration, GnssFix, OdometrySample
 
 LAT0, LON0, ALT0 = 48.137, 11.575, 520.0
@@ -115,7 +115,7 @@ ALL_OFF = {"estimate_time_offset": False, "estimate_lever_arm": False, "estimate
 @pytest.fixture(scope="module")
 def city():
     odo, fixes, cal, truth = drive(90.0, city_speed, city_turns, lambda t: 0.15, LEVER_WRITTEN, seed=1)
-    res = refuse(rough_config(), odo, fixes, cal)
+    res = refusion(rough_config(), odo, fixes, cal)
     return res, truth
 
 
@@ -144,14 +144,14 @@ def test_calibration_beats_ignoring_the_latency(city):
     """The fused trajectory with the estimation is far better than with the wrong calibration."""
     res, truth = city
     odo, fixes, cal, _ = drive(90.0, city_speed, city_turns, lambda t: 0.15, LEVER_WRITTEN, seed=1)
-    off = refuse(rough_config(**ALL_OFF), odo, fixes, cal)
+    off = refusion(rough_config(**ALL_OFF), odo, fixes, cal)
     assert off.calibration is None
     assert _rmse(res.poses, truth) < 0.6 * _rmse(off.poses, truth)
 
 
 def test_straight_line_constant_speed_reported_not_separable():
     odo, fixes, cal, _ = drive(40.0, lambda t: 12.0, lambda t: 0.0, lambda t: 0.15, LEVER_TRUE, seed=2)
-    res = refuse(rough_config(), odo, fixes, cal)
+    res = refusion(rough_config(), odo, fixes, cal)
     est = res.calibration
     assert not est.time_offset_trusted and not est.separable
     assert est.time_offset_sigma_s > est_cfg_trusted()
@@ -174,7 +174,7 @@ def test_drifting_offset_is_tracked(rate, with_scale):
         return 0.05 + rate * t
 
     odo, fixes, cal, _ = drive(90.0, city_speed, city_turns, t_d, LEVER_TRUE, seed=3)
-    res = refuse(rough_config(time_offset_random_walk_s_per_rts=3e-3, estimate_odom_scale=with_scale), odo, fixes, cal)
+    res = refusion(rough_config(time_offset_random_walk_s_per_rts=3e-3, estimate_odom_scale=with_scale), odo, fixes, cal)
     h = res.calibration_history
     errs = [e.time_offset_s - t_d(e.t_ns * 1e-9) for e in h if e.t_ns * 1e-9 > 45.0]
     assert len(errs) > 20
@@ -190,7 +190,7 @@ def test_standing_still_keeps_the_prior():
     odo, fixes, cal, _ = drive(
         70.0, lambda t: 8.0 if t < 6.0 else 0.0, lambda t: 0.0, lambda t: 0.04, LEVER_WRITTEN, seed=4
     )
-    res = refuse(c, odo, fixes, cal)
+    res = refusion(c, odo, fixes, cal)
     # once the braking at 6 s has left the 20 s window, only standstill data arrive
     rest = [e for e in res.calibration_history if e.t_ns * 1e-9 > 6.0 + c.smoother_lag_s + 1.0]
     assert len(rest) > 30
@@ -218,12 +218,12 @@ def test_all_flags_off_is_the_plain_estimator():
         epoch_s=1.0,
         odom_scale_prior_sigma=0.5,
     )
-    ra, rb = refuse(a, odo, fixes, cal), refuse(b, odo, fixes, cal)
+    ra, rb = refusion(a, odo, fixes, cal), refusion(b, odo, fixes, cal)
     assert ra.calibration is None and ra.calibration_history == []
     assert tum_lines([(p.t_ns, p.T_enu_body) for p in ra.poses]) == tum_lines(
         [(p.t_ns, p.T_enu_body) for p in rb.poses]
     )
-    on = refuse(rough_config(), odo, fixes, cal)
+    on = refusion(rough_config(), odo, fixes, cal)
     assert tum_lines([(p.t_ns, p.T_enu_body) for p in on.poses]) != tum_lines(
         [(p.t_ns, p.T_enu_body) for p in ra.poses]
     )
@@ -315,14 +315,14 @@ def test_odometry_scale_estimated_with_the_offset():
     """Odometry 2 % short while the speed changes: without the scale in the graph the offset takes
     part of it; with it both are recovered and the scale is reported."""
     odo, fixes, cal, truth = drive(90.0, city_speed, city_turns, lambda t: 0.1, LEVER_TRUE, seed=6, odom_scale=0.98)
-    res = refuse(rough_config(), odo, fixes, cal)
+    res = refusion(rough_config(), odo, fixes, cal)
     est = res.calibration
     assert est.estimating_odom_scale
     assert abs(est.odom_scale - 1.0 / 0.98) < 0.003
     assert 0.0 < est.odom_scale_sigma < 0.003
     assert abs(est.time_offset_s - 0.1) < 0.01
     assert est.as_dict()["odom_scale"] == pytest.approx(est.odom_scale)
-    without = refuse(rough_config(estimate_odom_scale=False), odo, fixes, cal)
+    without = refusion(rough_config(estimate_odom_scale=False), odo, fixes, cal)
     assert without.calibration.odom_scale == 1.0 and not without.calibration.estimating_odom_scale
     assert _rmse(res.poses, truth) < _rmse(without.poses, truth)
 
@@ -341,7 +341,7 @@ def test_odometry_scale_restarts_with_a_new_odometry_segment():
     odo = [o for o in odo_a if o.t_ns < t_reset] + [
         dataclasses.replace(o, T_odom_body=shift @ o.T_odom_body, segment_id=1) for o in odo_b if o.t_ns >= t_reset
     ]
-    res = refuse(rough_config(), odo, fixes, cal)
+    res = refusion(rough_config(), odo, fixes, cal)
     h = res.calibration_history
     before = [e for e in h if 50 * NS < e.t_ns < t_reset]
     assert before and abs(before[-1].odom_scale - 1.0 / 0.98) < 0.005
@@ -365,7 +365,7 @@ def test_precise_receiver_with_rough_calibration_aligns_and_calibrates(align_min
     )
     c = rough_config()
     c.align_min_sigma_m = align_min_sigma_m
-    res = refuse(c, odo, fixes, cal)
+    res = refusion(c, odo, fixes, cal)
     if align_min_sigma_m < 0.01:
         assert not res.poses and res.calibration is None  # the failure this floor fixes
         return

@@ -16,7 +16,7 @@ from test_global_synth import (
 from gvio.app.export import tum_lines
 from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.global_fusion.estimator import GlobalEstimator
-from gvio.estimator.pipeline import refuse
+from gvio.estimator.run import refusion
 from gvio.estimator.types import CovarianceType, FusionMode, GnssStatus, OdometrySample
 
 
@@ -31,15 +31,15 @@ def drive() -> Drive:
 
 @pytest.fixture(scope="module")
 def adaptive(drive):
-    return refuse(GlobalFusionConfig(), drive.odometry, drive.fixes, drive.calibration)
+    return refusion(GlobalFusionConfig(), drive.odometry, drive.fixes, drive.calibration)
 
 
 def test_fusion_beats_gnss_and_odometry(drive, adaptive):
     tru = truth_in_estimator_enu(drive, adaptive.enu_origin_lla)
     causal = rmse(position_errors(adaptive.poses, tru))
     smooth = rmse(position_errors(adaptive.smoothed, tru))
-    odo = refuse(GlobalFusionConfig(fusion="odom-only"), drive.odometry, drive.fixes, drive.calibration)
-    gnss = refuse(GlobalFusionConfig(fusion="gnss-only"), drive.odometry, drive.fixes, drive.calibration)
+    odo = refusion(GlobalFusionConfig(fusion="odom-only"), drive.odometry, drive.fixes, drive.calibration)
+    gnss = refusion(GlobalFusionConfig(fusion="gnss-only"), drive.odometry, drive.fixes, drive.calibration)
     # 1 m per-axis GNSS: horizontal RMS of raw fixes ~1.41 m
     assert smooth < 0.45 and causal < 0.7
     assert smooth < causal
@@ -53,7 +53,7 @@ def test_fusion_beats_gnss_and_odometry(drive, adaptive):
 
 
 def test_batch_matches_fixed_lag_smoother(drive, adaptive):
-    batch = refuse(GlobalFusionConfig(fusion="batch"), drive.odometry, drive.fixes, drive.calibration)
+    batch = refusion(GlobalFusionConfig(fusion="batch"), drive.odometry, drive.fixes, drive.calibration)
     tru = truth_in_estimator_enu(drive, batch.enu_origin_lla)
     b, a = rmse(position_errors(batch.smoothed, tru)), rmse(position_errors(adaptive.smoothed, tru))
     assert a <= 1.15 * b
@@ -70,7 +70,7 @@ def test_outage_of_60s_stays_within_odometry_drift():
     d = make_drive(duration_s=150.0, seed=3)
     t0, t1 = 50 * 10**9, 110 * 10**9
     fixes = [f for f in d.fixes if not (t0 <= f.t_ns < t1)]
-    r = refuse(GlobalFusionConfig(), d.odometry, fixes, d.calibration)
+    r = refusion(GlobalFusionConfig(), d.odometry, fixes, d.calibration)
     tru = truth_in_estimator_enu(d, r.enu_origin_lla)
     modes = [(c.t_ns, c.mode) for c in r.mode_changes]
     assert any(m == FusionMode.VIO_ONLY and t0 < t <= t0 + 2.5e9 for t, m in modes)
@@ -91,10 +91,10 @@ def test_30m_outlier_with_optimistic_covariance_is_rejected(drive):
     bad = [200, 350, 420] + list(range(450, 460))  # three single outliers and a 2 s burst
     for i in bad:
         fixes[i] = shift_fix(fixes[i], [30.0, 0.0, 0.0])  # still reports 1 m sigma
-    r = refuse(GlobalFusionConfig(), drive.odometry, fixes, drive.calibration)
+    r = refusion(GlobalFusionConfig(), drive.odometry, fixes, drive.calibration)
     for i in bad:
         assert not r.decisions[i].accepted and r.decisions[i].reason.startswith("chi2")
-    always = refuse(GlobalFusionConfig(fusion="always"), drive.odometry, fixes, drive.calibration)
+    always = refusion(GlobalFusionConfig(fusion="always"), drive.odometry, fixes, drive.calibration)
     assert all(always.decisions[i].accepted for i in bad)
     tru = truth_in_estimator_enu(drive, r.enu_origin_lla)
     t0, t1 = fixes[450].t_ns, fixes[459].t_ns + 3 * 10**9
@@ -112,8 +112,8 @@ def test_clean_fixes_refused_after_a_burst_are_fused_in_hindsight(drive):
     for i in burst:
         fixes[i] = shift_fix(fixes[i], [15.0, 0.0, 0.0])
     after = range(470, 470 + GlobalFusionConfig().gating.chi2_window - 1)
-    off = refuse(GlobalFusionConfig(gating={"hindsight_regate": False}), drive.odometry, fixes, drive.calibration)
-    on = refuse(GlobalFusionConfig(), drive.odometry, fixes, drive.calibration)
+    off = refusion(GlobalFusionConfig(gating={"hindsight_regate": False}), drive.odometry, fixes, drive.calibration)
+    on = refusion(GlobalFusionConfig(), drive.odometry, fixes, drive.calibration)
     assert all(not off.decisions[i].accepted for i in after)
     assert all(on.decisions[i].accepted and on.decisions[i].reason.startswith("accepted in hindsight") for i in after)
     assert all(not on.decisions[i].accepted for i in burst)
@@ -132,7 +132,7 @@ def test_odometry_jump_starts_a_new_piece_and_is_re_anchored(drive):
     c, s = np.cos(0.3), np.sin(0.3)
     J[:2, :2] = [[c, -s], [s, c]]
     odo = odo[:k] + [OdometrySample(o.t_ns, J @ o.T_odom_body, o.segment_id) for o in odo[k:]]
-    r = refuse(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
+    r = refusion(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
     assert r.collapses == 1
     t_jump = odo[k].t_ns
     ch = [c for c in r.mode_changes if c.t_ns >= t_jump]
@@ -143,7 +143,7 @@ def test_odometry_jump_starts_a_new_piece_and_is_re_anchored(drive):
     assert max(e for t, e in err.items() if t_jump <= t < t_jump + 30e9) < 4.0
     assert rmse([e for t, e in err.items() if t >= t_jump + 20e9]) < 0.8
     # the 'always' baseline has no failure handling: the jump hurts it
-    al = refuse(GlobalFusionConfig(fusion="always"), odo, drive.fixes, drive.calibration)
+    al = refusion(GlobalFusionConfig(fusion="always"), odo, drive.fixes, drive.calibration)
     e_al = {p.t_ns: e for p, e in zip(al.poses, position_errors(al.poses, tru))}
     assert max(e_al[t] for t in e_al if t >= t_jump) > max(e for t, e in err.items() if t >= t_jump)
 
@@ -158,7 +158,7 @@ def test_source_failure_flag_and_reset_give_gnss_only_then_fused(drive):
             odo.append(OdometrySample(o.t_ns, o.T_odom_body, 1))  # new segment id, new frame (shifted)
         else:
             odo.append(o)
-    r = refuse(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
+    r = refusion(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
     modes = [(c.t_ns / 1e9, c.mode) for c in r.mode_changes]
     assert (40.0, FusionMode.GNSS_ONLY) in modes
     assert any(m == FusionMode.FUSED and 43 < t < 45.5 for t, m in modes)
@@ -191,7 +191,7 @@ def test_silent_odometry_after_a_failure_gives_gnss_only_poses_at_fix_rate(drive
     hole, there is a GNSS-only pose at every fix of the silence, then FUSED again on the new
     segment; nothing is output twice and the stamps stay increasing."""
     odo = _fail_then_silent(drive, 40.0, 46.0)
-    r = refuse(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
+    r = refusion(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
     stamps = [p.t_ns for p in r.poses]
     assert all(b > a for a, b in zip(stamps, stamps[1:]))
     silent = [p for p in r.poses if 40.5 <= p.t_ns / 1e9 < 46]
@@ -205,7 +205,7 @@ def test_silent_odometry_after_a_failure_gives_gnss_only_poses_at_fix_rate(drive
     assert rmse(err) < 3.0
     assert any(p.mode == FusionMode.FUSED for p in r.poses if p.t_ns / 1e9 > 48)
     # with the odometry streaming, no extra poses appear at the fixes
-    full = refuse(GlobalFusionConfig(), drive.odometry, drive.fixes, drive.calibration)
+    full = refusion(GlobalFusionConfig(), drive.odometry, drive.fixes, drive.calibration)
     assert len(full.poses) == sum(1 for _ in drive.odometry) - sum(
         1 for p in drive.odometry if p.t_ns < full.poses[0].t_ns
     )
@@ -219,7 +219,7 @@ def test_segment_after_a_long_gap_is_aligned_to_gnss_afresh(drive):
     R = np.eye(4)
     R[:2, :2] = [[c, -s_], [s_, c]]
     odo = _fail_then_silent(drive, 40.0, 50.0, R)
-    r = refuse(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
+    r = refusion(GlobalFusionConfig(), odo, drive.fixes, drive.calibration)
     fused = [c_ for c_ in r.mode_changes if c_.mode == FusionMode.FUSED and c_.t_ns / 1e9 > 50]
     assert fused and "new segment aligned" in fused[0].reason and fused[0].t_ns / 1e9 < 60
     tru = truth_in_estimator_enu(drive, r.enu_origin_lla)
@@ -230,8 +230,8 @@ def test_segment_after_a_long_gap_is_aligned_to_gnss_afresh(drive):
 
 
 def test_determinism_same_bytes(drive):
-    a = refuse(GlobalFusionConfig(), drive.odometry[:1200], drive.fixes[:300], drive.calibration)
-    b = refuse(GlobalFusionConfig(), drive.odometry[:1200], drive.fixes[:300], drive.calibration)
+    a = refusion(GlobalFusionConfig(), drive.odometry[:1200], drive.fixes[:300], drive.calibration)
+    b = refusion(GlobalFusionConfig(), drive.odometry[:1200], drive.fixes[:300], drive.calibration)
     assert tum_lines([(p.t_ns, p.T_enu_body) for p in a.poses]) == tum_lines([(p.t_ns, p.T_enu_body) for p in b.poses])
     assert tum_lines(a.smoothed) == tum_lines(b.smoothed)
     assert [d.reason for d in a.decisions] == [d.reason for d in b.decisions]

@@ -13,7 +13,7 @@ Output:
 * ``/ground_truth/odom``: global_pose converted to ENU with pymap3d at the first ground-truth
   position (the ENU origin in the metadata); the device frame is the body frame (camera and IMU
   are in the same phone), so the orientation is R_enu_ecef R_ecef_frd R_frd_flu.
-* ``/odom``: ``SpeedGyroOdometry`` from CAN speed + gyro (a local source built in ``app/``).
+* ``/odom``: ``SpeedGyroOdometry`` from CAN speed + gyro (``estimator.odometry``).
 * ``/tf_static``: lever arm 0 (the antenna-to-phone offset is unknown: said in the metadata);
   no camera (the segment's video is not converted).
 Times are boot-clock nanoseconds.
@@ -30,10 +30,10 @@ import numpy as np
 import pymap3d as pm
 from scipy.spatial.transform import Rotation
 
+from gvio.app.datasets.report import ImportReport, file_digest
 from gvio.app.errors import UserError
-from gvio.app.importer import ImportReport, file_digest
 from gvio.app.logio.writer import LogWriter
-from gvio.app.odometry_sources import SpeedGyroOdometry, SpeedGyroOdometryConfig
+from gvio.estimator.odometry import SpeedGyroOdometry, SpeedGyroOdometryConfig
 from gvio.estimator.types import CovarianceType, GnssFix, GnssStatus, GroundTruthPose, ImuSample
 
 log = logging.getLogger(__name__)
@@ -212,7 +212,7 @@ def convert(
         "gnss_note": "u-blox live fixes (live_gnss_ublox); no accuracy in the processed log: covariance type UNKNOWN, zeros",
         "lever_arm_note": "unknown (antenna-to-phone offset not published): written as 0",
         "ground_truth_note": "global_pose (comma's INS/GNSS/vision optimizer) camera pose, ECEF -> ENU with pymap3d",
-        "odom_source": "app/odometry_sources.py SpeedGyroOdometry: CAN speed + gyro, planar dead reckoning, causal",
+        "odom_source": "estimator/odometry.py SpeedGyroOdometry: CAN speed + gyro, planar dead reckoning, causal",
         "odom_synthetic": "false",
         "odom_covariance": (
             "per-step: covariance of each pose's error relative to the previous /odom pose, in the previous body frame"

@@ -39,8 +39,8 @@ import numpy as np
 import pymap3d as pm
 from scipy.spatial.transform import Rotation
 
+from gvio.app.datasets.report import ImportReport, file_digest
 from gvio.app.errors import UserError
-from gvio.app.importer import ImportReport, file_digest
 from gvio.app.logio.writer import LogWriter
 from gvio.estimator.types import CameraIntrinsics, CovarianceType, GnssFix, GnssStatus, GroundTruthPose, ImuSample
 
