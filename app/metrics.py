@@ -1,9 +1,10 @@
-"""Trajectory metrics with evo (APE, alignment, lengths) for ``gvio run`` / ``gvio eval``."""
+"""Trajectory metrics with evo (APE, alignment, lengths, RMSE) for ``gvio run``, ``gvio eval`` and the viewer."""
 
 from __future__ import annotations
 
 import copy
 import logging
+import math
 import os
 from collections.abc import Sequence
 
@@ -87,3 +88,27 @@ def duration_s(poses: Sequence[tuple[int, np.ndarray]]) -> float:
     if len(poses) < 2:
         return 0.0
     return (poses[-1][0] - poses[0][0]) * 1e-9
+
+
+def se3_aligned_errors_m(est_p: np.ndarray, ref_p: np.ndarray) -> np.ndarray:
+    """Per-point position errors (m) of ``est_p`` (N, 3) against ``ref_p`` after the least-squares
+    SE(3) alignment of est to ref (Umeyama, evo); translation only for fewer than 3 points or a
+    degenerate track (a standing vehicle)."""
+    from evo.core.geometry import umeyama_alignment
+
+    est_p, ref_p = np.asarray(est_p, dtype=float), np.asarray(ref_p, dtype=float)
+    if len(est_p) == 0:
+        return np.zeros(0)
+    r, t = np.eye(3), ref_p.mean(0) - est_p.mean(0)
+    if len(est_p) >= 3:
+        try:
+            r, t, _ = umeyama_alignment(est_p.T, ref_p.T, with_scale=False)
+        except Exception:  # noqa: BLE001 - degenerate geometry: keep the translation-only fit
+            r, t = np.eye(3), ref_p.mean(0) - est_p.mean(0)
+    return np.linalg.norm((r @ est_p.T).T + t - ref_p, axis=1)
+
+
+def rmse_m(errors_m) -> float:
+    """Root mean square of position errors (m); NaN for none."""
+    e = np.asarray(errors_m, dtype=float)
+    return float(np.sqrt(np.mean(e**2))) if e.size else math.nan

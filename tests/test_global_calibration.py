@@ -277,7 +277,7 @@ def test_report_line_metrics_and_eval_table(city):
     from gvio.app.run import _calibration_metrics, calibration_line
 
     res, _ = city
-    ge = SimpleNamespace(calibration_estimate=res.calibration)
+    ge = SimpleNamespace(calibration=res.calibration)
     md = {"gnss_time_offset_s": "0.15", "p_body_gnss_true_m": "[0.3,0.0,1.2]"}
     m = _calibration_metrics(ge, Calibration(p_body_gnss_m=LEVER_WRITTEN), md)
     assert m["truth"]["time_offset_s"] == 0.15 and abs(m["time_offset_error_s"]) < 0.01
@@ -289,7 +289,7 @@ def test_report_line_metrics_and_eval_table(city):
     rows = calibration_table([("run", {"gnss_calibration": m}), ("plain", {})])
     assert len(rows) == 2 and rows[1][0] == "run" and rows[1][5] == "150.0"
     assert rows[1][4].startswith(f"{res.calibration.odom_scale:.4f} +- ")
-    assert _calibration_metrics(SimpleNamespace(calibration_estimate=None), Calibration(), {}) is None
+    assert _calibration_metrics(SimpleNamespace(calibration=None), Calibration(), {}) is None
 
 
 def test_calibration_off_on_vio_odometry_unless_asked():

@@ -137,3 +137,57 @@ def test_odometry_sources():
     assert odom.segment_id == 2 and odom.t_ns == 5 and not odom.failed
     out["failed"] = True
     assert _vio_result(SimpleNamespace(status="failed", **out))[0].failed
+
+
+def test_effective_config_is_resolved_once_and_not_mutated():
+    """The config a run saves is the one its pipeline runs with: the VIO's settings and the
+    log metadata's covariance convention are applied to a copy, before the run."""
+    from gvio.app.config import GvioConfig
+    from gvio.app.odometry_sources import effective_config
+    from gvio.estimator.pipeline import Pipeline
+    from gvio.estimator.types import Calibration
+
+    cfg = GvioConfig()
+    assert cfg.global_fusion.odom_covariance == "auto" and cfg.global_fusion.calibration.estimate_time_offset
+    vio = effective_config(cfg, "vio", {"odom_covariance": "per-step (simulator)"})
+    assert vio.global_fusion.odom_covariance == "ignore"  # the metadata describes the log's /odom only
+    assert not vio.global_fusion.calibration.estimate_time_offset
+    log = effective_config(cfg, "log", {"odom_covariance": "per-step (simulator)"})
+    assert log.global_fusion.odom_covariance == "per-step" and log.global_fusion.calibration.estimate_time_offset
+    assert isinstance(log, GvioConfig) and cfg.global_fusion.odom_covariance == "auto"  # the input is untouched
+    assert effective_config(cfg, "log", {}) is cfg
+    pipe = Pipeline(log, Calibration(), odom_source="log")
+    assert pipe.config == log and pipe.global_estimator is not None
+    assert effective_config(vio, "vio", {}) == vio  # resolving again changes nothing
+
+
+def test_one_loop_incremental_batch_and_refusion_agree():
+    """``run`` is ``Run.step`` to the end; ``refusion`` is ``run`` over the merged streams; the
+    recorder keeps what ``gvio run`` writes (poses, odometry, ground truth, counts)."""
+    from test_global_synth import make_drive
+
+    from gvio.app.export import tum_lines
+    from gvio.estimator.config import EstimatorConfig
+    from gvio.estimator.pipeline import Pipeline
+    from gvio.estimator.run import Run, Streams, merge_streams, refusion, run
+    from gvio.estimator.types import GroundTruthPose
+
+    d = make_drive(duration_s=40.0, seed=3)
+    truth = [GroundTruthPose(o.t_ns, np.eye(4)) for o in d.odometry[::50]]
+    stream = list(merge_streams(d.odometry, d.fixes, truth))
+    batch = run(Pipeline(EstimatorConfig(), d.calibration), stream)
+    r = Run(Pipeline(EstimatorConfig(), d.calibration))
+    for m in stream:
+        r.step(m)
+    inc = r.finish()
+    again = refusion(EstimatorConfig(), d.odometry, d.fixes, d.calibration)
+    for other in (inc, again):
+        assert tum_lines(other.causal) == tum_lines(batch.causal)
+        assert tum_lines(other.smoothed) == tum_lines(batch.smoothed)
+        assert [x.reason for x in other.decisions] == [x.reason for x in batch.decisions]
+    assert batch.fixes_fed == len(d.fixes) == len(batch.decisions) and len(batch.local) == len(d.odometry)
+    assert len(batch.ground_truth) == len(truth) and not again.ground_truth
+    assert batch.first_t_ns == stream[0].t_ns and batch.last_t_ns == stream[-1].t_ns
+    assert len(batch.poses) > 0.9 * len(d.odometry)
+    s = Streams.split(stream)
+    assert (len(s.odometry), len(s.fixes), len(s.ground_truth)) == (len(d.odometry), len(d.fixes), len(truth))

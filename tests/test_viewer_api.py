@@ -14,12 +14,13 @@ import threading
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from gvio.app.viewer.replay import ReplayClock, enu_frame_transform
+from gvio.app.viewer.replay import ReplayClock
 from gvio.app.viewer.scene import ChunkedPolyline
 
 
@@ -122,18 +123,31 @@ def test_replay_clock_pause_speed_seek():
         c.set_speed(0.1, 0)
 
 
-def test_enu_frame_transform_matches_pymap3d():
+def test_viewer_reexpresses_estimator_poses_in_the_log_enu_frame():
+    """The viewer's recorder moves a pose from the estimator's ENU frame to the log's with the
+    geometry module: the position through geodetic coordinates, the rotation between the tangent
+    frames (orthonormal); identity when both frames are the same."""
     import pymap3d
+
+    from gvio.app.viewer.replay import ViewerRecorder
 
     a = (49.0069, 8.4037, 115.0)
     b = (49.00691, 8.40384, 116.1)
-    T = enu_frame_transform(a, b)
-    p_a = np.array([123.0, -45.0, 3.0])
-    lat, lon, alt = pymap3d.enu2geodetic(*p_a, *a)
-    p_b = np.array(pymap3d.geodetic2enu(lat, lon, alt, *b))
-    assert np.allclose(T[:3, :3] @ p_a + T[:3, 3], p_b, atol=1e-4)
-    assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-9)
-    assert np.allclose(enu_frame_transform(a, a), np.eye(4))
+    rec = ViewerRecorder.__new__(ViewerRecorder)
+    rec.data = SimpleNamespace(enu_origin_lla=b)
+    rec.global_estimator = SimpleNamespace(enu_origin_lla=a)
+    rec.est_origin, rec._R_log_est = None, None
+    rec._note_origin()
+    T = np.eye(4)
+    T[:3, 3] = (123.0, -45.0, 3.0)
+    lat, lon, alt = pymap3d.enu2geodetic(*T[:3, 3], *a)
+    T_b = rec.to_log_enu(T)
+    assert np.allclose(T_b[:3, 3], pymap3d.geodetic2enu(lat, lon, alt, *b), atol=1e-6)
+    assert np.allclose(T_b[:3, :3].T @ T_b[:3, :3], np.eye(3), atol=1e-9)
+    rec.data = SimpleNamespace(enu_origin_lla=a)
+    rec.est_origin, rec._R_log_est = None, None
+    rec._note_origin()
+    assert rec.to_log_enu(T) is T
 
 
 class _RecordingScene:

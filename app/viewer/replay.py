@@ -3,8 +3,9 @@
 * ``ReplayClock`` maps wall time to log time (pause, play, speed 0.25x .. max, seek).
 * ``LogData`` is what is read once per log: info, calibration, ground truth, and the cached
   odometry and GNSS fixes that "re-fuse from start" needs.
-* ``ReplayEngine`` feeds the log's measurements, in log-time order, to the real
-  ``estimator.pipeline.Pipeline`` and records its outputs in the shared ``ViewerState``.
+* ``ReplayEngine`` feeds the log's measurements, in log-time order, through the run loop of
+  ``estimator.run`` (``Run``: the real ``Pipeline``) and its ``ViewerRecorder`` records the
+  outputs in the shared ``ViewerState``, as ``gvio run``'s recorder collects them.
   Same log + same parameter schedule + same outages = same results: a backwards seek simply
   restarts it from the first measurement.
 * ``ReplaySession`` is the controller the GUI and the API share: every control is a method;
@@ -27,8 +28,10 @@ from typing import Any
 import numpy as np
 import pymap3d
 
+from gvio.app import metrics
 from gvio.app.config import GvioConfig
 from gvio.app.errors import LogError, UserError
+from gvio.app.odometry_sources import effective_config, resolve_odom_source
 from gvio.app.viewer.state import (
     MODE_STYLE,
     GatingParams,
@@ -40,6 +43,9 @@ from gvio.app.viewer.state import (
     mode_code,
     wxyz_from_R,
 )
+from gvio.estimator.geometry import enu_rotation, reexpress_enu, reexpress_enu_points
+from gvio.estimator.pipeline import Pipeline, StepOutput
+from gvio.estimator.run import Recorder, Run, Streams, refusion
 from gvio.estimator.types import (
     NS_PER_S,
     CameraFrame,
@@ -164,7 +170,12 @@ class LogData:
     enu_origin_lla: tuple[float, float, float] | None
     kinds: tuple[str, ...]  # what the replay streams into the pipeline
     odom_source: str
+    metadata: dict = field(default_factory=dict)  # the log's metadata (its odometry covariance convention)
     serial: int = field(default_factory=lambda: next(_LOG_SERIAL))  # unique per load (export cache key)
+
+    def config_for(self, config: GvioConfig) -> GvioConfig:
+        """The config a run of this log uses (``odometry_sources.effective_config``), as ``gvio run``."""
+        return effective_config(config, self.odom_source, self.metadata)
 
     def fix_enu(self, fix: GnssFix) -> np.ndarray:
         if self.enu_origin_lla is None:
@@ -204,16 +215,8 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
     path = Path(path)
     reader = open_log(path, config=config)
     calibration = reader.calibration
-    odometry: list[OdometrySample] = []
-    fixes: list[GnssFix] = []
-    gt: list[GroundTruthPose] = []
-    for m in reader.measurements(kinds=("gnss", "odom", "ground_truth")):
-        if isinstance(m, OdometrySample):
-            odometry.append(m)
-        elif isinstance(m, GnssFix):
-            fixes.append(m)
-        elif isinstance(m, GroundTruthPose):
-            gt.append(m)
+    streams = Streams.split(reader.measurements(kinds=("gnss", "odom", "ground_truth")))
+    odometry, fixes, gt = streams.odometry, streams.fixes, streams.ground_truth
     has_images = reader.has("image")
     if odom_source == "auto":
         if not odometry and not (has_images and reader.has("imu")):
@@ -221,8 +224,6 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
                 f"{path}: no {config.topics.odom} odometry, and no camera images with {config.topics.imu} "
                 "for the VIO: nothing to replay"
             )
-        from gvio.app.odometry_sources import resolve_odom_source
-
         odom_source = resolve_odom_source(
             "auto", has_odom=bool(odometry), has_images=has_images, has_imu=reader.has("imu")
         )
@@ -260,59 +261,136 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
         summary=summary,
     )
     return LogData(
-        path, info, calibration, GroundTruthTrack.from_poses(gt), odometry, fixes, origin, kinds, odom_source
+        path,
+        info,
+        calibration,
+        GroundTruthTrack.from_poses(gt),
+        odometry,
+        fixes,
+        origin,
+        kinds,
+        odom_source,
+        dict(reader.metadata),
     )
 
 
 # ----------------------------------------------------------------------------------------------
 # Engine: one deterministic run
 # ----------------------------------------------------------------------------------------------
-def default_pipeline_factory(config: GvioConfig, calibration, odom_source: str):
+def default_pipeline_factory(config: GvioConfig, calibration, odom_source: str) -> Pipeline:
     """The real estimator pipeline."""
-    from gvio.estimator.pipeline import Pipeline
-
     return Pipeline(config, calibration, odom_source=odom_source)
 
 
-def set_pipeline_config(pipeline, config: GvioConfig) -> None:
-    """Apply live thresholds to a running pipeline (``Pipeline.set_config``)."""
-    pipeline.set_config(config)
+class ViewerRecorder(Recorder):
+    """The run loop's recorder for the viewer: besides what ``Recorder`` keeps (the odometry the
+    pipeline fused, for a re-fuse), it draws every step into ``state.results``, in the log's ENU
+    frame (the estimator puts its own ENU origin at its first valid fix)."""
 
+    def __init__(self, state: ViewerState, data: LogData, pipeline: Pipeline) -> None:
+        super().__init__()
+        self.state = state
+        self.data = data
+        self.global_estimator = pipeline.global_estimator
+        self.est_origin: tuple[float, float, float] | None = None  # the estimator's ENU origin, once known
+        self._R_log_est: np.ndarray | None = None  # None: the two ENU frames are the same
 
-def enu_frame_transform(origin_from: tuple[float, float, float], origin_to: tuple[float, float, float]) -> np.ndarray:
-    """4x4 ``T_to_from`` between two local ENU frames at different WGS84 origins (pymap3d).
+    def to_log_enu(self, T_enu_body: np.ndarray) -> np.ndarray:
+        """A pose in the estimator's ENU frame -> the log's ENU frame."""
+        if self._R_log_est is None:
+            return T_enu_body
+        T = np.eye(4)
+        T[:3, :3] = self._R_log_est @ T_enu_body[:3, :3]
+        T[:3, 3] = reexpress_enu_points(T_enu_body[:3, 3], self.est_origin, self.data.enu_origin_lla)[0]
+        return T
 
-    The estimator puts its ENU origin at its first valid fix; the viewer shows everything in
-    the log's ENU frame (where the ground truth lives), so estimator outputs go through this.
-    """
-    if tuple(origin_from) == tuple(origin_to):
-        return np.eye(4)
-    probe = np.array([[0.0, 0, 0], [1000.0, 0, 0], [0, 1000.0, 0], [0, 0, 1000.0]])
-    lat, lon, alt = pymap3d.enu2geodetic(probe[:, 0], probe[:, 1], probe[:, 2], *origin_from)
-    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *origin_to)
-    q = np.column_stack([e, n, u])
-    H = (probe[1:] - probe[0]).T @ (q[1:] - q[0])
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    T = np.eye(4)
-    T[:3, :3] = Vt.T @ D @ U.T
-    T[:3, 3] = q[0]
-    return T
+    def _note_origin(self) -> None:
+        if self.est_origin is not None or self.global_estimator.enu_origin_lla is None:
+            return
+        self.est_origin = tuple(self.global_estimator.enu_origin_lla)
+        log_origin = self.data.enu_origin_lla
+        if log_origin is not None and tuple(log_origin) != self.est_origin:
+            self._R_log_est = enu_rotation(self.est_origin, log_origin)
 
+    def cut(self, fix: GnssFix) -> None:
+        """A fix dropped by a GNSS outage of the viewer (not fed to the pipeline)."""
+        with self.state.lock:
+            res = self.state.results
+            res.gnss.append(
+                GnssRecord(fix.t_ns, self.data.fix_enu(fix), fix.cov_enu_m2, False, True, reason="GNSS outage (cut)")
+            )
+            res.fixes_cut += 1
+            res.processed_t_ns = fix.t_ns
 
-def align_se3_rmse(est_p: np.ndarray, ref_p: np.ndarray) -> tuple[np.ndarray, float]:
-    """Per-point errors after the least-squares SE(3) (Umeyama, evo) alignment of est to ref."""
-    from evo.core.geometry import umeyama_alignment
+    def add(self, m, step: StepOutput | None) -> None:
+        super().add(m, step)
+        self._note_origin()
+        with self.state.lock:
+            res = self.state.results
+            res.processed_t_ns = m.t_ns
+            if isinstance(m, CameraFrame):
+                res.image_gray = m.image_gray
+                res.image_t_ns = m.t_ns
+            if step is None:
+                return
+            self._draw(m, step, res)
 
-    if len(est_p) < 3:
-        e = np.linalg.norm(est_p - ref_p + (ref_p.mean(0) - est_p.mean(0)), axis=1) if len(est_p) else np.zeros(0)
-        return e, float(np.sqrt(np.mean(e**2))) if len(e) else math.nan
-    try:
-        r, t, _ = umeyama_alignment(est_p.T, ref_p.T, with_scale=False)
-    except Exception:  # noqa: BLE001 - degenerate (e.g. a standing vehicle): translation only
-        r, t = np.eye(3), ref_p.mean(0) - est_p.mean(0)
-    e = np.linalg.norm((r @ est_p.T).T + t - ref_p, axis=1)
-    return e, float(np.sqrt(np.mean(e**2)))
+    def _draw(self, m, step: StepOutput, res: RunResults) -> None:
+        if step.tracks is not None:
+            res.tracks_px = _tracks_px(step.tracks)
+        if step.vio_status is not None:
+            res.vio_status = str(step.vio_status)
+        odom = step.odom
+        if odom is not None:
+            res.local_poses.append(odom.t_ns, odom.T_odom_body, odom.segment_id)
+        ge = self.global_estimator
+        res.vio_collapses = int(ge.collapses)
+        cal = ge.calibration_estimate
+        if cal is not None and (res.gnss_calibration is None or res.gnss_calibration["t_s"] != cal.t_ns * 1e-9):
+            res.gnss_calibration = cal.as_dict()
+        for mc in step.mode_changes:
+            res.mode_changes.append(mc)
+            res.mode = FusionMode(mc.mode)
+            res.last_reason = mc.reason
+        d = step.gnss_decision
+        if d is not None and isinstance(m, GnssFix):
+            res.fixes_received += 1
+            res.fixes_accepted += int(bool(d.accepted))
+            res.gnss.append(
+                GnssRecord(
+                    m.t_ns,
+                    self.data.fix_enu(m),
+                    m.cov_enu_m2,
+                    bool(d.accepted),
+                    False,
+                    float(d.sigma_rms_m),
+                    float(d.chi2_stat),
+                    float(d.chi2_threshold),
+                    d.reason,
+                )
+            )
+        gp = step.global_pose
+        if gp is None:
+            return
+        T_gp = self.to_log_enu(gp.T_enu_body)
+        res.global_poses.append(gp.t_ns, T_gp, mode_code(gp.mode))
+        if (
+            odom is not None
+            and odom.t_ns == gp.t_ns
+            and not odom.failed
+            and FusionMode(gp.mode) in (FusionMode.FUSED, FusionMode.VIO_ONLY)
+        ):
+            res.seg_T_enu_odom[odom.segment_id] = T_gp @ np.linalg.inv(odom.T_odom_body)
+        if not step.mode_changes and res.mode != gp.mode and not res.mode_changes:
+            res.mode = FusionMode(gp.mode)
+        gt = self.data.ground_truth
+        if gt.covers(gp.t_ns):
+            err = float(np.linalg.norm(T_gp[:3, 3] - gt.position_at(gp.t_ns)))
+            res.err_t_ns.append(gp.t_ns)
+            res.err_global_m.append(err)
+            res.err_dist_m.append(float(gt.distance_at(gp.t_ns)))
+            res.sq_err_sum += err * err
+            res.sq_err_n += 1
 
 
 class ReplayEngine:
@@ -335,9 +413,9 @@ class ReplayEngine:
         self._next = None
         self._applied: GatingParams | None = None
         self._schedule_rev = -1
-        self._local_odom: list[OdometrySample] = []  # odometry as the pipeline used it (VIO logs)
+        self.run: Run | None = None
+        self.recorder: ViewerRecorder | None = None
         self.generation = 0
-        self.T_disp_est: np.ndarray | None = None  # log ENU <- estimator ENU, once it has an origin
 
     # ---- run control ---------------------------------------------------------------------
     def restart(self) -> None:
@@ -346,27 +424,31 @@ class ReplayEngine:
 
         st = self.state
         p0 = st.params_at(self.data.info.start_ns)
-        cfg = self.config.model_copy(update={"global_fusion": st.config_for(p0)}, deep=True)
         with self.pipeline_lock:
             try:
-                self.pipeline = self.pipeline_factory(cfg, self.data.calibration, self.data.odom_source)
+                self.pipeline = self.pipeline_factory(self._config_at(p0), self.data.calibration, self.data.odom_source)
             except Exception as e:
                 raise UserError(
                     f"{self.data.path}: cannot start the estimator with odometry source "
                     f"{self.data.odom_source!r}: {type(e).__name__}: {e}"
                 ) from e
+            self.recorder = ViewerRecorder(st, self.data, self.pipeline)
+            self.run = Run(self.pipeline, self.recorder)
         self._applied = p0
         reader = open_log(self.data.path, config=self.config)
         self._it = reader.measurements(kinds=self.data.kinds)
         self._next = next(self._it, None)
-        self._local_odom = []
-        self.T_disp_est = None
         self.generation += 1
         with st.lock:
             st.results = RunResults(generation=self.generation)
             st.results.processed_t_ns = self.data.info.start_ns
             st.revision += 1
             st.changed.notify_all()
+
+    def _config_at(self, params: GatingParams) -> GvioConfig:
+        """The effective config with the gating thresholds ``params``."""
+        cfg = self.config.model_copy(update={"global_fusion": self.state.config_for(params)}, deep=True)
+        return self.data.config_for(cfg)
 
     def next_t_ns(self) -> int | None:
         return None if self._next is None else self._next.t_ns
@@ -384,21 +466,10 @@ class ReplayEngine:
         st = self.state
         self._apply_params(m.t_ns)
         if isinstance(m, GnssFix) and st.gnss_cut_at(m.t_ns):
-            with st.lock:
-                res = st.results
-                res.gnss.append(
-                    GnssRecord(m.t_ns, self.data.fix_enu(m), m.cov_enu_m2, False, True, reason="GNSS outage (cut)")
-                )
-                res.fixes_cut += 1
-                res.processed_t_ns = m.t_ns
+            self.recorder.cut(m)
             return True
         with self.pipeline_lock:
-            out = self.pipeline.feed(m)
-            if self.T_disp_est is None:
-                origin = self.pipeline.global_estimator.enu_origin_lla
-                if origin is not None:
-                    self.T_disp_est = enu_frame_transform(origin, self.data.enu_origin_lla or origin)
-        self._record(m, out)
+            self.run.step(m)
         return True
 
     def _apply_params(self, t_ns: int) -> None:
@@ -410,82 +481,10 @@ class ReplayEngine:
             self._schedule_rev = rev
             p = st.params_at(t_ns)
         if p != self._applied:
-            cfg = self.config.model_copy(update={"global_fusion": st.config_for(p)}, deep=True)
             with self.pipeline_lock:
-                set_pipeline_config(self.pipeline, cfg)
+                self.pipeline.set_config(self._config_at(p))
             self._applied = p
             log.info("gating parameters applied at t=%.2f s", (t_ns - self.data.info.start_ns) / NS_PER_S)
-
-    # ---- recording -----------------------------------------------------------------------
-    def _record(self, m, out) -> None:
-        st = self.state
-        gt = self.data.ground_truth
-        with st.lock:
-            res = st.results
-            res.processed_t_ns = m.t_ns
-            if isinstance(m, CameraFrame):
-                res.image_gray = m.image_gray
-                res.image_t_ns = m.t_ns
-            if out is None:
-                return
-            tracks = getattr(out, "tracks", None)
-            if tracks is not None:
-                res.tracks_px = _tracks_px(tracks)
-            vs = getattr(out, "vio_status", None)
-            if vs is not None:
-                res.vio_status = str(getattr(vs, "value", vs))
-            odom = getattr(out, "odom", None)
-            if odom is not None:
-                res.local_poses.append(odom.t_ns, odom.T_odom_body, odom.segment_id)
-                if self.data.odom_source != "log":
-                    self._local_odom.append(odom)
-            ge = getattr(self.pipeline, "global_estimator", None)
-            if ge is not None:
-                res.vio_collapses = int(ge.collapses)
-                cal = getattr(ge, "calibration_estimate", None)
-                if cal is not None and (res.gnss_calibration is None or res.gnss_calibration["t_s"] != cal.t_ns * 1e-9):
-                    res.gnss_calibration = cal.as_dict()
-            for mc in getattr(out, "mode_changes", None) or ():
-                res.mode_changes.append(mc)
-                res.mode = FusionMode(mc.mode)
-                res.last_reason = mc.reason
-            d = getattr(out, "gnss_decision", None)
-            if d is not None and isinstance(m, GnssFix):
-                res.fixes_received += 1
-                res.fixes_accepted += int(bool(d.accepted))
-                res.gnss.append(
-                    GnssRecord(
-                        m.t_ns,
-                        self.data.fix_enu(m),
-                        m.cov_enu_m2,
-                        bool(d.accepted),
-                        False,
-                        float(d.sigma_rms_m),
-                        float(d.chi2_stat),
-                        float(d.chi2_threshold),
-                        d.reason,
-                    )
-                )
-            gp = getattr(out, "global_pose", None)
-            if gp is not None:
-                T_gp = self.T_disp_est @ gp.T_enu_body if self.T_disp_est is not None else gp.T_enu_body
-                res.global_poses.append(gp.t_ns, T_gp, mode_code(gp.mode))
-                if (
-                    odom is not None
-                    and odom.t_ns == gp.t_ns
-                    and not odom.failed
-                    and FusionMode(gp.mode) in (FusionMode.FUSED, FusionMode.VIO_ONLY)
-                ):
-                    res.seg_T_enu_odom[odom.segment_id] = T_gp @ np.linalg.inv(odom.T_odom_body)
-                if not getattr(out, "mode_changes", None) and res.mode != gp.mode and not res.mode_changes:
-                    res.mode = FusionMode(gp.mode)
-                if gt.covers(gp.t_ns):
-                    err = float(np.linalg.norm(T_gp[:3, 3] - gt.position_at(gp.t_ns)))
-                    res.err_t_ns.append(gp.t_ns)
-                    res.err_global_m.append(err)
-                    res.err_dist_m.append(float(gt.distance_at(gp.t_ns)))
-                    res.sq_err_sum += err * err
-                    res.sq_err_n += 1
 
     def update_local_metrics(self) -> None:
         """RMSE of the local trajectory against ground truth after per-segment SE(3) alignment."""
@@ -504,7 +503,7 @@ class ReplayEngine:
         sq, n, last_err = 0.0, 0, math.nan
         for s in np.unique(seg):
             sel = seg == s
-            e, _ = align_se3_rmse(p[sel], ref[sel])
+            e = metrics.se3_aligned_errors_m(p[sel], ref[sel])
             sq += float(np.sum(e**2))
             n += len(e)
             if sel[-1]:
@@ -520,30 +519,21 @@ class ReplayEngine:
             if self.pipeline is None:
                 return []
             traj = list(self.pipeline.global_estimator.smoothed_trajectory())
-            T = self.T_disp_est
-        return traj if T is None else [(t, T @ X) for t, X in traj]
+            rec = self.recorder
+        if rec.est_origin is None or self.data.enu_origin_lla is None:
+            return traj
+        return reexpress_enu(traj, rec.est_origin, self.data.enu_origin_lla)
 
     def odometry_for_refuse(self) -> list[OdometrySample]:
-        return self.data.odometry if self.data.odom_source == "log" else list(self._local_odom)
+        """The log's odometry, or the VIO's as far as the replay has run."""
+        return self.data.odometry if self.data.odom_source == "log" else list(self.recorder.local)
 
 
-def _tracks_px(tracks) -> np.ndarray | None:
-    """(N, 2) pixel positions of tracked features from what the pipeline reports: a dict or an
-    object with ``uv_px`` / ``track_uv_px`` (StepOutput.tracks, VioOutput, TrackedFrame), an
-    (N, 2) array, or objects with ``uv_px``."""
-    for name in ("track_uv_px", "uv_px"):
-        arr = tracks.get(name) if isinstance(tracks, dict) else getattr(tracks, name, None)
-        if arr is not None:
-            arr = np.asarray(arr, dtype=float)
-            return arr.reshape(-1, 2) if arr.size else np.zeros((0, 2))
-    try:
-        arr = np.asarray(tracks, dtype=float)
-        if arr.ndim == 2 and arr.shape[1] >= 2:
-            return arr[:, :2]
-    except (TypeError, ValueError):
-        pass
-    pts = [np.asarray(tr.uv_px, float).reshape(-1)[:2] for tr in tracks if getattr(tr, "uv_px", None) is not None]
-    return np.array(pts) if pts else np.zeros((0, 2))
+def _tracks_px(tracks: dict) -> np.ndarray:
+    """(N, 2) pixel positions of the tracked features (``StepOutput.tracks``)."""
+    uv = tracks.get("uv_px")
+    arr = np.asarray(uv if uv is not None else (), dtype=float)
+    return arr.reshape(-1, 2) if arr.size else np.zeros((0, 2))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -806,17 +796,15 @@ class ReplaySession:
             self._refuse_lock.release()
 
     def _run_refuse(self, params: GatingParams, odometry, fixes) -> dict:
-        from gvio.estimator.pipeline import refuse as batch_refuse
-
-        cfg = self.state.config_for(params)
+        cfg = self.engine._config_at(params)
         t0 = time.perf_counter()
-        result = batch_refuse(cfg, odometry, fixes, self.data.calibration, odom_source=self.data.odom_source)
+        result = refusion(cfg, odometry, fixes, self.data.calibration, odom_source=self.data.odom_source)
         wall = time.perf_counter() - t0
         gt = self.data.ground_truth
-        origin = result.enu_origin_lla
-        T = enu_frame_transform(origin, self.data.enu_origin_lla or origin) if origin is not None else np.eye(4)
-        causal = [(p.t_ns, T @ p.T_enu_body) for p in result.poses]
-        smoothed = [(t, T @ X) for t, X in result.smoothed]
+        origin, log_origin = result.enu_origin_lla, self.data.enu_origin_lla
+        causal, smoothed = result.causal, result.smoothed
+        if origin is not None and log_origin is not None:
+            causal, smoothed = reexpress_enu(causal, origin, log_origin), reexpress_enu(smoothed, origin, log_origin)
         n_acc = sum(1 for d in result.decisions if d.accepted)
         return {
             "result": result,
@@ -973,5 +961,4 @@ def trajectory_rmse(poses: list[tuple[int, np.ndarray]], gt: GroundTruthTrack) -
     ok = (t >= gt.t_ns[0]) & (t <= gt.t_ns[-1])
     if not ok.any():
         return math.nan
-    e = np.linalg.norm(p[ok] - gt.position_at(t[ok]), axis=1)
-    return float(np.sqrt(np.mean(e**2)))
+    return metrics.rmse_m(np.linalg.norm(p[ok] - gt.position_at(t[ok]), axis=1))
