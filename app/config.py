@@ -1,4 +1,4 @@
-"""The one configuration tree: estimator sections plus the app's own (topics, viewer).
+"""The one configuration tree: the estimator sections plus the app's own (log topics, frame names).
 
 Defaults live in the pydantic models; a YAML file overrides them, then ``--set a.b=value``
 flags override that. ``save_config`` writes the effective tree next to every result.

@@ -238,7 +238,7 @@ def write_kml(
 def tum_lines_arrays(t_ns: Sequence[int], p_m: np.ndarray, q_xyzw: np.ndarray) -> list[str]:
     """``tum_lines`` for pose arrays (vectorised; same format, quaternions with w >= 0).
 
-    Added by the viewer: a 300 s ground truth at 100 Hz is 30,000 poses.
+    For the viewer's exports: a 300 s ground truth at 100 Hz is 30,000 poses.
     """
     t = np.asarray(t_ns, dtype=np.int64)
     p = np.asarray(p_m, dtype=float).reshape(-1, 3)
