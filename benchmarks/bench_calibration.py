@@ -1,4 +1,4 @@
-"""Online GNSS time-offset / lever-arm calibration benchmark (issue 6 targets).
+"""Online GNSS time-offset / lever-arm calibration benchmark (targets below).
 
     python benchmarks/bench_calibration.py --seeds 1 2 3
     python benchmarks/bench_calibration.py --seeds 1 --comma /work/data_converted/comma2k19_example1.mcap --plot cal.png

@@ -1,4 +1,4 @@
-"""Global-estimator benchmark on simulator scenarios (issue 3 targets), averaged over seeds.
+"""Global-estimator benchmark on simulator scenarios, averaged over seeds, with its targets.
 
     python benchmarks/bench_global.py --scenario urban_loop --seeds 1 2 3 4 5
     python benchmarks/bench_global.py --scenario urban_canyon --seeds 1 2 3 4 5

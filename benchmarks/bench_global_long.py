@@ -2,16 +2,15 @@
 
     python benchmarks/bench_global_long.py --seed 1            # long_drive, one hour
 
-Simulates ``long_drive`` once (cached), then feeds its odometry and fixes to a GlobalEstimator
-measurement by measurement, recording the wall time of every pose-graph update (with its log
-time), of every feed call, and the process RSS every 5 minutes of log time.
-Target (issue 3): p99 update time over the last 5 minutes within 2x that of the first 5 minutes.
+Simulates ``long_drive`` once (cached), then runs its odometry and fixes through the run loop
+(``estimator.run.refusion``), recording the wall time of every pose-graph update (with its log
+time), of every step, and the process RSS every 5 minutes of log time.
+Target: p99 update time over the last 5 minutes within 2x that of the first 5 minutes.
 """
 
 from __future__ import annotations
 
 import argparse
-import heapq
 import sys
 import time
 from pathlib import Path
@@ -23,9 +22,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_global import cached_log  # noqa: E402
 
-from gvio.estimator.config import GlobalFusionConfig  # noqa: E402
-from gvio.estimator.global_fusion.estimator import GlobalEstimator  # noqa: E402
-from gvio.estimator.types import OdometrySample  # noqa: E402
+from gvio.estimator.config import EstimatorConfig  # noqa: E402
+from gvio.estimator.pipeline import Pipeline  # noqa: E402
+from gvio.estimator.run import merge_streams, run  # noqa: E402
 
 
 def rss_mb() -> float:
@@ -46,24 +45,27 @@ def main() -> int:
     span_s = (odo[-1].t_ns - odo[0].t_ns) * 1e-9
     if span_s < 3 * args.window_s:
         raise SystemExit(f"log covers only {span_s:.0f} s (truncated? delete it from {args.cache} and rerun)")
-    ge = GlobalEstimator(GlobalFusionConfig(), cal)
+    pipeline = Pipeline(EstimatorConfig(), cal)
+    ge = pipeline.global_estimator
     t0 = odo[0].t_ns
     feed_t, feed_dt = [], []
     rss = [(0.0, rss_mb())]
     next_mark = args.window_s
-    c0 = time.process_time()
-    for m in heapq.merge(odo, fixes, key=lambda m: (m.t_ns, 0 if isinstance(m, OdometrySample) else 1)):
-        a = time.perf_counter()
-        if isinstance(m, OdometrySample):
-            ge.feed_odometry(m)
-        else:
-            ge.feed_gnss(m)
-        feed_dt.append(time.perf_counter() - a)
+    t_prev = [time.perf_counter()]
+
+    def on_step(m, step) -> None:  # wall time since the previous step: the step itself
+        now = time.perf_counter()
+        feed_dt.append(now - t_prev[0])
         ts = (m.t_ns - t0) * 1e-9
         feed_t.append(ts)
+        nonlocal next_mark
         if ts >= next_mark:
             rss.append((ts, rss_mb()))
             next_mark += args.window_s
+        t_prev[0] = time.perf_counter()
+
+    c0 = time.process_time()
+    run(pipeline, merge_streams(odo, fixes), on_step=on_step)
     cpu = time.process_time() - c0
     ut = np.asarray(ge._graph.update_times_s) * 1e3
     us = np.asarray(ge._graph.update_stamps_s) - t0 * 1e-9

@@ -3,7 +3,7 @@
 usage: python benchmarks/bench_simulate.py [--quick] [--only NAME ...] [--out-dir DIR]
 
 Runs in this process, one scenario after the other (one core). ``--quick`` skips the runs with
-images. The target from the foundation issue: urban_loop at 800x600 with images in < 300 s.
+images. The target: urban_loop at 800x600 with images in < 300 s.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""VIO + GNSS through the global estimator (issue 4): accuracy per fusion mode, VIO failures.
+"""VIO + GNSS through the global estimator: accuracy per fusion mode, VIO failures.
 
     python benchmarks/bench_vio_global.py /tmp/vio/urban_loop_{1,2,3,4,5}.mcap
     python benchmarks/bench_vio_global.py /tmp/vio/urban_canyon_{1,2}.mcap --modes adaptive always
