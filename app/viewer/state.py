@@ -21,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.geometry import R_from_quat_xyzw, quat_xyzw_from_R
 from gvio.estimator.types import NS_PER_S, FusionMode, ModeChange
 
 log = logging.getLogger(__name__)
@@ -179,17 +180,14 @@ class PoseBuffer:
 
 
 def wxyz_from_R(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    """Rotation matrix -> unit quaternion (w, x, y, z) as viser takes it, w >= 0."""
+    x, y, z, w = quat_xyzw_from_R(R)
     return np.array([w, x, y, z])
 
 
 def R_from_wxyz(q: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
     w, x, y, z = q
-    return Rotation.from_quat([x, y, z, w]).as_matrix()
+    return R_from_quat_xyzw((x, y, z, w))
 
 
 @dataclass
