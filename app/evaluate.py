@@ -123,8 +123,8 @@ def calibration_table(runs: list[tuple[str, dict]]) -> list[list[str]]:
             "not estimated"
             if not c.get("estimating_time_offset")
             else (
-                f"{_f(td * 1e3 if td is not None else None, '{:.1f}')} +- {_f(sd * 1e3 if sd is not None else None, '{:.1f}')}"
-                + ("" if c.get("time_offset_trusted") else " *")
+                f"{_f(td * 1e3 if td is not None else None, '{:.1f}')} +- "
+                f"{_f(sd * 1e3 if sd is not None else None, '{:.1f}')}" + ("" if c.get("time_offset_trusted") else " *")
             )
         )
         L = c.get("lever_arm_m") or [None] * 3

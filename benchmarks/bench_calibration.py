@@ -1,10 +1,13 @@
 """Online GNSS time-offset / lever-arm calibration benchmark (targets below).
 
     python benchmarks/bench_calibration.py --seeds 1 2 3
-    python benchmarks/bench_calibration.py --seeds 1 --comma /work/data_converted/comma2k19_example1.mcap --plot cal.png
-    python benchmarks/bench_calibration.py --seeds 1 2 3 --scenario tiny --duration 150 --no-faults   # turns, few speed changes
-    python benchmarks/bench_calibration.py --seeds 1 2 3 4 5 6 7 8 --scenario calibration_figure8   # the calibration drive
-    python benchmarks/bench_calibration.py --seeds 1 2 --scenario calibration_figure8 --sim-set "gnss.sigma_enu_m=[0.05,0.05,0.1]"
+    python benchmarks/bench_calibration.py --seeds 1 --comma comma2k19_example1.mcap --plot cal.png
+    # turns, few speed changes:
+    python benchmarks/bench_calibration.py --seeds 1 2 3 --scenario tiny --duration 150 --no-faults
+    # the calibration drive:
+    python benchmarks/bench_calibration.py --seeds 1 2 3 4 5 6 7 8 --scenario calibration_figure8
+    python benchmarks/bench_calibration.py --seeds 1 2 --scenario calibration_figure8 \
+        --sim-set "gnss.sigma_enu_m=[0.05,0.05,0.1]"
 
 Simulator part: for each seed, two ``urban_loop`` logs (``gvio simulate --no-images``, cached in
 ``--cache``): one with a GNSS latency (``gnss.latency_s``) and an error in the written lever arm
@@ -220,7 +223,8 @@ def main() -> int:
     for kv in a.sim_set:
         sim_args += ["--set", kv]
     print(
-        f"simulator {' '.join([a.scenario] + sim_args)}: latency {a.latency * 1e3:.0f} ms, written lever arm error {a.lever_error} m "
+        f"simulator {' '.join([a.scenario] + sim_args)}: latency {a.latency * 1e3:.0f} ms, written lever arm "
+        f"error {a.lever_error} m "
         f"(|{np.linalg.norm(a.lever_error):.2f}| m); calibrated runs: {' '.join(on) or 'defaults'}"
     )
     hdr = (
@@ -305,16 +309,19 @@ def main() -> int:
         )
         print(" ".join(f"{v:>9}" if isinstance(v, int) else f"{v:9.3f}" for v in vals))
         print(
-            f"          odometry scale @60 s {e60.odom_scale:.4f} +- {e60.odom_scale_sigma:.4f}, end {eend.odom_scale:.4f}"
+            f"          odometry scale @60 s {e60.odom_scale:.4f} +- {e60.odom_scale_sigma:.4f}, end "
+            f"{eend.odom_scale:.4f}"
             f" +- {eend.odom_scale_sigma:.4f}; true {md_scale(lat[6])}"
         )
         print(
             f"          t_d @60 s {e60.time_offset_s * 1e3:.1f} +- {e60.time_offset_sigma_s * 1e3:.1f} ms "
-            f"(error {d60 / max(e60.time_offset_sigma_s, 1e-12):+.2f} std); true {float(lat[6]['gnss_time_offset_s']) * 1e3:.1f} ms"
+            f"(error {d60 / max(e60.time_offset_sigma_s, 1e-12):+.2f} std); true "
+            f"{float(lat[6]['gnss_time_offset_s']) * 1e3:.1f} ms"
         )
         print(
             f"          lever @60 s {np.round(e60.lever_arm_m, 3)} +- {np.round(e60.lever_arm_sigma_m, 3)}; end "
-            f"{np.round(eend.lever_arm_m, 3)} +- {np.round(eend.lever_arm_sigma_m, 3)}; true {json.loads(lat[6]['p_body_gnss_true_m'])}"
+            f"{np.round(eend.lever_arm_m, 3)} +- {np.round(eend.lever_arm_sigma_m, 3)}; true "
+            f"{json.loads(lat[6]['p_body_gnss_true_m'])}"
         )
         if not plots:
             plots.append(
@@ -376,12 +383,14 @@ def main() -> int:
         ratio_on = m["rmse_on"] / m["rmse_perfect_on"]
         print(
             f"causal RMSE: calibrated {m['rmse_on']:.3f} m; the same run on the perfectly calibrated log "
-            f"{m['rmse_perfect_on']:.3f} m (ratio {ratio_on:.3f}, target <= 1.10 {'PASS' if ratio_on <= 1.10 else 'FAIL'}); "
+            f"{m['rmse_perfect_on']:.3f} m (ratio {ratio_on:.3f}, target <= 1.10 "
+            f"{'PASS' if ratio_on <= 1.10 else 'FAIL'}); "
             f"perfect log with the estimation off {m['rmse_perfect']:.3f} m (ratio {ratio:.3f} "
             f"{'PASS' if ratio <= 1.10 else 'FAIL'}); this log with the estimation off {m['rmse_off']:.3f} m"
         )
         print(
-            f"smoothed RMSE: calibrated {m['smooth_on']:.3f} m, perfect log estimation on {m['smooth_perfect_on']:.3f} m, "
+            f"smoothed RMSE: calibrated {m['smooth_on']:.3f} m, perfect log estimation on "
+            f"{m['smooth_perfect_on']:.3f} m, "
             f"off {m['smooth_perfect']:.3f} m"
         )
         hm = {k: float(np.mean([r[k] for r in rows])) for k in ("h_on", "h_off", "h_perfect")}
@@ -417,7 +426,8 @@ def main() -> int:
         ):
             r, c, s, w = fuse(data, sets)
             print(
-                f"  {label:32s} causal horizontal RMSE {c['horizontal_rmse_m']:.3f} m, smoothed {s['horizontal_rmse_m']:.3f} m"
+                f"  {label:32s} causal horizontal RMSE {c['horizontal_rmse_m']:.3f} m, smoothed "
+                f"{s['horizontal_rmse_m']:.3f} m"
                 f" (3-D {c['rmse_m']:.3f} / {s['rmse_m']:.3f}), {w:.1f} s"
             )
             if r.calibration is not None:
@@ -430,7 +440,8 @@ def main() -> int:
                 for q in (10, 20, 30, 45):
                     x = estimate_at(r.calibration_history, q)
                     print(
-                        f"    @{q:>2} s: t_d {x.time_offset_s * 1e3:6.1f} +- {x.time_offset_sigma_s * 1e3:5.1f} ms, lever "
+                        f"    @{q:>2} s: t_d {x.time_offset_s * 1e3:6.1f} +- "
+                        f"{x.time_offset_sigma_s * 1e3:5.1f} ms, lever "
                         f"{np.round(x.lever_arm_m, 2)} +- {np.round(x.lever_arm_sigma_m, 2)}, scale {x.odom_scale:.4f}"
                     )
                 if label.endswith("(rough priors)"):

@@ -105,7 +105,8 @@ def report(name: str, frames: list[TrackedFrame], wall: np.ndarray, cpu: np.ndar
     print(f"tracked from previous   : median {np.median(tr):.0f}  min {tr.min()}  mean {tr.mean():.1f}")
     print(f"new corners per frame   : median {np.median(new):.0f}  mean {new.mean():.1f}")
     print(
-        f"lost (KLT) / FB-rejected / RANSAC-rejected per frame: mean {lost.mean():.1f} / {fb.mean():.1f} / {rs.mean():.1f}"
+        f"lost (KLT) / FB-rejected / RANSAC-rejected per frame: mean {lost.mean():.1f} / {fb.mean():.1f} / "
+        f"{rs.mean():.1f}"
     )
     ok = inl[np.isfinite(inl)]
     if ok.size:

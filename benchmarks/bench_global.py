@@ -159,7 +159,8 @@ def main() -> int:
         print(
             f"seed {seed}: "
             + "  ".join(f"{m} {row[m]['causal_rmse_m']:.3f}/{row[m]['smoothed_rmse_m']:.3f}" for m in modes)
-            + f"  | refusion {ad['refusion_wall_s']:.2f} s wall / {ad['refusion_cpu_s']:.2f} s CPU, recall {ad['gating_recall_5m']}, clean rej {ad['clean_rejected']:.3f},"
+            + f"  | refusion {ad['refusion_wall_s']:.2f} s wall / {ad['refusion_cpu_s']:.2f} s CPU, recall "
+            f"{ad['gating_recall_5m']}, clean rej {ad['clean_rejected']:.3f},"
             f" mp max {ad['max_err_multipath_m']}, collapse latency {ad['collapse_latency_s']}",
             flush=True,
         )
@@ -171,7 +172,8 @@ def main() -> int:
     print(f"\n{args.scenario}, seeds {args.seeds}: mean APE RMSE causal / smoothed (m)")
     for m in modes:
         print(
-            f"  {m:10s} {mean(m, 'causal_rmse_m'):.3f} / {mean(m, 'smoothed_rmse_m'):.3f}   max {mean(m, 'causal_max_m'):.2f}"
+            f"  {m:10s} {mean(m, 'causal_rmse_m'):.3f} / {mean(m, 'smoothed_rmse_m'):.3f}   max "
+            f"{mean(m, 'causal_max_m'):.2f}"
             f"   accepted {mean(m, 'accepted_pct'):.1f} %   refusion {mean(m, 'refusion_wall_s'):.2f} s wall,"
             f" {mean(m, 'refusion_cpu_s'):.2f} s CPU   solver failures {mean(m, 'solver_failures'):.1f}"
         )

@@ -81,7 +81,8 @@ def main() -> int:
     )
     print(
         f"  graph update ms: first {w:.0f} s median {np.median(ut[first]):.2f} p99 {p99(ut[first]):.2f}; "
-        f"last {w:.0f} s median {np.median(ut[last]):.2f} p99 {p99(ut[last]):.2f}; ratio p99 {p99(ut[last]) / p99(ut[first]):.2f}"
+        f"last {w:.0f} s median {np.median(ut[last]):.2f} p99 {p99(ut[last]):.2f}; ratio p99 "
+        f"{p99(ut[last]) / p99(ut[first]):.2f}"
     )
     print(
         f"  feed call ms:    first median {np.median(fd[ff]):.3f} p99 {p99(fd[ff]):.2f}; "

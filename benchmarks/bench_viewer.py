@@ -114,7 +114,8 @@ def bench_first_render(log: Path, n: int) -> dict:
       const obs = new MutationObserver(() => {
         const txt = document.body ? document.body.innerText : '';
         if (!window.__t.conn && txt.length > 0 && txt.indexOf('Connecting') < 0) window.__t.conn = performance.now();
-        if (!window.__t.panel && document.querySelector('#gvio-mode-badge') && document.querySelector('.mantine-Slider-root'))
+        if (!window.__t.panel && document.querySelector('#gvio-mode-badge')
+            && document.querySelector('.mantine-Slider-root'))
           window.__t.panel = performance.now();
       });
       obs.observe(document, {subtree: true, childList: true, characterData: true});
@@ -311,14 +312,16 @@ def main() -> int:
     if "B" in sec:
         b = bench_live_updates(args.log)
         print(
-            f"B live 1x: vehicle updates {b['vehicle_updates_per_s']:.1f}/s (min {b['min_updates_in_a_second']} in any second; "
+            f"B live 1x: vehicle updates {b['vehicle_updates_per_s']:.1f}/s (min "
+            f"{b['min_updates_in_a_second']} in any second; "
             f"target >= 10), frames {b['frames_per_s']:.1f}/s, bytes/frame median {b['bytes_median']:.0f} "
             f"p99 {b['bytes_p99']:.0f}, real-time factor {b['rtf']:.2f}"
         )
     if "C" in sec:
         c = bench_long_log(args.log, args.hours, args.accel)
         print(
-            f"C long log ({args.hours:g} h at {args.accel:g}x, {c['frames']} frames, {c['frozen_chunks']} frozen chunks): "
+            f"C long log ({args.hours:g} h at {args.accel:g}x, {c['frames']} frames, {c['frozen_chunks']} "
+            f"frozen chunks): "
             f"bytes/frame first 5 min median {c['early_median']:.0f} p99 {c['early_p99']:.0f}; last 5 min median "
             f"{c['late_median']:.0f} p99 {c['late_p99']:.0f}; ratio median {c['ratio_median']:.2f} "
             f"p99 {c['ratio_p99']:.2f}"
@@ -336,7 +339,8 @@ def main() -> int:
         simulate("urban_loop", 1, log300, duration_s=300.0, images=False, progress=False)
     d = bench_export(log300)  # every request uncached (cache cleared before each)
     print(
-        f"D export ({d['duration_s']:.0f} s log, {d['poses']} global poses; replay at max speed {d['replay_wall_s']:.1f} s):"
+        f"D export ({d['duration_s']:.0f} s log, {d['poses']} global poses; replay at max speed "
+        f"{d['replay_wall_s']:.1f} s):"
     )
     worst = 0.0
     for k, v in d.items():

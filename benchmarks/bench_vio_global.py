@@ -184,7 +184,8 @@ def main() -> int:
             f"{log.stem}: pipeline {row['pipeline_wall_s']:.0f} s wall / {row['pipeline_cpu_s']:.0f} s CPU for "
             f"{dur:.0f} s of log; "
             + "; ".join(
-                f"{m} {row[m]['causal_rmse_m']:.3f} / {row[m]['smoothed_rmse_m']:.3f} m (max {row[m]['causal_max_m']:.1f})"
+                f"{m} {row[m]['causal_rmse_m']:.3f} / {row[m]['smoothed_rmse_m']:.3f} m (max "
+                f"{row[m]['causal_max_m']:.1f})"
                 for m in a.modes
                 if row[m]["causal_rmse_m"] is not None
             )
@@ -223,7 +224,8 @@ def main() -> int:
         det = sum(c["detected_s"] is not None for c in sc)
         rei = sum(c["reinit_s"] is not None for c in sc)
         print(
-            f"  scripted camera faults / collapses: {len(sc)}, VIO failure reported for {det}, re-initialised after {rei} "
+            f"  scripted camera faults / collapses: {len(sc)}, VIO failure reported for {det}, re-initialised "
+            f"after {rei} "
             f"(every reported failure re-initialised: {'PASS' if det == rei else 'FAIL'})"
         )
     if a.json:

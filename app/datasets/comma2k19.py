@@ -206,10 +206,12 @@ def convert(
         "enu_origin_alt_m": origin[2],
         "enu_origin_note": "first ground-truth (global_pose) position, WGS84 ellipsoidal height",
         "time_base": "device boot clock (processed_log t), nanoseconds",
-        "imu_note": "phone IMU, IMU/accelerometer and IMU/gyro (Android bias-corrected), forward-right-down converted to FLU; "
+        "imu_note": "phone IMU, IMU/accelerometer and IMU/gyro (Android bias-corrected), "
+        "forward-right-down converted to FLU; "
         "noise densities unknown (reader/config defaults apply)",
         "body_frame": "the phone (device) frame in FLU; the camera is in the same device",
-        "gnss_note": "u-blox live fixes (live_gnss_ublox); no accuracy in the processed log: covariance type UNKNOWN, zeros",
+        "gnss_note": "u-blox live fixes (live_gnss_ublox); no accuracy in the processed log: "
+        "covariance type UNKNOWN, zeros",
         "lever_arm_note": "unknown (antenna-to-phone offset not published): written as 0",
         "ground_truth_note": "global_pose (comma's INS/GNSS/vision optimizer) camera pose, ECEF -> ENU with pymap3d",
         "odom_source": "estimator/odometry.py SpeedGyroOdometry: CAN speed + gyro, planar dead reckoning, causal",

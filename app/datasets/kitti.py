@@ -275,7 +275,8 @@ def convert(
         "enu_origin_lon_deg": origin[1],
         "enu_origin_alt_m": origin[2],
         "enu_origin_note": "OXTS position of the first frame",
-        "imu_note": "OXTS RT3003 body-frame fields wx,wy,wz and ax,ay,az (FLU) at 10 Hz; noise unknown (defaults apply)",
+        "imu_note": "OXTS RT3003 body-frame fields wx,wy,wz and ax,ay,az (FLU) at 10 Hz; "
+        "noise unknown (defaults apply)",
         "gnss_note": (
             f"OXTS INS position plus seeded Gaussian noise (numpy default_rng({seed})): sigma {sigma_h} m east/north, "
             f"{sigma_v} m up, covariance written as such; not a real GNSS receiver"
@@ -285,7 +286,7 @@ def convert(
         "gnss_noise_sigma_v_m": sigma_v,
         "gnss_outage_intervals": json.dumps([[a, b] for a, b in outages], separators=(",", ":")),
         "lever_arm_note": "0: the OXTS unit reports its own (IMU) position",
-        "camera_note": f"image_0 (left grey, rectified), intrinsics from {('calib_odometry_P0_P1.txt')} P0, no distortion",
+        "camera_note": "image_0 (left grey, rectified), intrinsics from calib_odometry_P0_P1.txt P0, no distortion",
         "extrinsics_note": "T_body_camera = inv(T_cam0_velo T_velo_imu), KITTI devkit values for sequences 04-10",
         "ground_truth_note": "poses_gt_cam0.txt mapped to ENU through the OXTS pose of frame 0 and T_cam0_imu",
         "time_note": "OXTS stamps from oxts/timestamps.txt (UTC); camera = first OXTS stamp + times.txt",
