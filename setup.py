@@ -18,7 +18,9 @@ STAMP = Path("gvio") / "_build_commit.txt"
 
 def _commit() -> str:
     try:
-        r = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, cwd=HERE, timeout=10)
+        r = subprocess.run(
+            ["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, cwd=HERE, timeout=10
+        )
     except (OSError, subprocess.SubprocessError):
         return ""
     if r.returncode == 0 and r.stdout.strip():

@@ -174,7 +174,9 @@ def test_drifting_offset_is_tracked(rate, with_scale):
         return 0.05 + rate * t
 
     odo, fixes, cal, _ = drive(90.0, city_speed, city_turns, t_d, LEVER_TRUE, seed=3)
-    res = refusion(rough_config(time_offset_random_walk_s_per_rts=3e-3, estimate_odom_scale=with_scale), odo, fixes, cal)
+    res = refusion(
+        rough_config(time_offset_random_walk_s_per_rts=3e-3, estimate_odom_scale=with_scale), odo, fixes, cal
+    )
     h = res.calibration_history
     errs = [e.time_offset_s - t_d(e.t_ns * 1e-9) for e in h if e.t_ns * 1e-9 > 45.0]
     assert len(errs) > 20
