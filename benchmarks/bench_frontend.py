@@ -105,7 +105,8 @@ def report(name: str, frames: list[TrackedFrame], wall: np.ndarray, cpu: np.ndar
     print(f"tracked from previous   : median {np.median(tr):.0f}  min {tr.min()}  mean {tr.mean():.1f}")
     print(f"new corners per frame   : median {np.median(new):.0f}  mean {new.mean():.1f}")
     print(
-        f"lost (KLT) / FB-rejected / RANSAC-rejected per frame: mean {lost.mean():.1f} / {fb.mean():.1f} / {rs.mean():.1f}"
+        "lost (KLT) / FB-rejected / RANSAC-rejected per frame: "
+        f"mean {lost.mean():.1f} / {fb.mean():.1f} / {rs.mean():.1f}"
     )
     ok = inl[np.isfinite(inl)]
     if ok.size:
@@ -222,9 +223,19 @@ def main() -> int:
     ap.add_argument("--skip-synthetic", action="store_true")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
+    shown = {
+        "max_features",
+        "min_feature_distance_px",
+        "klt_window_px",
+        "klt_pyramid_levels",
+        "fb_max_error_px",
+        "ransac_threshold_px",
+        "use_clahe",
+        "detect_max_width_px",
+    }
     print(
         f"OpenCV {cv2.__version__}, threads {cv2.getNumThreads()}, load average {os.getloadavg()[0]:.1f}, "
-        f"config: {VioConfig().model_dump(include={'max_features', 'min_feature_distance_px', 'klt_window_px', 'klt_pyramid_levels', 'fb_max_error_px', 'ransac_threshold_px', 'use_clahe', 'detect_max_width_px'})}"
+        f"config: {VioConfig().frontend.model_dump(include=shown)}"
     )
     rc = kitti(args)
     if not args.skip_synthetic:

@@ -13,7 +13,7 @@ For each log: feeds the IMU and the images to ``VioEstimator`` in log order and 
   median / p99, the real-time factor of VIO alone (log duration / wall time), and CPU time.
 
     MPLBACKEND=Agg /work/venv/bin/python benchmarks/bench_vio.py LOG.mcap [LOG2.mcap ...]
-        [--max-seconds S] [--set vio.key=value ...] [--json OUT.json] [--traj-dir DIR]
+        [--max-seconds S] [--set vio.section.key=value ...] [--json OUT.json] [--traj-dir DIR]
         [--init-repeats N]
 
 ``--init-repeats N`` (default 10) re-solves each successful initialisation N more times on the
@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gvio.app.config import apply_overrides
 from gvio.app.logio import open_log
 from gvio.estimator.config import VioConfig
 from gvio.estimator.types import NS_PER_S, CameraFrame, GroundTruthPose, ImuSample
@@ -249,7 +250,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("logs", nargs="+", type=Path)
     ap.add_argument("--max-seconds", type=float, default=None)
-    ap.add_argument("--set", action="append", default=[], help="vio.key=value (VioConfig field)")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        help="vio.section.key=value (VioConfig field, e.g. vio.window.keyframes=8)",
+    )
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--traj-dir", type=Path, default=None, help="write TUM trajectories per segment (evo_ape tum ...)")
     ap.add_argument(
@@ -261,12 +267,8 @@ def main() -> int:
     ap.add_argument("-v", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO if args.v else logging.WARNING, stream=sys.stderr)
-    overrides = {}
-    for kv in args.set:
-        k, v = kv.split("=", 1)
-        k = k.removeprefix("vio.")
-        overrides[k] = json.loads(v) if v[:1] in '0123456789-[{tfn"' and v not in ("t", "f") else v
-    config = VioConfig(**overrides)
+    tree = apply_overrides({}, [kv if kv.startswith("vio.") else f"vio.{kv}" for kv in args.set])
+    config = VioConfig.model_validate(tree.get("vio", {}))
     results = []
     for p in args.logs:
         r = run_log(p, config, args.max_seconds, args.traj_dir, args.init_repeats)

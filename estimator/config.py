@@ -7,9 +7,12 @@ Every field carries its unit in its name.
 
 from __future__ import annotations
 
-from typing import Literal
+import logging
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+log = logging.getLogger(__name__)
 
 
 class _Section(BaseModel):
@@ -143,45 +146,52 @@ class GlobalFusionConfig(_Section):
     calibration: GnssCalibrationConfig = Field(default_factory=GnssCalibrationConfig)
 
 
-class VioConfig(_Section):
+class VioFrontendConfig(_Section):
+    """Feature tracking and image checks (estimator/vio/frontend.py; docs/vio-frontend.md)."""
+
     max_features: int = Field(150, ge=10)
     min_feature_distance_px: float = Field(30.0, gt=0)
-    ransac_threshold_px: float = Field(1.0, gt=0)
-    keyframe_parallax_px: float = Field(10.0, gt=0)
-    init_parallax_px: float = Field(20.0, gt=0)
-    window_keyframes: int = Field(10, ge=4)
-    # --- front-end (estimator/vio/frontend.py; docs/vio-frontend.md) ---
     feature_quality_level: float = Field(0.01, gt=0, lt=1)  # goodFeaturesToTrack qualityLevel
+    detect_max_width_px: int = Field(640, ge=64)  # corners detected on a pyrDown image this wide
     klt_window_px: int = Field(21, ge=5)
     klt_pyramid_levels: int = Field(3, ge=0, le=6)
     klt_max_iterations: int = Field(30, ge=1)
     klt_epsilon: float = Field(0.01, gt=0)
     fb_max_error_px: float = Field(0.5, gt=0)  # forward-backward KLT round-trip error
     fb_pyramid_levels: int = Field(1, ge=0, le=6)  # backward pass starts at the true answer
-    detect_max_width_px: int = Field(640, ge=64)  # corners detected on a pyrDown image this wide
+    ransac_threshold_px: float = Field(1.0, gt=0)
     ransac_confidence: float = Field(0.99, gt=0, lt=1)
     virtual_focal_px: float = Field(460.0, gt=0)  # VINS-Mono virtual pinhole for RANSAC/parallax
+    keyframe_parallax_px: float = Field(10.0, gt=0)  # virtual-pinhole px since the last keyframe
     keyframe_min_tracked: int = Field(40, ge=0)  # fewer tracked features -> keyframe
     min_features_ok: int = Field(10, ge=0)  # fewer -> status "too_few_features"
-    use_clahe: bool = False  # CLAHE as VINS-Mono; off: measured better tracks, -3 ms (docs)
+    use_clahe: bool = False  # CLAHE as VINS-Mono; off measured better tracks (docs/vio-frontend.md)
     clahe_clip_limit: float = Field(3.0, gt=0)
     clahe_tile_grid: int = Field(8, ge=1)
     min_image_size_px: int = Field(32, ge=8)
     dark_level: int = Field(10, ge=0, le=255)  # pixels <= this are "black"
     bright_level: int = Field(250, ge=0, le=255)  # pixels >= this are "saturated"
     bad_image_fraction: float = Field(0.98, gt=0, le=1)
-    # --- IMU preintegration (estimator/vio/preintegration.py) ---
-    # Floors on the bias random walks given to gtsam, against degenerate calibrations. At
-    # 1e-3 / 1e-4 (10x the simulator's calibration) the biases wandered and took tilt, scale
-    # and yaw with them (urban_loop, 5 seeds: APE 1.3-3.2 m and one divergence, instead of
-    # 1.2-3.0 m; docs/vio-frontend.md); ISAM2's occasional
-    # Cholesky exception is handled by the warm restart (2-3 per 300 s either way).
-    preint_accel_random_walk_floor_mps3_rthz: float = Field(1.0e-5, ge=0)
-    preint_gyro_random_walk_floor_radps2_rthz: float = Field(1.0e-6, ge=0)
-    preint_integration_variance: float = Field(1.0e-8, ge=0)
-    imu_gap_factor: float = Field(2.5, gt=1)  # gap if dt > factor / imu_rate_hz
-    imu_max_gap_s: float = Field(0.05, gt=0)  # gap threshold when the IMU rate is unknown
-    # --- stage-1 static initialisation (estimator/vio/static_init.py) ---
+
+
+class VioImuConfig(_Section):
+    """IMU preintegration (estimator/vio/preintegration.py)."""
+
+    # Floors on the bias random walks given to gtsam, against degenerate calibrations; 10x
+    # higher floors let the biases wander and take tilt, scale and yaw with them
+    # (docs/vio-frontend.md).
+    accel_random_walk_floor_mps3_rthz: float = Field(1.0e-5, ge=0)
+    gyro_random_walk_floor_radps2_rthz: float = Field(1.0e-6, ge=0)
+    integration_variance: float = Field(1.0e-8, ge=0)
+    gap_factor: float = Field(2.5, gt=1)  # gap if dt > factor / imu_rate_hz
+    max_gap_s: float = Field(0.05, gt=0)  # gap threshold when the IMU rate is unknown
+
+
+class VioInitialisationConfig(_Section):
+    """Stage-1 static initialisation (static_init.py), then SfM, visual-inertial alignment and
+    the first window's solve (sfm.py, alignment.py, window.py; docs/vio-backend.md)."""
+
+    # --- stage 1: standstill ---
     static_parallax_px: float = Field(1.0, gt=0)  # virtual-pinhole px vs the period's first frame
     static_imu_noise_factor: float = Field(3.0, gt=0)  # window std <= factor * per-sample sigma
     static_accel_std_floor_mps2: float = Field(0.05, ge=0)
@@ -195,61 +205,68 @@ class VioConfig(_Section):
     static_max_yaw_sigma_deg: float = Field(10.0, gt=0)
     static_max_gravity_mismatch_mps2: float = Field(0.5, gt=0)  # | |mean accel| - g | above: flagged
     static_max_duration_s: float = Field(60.0, gt=0)  # keep at most the newest this long
-
-    # --- back-end: SfM, alignment, sliding window, failure handling (estimator/vio/{sfm,alignment,window,vio}.py) ---
-    pixel_sigma_px: float = Field(1.0, gt=0)  # reprojection noise of the projection factors
-    huber_k: float = Field(1.345, gt=0)  # Huber threshold on whitened reprojection residuals
-    init_window_keyframes: int = Field(10, ge=4)  # keyframes in the SfM + alignment window
-    init_min_correspondences: int = Field(20, ge=8)
-    init_min_span_s: float = Field(1.5, ge=0)  # the init window must span at least this long
-    init_estimate_accel_bias: bool = False  # solve delta b_a in Eq. 16 (prior toward the seed)
-    init_accel_bias_prior_weight: float = Field(1.0, gt=0)
-    init_gyro_rotation_sigma_rad: float = Field(2.0e-3, gt=0)  # gyro rotation priors in the SfM BA
-    sfm_ba_iterations: int = Field(5, ge=1)  # 10 measured no better on urban_loop (docs/vio-backend.md)
-    init_position_sigma_m: float = Field(0.005, gt=0)  # weights of the alignment rows (Eq. 16)
-    init_velocity_sigma_mps: float = Field(0.005, gt=0)
-    init_max_scale_sigma_rel: float = Field(0.08, gt=0)  # reject an alignment whose scale is this uncertain
-    init_max_scale_sigma_rel_static: float = Field(0.015, gt=0)  # ... when gravity comes from stage 1 (tight)
-    init_stage1_force_factor: bool = True  # first window: stage 1's specific force, tilt / horizontal bias free
-    init_static_gate_max_age_s: float = Field(
-        10.0, ge=0
-    )  # ... for init windows starting this soon after the standstill
+    # --- stage 2: SfM + alignment window ---
+    parallax_px: float = Field(20.0, gt=0)  # SfM: least parallax between the window's frames
+    window_keyframes: int = Field(10, ge=4)  # keyframes in the SfM + alignment window
+    min_correspondences: int = Field(20, ge=8)
+    min_span_s: float = Field(1.5, ge=0)  # the init window must span at least this long
+    estimate_accel_bias: bool = False  # solve delta b_a in Eq. 16 (prior toward the seed)
+    accel_bias_prior_weight: float = Field(1.0, gt=0)
+    gyro_rotation_sigma_rad: float = Field(2.0e-3, gt=0)  # gyro rotation priors in the SfM BA
+    sfm_ba_iterations: int = Field(5, ge=1)  # more measured no better (docs/vio-backend.md)
+    position_sigma_m: float = Field(0.005, gt=0)  # weights of the alignment rows (Eq. 16)
+    velocity_sigma_mps: float = Field(0.005, gt=0)
+    max_scale_sigma_rel: float = Field(0.08, gt=0)  # reject an alignment whose scale is this uncertain
+    max_scale_sigma_rel_static: float = Field(0.015, gt=0)  # ... when gravity comes from stage 1 (tight)
+    stage1_force_factor: bool = True  # first window: stage 1's specific force, tilt / horizontal bias free
+    static_gate_max_age_s: float = Field(10.0, ge=0)  # ... for init windows starting this soon after the standstill
     gravity_prior_min_sigma_rad: float = Field(0.001, gt=0)  # floor on the stage-1 tilt sigma
     gravity_prior_vio_sigma_rad: float = Field(0.02, gt=0)  # tilt from the previous segment
     gravity_prior_max_age_s: float = Field(30.0, gt=0)  # older gravity references are not used
-    init_ba_iterations: int = Field(5, ge=0)  # LM visual-inertial BA of the first window (0: ISAM2 only)
-    init_smoother_iterations: int = Field(3, ge=0)  # ISAM2 iterations instead, when the LM is off
-    init_prior_rot_sigma_rad: float = Field(1.0e-3, gt=0)
-    init_prior_pos_sigma_m: float = Field(1.0e-3, gt=0)
-    init_prior_vel_sigma_mps: float = Field(1.0, gt=0)
-    init_prior_accel_bias_sigma_mps2: float = Field(0.1, gt=0)
-    init_prior_gyro_bias_sigma_radps: float = Field(0.01, gt=0)  # without a stage-1 estimate
-    init_align_gyro_bias_prior_sigma_radps: float = Field(0.05, gt=0)  # alignment's, without stage 1
+    align_gyro_bias_prior_sigma_radps: float = Field(0.05, gt=0)  # alignment's, without stage 1
+    # --- the first window's solve ---
+    ba_iterations: int = Field(5, ge=0)  # LM visual-inertial BA of the first window (0: ISAM2 only)
+    smoother_iterations: int = Field(3, ge=0)  # ISAM2 iterations instead, when the LM is off
+    prior_rot_sigma_rad: float = Field(1.0e-3, gt=0)
+    prior_pos_sigma_m: float = Field(1.0e-3, gt=0)
+    prior_vel_sigma_mps: float = Field(1.0, gt=0)
+    prior_accel_bias_sigma_mps2: float = Field(0.1, gt=0)
+    prior_gyro_bias_sigma_radps: float = Field(0.01, gt=0)  # without a stage-1 estimate
     # With stage 1: its bias sigma (+ random walk since), floored here.
-    init_gyro_bias_sigma_floor_radps: float = Field(1.0e-5, gt=0)
+    gyro_bias_sigma_floor_radps: float = Field(1.0e-5, gt=0)
+    # Priors on the SfM landmarks of the first window: they keep the initial scale
+    # (docs/vio-backend.md).
+    landmark_prior_sigma_m: float = Field(1.0, gt=0)
+    landmark_prior_depth_fraction: float = Field(0.5, gt=0)
+
+
+class VioWindowConfig(_Section):
+    """The sliding-window smoother: keyframes, landmarks, factors (vio.py, window.py)."""
+
+    keyframes: int = Field(10, ge=4)  # keyframes kept in the window
+    max_keyframe_interval_s: float = Field(0.5, gt=0)  # force a keyframe after this long
+    keyframe_min_common_tracks: int = Field(20, ge=0)  # fewer tracks shared with the last keyframe
+    keyframe_min_interval_s: float = Field(0.15, ge=0)  # back-end keyframes at most this often
+    pixel_sigma_px: float = Field(1.0, gt=0)  # reprojection noise of the projection factors
+    huber_k: float = Field(1.345, gt=0)  # Huber threshold on whitened reprojection residuals
     smoother_type: Literal["incremental", "batch"] = "incremental"  # gtsam fixed-lag smoother
     batch_smoother_iterations: int = Field(5, ge=1)
     smoother_relinearize_threshold: float = Field(0.01, gt=0)
     smoother_factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
     smoother_extra_iterations: int = Field(1, ge=0)  # extra ISAM2 iterations per keyframe
+    covariance_every_n_keyframes: int = Field(10, ge=1)  # marginal covariance refresh (cost)
     # Weak prior on a landmark added while tracking, sigma max(floor, fraction x depth), in a
     # segment initialised with stage-1 gravity. Marginalised, these priors leave absolute
-    # position information on the keyframes and hold a scale error in place: 1 m / 0.5 gave
-    # 4-24 m APE on urban_loop, 20 m / 5 1.0-2.4 m (docs/vio-backend.md).
+    # position information on the keyframes and hold a scale error in place, so they are weak
+    # (docs/vio-backend.md).
     landmark_prior_sigma_m: float = Field(20.0, gt=0)
     landmark_prior_depth_fraction: float = Field(5.0, gt=0)
-    # Priors on the SfM landmarks of the first window: they keep the initial scale (within 1 %
-    # after a static start; with 20 m / 5 there seed 3 of urban_loop was -1.02 %)
-    init_landmark_prior_sigma_m: float = Field(1.0, gt=0)
-    init_landmark_prior_depth_fraction: float = Field(0.5, gt=0)
-    # Landmarks of a segment re-initialised in motion (no stage 1; scale known to ~5 % only):
-    # with the weak priors the blackout test's new segment drifted 2.8 m over 15 m
+    # Landmarks of a segment re-initialised in motion (no stage 1; scale known to ~5 % only)
     reinit_landmark_prior_sigma_m: float = Field(1.0, gt=0)
     reinit_landmark_prior_depth_fraction: float = Field(0.5, gt=0)
     min_landmark_observations: int = Field(3, ge=2)
     # New landmarks only while a keyframe sees fewer (cost): in a segment initialised with
-    # stage-1 gravity (70: -0.05 to +0.67 m APE on urban_loop), and in one re-initialised in
-    # motion (100 there: the blackout test's new segment drifted 0.63 m instead of 0.47 m)
+    # stage-1 gravity, and in one re-initialised in motion (docs/vio-backend.md)
     max_keyframe_landmarks: int = Field(100, ge=10)
     reinit_max_keyframe_landmarks: int = Field(70, ge=10)
     min_triangulation_angle_deg: float = Field(1.0, gt=0)
@@ -258,31 +275,180 @@ class VioConfig(_Section):
     max_triangulation_error_px: float = Field(3.0, gt=0)
     outlier_gate_px: float = Field(8.0, gt=0)  # observation vs IMU-predicted reprojection: not used
     outlier_reprojection_px: float = Field(3.0, gt=0)  # after the update: landmark rejected
-    max_keyframe_interval_s: float = Field(0.5, gt=0)  # force a keyframe after this long
-    keyframe_min_common_tracks: int = Field(20, ge=0)  # fewer tracks shared with the last keyframe
-    keyframe_min_interval_s: float = Field(0.15, ge=0)  # back-end keyframes at most this often
-    covariance_every_n_keyframes: int = Field(10, ge=1)  # marginal covariance refresh (cost)
     # warm restart of the smoother after a solver exception (same segment)
     restart_rot_sigma_rad: float = Field(0.005, gt=0)
     restart_pos_sigma_m: float = Field(0.05, gt=0)
     restart_vel_sigma_mps: float = Field(0.1, gt=0)
     restart_landmark_sigma_m: float = Field(0.3, gt=0)
-    nonholonomic_sigma_mps: float = Field(0.0, ge=0)
+    nonholonomic_sigma_mps: float = Field(0.0, ge=0)  # 0: off
     # Zero-velocity update at keyframes while stage 1 sees a standstill (0: off)
     zupt_velocity_sigma_mps: float = Field(0.01, ge=0)
     zupt_rotation_sigma_rad: float = Field(1.0e-4, gt=0)
     zupt_translation_sigma_m: float = Field(1.0e-3, gt=0)
-    # failure detection (VINS-Mono's live thresholds as defaults)
-    fail_max_accel_bias_mps2: float = Field(2.5, gt=0)
-    fail_max_gyro_bias_radps: float = Field(1.0, gt=0)
-    fail_translation_jump_m: float = Field(5.0, gt=0)  # solved pose vs IMU prediction
-    fail_vertical_jump_m: float = Field(1.0, gt=0)
-    fail_rotation_jump_deg: float = Field(50.0, gt=0)
-    fail_max_speed_mps: float = Field(70.0, gt=0)
-    fail_min_tracked_landmarks: int = Field(8, ge=0)  # fewer in a keyframe counts as "too few"
-    fail_too_few_keyframes: int = Field(2, ge=1)  # consecutive keyframes with too few -> failure
-    fail_max_imu_gap_s: float = Field(0.5, gt=0)  # a longer IMU gap while tracking -> failure
-    fail_max_propagation_s: float = Field(1.0, gt=0)  # IMU-only output longer than this -> failure
+
+
+class VioFailureConfig(_Section):
+    """Failure detection (vio.py); VINS-Mono's live thresholds as defaults."""
+
+    max_accel_bias_mps2: float = Field(2.5, gt=0)
+    max_gyro_bias_radps: float = Field(1.0, gt=0)
+    translation_jump_m: float = Field(5.0, gt=0)  # solved pose vs IMU prediction
+    vertical_jump_m: float = Field(1.0, gt=0)
+    rotation_jump_deg: float = Field(50.0, gt=0)
+    max_speed_mps: float = Field(70.0, gt=0)
+    min_tracked_landmarks: int = Field(8, ge=0)  # fewer in a keyframe counts as "too few"
+    too_few_keyframes: int = Field(2, ge=1)  # consecutive keyframes with too few -> failure
+    max_imu_gap_s: float = Field(0.5, gt=0)  # a longer IMU gap while tracking -> failure
+    max_propagation_s: float = Field(1.0, gt=0)  # IMU-only output longer than this -> failure
+
+
+# The flat keys of the VIO section before it was split: old key -> (section, key there).
+# Still accepted (YAML files, ``--set vio.old_key=value``) with a warning naming the new path.
+_VIO_FLAT_KEYS: dict[str, tuple[str, str]] = {
+    "max_features": ("frontend", "max_features"),
+    "min_feature_distance_px": ("frontend", "min_feature_distance_px"),
+    "ransac_threshold_px": ("frontend", "ransac_threshold_px"),
+    "keyframe_parallax_px": ("frontend", "keyframe_parallax_px"),
+    "init_parallax_px": ("initialisation", "parallax_px"),
+    "window_keyframes": ("window", "keyframes"),
+    "feature_quality_level": ("frontend", "feature_quality_level"),
+    "klt_window_px": ("frontend", "klt_window_px"),
+    "klt_pyramid_levels": ("frontend", "klt_pyramid_levels"),
+    "klt_max_iterations": ("frontend", "klt_max_iterations"),
+    "klt_epsilon": ("frontend", "klt_epsilon"),
+    "fb_max_error_px": ("frontend", "fb_max_error_px"),
+    "fb_pyramid_levels": ("frontend", "fb_pyramid_levels"),
+    "detect_max_width_px": ("frontend", "detect_max_width_px"),
+    "ransac_confidence": ("frontend", "ransac_confidence"),
+    "virtual_focal_px": ("frontend", "virtual_focal_px"),
+    "keyframe_min_tracked": ("frontend", "keyframe_min_tracked"),
+    "min_features_ok": ("frontend", "min_features_ok"),
+    "use_clahe": ("frontend", "use_clahe"),
+    "clahe_clip_limit": ("frontend", "clahe_clip_limit"),
+    "clahe_tile_grid": ("frontend", "clahe_tile_grid"),
+    "min_image_size_px": ("frontend", "min_image_size_px"),
+    "dark_level": ("frontend", "dark_level"),
+    "bright_level": ("frontend", "bright_level"),
+    "bad_image_fraction": ("frontend", "bad_image_fraction"),
+    "preint_accel_random_walk_floor_mps3_rthz": ("imu", "accel_random_walk_floor_mps3_rthz"),
+    "preint_gyro_random_walk_floor_radps2_rthz": ("imu", "gyro_random_walk_floor_radps2_rthz"),
+    "preint_integration_variance": ("imu", "integration_variance"),
+    "imu_gap_factor": ("imu", "gap_factor"),
+    "imu_max_gap_s": ("imu", "max_gap_s"),
+    "static_parallax_px": ("initialisation", "static_parallax_px"),
+    "static_imu_noise_factor": ("initialisation", "static_imu_noise_factor"),
+    "static_accel_std_floor_mps2": ("initialisation", "static_accel_std_floor_mps2"),
+    "static_gyro_std_floor_radps": ("initialisation", "static_gyro_std_floor_radps"),
+    "static_accel_mean_floor_mps2": ("initialisation", "static_accel_mean_floor_mps2"),
+    "static_gyro_mean_floor_radps": ("initialisation", "static_gyro_mean_floor_radps"),
+    "static_window_s": ("initialisation", "static_window_s"),
+    "static_min_duration_s": ("initialisation", "static_min_duration_s"),
+    "static_accel_bias_prior_mps2": ("initialisation", "static_accel_bias_prior_mps2"),
+    "static_gyro_bias_prior_radps": ("initialisation", "static_gyro_bias_prior_radps"),
+    "static_max_yaw_sigma_deg": ("initialisation", "static_max_yaw_sigma_deg"),
+    "static_max_gravity_mismatch_mps2": ("initialisation", "static_max_gravity_mismatch_mps2"),
+    "static_max_duration_s": ("initialisation", "static_max_duration_s"),
+    "pixel_sigma_px": ("window", "pixel_sigma_px"),
+    "huber_k": ("window", "huber_k"),
+    "init_window_keyframes": ("initialisation", "window_keyframes"),
+    "init_min_correspondences": ("initialisation", "min_correspondences"),
+    "init_min_span_s": ("initialisation", "min_span_s"),
+    "init_estimate_accel_bias": ("initialisation", "estimate_accel_bias"),
+    "init_accel_bias_prior_weight": ("initialisation", "accel_bias_prior_weight"),
+    "init_gyro_rotation_sigma_rad": ("initialisation", "gyro_rotation_sigma_rad"),
+    "sfm_ba_iterations": ("initialisation", "sfm_ba_iterations"),
+    "init_position_sigma_m": ("initialisation", "position_sigma_m"),
+    "init_velocity_sigma_mps": ("initialisation", "velocity_sigma_mps"),
+    "init_max_scale_sigma_rel": ("initialisation", "max_scale_sigma_rel"),
+    "init_max_scale_sigma_rel_static": ("initialisation", "max_scale_sigma_rel_static"),
+    "init_stage1_force_factor": ("initialisation", "stage1_force_factor"),
+    "init_static_gate_max_age_s": ("initialisation", "static_gate_max_age_s"),
+    "gravity_prior_min_sigma_rad": ("initialisation", "gravity_prior_min_sigma_rad"),
+    "gravity_prior_vio_sigma_rad": ("initialisation", "gravity_prior_vio_sigma_rad"),
+    "gravity_prior_max_age_s": ("initialisation", "gravity_prior_max_age_s"),
+    "init_ba_iterations": ("initialisation", "ba_iterations"),
+    "init_smoother_iterations": ("initialisation", "smoother_iterations"),
+    "init_prior_rot_sigma_rad": ("initialisation", "prior_rot_sigma_rad"),
+    "init_prior_pos_sigma_m": ("initialisation", "prior_pos_sigma_m"),
+    "init_prior_vel_sigma_mps": ("initialisation", "prior_vel_sigma_mps"),
+    "init_prior_accel_bias_sigma_mps2": ("initialisation", "prior_accel_bias_sigma_mps2"),
+    "init_prior_gyro_bias_sigma_radps": ("initialisation", "prior_gyro_bias_sigma_radps"),
+    "init_align_gyro_bias_prior_sigma_radps": ("initialisation", "align_gyro_bias_prior_sigma_radps"),
+    "init_gyro_bias_sigma_floor_radps": ("initialisation", "gyro_bias_sigma_floor_radps"),
+    "smoother_type": ("window", "smoother_type"),
+    "batch_smoother_iterations": ("window", "batch_smoother_iterations"),
+    "smoother_relinearize_threshold": ("window", "smoother_relinearize_threshold"),
+    "smoother_factorization": ("window", "smoother_factorization"),
+    "smoother_extra_iterations": ("window", "smoother_extra_iterations"),
+    "landmark_prior_sigma_m": ("window", "landmark_prior_sigma_m"),
+    "landmark_prior_depth_fraction": ("window", "landmark_prior_depth_fraction"),
+    "init_landmark_prior_sigma_m": ("initialisation", "landmark_prior_sigma_m"),
+    "init_landmark_prior_depth_fraction": ("initialisation", "landmark_prior_depth_fraction"),
+    "reinit_landmark_prior_sigma_m": ("window", "reinit_landmark_prior_sigma_m"),
+    "reinit_landmark_prior_depth_fraction": ("window", "reinit_landmark_prior_depth_fraction"),
+    "min_landmark_observations": ("window", "min_landmark_observations"),
+    "max_keyframe_landmarks": ("window", "max_keyframe_landmarks"),
+    "reinit_max_keyframe_landmarks": ("window", "reinit_max_keyframe_landmarks"),
+    "min_triangulation_angle_deg": ("window", "min_triangulation_angle_deg"),
+    "min_landmark_depth_m": ("window", "min_landmark_depth_m"),
+    "max_landmark_depth_m": ("window", "max_landmark_depth_m"),
+    "max_triangulation_error_px": ("window", "max_triangulation_error_px"),
+    "outlier_gate_px": ("window", "outlier_gate_px"),
+    "outlier_reprojection_px": ("window", "outlier_reprojection_px"),
+    "max_keyframe_interval_s": ("window", "max_keyframe_interval_s"),
+    "keyframe_min_common_tracks": ("window", "keyframe_min_common_tracks"),
+    "keyframe_min_interval_s": ("window", "keyframe_min_interval_s"),
+    "covariance_every_n_keyframes": ("window", "covariance_every_n_keyframes"),
+    "restart_rot_sigma_rad": ("window", "restart_rot_sigma_rad"),
+    "restart_pos_sigma_m": ("window", "restart_pos_sigma_m"),
+    "restart_vel_sigma_mps": ("window", "restart_vel_sigma_mps"),
+    "restart_landmark_sigma_m": ("window", "restart_landmark_sigma_m"),
+    "nonholonomic_sigma_mps": ("window", "nonholonomic_sigma_mps"),
+    "zupt_velocity_sigma_mps": ("window", "zupt_velocity_sigma_mps"),
+    "zupt_rotation_sigma_rad": ("window", "zupt_rotation_sigma_rad"),
+    "zupt_translation_sigma_m": ("window", "zupt_translation_sigma_m"),
+    "fail_max_accel_bias_mps2": ("failure", "max_accel_bias_mps2"),
+    "fail_max_gyro_bias_radps": ("failure", "max_gyro_bias_radps"),
+    "fail_translation_jump_m": ("failure", "translation_jump_m"),
+    "fail_vertical_jump_m": ("failure", "vertical_jump_m"),
+    "fail_rotation_jump_deg": ("failure", "rotation_jump_deg"),
+    "fail_max_speed_mps": ("failure", "max_speed_mps"),
+    "fail_min_tracked_landmarks": ("failure", "min_tracked_landmarks"),
+    "fail_too_few_keyframes": ("failure", "too_few_keyframes"),
+    "fail_max_imu_gap_s": ("failure", "max_imu_gap_s"),
+    "fail_max_propagation_s": ("failure", "max_propagation_s"),
+}
+
+
+class VioConfig(_Section):
+    frontend: VioFrontendConfig = Field(default_factory=VioFrontendConfig)
+    imu: VioImuConfig = Field(default_factory=VioImuConfig)
+    initialisation: VioInitialisationConfig = Field(default_factory=VioInitialisationConfig)
+    window: VioWindowConfig = Field(default_factory=VioWindowConfig)
+    failure: VioFailureConfig = Field(default_factory=VioFailureConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _move_flat_keys(cls, data: Any) -> Any:
+        """Moves the old flat keys into their section, with a deprecation warning each."""
+        if not isinstance(data, dict) or not any(k in _VIO_FLAT_KEYS for k in data):
+            return data
+        data = dict(data)
+        for old in [k for k in data if k in _VIO_FLAT_KEYS]:
+            section, key = _VIO_FLAT_KEYS[old]
+            value = data.pop(old)
+            target = data.get(section, {})
+            if isinstance(target, BaseModel):
+                target = target.model_dump(exclude_unset=True)
+            if not isinstance(target, dict):
+                raise ValueError(f"vio.{section}: expected a mapping, got {type(target).__name__}")
+            if key in target:
+                raise ValueError(
+                    f"vio.{old} and vio.{section}.{key} are the same setting; give only vio.{section}.{key}"
+                )
+            log.warning("config: vio.%s is deprecated; use vio.%s.%s", old, section, key)
+            data[section] = {**target, key: value}
+        return data
 
 
 class EstimatorConfig(_Section):

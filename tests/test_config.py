@@ -1,6 +1,9 @@
+import logging
+
 import pytest
 
 from gvio.app.config import ConfigError, GvioConfig, load_config, save_config
+from gvio.estimator.config import _VIO_FLAT_KEYS, VioConfig
 
 
 def test_defaults_and_yaml_and_set_override(tmp_path):
@@ -16,12 +19,59 @@ def test_defaults_and_yaml_and_set_override(tmp_path):
 
 
 def test_effective_config_round_trips(tmp_path):
-    cfg = load_config(None, ["vio.max_features=200"])
+    cfg = load_config(None, ["vio.frontend.max_features=200"])
     out = tmp_path / "config.yaml"
     save_config(cfg, out)
     again = load_config(out)
     assert again == cfg
-    assert again.vio.max_features == 200
+    assert again.vio.frontend.max_features == 200
+
+
+def test_legacy_flat_vio_keys_are_moved_with_a_warning(tmp_path, caplog):
+    """The VIO section's old flat keys (before it was split into sections) still work, from a
+    YAML file and from --set, each with a warning naming the new path."""
+    p = tmp_path / "old.yaml"
+    p.write_text("vio:\n  max_features: 200\n  fail_max_speed_mps: 40.0\n  window:\n    keyframes: 8\n")
+    with caplog.at_level(logging.WARNING, logger="gvio.estimator.config"):
+        cfg = load_config(p, ["vio.init_min_span_s=2.5", "vio.preint_integration_variance=1e-7"])
+    assert cfg.vio.frontend.max_features == 200
+    assert cfg.vio.failure.max_speed_mps == 40.0
+    assert cfg.vio.initialisation.min_span_s == 2.5
+    assert cfg.vio.imu.integration_variance == 1e-7
+    assert cfg.vio.window.keyframes == 8  # nested keys beside flat ones are kept
+    warned = " ".join(r.getMessage() for r in caplog.records)
+    for old, new in [
+        ("max_features", "frontend.max_features"),
+        ("fail_max_speed_mps", "failure.max_speed_mps"),
+        ("init_min_span_s", "initialisation.min_span_s"),
+        ("preint_integration_variance", "imu.integration_variance"),
+    ]:
+        assert f"vio.{old} is deprecated; use vio.{new}" in warned
+    # The same values given the new way: the same tree, and no warning.
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="gvio.estimator.config"):
+        new = load_config(
+            None,
+            [
+                "vio.frontend.max_features=200",
+                "vio.failure.max_speed_mps=40.0",
+                "vio.window.keyframes=8",
+                "vio.initialisation.min_span_s=2.5",
+                "vio.imu.integration_variance=1e-7",
+            ],
+        )
+    assert new == cfg and not caplog.records
+    # Every old key lands on an existing field (the sections forbid unknown keys).
+    defaults = VioConfig()
+    for old, (section, key) in _VIO_FLAT_KEYS.items():
+        value = getattr(getattr(defaults, section), key)
+        assert getattr(getattr(VioConfig.model_validate({old: value}), section), key) == value
+
+
+def test_legacy_flat_vio_key_given_twice_is_a_clear_error():
+    with pytest.raises(ConfigError) as e:
+        load_config(None, ["vio.max_features=200", "vio.frontend.max_features=100"])
+    assert "vio.frontend.max_features" in str(e.value)
 
 
 @pytest.mark.parametrize(

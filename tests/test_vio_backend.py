@@ -180,7 +180,7 @@ def test_vio_initialises_and_tracks_synthetic_drive(drive_data, drive_run):
     assert len(rep) == 1 and rep[0].static_seeded and rep[0].gravity_prior == "static"
     # A segment initialised with stage-1 gravity gets the (weak) landmark priors of a well-posed scale.
     cfg = VioConfig()
-    assert vio.window.landmark_prior == (cfg.landmark_prior_sigma_m, cfg.landmark_prior_depth_fraction)
+    assert vio.window.landmark_prior == (cfg.window.landmark_prior_sigma_m, cfg.window.landmark_prior_depth_fraction)
     tr = [o for o in outs if o.status == "tracking"]
     # Align the first VIO pose with the truth (the VIO frame is gravity-aligned: yaw + offset).
     A = truth[tr[0].t_ns][0] @ np.linalg.inv(tr[0].T_odom_body)
@@ -272,9 +272,12 @@ def test_failure_detection_and_new_segment():
     assert len(vio.init_reports) == 2 and vio.init_reports[1].gravity_prior == "previous_segment"
     # Re-initialised in motion (scale known to ~5 % only): the re-initialisation landmark priors.
     cfg = VioConfig()
-    assert vio.window.landmark_prior == (cfg.reinit_landmark_prior_sigma_m, cfg.reinit_landmark_prior_depth_fraction)
+    assert vio.window.landmark_prior == (
+        cfg.window.reinit_landmark_prior_sigma_m,
+        cfg.window.reinit_landmark_prior_depth_fraction,
+    )
     # The new segment is metrically right on its own (scale from the re-initialisation, which
-    # in motion accepts a scale sigma up to init_max_scale_sigma_rel = 8 %): within 5 % of its
+    # in motion accepts a scale sigma up to initialisation.max_scale_sigma_rel = 8 %): within 5 % of its
     # 15 m (4.2 % measured since the first segment keeps stage 1's specific force whole; under
     # 3 % before, with its tilt and accelerometer bias frozen by separate tight priors).
     A = truth[after[0].t_ns][0] @ np.linalg.inv(after[0].T_odom_body)
@@ -448,13 +451,13 @@ def test_zero_velocity_update_at_a_stop():
 
     calib, imu, frames, truth, _ = simulate(duration_s=18.0, drive=StopDrive(t_static_s=2.0), pixel_sigma=0.5, seed=3)
     speeds = {}
-    for z in (VioConfig().zupt_velocity_sigma_mps, 0.0):
-        vio = VioEstimator(calib, VioConfig(zupt_velocity_sigma_mps=z))
+    for z in (VioConfig().window.zupt_velocity_sigma_mps, 0.0):
+        vio = VioEstimator(calib, VioConfig(window={"zupt_velocity_sigma_mps": z}))
         outs = _run(vio, imu, frames)
         assert vio.n_failures == 0
         standing = [o for o in outs if o.status == "tracking" and o.is_keyframe and 12.0e9 <= o.t_ns <= 14.0e9]
         assert len(standing) >= 3
         speeds[z] = max(float(np.linalg.norm(o.v_odom_mps)) for o in standing)
-    z_on = VioConfig().zupt_velocity_sigma_mps
+    z_on = VioConfig().window.zupt_velocity_sigma_mps
     assert z_on > 0 and speeds[z_on] < 0.02
     assert speeds[z_on] < speeds[0.0]

@@ -196,7 +196,7 @@ def test_keyframes_by_parallax(sequence):
     kf = [f.is_keyframe for f in sequence]
     assert kf[0]
     for p, k in zip(par[1:], kf[1:]):
-        assert k == (p >= VioConfig().keyframe_parallax_px)
+        assert k == (p >= VioConfig().frontend.keyframe_parallax_px)
     assert not all(kf[1:]) and any(kf[1:])
     assert 0.0 < par[1] < 10.0
 
@@ -313,7 +313,7 @@ def test_black_and_saturated_verdicts_match_pixel_counts(fraction):
     """The mean-based shortcut decides as counting the pixels would, right at the boundary."""
     from gvio.estimator.vio.frontend import check_image
 
-    c = VioConfig(bad_image_fraction=fraction)
+    c = VioConfig(frontend={"bad_image_fraction": fraction}).frontend
     rng = np.random.default_rng(3)
     n = H * W
     for k in range(40):
@@ -341,7 +341,7 @@ def test_few_features_and_conversions(plane):
     for k in range(4):  # four small squares: a few corners only
         cv2.rectangle(img, (100 + 150 * k, 300), (130 + 150 * k, 330), 20, -1)
     out = tr.track(CameraFrame(0, img))
-    assert out.status == "too_few_features" and 0 < out.n_features < VioConfig().min_features_ok
+    assert out.status == "too_few_features" and 0 < out.n_features < VioConfig().frontend.min_features_ok
     # BGR colour and 16-bit images are converted.
     rgb = cv2.cvtColor(plane.render(0), cv2.COLOR_GRAY2BGR)
     assert FeatureTracker(INTR, VioConfig()).track(CameraFrame(0, rgb)).status == "ok"
@@ -361,7 +361,7 @@ def test_static_camera_no_parallax(plane):
 
 def test_clahe_option_on_a_dim_low_contrast_sequence(plane):
     # A dark, low-contrast camera (values 10..40): CLAHE (VINS-Mono's EQUALIZE) keeps tracking.
-    cfg = VioConfig(use_clahe=True)
+    cfg = VioConfig(frontend={"use_clahe": True})
     tr = FeatureTracker(INTR, cfg)
     dim = [(plane.render(k).astype(np.float32) * (30.0 / 255.0) + 10.0).astype(np.uint8) for k in range(2)]
     f0 = tr.track(CameraFrame(0, dim[0]))

@@ -201,7 +201,7 @@ def test_params_from_noise_with_floors():
     assert np.allclose(p.getBiasOmegaCovariance(), np.eye(3) * 1e-12, rtol=1e-9, atol=0.0)
     assert np.allclose(p.getBiasAccCovariance(), np.eye(3) * 25e-6)
     assert np.allclose(p.n_gravity, [0.0, 0.0, -9.80665])
-    no_floor = VioConfig(preint_gyro_random_walk_floor_radps2_rthz=0.0)
+    no_floor = VioConfig(imu={"gyro_random_walk_floor_radps2_rthz": 0.0})
     assert np.allclose(
         make_preintegration_params(noise, 9.8, no_floor).getBiasOmegaCovariance(),
         np.eye(3) * 1e-14,

@@ -28,7 +28,7 @@ NAV = ImuNoise(  # navigation grade (ring-laser class): 0.0017 deg/rt(h)
     gyro_random_walk_radps2_rthz=1.0e-10,
     accel_random_walk_mps3_rthz=1.0e-5,
 )
-NAV_CFG = VioConfig(static_gyro_bias_prior_radps=1.0e-7)  # calibrated turn-on bias (0.02 deg/h)
+NAV_CFG = VioConfig(initialisation={"static_gyro_bias_prior_radps": 1.0e-7})  # calibrated turn-on bias (0.02 deg/h)
 
 
 BG_DEFAULT = np.array([1e-3, -2e-3, 5e-4])  # rad/s
@@ -195,7 +195,7 @@ def test_gravity_magnitude_mismatch_flagged():
 # ---------------------------------------------------------------------------------------------
 def frame(t_ns: int, shift_px: float, n: int = 50) -> TrackedFrame:
     grid = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 10), np.linspace(-0.3, 0.3, n // 10)), -1).reshape(-1, 2)
-    xy = grid + np.array([shift_px / VioConfig().virtual_focal_px, 0.0])
+    xy = grid + np.array([shift_px / VioConfig().frontend.virtual_focal_px, 0.0])
     return TrackedFrame(
         t_ns=t_ns,
         ids=np.arange(n, dtype=np.int64),
@@ -249,7 +249,7 @@ def test_detects_standstill_then_motion_start_imu():
     done = init.last_completed
     assert done is not None
     # The period ends before the onset, at most one detection window early.
-    assert 3.0 - VioConfig().static_window_s - 0.05 <= done.t_end_ns / 1e9 < 3.0
+    assert 3.0 - VioConfig().initialisation.static_window_s - 0.05 <= done.t_end_ns / 1e9 < 3.0
     assert done.t_start_ns == 0
     assert not init.is_stationary
 
@@ -392,7 +392,7 @@ def test_noisy_tracks_at_rest_stay_stationary():
     def frame_at(k, s):
         if k % 5:
             return None
-        xy = base + rng.normal(0.0, 0.5 / VioConfig().virtual_focal_px, base.shape)
+        xy = base + rng.normal(0.0, 0.5 / VioConfig().frontend.virtual_focal_px, base.shape)
         return TrackedFrame(
             s.t_ns,
             np.arange(120, dtype=np.int64),

@@ -6,15 +6,15 @@ The pipeline per image follows VINS-Mono's ``feature_tracker``:
    image ends every track and is reported in :attr:`TrackedFrame.status`, never raised;
 2. optional CLAHE histogram equalisation;
 3. pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``) from the previous image, then back
-   again (forward-backward check: the round trip must return within ``fb_max_error_px``);
+   again (forward-backward check: the round trip must return within ``frontend.fb_max_error_px``);
 4. undistortion (``cv2.undistortPoints``, plumb_bob / rational_polynomial; ``cv2.fisheye`` for
-   equidistant) and a fundamental-matrix RANSAC (``ransac_threshold_px``, ~1 px) on the
+   equidistant) and a fundamental-matrix RANSAC (``frontend.ransac_threshold_px``, ~1 px) on the
    undistorted points re-projected into a virtual pinhole camera of focal
-   ``virtual_focal_px`` (460 px, VINS-Mono's choice, so thresholds do not depend on the lens);
+   ``frontend.virtual_focal_px`` (460 px, VINS-Mono's choice, so thresholds do not depend on the lens);
 5. a minimum-distance mask around the surviving tracks (older tracks win) and new
-   Shi-Tomasi corners (``cv2.goodFeaturesToTrack``) up to ``max_features``;
+   Shi-Tomasi corners (``cv2.goodFeaturesToTrack``) up to ``frontend.max_features``;
 6. keyframe selection: first frame, mean parallax since the last keyframe
-   >= ``keyframe_parallax_px`` (virtual-pinhole pixels) or fewer than ``keyframe_min_tracked``
+   >= ``frontend.keyframe_parallax_px`` (virtual-pinhole pixels) or fewer than ``frontend.keyframe_min_tracked``
    tracked features.
 
 Everything is deterministic (no random state; OpenCV's RANSAC uses a fixed seed per call).
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gvio.estimator.config import VioConfig
+from gvio.estimator.config import VioConfig, VioFrontendConfig
 from gvio.estimator.types import CameraFrame, CameraIntrinsics
 
 log = logging.getLogger(__name__)
@@ -63,8 +63,8 @@ class TrackedFrame:
     * ``ransac_inlier_ratio``: RANSAC inliers / candidates, NaN when RANSAC was not run (fewer
       than 8 candidates, or all flow below the threshold, where F is degenerate).
     * ``mean_parallax_px``: mean displacement of the features shared with the last keyframe,
-      in virtual-pinhole pixels (``config.virtual_focal_px``); 0 when none are shared.
-    * ``is_keyframe``; ``status``: ``"ok"``, ``"too_few_features"`` (< ``min_features_ok``),
+      in virtual-pinhole pixels (``config.frontend.virtual_focal_px``); 0 when none are shared.
+    * ``is_keyframe``; ``status``: ``"ok"``, ``"too_few_features"`` (< ``frontend.min_features_ok``),
       ``"no_features"``, or a bad image: ``"black_image"``, ``"saturated"``, ``"tiny_image"``,
       ``"size_mismatch"``, ``"bad_image"`` (not a 2-D array), ``"bad_image_type"``.
     """
@@ -123,7 +123,9 @@ def undistort_points(intrinsics: CameraIntrinsics, uv_px: np.ndarray) -> np.ndar
     raise ValueError(f"unsupported camera distortion model {model!r} (plumb_bob, rational_polynomial, equidistant)")
 
 
-def check_image(image: object, intrinsics: CameraIntrinsics, config: VioConfig) -> tuple[np.ndarray | None, str]:
+def check_image(
+    image: object, intrinsics: CameraIntrinsics, config: VioFrontendConfig
+) -> tuple[np.ndarray | None, str]:
     """Validate and convert an image to 2-D uint8; returns (image or None, status)."""
     if not isinstance(image, np.ndarray):
         return None, "bad_image"
@@ -166,7 +168,7 @@ class FeatureTracker:
         self.intrinsics = intrinsics
         self.config = config or VioConfig()
         undistort_points(intrinsics, np.zeros((1, 2)))  # fail fast on an unsupported model
-        c = self.config
+        c = self.config.frontend
         self._win = (c.klt_window_px, c.klt_window_px)
         self._criteria = (
             cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
@@ -198,7 +200,7 @@ class FeatureTracker:
         return int(self._ids.shape[0])
 
     def _virtual(self, xy: np.ndarray) -> np.ndarray:
-        return xy * self.config.virtual_focal_px + self._virtual_c
+        return xy * self.config.frontend.virtual_focal_px + self._virtual_c
 
     def _empty(self, t_ns: int, status: str) -> TrackedFrame:
         return TrackedFrame(
@@ -218,7 +220,7 @@ class FeatureTracker:
 
     def _detect(self, img: np.ndarray, mask: np.ndarray, want: int) -> np.ndarray:
         """Shi-Tomasi corners outside ``mask`` (0 = taken); on a pyrDown image when wide."""
-        c = self.config
+        c = self.config.frontend
         scale = 1
         small, small_mask = img, mask
         while small.shape[1] > c.detect_max_width_px and min(small.shape) >= 2 * c.min_image_size_px:
@@ -252,7 +254,7 @@ class FeatureTracker:
     # ----------------------------------------------------------------------------------------
     def track(self, frame: CameraFrame) -> TrackedFrame:
         """Track the previous features into ``frame``, reject outliers, add new corners."""
-        c = self.config
+        c = self.config.frontend
         self._frame_index += 1
         img, status = check_image(frame.image_gray, self.intrinsics, c)
         if img is None:

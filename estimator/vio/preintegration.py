@@ -53,12 +53,12 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 def bias_random_walks(imu_noise: ImuNoise, config: VioConfig | None = None) -> tuple[float, float]:
     """(accel m/s^3/rtHz, gyro rad/s^2/rtHz): the calibration's bias random walks, floored by
-    ``preint_*_random_walk_floor_*`` (what the preintegration, the window's restart priors and
+    ``imu.*_random_walk_floor_*`` (what the preintegration, the window's restart priors and
     stage 1's grown gyro-bias sigma all use)."""
     cfg = config or VioConfig()
     return (
-        max(float(imu_noise.accel_random_walk_mps3_rthz), cfg.preint_accel_random_walk_floor_mps3_rthz),
-        max(float(imu_noise.gyro_random_walk_radps2_rthz), cfg.preint_gyro_random_walk_floor_radps2_rthz),
+        max(float(imu_noise.accel_random_walk_mps3_rthz), cfg.imu.accel_random_walk_floor_mps3_rthz),
+        max(float(imu_noise.gyro_random_walk_radps2_rthz), cfg.imu.gyro_random_walk_floor_radps2_rthz),
     )
 
 
@@ -83,7 +83,7 @@ def make_preintegration_params(
     accel_rw, gyro_rw = bias_random_walks(imu_noise, cfg)
     p.setBiasOmegaCovariance(i3 * gyro_rw**2)
     p.setBiasAccCovariance(i3 * accel_rw**2)
-    p.setIntegrationCovariance(i3 * cfg.preint_integration_variance)
+    p.setIntegrationCovariance(i3 * cfg.imu.integration_variance)
     return p
 
 
@@ -100,13 +100,13 @@ def make_bias(
 def gap_threshold_s(config: VioConfig | None = None, imu_rate_hz: float | None = None) -> float:
     """Longest spacing between consecutive IMU samples that is not a gap.
 
-    ``config.imu_gap_factor / imu_rate_hz`` when the rate is known (from the log), else
-    ``config.imu_max_gap_s``.
+    ``config.imu.gap_factor / imu_rate_hz`` when the rate is known (from the log), else
+    ``config.imu.max_gap_s``.
     """
     cfg = config or VioConfig()
     if imu_rate_hz is not None and np.isfinite(imu_rate_hz) and imu_rate_hz > 0:
-        return cfg.imu_gap_factor / float(imu_rate_hz)
-    return cfg.imu_max_gap_s
+        return cfg.imu.gap_factor / float(imu_rate_hz)
+    return cfg.imu.max_gap_s
 
 
 # --------------------------------------------------------------------------------------------

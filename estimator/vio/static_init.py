@@ -1,7 +1,7 @@
 """Stage-1 static initialisation (paper section 3.2.1, Eqs. 10-14, and double-vector R_W^G).
 
-While the vehicle stands still (image parallax below ``static_parallax_px`` AND a quiet IMU:
-accel/gyro standard deviation over ``static_window_s`` within ``static_imu_noise_factor``
+While the vehicle stands still (image parallax below ``initialisation.static_parallax_px`` AND a quiet IMU:
+accel/gyro standard deviation over ``initialisation.static_window_s`` within ``initialisation.static_imu_noise_factor``
 times the per-sample noise, or a floor, and the window mean not drifting from the period
 mean) the stationary IMU samples give:
 
@@ -17,13 +17,13 @@ mean) the stationary IMU samples give:
   gravity is observable (given |g|); the horizontal components are indistinguishable from a
   tilt and are absorbed into ``Z0`` (tilt error ~ |b_a,h| / g). The estimate therefore has
   ``b_a`` along ``Z0`` only, with the horizontal part's uncertainty from the prior
-  ``static_accel_bias_prior_mps2`` in the covariance and in ``tilt_sigma_rad``;
+  ``initialisation.static_accel_bias_prior_mps2`` in the covariance and in ``tilt_sigma_rad``;
 * a rough ``R_W^G`` (``R_enu_world``) by double-vector attitude determination (TRIAD:
   gravity up + earth rotation 7.292115e-5 rad/s, whose horizontal part points north) only
   where the gyroscope can sense the earth's rotation: the predicted yaw sigma (white noise
   of the mean over the period, bias random walk and the turn-on bias prior
-  ``static_gyro_bias_prior_radps``, against ``Omega cos(lat)``) must be below
-  ``static_max_yaw_sigma_deg`` and the gyro bias must be stable over the period (chunk means
+  ``initialisation.static_gyro_bias_prior_radps``, against ``Omega cos(lat)``) must be below
+  ``initialisation.static_max_yaw_sigma_deg`` and the gyro bias must be stable over the period (chunk means
   consistent with the within-chunk noise, chi-square test). Otherwise ``yaw_observable`` is
   False, ``R_enu_world`` is None and the yaw is left to the global estimator.
 """
@@ -228,7 +228,7 @@ def estimate_static_arrays(
     g = float(gravity_mps2)
     b_along = a_norm - g
     ba = a_mean - g * R_body_world[:, 2]
-    if abs(b_along) > cfg.static_max_gravity_mismatch_mps2:
+    if abs(b_along) > cfg.initialisation.static_max_gravity_mismatch_mps2:
         flags.append("gravity_magnitude_mismatch")
 
     a_std = acc.std(axis=0, ddof=1) if m > 1 else np.zeros(3)
@@ -240,7 +240,7 @@ def estimate_static_arrays(
     sg_rw = imu_noise.gyro_random_walk_radps2_rthz * math.sqrt(t_eff / 3.0)
     s_along = math.hypot(sa_mean, sa_rw)
     zz = np.outer(z0, z0)
-    prior_h = cfg.static_accel_bias_prior_mps2
+    prior_h = cfg.initialisation.static_accel_bias_prior_mps2
     accel_bias_cov = s_along**2 * zz + prior_h**2 * (np.eye(3) - zz)
     tilt_sigma = math.hypot(s_along, prior_h) / g
 
@@ -262,7 +262,7 @@ def estimate_static_arrays(
     w_mean = gyr.mean(axis=0)
     w_h = w_mean - float(w_mean @ z0) * z0
     w_h_norm = float(np.linalg.norm(w_h))
-    sigma_h = math.sqrt(sg_mean**2 + sg_rw**2 + cfg.static_gyro_bias_prior_radps**2)
+    sigma_h = math.sqrt(sg_mean**2 + sg_rw**2 + cfg.initialisation.static_gyro_bias_prior_radps**2)
     if latitude_deg is not None:
         lat = math.radians(latitude_deg)
         omega_h = EARTH_RATE_RADPS * math.cos(lat)
@@ -275,7 +275,7 @@ def estimate_static_arrays(
         yaw_sigma = math.sqrt((sigma_h / omega_h) ** 2 + (tilt_sigma * omega_u / omega_h) ** 2)
     else:
         yaw_sigma = float("inf")
-    yaw_observable = yaw_sigma <= math.radians(cfg.static_max_yaw_sigma_deg)
+    yaw_observable = yaw_sigma <= math.radians(cfg.initialisation.static_max_yaw_sigma_deg)
     if not yaw_observable:
         flags.append("yaw_unobservable_gyro_cannot_sense_earth_rate")
     if np.isfinite(stab_p) and stab_p < _STABILITY_P_MIN:
@@ -350,14 +350,14 @@ class StaticInitializer:
     """Detects standstill from IMU samples and tracked frames, and estimates stage-1 values.
 
     Feed every IMU sample (:meth:`add_imu`) and every :class:`TrackedFrame` (:meth:`add_frame`)
-    in time order. A motion event is either an IMU window of ``static_window_s`` that is not
+    in time order. A motion event is either an IMU window of ``initialisation.static_window_s`` that is not
     quiet (a per-axis std above ``max(static_imu_noise_factor * sigma, floor)``, or its mean
     drifting from the period mean by more than the same test on a mean) or a frame whose
     parallax against the reference frame (:func:`coherent_parallax_px`, robust to pixel noise)
-    exceeds ``static_parallax_px``. The current
+    exceeds ``initialisation.static_parallax_px``. The current
     stationary period holds the samples since the last event (the newest
-    ``static_max_duration_s`` at most). :meth:`estimate` returns the estimate of the current
-    period when it is long enough (``static_min_duration_s``), else that of the last
+    ``initialisation.static_max_duration_s`` at most). :meth:`estimate` returns the estimate of the current
+    period when it is long enough (``initialisation.static_min_duration_s``), else that of the last
     completed period, else None. :attr:`motion_started` tells that a period of at least the
     minimum duration has ended in motion (what starts stage 2).
 
@@ -413,7 +413,7 @@ class StaticInitializer:
     def _make_room(self) -> None:
         """Drop rows needed neither by the period nor by the detection window; grow if full."""
         n = self._n
-        win_ns = int(self.config.static_window_s * NS_PER_S)
+        win_ns = int(self.config.initialisation.static_window_s * NS_PER_S)
         w0 = int(np.searchsorted(self._t[:n], self._t[n - 1] - win_ns, side="left")) if n else 0
         keep = min(self._p0, w0)
         if keep > 0:
@@ -456,7 +456,7 @@ class StaticInitializer:
         i_trim = int(np.searchsorted(self._t[self._p0 : n], t_trim_ns, side="right")) + self._p0
         if i_trim - self._p0 >= 2:
             dur = (self._t[i_trim - 1] - self._t[self._p0]) / NS_PER_S
-            if dur >= self.config.static_min_duration_s and self._images_confirm_rest():
+            if dur >= self.config.initialisation.static_min_duration_s and self._images_confirm_rest():
                 res = self._estimate_rows(self._p0, i_trim)
                 if res is not None:
                     self._completed = res
@@ -483,7 +483,7 @@ class StaticInitializer:
             return
         if self._n >= self._t.shape[0] - 1:
             self._make_room()
-        c = self.config
+        c = self.config.initialisation
         n = self._n
         self._t[n] = int(sample.t_ns)
         self._v[n, :3] = a
@@ -530,7 +530,7 @@ class StaticInitializer:
     def add_frame(self, frame: TrackedFrame) -> None:
         """Feed one tracked frame (bad images carry no information and are only counted)."""
         c = self.config
-        if frame.status in BAD_IMAGE_STATUSES or frame.n_features < max(c.min_features_ok, 1):
+        if frame.status in BAD_IMAGE_STATUSES or frame.n_features < max(c.frontend.min_features_ok, 1):
             self.n_frames_ignored += 1
             self._period_bad_frames += 1
             return
@@ -542,15 +542,15 @@ class StaticInitializer:
             self._period_frames += 1
             return
         _, ia, ib = np.intersect1d(frame.ids, ref.ids, assume_unique=True, return_indices=True)
-        if ia.size < max(c.min_features_ok, 1):
+        if ia.size < max(c.frontend.min_features_ok, 1):
             # Too few tracks shared with the reference (e.g. the tracker restarted after a bad
             # image): the images cannot tell; re-reference and leave the decision to the IMU.
             self._ref = frame
             self._period_frames += 1
             return
-        parallax = coherent_parallax_px(ref.xy_norm[ib], frame.xy_norm[ia], c.virtual_focal_px)
+        parallax = coherent_parallax_px(ref.xy_norm[ib], frame.xy_norm[ia], c.frontend.virtual_focal_px)
         self.last_parallax_px = parallax
-        if parallax > c.static_parallax_px:
+        if parallax > c.initialisation.static_parallax_px:
             self._ref = frame
             self._motion_event(
                 prev_t if prev_t is not None else int(frame.t_ns),
@@ -571,7 +571,7 @@ class StaticInitializer:
     @property
     def is_stationary(self) -> bool:
         """True when the current period is at least one detection window long."""
-        return self.stationary_duration_s >= self.config.static_window_s
+        return self.stationary_duration_s >= self.config.initialisation.static_window_s
 
     @property
     def last_completed(self) -> StaticInitResult | None:
@@ -580,7 +580,10 @@ class StaticInitializer:
 
     def estimate(self) -> StaticInitResult | None:
         """Estimate of the current period if long enough, else of the last completed one."""
-        if self.stationary_duration_s >= self.config.static_min_duration_s and self._images_confirm_rest():
+        if (
+            self.stationary_duration_s >= self.config.initialisation.static_min_duration_s
+            and self._images_confirm_rest()
+        ):
             key = (int(self._t[self._p0]), int(self._t[self._n - 1]), self._period_frames)
             if self._cache is None or self._cache_key != key:
                 self._cache = self._estimate_rows(self._p0, self._n)

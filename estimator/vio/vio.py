@@ -273,7 +273,7 @@ class VioEstimator:
         """Back-end keyframe policy: parallax to the previous keyframe, few shared tracks, or time.
 
         ``min_interval_s`` spaces keyframes in time (the initialisation window must span
-        ``init_min_span_s`` to make the scale observable).
+        ``initialisation.min_span_s`` to make the scale observable).
         """
         if last is None:
             return True
@@ -281,11 +281,11 @@ class VioEstimator:
         dt_s = (tracked.t_ns - last.t_ns) / NS_PER_S
         if dt_s < min_interval_s:
             return False
-        par, n_common = parallax_px(tracked, last, cfg.virtual_focal_px)
+        par, n_common = parallax_px(tracked, last, cfg.frontend.virtual_focal_px)
         return (
-            par >= cfg.keyframe_parallax_px
-            or n_common < cfg.keyframe_min_common_tracks
-            or dt_s >= cfg.max_keyframe_interval_s
+            par >= cfg.frontend.keyframe_parallax_px
+            or n_common < cfg.window.keyframe_min_common_tracks
+            or dt_s >= cfg.window.max_keyframe_interval_s
         )
 
     def _reset(self, reason: str, t_ns: int) -> None:
@@ -332,28 +332,28 @@ class VioEstimator:
             return self._output(
                 tracked, INIT_STATIC, f"stationary {self.static.stationary_duration_s:.1f} s", frontend_ms=frontend_ms
             )
-        spacing_s = cfg.init_min_span_s / max(cfg.init_window_keyframes - 1, 1)
+        spacing_s = cfg.initialisation.min_span_s / max(cfg.initialisation.window_keyframes - 1, 1)
         if not self._is_keyframe(tracked, self._init_frames[-1] if self._init_frames else None, spacing_s):
             return self._output(tracked, INIT_DYNAMIC, "collecting keyframes", frontend_ms=frontend_ms)
         seed, _ = self._seed_bias()
         if self._init_frames:
             pre = self.imu.preintegrate(self._init_frames[-1].t_ns, t_ns, self.params, seed, self.gap_s)
-            if not pre.ok or pre.max_gap_s > cfg.fail_max_imu_gap_s:
+            if not pre.ok or pre.max_gap_s > cfg.failure.max_imu_gap_s:
                 self._init_frames, self._init_preints = [tracked], []
                 return self._output(tracked, INIT_DYNAMIC, f"IMU {pre.status}", frontend_ms=frontend_ms)
             self._init_preints.append(pre)
         self._init_frames.append(tracked)
-        n_max = cfg.init_window_keyframes
+        n_max = cfg.initialisation.window_keyframes
         if len(self._init_frames) > n_max:
             self._init_frames = self._init_frames[-n_max:]
             self._init_preints = self._init_preints[-(n_max - 1) :]
         keep_from = self._init_frames[0].t_ns
         ref = self._gravity_reference()
-        if ref is not None and (keep_from - ref[0]) / NS_PER_S <= cfg.gravity_prior_max_age_s:
+        if ref is not None and (keep_from - ref[0]) / NS_PER_S <= cfg.initialisation.gravity_prior_max_age_s:
             keep_from = min(keep_from, ref[0])
         self.imu.prune_before(keep_from)
         span_s = (self._init_frames[-1].t_ns - self._init_frames[0].t_ns) / NS_PER_S
-        if len(self._init_frames) < n_max or span_s < cfg.init_min_span_s:
+        if len(self._init_frames) < n_max or span_s < cfg.initialisation.min_span_s:
             return self._output(
                 tracked,
                 INIT_DYNAMIC,
@@ -400,7 +400,9 @@ class VioEstimator:
             # Noise part only: the horizontal accelerometer bias is absorbed into this gravity
             # (tilt) and the alignment keeps the seed's zero horizontal bias, so the pair stays
             # consistent until the body rotates; _gravity_prior_c0 adds that part.
-            sigma = max(float(est.accel_bias_along_gravity_sigma_mps2), G * cfg.gravity_prior_min_sigma_rad)
+            sigma = max(
+                float(est.accel_bias_along_gravity_sigma_mps2), G * cfg.initialisation.gravity_prior_min_sigma_rad
+            )
             refs.append((int(est.t_end_ns), -G * np.asarray(est.gravity_dir_body, float), sigma, "static"))
         # The most recent reference still covered by the IMU buffer.
         first = self.imu.first_t_ns
@@ -418,7 +420,7 @@ class VioEstimator:
         if ref is None:
             return None
         t_ref, g_ref, sigma, source = ref
-        if abs(t0_ns - t_ref) / NS_PER_S > self.config.gravity_prior_max_age_s:
+        if abs(t0_ns - t_ref) / NS_PER_S > self.config.initialisation.gravity_prior_max_age_s:
             return None
         R_ref_b0 = np.eye(3)
         if t_ref != t0_ns:
@@ -435,7 +437,7 @@ class VioEstimator:
             for p in self._init_preints:
                 R = R @ p.pim.deltaRij().matrix()
                 theta = max(theta, rotation_angle_deg(R))
-            sigma = math.hypot(sigma, self.config.static_accel_bias_prior_mps2 * math.radians(theta))
+            sigma = math.hypot(sigma, self.config.initialisation.static_accel_bias_prior_mps2 * math.radians(theta))
         R_bc = np.asarray(self.calibration.T_body_camera, float)[:3, :3]
         return GravityPrior(R_bc.T @ g_b0, sigma, source, R_ref_b0, ref_sigma)
 
@@ -445,17 +447,17 @@ class VioEstimator:
         (R_ref_b0, f_ref, sigma), whether the tight scale test applies); else (None, None, False).
 
         The tight test only right after the standstill: once the window has moved on by
-        ``init_static_gate_max_age_s`` without passing it (weak texture, little acceleration),
+        ``initialisation.static_gate_max_age_s`` without passing it (weak texture, little acceleration),
         the in-motion test, and the segment is treated as one initialised in motion.
         """
         if g_prior is None or g_prior.source != "static":
             return None, None, False
         force = None
         est = self.static.estimate()
-        if est is not None and self.config.init_stage1_force_factor:
+        if est is not None and self.config.initialisation.stage1_force_factor:
             f_ref = float(est.accel_magnitude_mps2) * np.asarray(est.gravity_dir_body, float)
             force = (g_prior.R_ref_b0, f_ref, g_prior.ref_sigma_mps2)
-        strict = self._since_standstill_s(t0_ns) <= self.config.init_static_gate_max_age_s
+        strict = self._since_standstill_s(t0_ns) <= self.config.initialisation.static_gate_max_age_s
         return self._stage1_gyro_bias_sigma(t0_ns), force, strict
 
     def _stage1_gyro_bias_sigma(self, t_ns: int) -> float | None:
@@ -471,24 +473,27 @@ class VioEstimator:
             return None
         _, rw = bias_random_walks(self.calibration.imu_noise, self.config)
         var = float(np.max(np.diag(est.gyro_bias_cov))) + rw * rw * self._since_standstill_s(t_ns)
-        return max(math.sqrt(var), self.config.init_gyro_bias_sigma_floor_radps)
+        return max(math.sqrt(var), self.config.initialisation.gyro_bias_sigma_floor_radps)
 
     def _landmark_policy(self, strict_scale: bool) -> tuple[tuple[float, float], int]:
         """((sigma floor m, depth fraction) of the landmark priors, landmark cap) of a new segment.
 
         A segment whose scale passed the tight test after a standstill
-        (``init_max_scale_sigma_rel_static``) gets ``landmark_prior_*`` and
-        ``max_keyframe_landmarks``; any other (re-initialisation in motion, or long after the
-        standstill: scale known to ``init_max_scale_sigma_rel``) gets
-        ``reinit_landmark_prior_*`` and ``reinit_max_keyframe_landmarks``: weak priors and many
+        (``initialisation.max_scale_sigma_rel_static``) gets ``window.landmark_prior_*`` and
+        ``window.max_keyframe_landmarks``; any other (re-initialisation in motion, or long after the
+        standstill: scale known to ``initialisation.max_scale_sigma_rel``) gets
+        ``window.reinit_landmark_prior_*`` and ``window.reinit_max_keyframe_landmarks``: weak priors and many
         landmarks there hold a wrong initial scale in place instead of letting the IMU fix it.
         """
         cfg = self.config
         if strict_scale:
-            return (cfg.landmark_prior_sigma_m, cfg.landmark_prior_depth_fraction), cfg.max_keyframe_landmarks
+            return (
+                cfg.window.landmark_prior_sigma_m,
+                cfg.window.landmark_prior_depth_fraction,
+            ), cfg.window.max_keyframe_landmarks
         return (
-            (cfg.reinit_landmark_prior_sigma_m, cfg.reinit_landmark_prior_depth_fraction),
-            cfg.reinit_max_keyframe_landmarks,
+            (cfg.window.reinit_landmark_prior_sigma_m, cfg.window.reinit_landmark_prior_depth_fraction),
+            cfg.window.reinit_max_keyframe_landmarks,
         )
 
     def _since_standstill_s(self, t_ns: int) -> float:
@@ -507,13 +512,13 @@ class VioEstimator:
         rel = [R_bc.T @ p.pim.deltaRij().matrix() @ R_bc for p in preints]
         sfm = reconstruct(
             [SfmFrame(f.ids, f.xy_norm) for f in frames],
-            focal_px=cfg.virtual_focal_px,
-            min_parallax_px=cfg.init_parallax_px,
-            min_correspondences=cfg.init_min_correspondences,
-            ransac_threshold_px=cfg.ransac_threshold_px,
-            ba_iterations=cfg.sfm_ba_iterations,
+            focal_px=cfg.frontend.virtual_focal_px,
+            min_parallax_px=cfg.initialisation.parallax_px,
+            min_correspondences=cfg.initialisation.min_correspondences,
+            ransac_threshold_px=cfg.frontend.ransac_threshold_px,
+            ba_iterations=cfg.initialisation.sfm_ba_iterations,
             relative_rotations=rel,
-            rotation_sigma_rad=cfg.init_gyro_rotation_sigma_rad,
+            rotation_sigma_rad=cfg.initialisation.gyro_rotation_sigma_rad,
         )
         t1 = time.perf_counter()
         if not sfm.success:
@@ -529,14 +534,18 @@ class VioEstimator:
             self.calibration.gravity_mps2,
             bias_gyro0_radps=np.asarray(seed.gyroscope(), float),
             bias_accel0_mps2=np.asarray(seed.accelerometer(), float),
-            estimate_accel_bias=cfg.init_estimate_accel_bias,
-            gyro_bias_prior_sigma_radps=cfg.init_align_gyro_bias_prior_sigma_radps if bg_sigma is None else bg_sigma,
-            accel_bias_prior_weight=cfg.init_accel_bias_prior_weight,
+            estimate_accel_bias=cfg.initialisation.estimate_accel_bias,
+            gyro_bias_prior_sigma_radps=cfg.initialisation.align_gyro_bias_prior_sigma_radps
+            if bg_sigma is None
+            else bg_sigma,
+            accel_bias_prior_weight=cfg.initialisation.accel_bias_prior_weight,
             gravity_prior_c0_mps2=None if g_prior is None else g_prior.g_c0_mps2,
             gravity_prior_sigma_mps2=1.0 if g_prior is None else g_prior.sigma_mps2,
-            position_sigma_m=cfg.init_position_sigma_m,
-            velocity_sigma_mps=cfg.init_velocity_sigma_mps,
-            max_scale_sigma_rel=cfg.init_max_scale_sigma_rel_static if strict else cfg.init_max_scale_sigma_rel,
+            position_sigma_m=cfg.initialisation.position_sigma_m,
+            velocity_sigma_mps=cfg.initialisation.velocity_sigma_mps,
+            max_scale_sigma_rel=cfg.initialisation.max_scale_sigma_rel_static
+            if strict
+            else cfg.initialisation.max_scale_sigma_rel,
         )
         t2 = time.perf_counter()
         if not al.success:
@@ -545,10 +554,10 @@ class VioEstimator:
         bias = make_bias(al.bias_accel_mps2, al.bias_gyro_radps)
         window = SlidingWindow(self.calibration, cfg, *self._landmark_policy(strict))
         try:
-            # Seeded by stage 1 without its specific-force factor (init_stage1_force_factor off),
+            # Seeded by stage 1 without its specific-force factor (initialisation.stage1_force_factor off),
             # the accelerometer bias relative to the seed is known as well as the gravity its
             # horizontal part was absorbed into (the prior's sigma); with the factor, the window
-            # leaves the bias to static_accel_bias_prior_mps2 and ignores this.
+            # leaves the bias to initialisation.static_accel_bias_prior_mps2 and ignores this.
             ba_sigma = g_prior.sigma_mps2 if static_g else None
             info = window.initialize(
                 frames,
@@ -567,8 +576,8 @@ class VioEstimator:
         t3 = time.perf_counter()
         st = window.latest
         if (
-            np.linalg.norm(st.bias_accel_mps2) > cfg.fail_max_accel_bias_mps2
-            or np.linalg.norm(st.bias_gyro_radps) > cfg.fail_max_gyro_bias_radps
+            np.linalg.norm(st.bias_accel_mps2) > cfg.failure.max_accel_bias_mps2
+            or np.linalg.norm(st.bias_gyro_radps) > cfg.failure.max_gyro_bias_radps
         ):
             return None, "window: bias out of range after the initial BA"
         self.window = window
@@ -633,7 +642,7 @@ class VioEstimator:
             self._gravity_ref = (
                 int(st.t_ns),
                 st.T_w_body[:3, :3].T @ np.array([0.0, 0.0, -G]),
-                G * self.config.gravity_prior_vio_sigma_rad,
+                G * self.config.initialisation.gravity_prior_vio_sigma_rad,
                 "previous_segment",
             )
         out = self._output(
@@ -658,20 +667,20 @@ class VioEstimator:
         assert win is not None
         t_ns = int(tracked.t_ns)
         latest = win.latest
-        if self._imu_gap_pending_s > cfg.fail_max_imu_gap_s:
+        if self._imu_gap_pending_s > cfg.failure.max_imu_gap_s:
             gap = self._imu_gap_pending_s
             self._imu_gap_pending_s = 0.0
             return self._fail(tracked, f"IMU gap of {gap:.2f} s", frontend_ms, 0.0)
         self._imu_gap_pending_s = 0.0
-        if self._last_imu_t_ns is None or self._last_imu_t_ns < t_ns - int(cfg.fail_max_imu_gap_s * NS_PER_S):
+        if self._last_imu_t_ns is None or self._last_imu_t_ns < t_ns - int(cfg.failure.max_imu_gap_s * NS_PER_S):
             return self._fail(tracked, "no IMU up to the image time", frontend_ms, 0.0)
         since_kf_s = (t_ns - latest.t_ns) / NS_PER_S
-        is_kf = self._is_keyframe(tracked, self._last_kf_frame, cfg.keyframe_min_interval_s)
+        is_kf = self._is_keyframe(tracked, self._last_kf_frame, cfg.window.keyframe_min_interval_s)
         pre = self.imu.preintegrate(latest.t_ns, t_ns, self.params, latest.bias, self.gap_s)
         if not pre.ok:
             return self._fail(tracked, f"IMU {pre.status}", frontend_ms, 0.0)
         if not is_kf:
-            if since_kf_s > cfg.fail_max_propagation_s:
+            if since_kf_s > cfg.failure.max_propagation_s:
                 return self._fail(tracked, f"no keyframe for {since_kf_s:.2f} s", frontend_ms, 0.0)
             nav = pre.predict(latest.nav_state, latest.bias)
             T = np.asarray(nav.pose().matrix(), float)
@@ -709,7 +718,7 @@ class VioEstimator:
             st = win.latest
             restarted = True
         n_lm = win.n_tracked_landmarks(tracked)
-        cov = win.marginal_covariance() if st.index % cfg.covariance_every_n_keyframes == 0 else None
+        cov = win.marginal_covariance() if st.index % cfg.window.covariance_every_n_keyframes == 0 else None
         backend_ms = (time.perf_counter() - t0) * 1e3
         # Failure detection.
         reason = None
@@ -720,23 +729,23 @@ class VioEstimator:
             if prev_index in win.states and not restarted
             else 0.0
         )
-        if np.linalg.norm(st.bias_accel_mps2) > cfg.fail_max_accel_bias_mps2:
+        if np.linalg.norm(st.bias_accel_mps2) > cfg.failure.max_accel_bias_mps2:
             reason = f"bias: accel bias norm {np.linalg.norm(st.bias_accel_mps2):.2f} m/s^2"
-        elif np.linalg.norm(st.bias_gyro_radps) > cfg.fail_max_gyro_bias_radps:
+        elif np.linalg.norm(st.bias_gyro_radps) > cfg.failure.max_gyro_bias_radps:
             reason = f"bias: gyro bias norm {np.linalg.norm(st.bias_gyro_radps):.2f} rad/s"
-        elif np.linalg.norm(dp) > cfg.fail_translation_jump_m or prev_shift > cfg.fail_translation_jump_m:
+        elif np.linalg.norm(dp) > cfg.failure.translation_jump_m or prev_shift > cfg.failure.translation_jump_m:
             reason = f"pose jump {max(np.linalg.norm(dp), prev_shift):.2f} m"
-        elif abs(dp[2]) > cfg.fail_vertical_jump_m:
+        elif abs(dp[2]) > cfg.failure.vertical_jump_m:
             reason = f"vertical jump {dp[2]:.2f} m"
-        elif rotation_angle_deg(dR) > cfg.fail_rotation_jump_deg:
+        elif rotation_angle_deg(dR) > cfg.failure.rotation_jump_deg:
             reason = f"rotation jump {rotation_angle_deg(dR):.1f} deg"
-        elif np.linalg.norm(st.v_w_mps) > cfg.fail_max_speed_mps:
+        elif np.linalg.norm(st.v_w_mps) > cfg.failure.max_speed_mps:
             reason = f"speed {np.linalg.norm(st.v_w_mps):.1f} m/s"
         elif not np.all(np.isfinite(st.T_w_body)):
             reason = "non-finite state"
-        if n_lm < cfg.fail_min_tracked_landmarks:
+        if n_lm < cfg.failure.min_tracked_landmarks:
             self._too_few += 1
-            if reason is None and self._too_few >= cfg.fail_too_few_keyframes:
+            if reason is None and self._too_few >= cfg.failure.too_few_keyframes:
                 reason = f"too few tracked landmarks ({n_lm}) for {self._too_few} keyframes"
         else:
             self._too_few = 0

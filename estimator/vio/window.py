@@ -1,6 +1,6 @@
 """Sliding-window visual-inertial estimator (paper section 3.3, Eqs. 17-18).
 
-A gtsam fixed-lag smoother over the last ``window_keyframes`` keyframes:
+A gtsam fixed-lag smoother over the last ``window.keyframes`` keyframes:
 
 * state per keyframe k (Eq. 17): pose ``X(k)`` (body in {W}), velocity ``V(k)`` and IMU bias
   ``B(k)``; consecutive keyframes are tied by a ``CombinedImuFactor`` (preintegrated IMU plus
@@ -144,13 +144,16 @@ class SlidingWindow:
     ) -> None:
         """``landmark_prior`` = (sigma floor m, fraction of the depth) of the prior on a new
         landmark, default ``(landmark_prior_sigma_m, landmark_prior_depth_fraction)``; new
-        landmarks are added while a keyframe sees fewer than ``max_keyframe_landmarks``
+        landmarks are added while a keyframe sees fewer than ``window.max_keyframe_landmarks``
         (default: the config's)."""
         if calibration.camera is None:
             raise ValueError("calibration has no camera intrinsics")
         self.config = config
-        self.landmark_prior = landmark_prior or (config.landmark_prior_sigma_m, config.landmark_prior_depth_fraction)
-        self.max_keyframe_landmarks = int(max_keyframe_landmarks or config.max_keyframe_landmarks)
+        self.landmark_prior = landmark_prior or (
+            config.window.landmark_prior_sigma_m,
+            config.window.landmark_prior_depth_fraction,
+        )
+        self.max_keyframe_landmarks = int(max_keyframe_landmarks or config.window.max_keyframe_landmarks)
         cam = calibration.camera
         self.K = gtsam.Cal3_S2(cam.fx_px, cam.fy_px, 0.0, cam.cx_px, cam.cy_px)
         self._K_mat = np.array([[cam.fx_px, 0, cam.cx_px], [0, cam.fy_px, cam.cy_px], [0, 0, 1.0]])
@@ -161,20 +164,20 @@ class SlidingWindow:
         self.accel_rw, self.gyro_rw = bias_random_walks(calibration.imu_noise, config)
         self._fxy = (float(cam.fx_px), float(cam.fy_px), float(cam.cx_px), float(cam.cy_px))
         self._cam_cache: dict[int, tuple[KeyframeState, np.ndarray, np.ndarray]] = {}
-        base = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma_px)
+        base = gtsam.noiseModel.Isotropic.Sigma(2, config.window.pixel_sigma_px)
         self.pixel_noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(config.huber_k), base
+            gtsam.noiseModel.mEstimator.Huber.Create(config.window.huber_k), base
         )
         isam = gtsam.ISAM2Params()
-        isam.setRelinearizeThreshold(config.smoother_relinearize_threshold)
+        isam.setRelinearizeThreshold(config.window.smoother_relinearize_threshold)
         isam.relinearizeSkip = 1
         isam.findUnusedFactorSlots = True  # reuse the slots of marginalised factors
-        if config.smoother_factorization.upper() == "QR":
+        if config.window.smoother_factorization.upper() == "QR":
             isam.setFactorization("QR")
-        self.lag = float(config.window_keyframes) - 0.5
-        if config.smoother_type == "batch":
+        self.lag = float(config.window.keyframes) - 0.5
+        if config.window.smoother_type == "batch":
             lm = gtsam.LevenbergMarquardtParams()
-            lm.setMaxIterations(config.batch_smoother_iterations)
+            lm.setMaxIterations(config.window.batch_smoother_iterations)
             self.smoother = gtsam.BatchFixedLagSmoother(self.lag, lm)
         else:
             self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, isam)
@@ -253,15 +256,15 @@ class SlidingWindow:
         r0 = p - centres[0]
         r1 = p - centres[-1]
         cosang = float(r0 @ r1 / (np.linalg.norm(r0) * np.linalg.norm(r1) + 1e-12))
-        if cosang > np.cos(np.radians(cfg.min_triangulation_angle_deg)):
+        if cosang > np.cos(np.radians(cfg.window.min_triangulation_angle_deg)):
             return None
         depth = 0.0
         for P, m in zip(Ps, xs):
             pc = P[:, :3] @ p + P[:, 3]
-            if pc[2] < cfg.min_landmark_depth_m or pc[2] > cfg.max_landmark_depth_m:
+            if pc[2] < cfg.window.min_landmark_depth_m or pc[2] > cfg.window.max_landmark_depth_m:
                 return None
             e = (pc[:2] / pc[2] - m) * self.focal_px
-            if float(e @ e) > cfg.max_triangulation_error_px**2:
+            if float(e @ e) > cfg.window.max_triangulation_error_px**2:
                 return None
             depth = pc[2]
         return p, float(depth)
@@ -282,7 +285,7 @@ class SlidingWindow:
 
     def window_indices(self) -> list[int]:
         """Keyframe indices currently in the window (oldest first)."""
-        return [k for k in sorted(self.states) if k > self.index - self.config.window_keyframes]
+        return [k for k in sorted(self.states) if k > self.index - self.config.window.keyframes]
 
     @property
     def latest(self) -> KeyframeState:
@@ -307,12 +310,12 @@ class SlidingWindow:
         ``frames`` are the init keyframes (oldest first) with their states in {W};
         ``preints[k]`` integrates frames[k] -> frames[k+1]; ``landmarks_w`` are the SfM points
         scaled into {W}. ``accel_bias_prior_sigma_mps2`` / ``gyro_bias_prior_sigma_radps`` override
-        the configured prior sigmas of the biases (``init_prior_accel_bias_sigma_mps2``,
-        ``init_prior_gyro_bias_sigma_radps``). ``stage1_force`` = (R_ref_body, f_ref, sigma)
+        the configured prior sigmas of the biases (``initialisation.prior_accel_bias_sigma_mps2``,
+        ``initialisation.prior_gyro_bias_sigma_radps``). ``stage1_force`` = (R_ref_body, f_ref, sigma)
         adds stage 1's specific force (``static_specific_force_factor``) on the first keyframe
         and then leaves its tilt and the accelerometer bias to weak priors
-        (``static_accel_bias_prior_mps2``, and that over G for the tilt; the yaw keeps
-        ``init_prior_rot_sigma_rad``). The result's
+        (``initialisation.static_accel_bias_prior_mps2``, and that over G for the tilt; the yaw keeps
+        ``initialisation.prior_rot_sigma_rad``). The result's
         ``"scale_correction"`` is the ratio of the path length after the visual-inertial
         bundle adjustment to that of the alignment.
         """
@@ -331,7 +334,9 @@ class SlidingWindow:
             for key in (X(k), V(k), B(k)):
                 stamps[key] = float(k)
         sg = (
-            cfg.init_prior_gyro_bias_sigma_radps if gyro_bias_prior_sigma_radps is None else gyro_bias_prior_sigma_radps
+            cfg.initialisation.prior_gyro_bias_sigma_radps
+            if gyro_bias_prior_sigma_radps is None
+            else gyro_bias_prior_sigma_radps
         )
         if stage1_force is None:
             graph.add(
@@ -339,12 +344,14 @@ class SlidingWindow:
                     X(0),
                     values.atPose3(X(0)),
                     gtsam.noiseModel.Diagonal.Sigmas(
-                        np.array([cfg.init_prior_rot_sigma_rad] * 3 + [cfg.init_prior_pos_sigma_m] * 3)
+                        np.array(
+                            [cfg.initialisation.prior_rot_sigma_rad] * 3 + [cfg.initialisation.prior_pos_sigma_m] * 3
+                        )
                     ),
                 )
             )
             sa = (
-                cfg.init_prior_accel_bias_sigma_mps2
+                cfg.initialisation.prior_accel_bias_sigma_mps2
                 if accel_bias_prior_sigma_mps2 is None
                 else accel_bias_prior_sigma_mps2
             )
@@ -357,12 +364,12 @@ class SlidingWindow:
             R_ref_body, f_ref, sigma_f = stage1_force
             up = np.asarray(R_w_body[0], float).T @ np.array([0.0, 0.0, 1.0])  # up in the first body
             P_up = np.outer(up, up)
-            sh = cfg.static_accel_bias_prior_mps2
-            s_yaw = cfg.init_prior_rot_sigma_rad
+            sh = cfg.initialisation.static_accel_bias_prior_mps2
+            s_yaw = cfg.initialisation.prior_rot_sigma_rad
             s_tilt = max(s_yaw, sh / self.gravity_mps2)
             cov = np.zeros((6, 6))
             cov[:3, :3] = s_yaw**2 * P_up + s_tilt**2 * (np.eye(3) - P_up)
-            cov[3:, 3:] = cfg.init_prior_pos_sigma_m**2 * np.eye(3)
+            cov[3:, 3:] = cfg.initialisation.prior_pos_sigma_m**2 * np.eye(3)
             graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)), gtsam.noiseModel.Gaussian.Covariance(cov)))
             graph.add(
                 gtsam.PriorFactorConstantBias(
@@ -372,14 +379,16 @@ class SlidingWindow:
             graph.add(static_specific_force_factor(X(0), B(0), R_ref_body, f_ref, self.gravity_mps2, sigma_f))
         graph.add(
             gtsam.PriorFactorVector(
-                V(0), np.asarray(v_w_mps[0], float), gtsam.noiseModel.Isotropic.Sigma(3, cfg.init_prior_vel_sigma_mps)
+                V(0),
+                np.asarray(v_w_mps[0], float),
+                gtsam.noiseModel.Isotropic.Sigma(3, cfg.initialisation.prior_vel_sigma_mps),
             )
         )
         for k, p in enumerate(preints):
             graph.add(p.factor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1)))
         pix = [self._pixels(f) for f in frames]
         n_obs = 0
-        init_prior = (cfg.init_landmark_prior_sigma_m, cfg.init_landmark_prior_depth_fraction)
+        init_prior = (cfg.initialisation.landmark_prior_sigma_m, cfg.initialisation.landmark_prior_depth_fraction)
         index = [{int(t): j for j, t in enumerate(f.ids)} for f in frames]
         for track, p_w in landmarks_w.items():
             seen = [(k, pix[k][j]) for k, ix in enumerate(index) if (j := ix.get(int(track))) is not None]
@@ -400,9 +409,9 @@ class SlidingWindow:
                 if t not in self.landmarks:
                     self.pending.setdefault(t, []).append((k, pix[k][j]))
         t1 = time.perf_counter()
-        if cfg.init_ba_iterations > 0:
+        if cfg.initialisation.ba_iterations > 0:
             params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(cfg.init_ba_iterations)
+            params.setMaxIterations(cfg.initialisation.ba_iterations)
             optimized = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
         else:
             optimized = values
@@ -415,8 +424,8 @@ class SlidingWindow:
         for track in self.landmarks:
             self.landmark_points[track] = np.asarray(optimized.atPoint3(L(track)), float)
         self.smoother.update(graph, optimized, stamps)
-        if cfg.init_ba_iterations == 0:
-            for _ in range(cfg.init_smoother_iterations):
+        if cfg.initialisation.ba_iterations == 0:
+            for _ in range(cfg.initialisation.smoother_iterations):
                 self.smoother.update()
             optimized = self.smoother.calculateEstimate()
             self._read_states(optimized, range(n))
@@ -450,7 +459,7 @@ class SlidingWindow:
         (``bias_marginal`` = (t_ns, 6x6), the old window's last bias marginal grown by the
         random walks since; without it the initialisation's bias priors),
         and the old window's landmarks that ``frame`` observes, each with a prior of
-        ``restart_landmark_sigma_m``. New landmarks are triangulated as usual afterwards.
+        ``window.restart_landmark_sigma_m``. New landmarks are triangulated as usual afterwards.
         """
         cfg = self.config
         graph = gtsam.NonlinearFactorGraph()
@@ -459,7 +468,7 @@ class SlidingWindow:
         self.states[0] = state
         self.index = 0
         pose = gtsam.Pose3(state.T_w_body)
-        sig = np.array([cfg.restart_rot_sigma_rad] * 3 + [cfg.restart_pos_sigma_m] * 3)
+        sig = np.array([cfg.window.restart_rot_sigma_rad] * 3 + [cfg.window.restart_pos_sigma_m] * 3)
         if cov_tangent is not None and np.all(np.isfinite(cov_tangent)):
             sig = np.maximum(sig, np.sqrt(np.clip(np.diag(cov_tangent), 0.0, None)))
         values.insert(X(0), pose)
@@ -468,10 +477,14 @@ class SlidingWindow:
         graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Diagonal.Sigmas(sig)))
         graph.add(
             gtsam.PriorFactorVector(
-                V(0), np.asarray(state.v_w_mps, float), gtsam.noiseModel.Isotropic.Sigma(3, cfg.restart_vel_sigma_mps)
+                V(0),
+                np.asarray(state.v_w_mps, float),
+                gtsam.noiseModel.Isotropic.Sigma(3, cfg.window.restart_vel_sigma_mps),
             )
         )
-        bias_sig = np.array([cfg.init_prior_accel_bias_sigma_mps2] * 3 + [cfg.init_prior_gyro_bias_sigma_radps] * 3)
+        bias_sig = np.array(
+            [cfg.initialisation.prior_accel_bias_sigma_mps2] * 3 + [cfg.initialisation.prior_gyro_bias_sigma_radps] * 3
+        )
         if bias_marginal is not None and np.all(np.isfinite(bias_marginal[1])):
             dt_s = max(int(frame.t_ns) - int(bias_marginal[0]), 0) / NS_PER_S
             rw = np.array([self.accel_rw] * 3 + [self.gyro_rw] * 3)
@@ -480,7 +493,7 @@ class SlidingWindow:
         graph.add(gtsam.PriorFactorConstantBias(B(0), state.bias, gtsam.noiseModel.Diagonal.Sigmas(bias_sig)))
         stamps = {X(0): 0.0, V(0): 0.0, B(0): 0.0}
         pix = self._pixels(frame)
-        lm_noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.restart_landmark_sigma_m)
+        lm_noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.window.restart_landmark_sigma_m)
         for j, track in enumerate(frame.ids):
             t = int(track)
             p_w = landmarks_w.get(t)
@@ -501,14 +514,14 @@ class SlidingWindow:
         """Add a keyframe (IMU factor from the previous one, its observations) and solve.
 
         ``stationary`` (stage 1 sees the vehicle standing): a zero-velocity update, a prior of
-        ``zupt_velocity_sigma_mps`` on the velocity and, when the previous keyframe stood too,
-        no motion between the two (``zupt_rotation_sigma_rad``, ``zupt_translation_sigma_m``):
+        ``window.zupt_velocity_sigma_mps`` on the velocity and, when the previous keyframe stood too,
+        no motion between the two (``window.zupt_rotation_sigma_rad``, ``window.zupt_translation_sigma_m``):
         the gyro bias is then measured as in stage 1 instead of drifting through the stop.
         """
         cfg = self.config
         prev = self.latest
         k = self.index + 1
-        oldest = k - cfg.window_keyframes + 1  # oldest keyframe still in the window after this
+        oldest = k - cfg.window.keyframes + 1  # oldest keyframe still in the window after this
         self.kf_t_ns[k] = int(frame.t_ns)
         pred = preint.predict(prev.nav_state, prev.bias)
         self.states[k] = KeyframeState(
@@ -526,12 +539,12 @@ class SlidingWindow:
         values.insert(B(k), prev.bias)
         stamps: dict[int, float] = {X(k): float(k), V(k): float(k), B(k): float(k)}
         graph.add(preint.factor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k)))
-        if cfg.nonholonomic_sigma_mps > 0:
-            graph.add(nonholonomic_factor(X(k), V(k), cfg.nonholonomic_sigma_mps))
-        if stationary and cfg.zupt_velocity_sigma_mps > 0:
+        if cfg.window.nonholonomic_sigma_mps > 0:
+            graph.add(nonholonomic_factor(X(k), V(k), cfg.window.nonholonomic_sigma_mps))
+        if stationary and cfg.window.zupt_velocity_sigma_mps > 0:
             graph.add(
                 gtsam.PriorFactorVector(
-                    V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, cfg.zupt_velocity_sigma_mps)
+                    V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, cfg.window.zupt_velocity_sigma_mps)
                 )
             )
             if self._prev_stationary:
@@ -541,11 +554,13 @@ class SlidingWindow:
                         X(k),
                         gtsam.Pose3(),
                         gtsam.noiseModel.Diagonal.Sigmas(
-                            np.array([cfg.zupt_rotation_sigma_rad] * 3 + [cfg.zupt_translation_sigma_m] * 3)
+                            np.array(
+                                [cfg.window.zupt_rotation_sigma_rad] * 3 + [cfg.window.zupt_translation_sigma_m] * 3
+                            )
                         ),
                     )
                 )
-        self._prev_stationary = bool(stationary and cfg.zupt_velocity_sigma_mps > 0)
+        self._prev_stationary = bool(stationary and cfg.window.zupt_velocity_sigma_mps > 0)
         pix = self._pixels(frame)
         T_c_w_pred = np.linalg.inv(self.states[k].T_w_body @ self.T_body_camera)
         n_obs = 0
@@ -563,13 +578,13 @@ class SlidingWindow:
             if t in self.landmarks:
                 # Gate against the IMU-predicted pose (KLT slips, occlusion boundaries).
                 pc = T_c_w_pred[:3, :3] @ self.landmark_points[t] + T_c_w_pred[:3, 3]
-                if pc[2] <= cfg.min_landmark_depth_m:
+                if pc[2] <= cfg.window.min_landmark_depth_m:
                     e2 = np.inf
                 else:
                     du = self.K.fx() * pc[0] / pc[2] + self.K.px() - uv[0]
                     dv = self.K.fy() * pc[1] / pc[2] + self.K.py() - uv[1]
                     e2 = du * du + dv * dv
-                if e2 > cfg.outlier_gate_px**2:
+                if e2 > cfg.window.outlier_gate_px**2:
                     self._reject_landmark(t, oldest)
                     n_gated += 1
                     continue
@@ -582,7 +597,7 @@ class SlidingWindow:
             obs = [o for o in self.pending.get(t, []) if o[0] >= oldest]
             obs.append((k, uv))
             self.pending[t] = obs
-            if len(obs) < cfg.min_landmark_observations or n_seen >= self.max_keyframe_landmarks:
+            if len(obs) < cfg.window.min_landmark_observations or n_seen >= self.max_keyframe_landmarks:
                 continue
             tri = self._triangulate(obs)
             if tri is None:
@@ -616,10 +631,10 @@ class SlidingWindow:
         self._read_states(est, [kk for kk in self.states if kk >= oldest])
         # Landmarks seen now: refresh their estimate, reject those reprojecting badly.
         n_out = self._check_outliers(frame, pix, est, oldest)
-        if cfg.smoother_type != "batch":
-            for _ in range(cfg.smoother_extra_iterations):
+        if cfg.window.smoother_type != "batch":
+            for _ in range(cfg.window.smoother_extra_iterations):
                 self.smoother.update()
-            if cfg.smoother_extra_iterations:
+            if cfg.window.smoother_extra_iterations:
                 est = self.smoother.calculateEstimate()
                 self._read_states(est, [kk for kk in self.states if kk >= oldest])
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
@@ -649,12 +664,12 @@ class SlidingWindow:
             p = np.asarray(est.atPoint3(L(t)), float)
             self.landmark_points[t] = p
             pc = T_c_w[:3, :3] @ p + T_c_w[:3, 3]
-            if pc[2] <= cfg.min_landmark_depth_m:
+            if pc[2] <= cfg.window.min_landmark_depth_m:
                 bad = True
             else:
                 du = self.K.fx() * pc[0] / pc[2] + self.K.px() - pix[j][0]
                 dv = self.K.fy() * pc[1] / pc[2] + self.K.py() - pix[j][1]
-                bad = du * du + dv * dv > cfg.outlier_reprojection_px**2
+                bad = du * du + dv * dv > cfg.window.outlier_reprojection_px**2
             if bad:
                 self._reject_landmark(t, oldest)
                 n_out += 1
@@ -668,7 +683,7 @@ class SlidingWindow:
         """6x6 marginal covariance of the newest pose (gtsam tangent: rot, trans; body).
 
         ISAM2's first marginal query after an update costs tens of milliseconds (Bayes-tree
-        shortcuts); the caller decides how often to ask (``covariance_every_n_keyframes``).
+        shortcuts); the caller decides how often to ask (``window.covariance_every_n_keyframes``).
         """
         if not hasattr(self.smoother, "marginalCovariance"):
             return None
