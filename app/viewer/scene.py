@@ -17,6 +17,7 @@ import math
 import threading
 import time
 import warnings
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -44,6 +45,7 @@ CHI2_PLOT_FIXES = 600
 GT_MIN_SPACING_M = 0.25
 
 RGB_GT = (60, 60, 60)
+RGB_FIX_TRACK = (175, 175, 195)  # the log's raw GNSS fixes, drawn at open when there is no ground truth
 RGB_LOCAL = (150, 70, 200)
 RGB_REFUSED = (220, 0, 160)
 RGB_ACCEPTED = (0, 190, 200)
@@ -51,6 +53,12 @@ RGB_REJECTED = (230, 25, 75)
 RGB_CUT = (160, 160, 160)
 ELLIPSE_SCALE = 1.0  # 1-sigma horizontal covariance ellipse (39 % in 2-D)
 
+# The camera at open: from the south, this far above the horizon; the viewport's assumed aspect
+# (the real one is the browser's) and the share of its width left free by the control panel.
+VIEW_ELEVATION_DEG = 65.0
+VIEW_FOV_RAD = math.radians(50.0)  # vertical; narrower than three.js' 75 deg: less distortion
+VIEW_ASPECT = 1.6
+VIEW_FREE_WIDTH = 0.74
 SPEEDS = {"0.25x": 0.25, "0.5x": 0.5, "1x": 1.0, "2x": 2.0, "4x": 4.0, "8x": 8.0, "16x": 16.0, "max": math.inf}
 
 
@@ -287,6 +295,165 @@ def _downsample_max(x: np.ndarray, y: np.ndarray, n: int) -> tuple[np.ndarray, n
 
 
 # ----------------------------------------------------------------------------------------------
+# Camera
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CameraView:
+    """A camera pose in the ENU scene: where it is, what it looks at, its far clipping plane."""
+
+    position: np.ndarray
+    look_at: np.ndarray
+    far_m: float
+
+
+def drive_extent_points(data) -> tuple[np.ndarray, str]:
+    """The ENU points whose extent the camera frames at open, known before the replay starts:
+    the ground truth, else the log's GNSS fixes (without the 1 % wildest at either end of each
+    axis), else the log's first odometry poses (in the
+    odometry frame: close to ENU at the start only); (N x 3, what they are)."""
+    gt = data.ground_truth
+    if len(gt):
+        return np.asarray(gt.p_enu_m, float).reshape(-1, 3), "ground truth"
+    fixes = getattr(data, "fixes", None) or []
+    if fixes and data.enu_origin_lla is not None:
+        p = np.array([data.fix_enu(f) for f in fixes], float).reshape(-1, 3)
+        p = p[np.all(np.isfinite(p), axis=1)]
+        if len(p) >= 20:  # a few wild fixes (multipath) must not set the frame
+            lo, hi = np.percentile(p, 1, axis=0), np.percentile(p, 99, axis=0)
+            pad = 0.1 * (hi - lo)
+            p = p[np.all((p >= lo - pad) & (p <= hi + pad), axis=1)]
+        if len(p):
+            return p, "GNSS fixes"
+    p = np.array([o.T_odom_body[:3, 3] for o in data.odometry[:2000]], float).reshape(-1, 3)
+    return p[np.all(np.isfinite(p), axis=1)], "first odometry poses"
+
+
+def project_ndc(points: np.ndarray, position: np.ndarray, look_at: np.ndarray, fov_vertical_rad: float, aspect: float):
+    """Normalised device coordinates (x right, y up, both -1..1 across the viewport) of
+    ``points`` seen by a z-up pinhole camera at ``position`` looking at ``look_at``; and depths."""
+    f = np.asarray(look_at, float) - np.asarray(position, float)
+    f /= np.linalg.norm(f)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    q = np.asarray(points, float).reshape(-1, 3) - position
+    depth = q @ f
+    tan_v = math.tan(fov_vertical_rad / 2)
+    return np.column_stack([(q @ r) / depth / (tan_v * aspect), (q @ u) / depth / tan_v]), depth
+
+
+def frame_points(
+    points_enu: np.ndarray,
+    fov_vertical_rad: float = VIEW_FOV_RAD,
+    aspect: float = VIEW_ASPECT,
+    free_width_fraction: float = VIEW_FREE_WIDTH,
+    elevation_deg: float = VIEW_ELEVATION_DEG,
+    fill: float = 0.85,
+    min_extent_m: float = 20.0,
+) -> CameraView:
+    """A camera from the south, ``elevation_deg`` above the horizon, that shows the horizontal
+    bounding box of ``points_enu`` whole, in perspective, centred in the left
+    ``free_width_fraction`` of a viewport of ``aspect`` (the control panel covers the rest) and
+    filling ``fill`` of that part in its limiting direction."""
+    p = np.asarray(points_enu, float).reshape(-1, 3)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if len(p) == 0:
+        p = np.zeros((1, 3))
+    lo, hi = p.min(0), p.max(0)
+    centre = (lo + hi) / 2
+    half = np.maximum((hi - lo)[:2], min_extent_m) / 2
+    corners = np.array(
+        [
+            [centre[0] + sx * half[0], centre[1] + sy * half[1], z]
+            for sx in (-1, 1)
+            for sy in (-1, 1)
+            for z in (lo[2], hi[2])
+        ]
+    )
+    e = math.radians(elevation_deg)
+    back = np.array([0.0, -math.cos(e), math.sin(e)])  # from the target towards the camera
+    want_x = (-1.0, -1.0 + 2.0 * free_width_fraction)
+    want_y = (-1.0, 0.9)  # the mode badge covers the top
+    mid_x, mid_y = sum(want_x) / 2, sum(want_y) / 2
+    tan_v = math.tan(fov_vertical_rad / 2)
+    d = float(np.hypot(*half)) / tan_v
+    target = centre.copy()
+    for _ in range(40):  # fixed point: scale the distance, shift the target; converges in ~10
+        ndc, depth = project_ndc(corners, target + d * back, target, fov_vertical_rad, aspect)
+        if np.any(depth <= 0):
+            d *= 2.0
+            continue
+        (x0, y0), (x1, y1) = ndc.min(0), ndc.max(0)
+        size = max((x1 - x0) / (want_x[1] - want_x[0]), (y1 - y0) / (want_y[1] - want_y[0])) / fill
+        dx, dy = (x0 + x1) / 2 - mid_x, (y0 + y1) / 2 - mid_y
+        if abs(size - 1.0) < 1e-3 and abs(dx) < 1e-3 and abs(dy) < 1e-3:
+            break
+        # Move the target so the box's centre moves towards the middle of the free part (screen x
+        # is east; screen y is north on the ground, foreshortened by sin(elevation)), then rescale.
+        target = target + np.array([dx * d * tan_v * aspect, dy * d * tan_v / math.sin(e), 0.0])
+        d *= size
+    return CameraView(target + d * back, target, far_m=max(1000.0, 4.0 * (d + 2 * float(half.max()))))
+
+
+def chase_offset(current_offset: np.ndarray, extent_m: float) -> np.ndarray:
+    """Camera offset from the vehicle when following starts: the current viewing direction
+    (kept at least 20 deg above the horizon), at a distance that shows the vehicle and its
+    surroundings (a third of the drive's extent, 40..200 m)."""
+    o = np.asarray(current_offset, float)
+    n = float(np.linalg.norm(o))
+    u = o / n if math.isfinite(n) and n > 1e-6 else np.array([0.0, -0.57, 0.82])
+    if u[2] < math.sin(math.radians(20.0)):
+        h = np.hypot(u[0], u[1])
+        u = np.array([u[0] / h, u[1] / h, 0.0]) if h > 1e-6 else np.array([0.0, -1.0, 0.0])
+        u = u * math.cos(math.radians(20.0)) + np.array([0.0, 0.0, math.sin(math.radians(20.0))])
+    return u * float(np.clip(extent_m / 3.0, 40.0, 200.0))
+
+
+def _camera_known(cam) -> bool:
+    """Whether the browser has reported this client's camera yet (viser asserts otherwise)."""
+    try:
+        return cam.update_timestamp > 0
+    except AssertionError:
+        return False
+
+
+def _place_camera(client, position: np.ndarray, look_at: np.ndarray) -> None:
+    """Moves a client's camera; the position first, since viser's position setter translates
+    the look-at point with it."""
+    with client.atomic():
+        client.camera.position = tuple(float(x) for x in position)
+        client.camera.look_at = tuple(float(x) for x in look_at)
+
+
+class _Chase:
+    """One client's following camera: its offset from the vehicle, and the poses we sent.
+
+    The browser reports its camera back with a delay, sometimes with our position applied and
+    our look-at not yet: taking such a report for the user's view would add the vehicle's
+    motion to the offset at every update (the camera slowly swings round). A report made of
+    poses we sent is ours; anything else is the user orbiting or zooming."""
+
+    def __init__(self, offset: np.ndarray) -> None:
+        self.offset = np.asarray(offset, float)
+        self._positions: list[np.ndarray] = []
+        self._targets: list[np.ndarray] = []
+
+    def sent(self, position: np.ndarray, look_at: np.ndarray, keep: int = 30) -> None:
+        self._positions = [*self._positions[-(keep - 1) :], np.asarray(position, float)]
+        self._targets = [*self._targets[-(keep - 1) :], np.asarray(look_at, float)]
+
+    def adopt_user_view(self, position: np.ndarray, look_at: np.ndarray, tol_m: float = 1e-3) -> None:
+        def ours(x, sent):
+            return any(np.linalg.norm(x - s) < tol_m for s in sent)
+
+        if not self._positions or (ours(position, self._positions) and ours(look_at, self._targets)):
+            return
+        offset = position - look_at
+        if np.all(np.isfinite(offset)) and np.linalg.norm(offset) > 1.0:
+            self.offset = offset
+
+
+# ----------------------------------------------------------------------------------------------
 # HTML snippets
 # ----------------------------------------------------------------------------------------------
 def badge_html(mode: FusionMode, reason: str, gnss_cut: bool) -> str:
@@ -450,6 +617,9 @@ class ViewerScene:
         self._last_timeline_key = None
         self._last_logs_refresh = 0.0
         self._last_slider_sync = 0.0
+        self._extent_m = 100.0
+        self._frame_points = np.zeros((1, 3))
+        self._chasing: dict[int, _Chase] = {}  # clients whose camera follows the vehicle
         self.ticks = 0
         server.gui.configure_theme(
             control_width="large", show_share_button=False, show_logo=False, brand_color=(30, 110, 200)
@@ -539,7 +709,10 @@ class ViewerScene:
             self.outage_remove = gui.add_button("Remove outage")
 
         with gui.add_folder("View"):
-            self.follow = gui.add_checkbox("Follow vehicle", False)
+            self.follow = gui.add_checkbox(
+                "Follow vehicle", True, hint="while playing, the camera moves with the vehicle (off: it stays put)"
+            )
+            self.frame_btn = gui.add_button("Frame the drive", hint="show the whole drive (turns following off)")
             self.local_aligned = gui.add_checkbox(
                 "Local through alignment",
                 True,
@@ -569,6 +742,8 @@ class ViewerScene:
         self.outage_add.on_click(self._on_outage_add)
         self.outage_remove.on_click(self._on_outage_remove)
         self.export_btn.on_click(self._on_export)
+        self.frame_btn.on_click(self._on_frame)
+        self.follow.on_update(lambda _e: self._chasing.clear())
         self.log_open.on_click(self._on_log_open)
         self.log_upload.on_upload(self._on_upload)
         for h in (self.show_gt, self.show_local, self.show_cov):
@@ -699,17 +874,15 @@ class ViewerScene:
         sc = self.scene
         sc.reset()
         gt = data.ground_truth
-        ref = (
-            gt.p_enu_m
-            if len(gt)
-            else np.array([T[:3, 3] for T in (o.T_odom_body for o in data.odometry[:2000])]).reshape(-1, 3)
-        )
+        ref, what = drive_extent_points(data)
         if len(ref):
             lo, hi = ref.min(0), ref.max(0)
         else:
             lo, hi = np.array([-50.0, -50, 0]), np.array([50.0, 50, 0])
         centre = (lo + hi) / 2
         extent = float(max(hi[0] - lo[0], hi[1] - lo[1], 40.0))
+        self._extent_m = extent
+        self._frame_points = ref if len(ref) else np.array([lo, hi])
         cell = 10.0 if extent < 1500 else 100.0
         sc.add_grid(
             "/grid",
@@ -722,25 +895,25 @@ class ViewerScene:
             fade_distance=extent * 3,
             shadow_opacity=0.0,
         )
-        self.server.initial_camera.look_at = tuple(float(x) for x in centre)
-        self.server.initial_camera.position = (
-            float(centre[0]),
-            float(centre[1] - 0.9 * extent),
-            float(centre[2] + 0.8 * extent),
-        )
-        self.server.initial_camera.up = (0.0, 0.0, 1.0)
-        for client in self.server.get_clients().values():
-            client.camera.look_at = tuple(float(x) for x in centre)
-            client.camera.position = (
-                float(centre[0]),
-                float(centre[1] - 0.9 * extent),
-                float(centre[2] + 0.8 * extent),
-            )
+        view = frame_points(self._frame_points)
+        log.info("viewer: camera frames the %s (%.0f m across)", what, extent)
+        cam0 = self.server.initial_camera
+        cam0.up = (0.0, 0.0, 1.0)
+        cam0.fov = VIEW_FOV_RAD
+        cam0.far = view.far_m
+        cam0.look_at = tuple(float(x) for x in view.look_at)
+        cam0.position = tuple(float(x) for x in view.position)
+        self._frame_clients()
         self.gt_line = ChunkedPolyline(sc, "/ground_truth", thickness=2.0, chunk=2000)
         if len(gt):
             idx = _decimate_path(gt.p_enu_m, GT_MIN_SPACING_M)
             self.gt_line.extend(gt.p_enu_m[idx], np.tile(RGB_GT, (len(idx), 1)))
             self.gt_line.flush()
+        if not len(gt) and what == "GNSS fixes":  # no ground truth: the raw fixes show the route
+            track = ChunkedPolyline(sc, "/gnss/track", thickness=1.5, chunk=2000)
+            idx = _decimate_path(ref, GT_MIN_SPACING_M)
+            track.extend(ref[idx], np.tile(RGB_FIX_TRACK, (len(idx), 1)))
+            track.flush()
         self.global_line = ChunkedPolyline(sc, "/global", thickness=4.0)
         self.refused_line: ChunkedPolyline | None = None
         self.local_frames: dict[int, object] = {}
@@ -834,7 +1007,7 @@ class ViewerScene:
                 self.vehicle.wxyz = wxyz_from_R(last_T[:3, :3])
                 if not self.vehicle.visible:
                     self.vehicle.visible = True
-                if self.follow.value:
+                if self.follow.value and status.get("playing"):
                     self._follow(last_T[:3, 3])
             if img is not None and self.frustum is not None and now - self._last_image_wall >= 1.0 / IMAGE_HZ:
                 self.frustum.image = self._render_image(img, tracks)
@@ -909,15 +1082,43 @@ class ViewerScene:
         self.refused_line.flush()
 
     def _follow(self, p: np.ndarray) -> None:
+        """Keeps each client's camera on the vehicle at its own offset. The first time (per
+        client, and after following is turned back on) the offset is brought to the chase
+        distance, so the vehicle is seen and not the whole drive; after that it changes only
+        when the user orbits or zooms."""
         for client in self.server.get_clients().values():
             cam = client.camera
-            offset = np.asarray(cam.position) - np.asarray(cam.look_at)
-            dist = float(np.linalg.norm(offset))
-            if not math.isfinite(dist) or dist < 3.0 or dist > 2000.0:
-                offset = np.array([-25.0, -25.0, 25.0])
+            if not _camera_known(cam):
+                continue
+            chase = self._chasing.get(client.client_id)
+            if chase is None:
+                offset = np.asarray(cam.position, float) - np.asarray(cam.look_at, float)
+                chase = _Chase(chase_offset(offset, self._extent_m))
+                self._chasing[client.client_id] = chase
+            else:
+                chase.adopt_user_view(np.asarray(cam.position, float), np.asarray(cam.look_at, float))
+            position = p + chase.offset
+            chase.sent(position, p)
+            _place_camera(client, position, p)
+
+    def _frame_clients(self) -> None:
+        """Puts every connected client's camera on the framing of the whole drive."""
+        self._chasing.clear()
+        for client in self.server.get_clients().values():
+            cam = client.camera
+            if not _camera_known(cam):  # it starts from the initial camera, framed already
+                continue
+            aspect = cam.aspect if cam.image_height > 0 else VIEW_ASPECT
+            view = frame_points(self._frame_points, aspect=aspect)
             with client.atomic():
-                cam.look_at = tuple(float(x) for x in p)
-                cam.position = tuple(float(x) for x in p + offset)
+                cam.fov = VIEW_FOV_RAD
+                cam.far = view.far_m
+                cam.up_direction = (0.0, 0.0, 1.0)
+            _place_camera(client, view.position, view.look_at)
+
+    def _on_frame(self, event) -> None:
+        self.follow.value = False
+        self._frame_clients()
 
     @staticmethod
     def _render_image(img: np.ndarray, tracks: np.ndarray | None) -> np.ndarray:
