@@ -36,6 +36,7 @@ import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import gtsam
 import numpy as np
@@ -84,7 +85,7 @@ def _with_bias(p: PreintegratedImu, ba: np.ndarray, bg: np.ndarray) -> Preintegr
 
 
 def refine_gyro_bias(
-    R_c0_body: Sequence[np.ndarray],
+    R_c0_body: np.ndarray | Sequence[np.ndarray],
     preints: Sequence[PreintegratedImu],
     bias_gyro0_radps: np.ndarray,
     bias_accel_mps2: np.ndarray,
@@ -177,7 +178,15 @@ def _accel_jacobians(p: PreintegratedImu, ba: np.ndarray, bg: np.ndarray, base, 
     return Jp, Jv
 
 
-_LAST_SCALE_SIGMA = float("nan")
+class _LinearSolution(NamedTuple):
+    """The solution of Eq. 16 with the layout of its unknowns."""
+
+    x: np.ndarray  # velocities (3n), gravity (3 or 2), scale (1), accelerometer bias (3 or 0)
+    residual_rms: float  # of the whitened rows
+    i_gravity: int
+    i_scale: int
+    i_accel_bias: int
+    scale_sigma: float  # standard deviation of the scale, in SfM units
 
 
 def _solve(
@@ -195,7 +204,7 @@ def _solve(
     w_vel: float = 1.0,
     g_prior: np.ndarray | None = None,
     w_g: float = 0.0,
-):
+) -> _LinearSolution:
     """Stack and solve Eq. 16. Gravity is 3-D (g_fixed None) or g_fixed + basis @ w (2-D).
 
     Rows are weighted by ``w_pos`` / ``w_vel`` (1/sigma); ``g_prior`` adds ``w_g (g - g_prior)``.
@@ -265,9 +274,9 @@ def _solve(
         cov_ss = float(np.linalg.pinv(An.T @ An)[is_, is_]) / cn[is_] ** 2 * chi2_dof
     except np.linalg.LinAlgError:
         cov_ss = float("inf")
-    global _LAST_SCALE_SIGMA
-    _LAST_SCALE_SIGMA = float(np.sqrt(max(cov_ss, 0.0)))
-    return x, float(np.sqrt(np.mean(res**2))), ig, is_, ib
+    return _LinearSolution(
+        x, float(np.sqrt(np.mean(res**2))), ig, is_, ib, scale_sigma=float(np.sqrt(max(cov_ss, 0.0)))
+    )
 
 
 def align_visual_inertial(
@@ -331,13 +340,30 @@ def align_visual_inertial(
     jac = [_accel_jacobians(p, ba0, bg, q) for p, q in zip(preints, base)] if estimate_accel_bias else None
 
     # 2. Linear alignment with a free 3-D gravity.
-    wk = {
-        "w_pos": 1.0 / position_sigma_m,
-        "w_vel": 1.0 / velocity_sigma_mps,
-        "g_prior": gravity_prior_c0_mps2,
-        "w_g": 0.0 if gravity_prior_c0_mps2 is None else 1.0 / gravity_prior_sigma_mps2,
-    }
-    x, _, ig, is_, ib = _solve(R_b, pbar, base, p_bc, None, None, jac, accel_bias_prior_weight, dP, dV, **wk)
+    w_pos = 1.0 / position_sigma_m
+    w_vel = 1.0 / velocity_sigma_mps
+    w_g = 0.0 if gravity_prior_c0_mps2 is None else 1.0 / gravity_prior_sigma_mps2
+
+    def solve(g_fixed: np.ndarray | None, basis: np.ndarray | None) -> _LinearSolution:
+        return _solve(
+            R_b,
+            pbar,
+            base,
+            p_bc,
+            g_fixed,
+            basis,
+            jac,
+            accel_bias_prior_weight,
+            dP,
+            dV,
+            w_pos=w_pos,
+            w_vel=w_vel,
+            g_prior=gravity_prior_c0_mps2,
+            w_g=w_g,
+        )
+
+    sol = solve(None, None)
+    x, ig, is_ = sol.x, sol.i_gravity, sol.i_scale
     g = x[ig : ig + 3]
     s = float(x[is_])
     gnorm = float(np.linalg.norm(g))
@@ -355,11 +381,12 @@ def align_visual_inertial(
     g0 = g / gnorm * gravity_mps2
     for _ in range(4):
         B = _tangent_basis(g0)
-        x, res_rms, ig, is_, ib = _solve(R_b, pbar, base, p_bc, g0, B, jac, accel_bias_prior_weight, dP, dV, **wk)
+        sol = solve(g0, B)
+        x, ig, is_ = sol.x, sol.i_gravity, sol.i_scale
         g0 = g0 + B @ x[ig : ig + 2]
         g0 = g0 / np.linalg.norm(g0) * gravity_mps2
     s = float(x[is_])
-    scale_sigma_rel = _LAST_SCALE_SIGMA / abs(s) if s != 0 else float("inf")
+    scale_sigma_rel = sol.scale_sigma / abs(s) if s != 0 else float("inf")
     if s <= 0:
         result.reason = f"negative scale after gravity refinement {s / span:.4g}"
         result.time_ms = (time.perf_counter() - t0) * 1e3
@@ -371,6 +398,7 @@ def align_visual_inertial(
         result.scale_sigma_rel = scale_sigma_rel
         result.time_ms = (time.perf_counter() - t0) * 1e3
         return result
+    ib = sol.i_accel_bias
     ba = ba0 + (x[ib : ib + 3] if jac is not None else 0.0)
     v_b = x[: 3 * n].reshape(n, 3)
     scale = s / span  # metric metres per SfM unit
@@ -399,7 +427,7 @@ def align_visual_inertial(
         p_w_body_m=p_w_b,
         v_w_mps=v_w,
         preintegrations=final,
-        residual_rms=res_rms,
+        residual_rms=sol.residual_rms,
         scale_sigma_rel=scale_sigma_rel,
         time_ms=(time.perf_counter() - t0) * 1e3,
     )

@@ -232,7 +232,7 @@ class FeatureTracker:
         )
         if corners is None or not len(corners):
             return np.zeros((0, 2), np.float32)
-        pts = corners.reshape(-1, 2).astype(np.float32)
+        pts: np.ndarray = corners.reshape(-1, 2).astype(np.float32)
         if scale > 1:
             # pyrDown pixel centres: full = (small + 0.5) * scale - 0.5; refine at full resolution.
             pts = (pts + 0.5) * scale - 0.5

@@ -170,12 +170,9 @@ def reconstruct(
         return fail("no keyframe with enough parallax and correspondences to the newest")
     l, (R_n_l, t_n_l, _) = ref
     # Work in frame l: camera l at identity; newest camera centre p = -R^T t.
-    R_w = [None] * n  # R_l_cam
-    p_w = [None] * n  # p_l_cam
-    R_w[l] = np.eye(3)
-    p_w[l] = np.zeros(3)
-    R_w[n - 1] = R_n_l.T
-    p_w[n - 1] = -R_n_l.T @ t_n_l
+    # The keyframes posed so far: index -> R_l_cam, p_l_cam.
+    R_w: dict[int, np.ndarray] = {l: np.eye(3), n - 1: R_n_l.T}
+    p_w: dict[int, np.ndarray] = {l: np.zeros(3), n - 1: -R_n_l.T @ t_n_l}
     points: dict[int, np.ndarray] = {}
 
     # Dense observation table over the union of track ids (vectorised triangulation).
@@ -259,11 +256,11 @@ def reconstruct(
     for k in range(l + 1, n - 1):
         if not pnp(k, k - 1):
             return fail(f"PnP failed for keyframe {k}")
-        triangulate_new([j for j in range(n) if R_w[j] is not None])
+        triangulate_new([j for j in range(n) if j in R_w])
     for k in range(l - 1, -1, -1):
         if not pnp(k, k + 1):
             return fail(f"PnP failed for keyframe {k}")
-        triangulate_new([j for j in range(n) if R_w[j] is not None])
+        triangulate_new([j for j in range(n) if j in R_w])
     if len(points) < min_correspondences:
         return fail(f"only {len(points)} points triangulated")
 
@@ -284,9 +281,11 @@ def reconstruct(
     ba_ids = sorted(points, key=lambda i: (-n_seen[i], i))[:max_ba_points]
     for i in ba_ids:
         values.insert(L(i), points[i])
-        r = row[i]
-        for k in np.nonzero(MASK[r])[0]:
-            graph.add(gtsam.GenericProjectionFactorCal3_S2(OBS[r, k], noise, X(int(k)), L(i), K, False, False))
+        r_i = row[i]
+        for k_obs in np.nonzero(MASK[r_i])[0]:
+            graph.add(
+                gtsam.GenericProjectionFactorCal3_S2(OBS[r_i, k_obs], noise, X(int(k_obs)), L(i), K, False, False)
+            )
     graph.add(gtsam.PriorFactorPose3(X(l), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
     # Scale gauge: only the distance l -> newest is held (holding the whole position would
     # freeze the essential matrix's translation-direction error into the rotations).
@@ -296,8 +295,8 @@ def reconstruct(
         # Pose3 between factor with a free translation: its rotation residual is Log(dR).
         rot_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([rotation_sigma_rad] * 3 + [1e4] * 3))
         for k, R_rel in enumerate(relative_rotations[: n - 1]):
-            rel = gtsam.Pose3(gtsam.Rot3(np.asarray(R_rel, float)), np.zeros(3))
-            graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), rel, rot_noise))
+            T_rel = gtsam.Pose3(gtsam.Rot3(np.asarray(R_rel, float)), np.zeros(3))
+            graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), T_rel, rot_noise))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(ba_iterations)
     # The DLT / PnP start is far from the optimum: from gtsam's default damping (1e-5) the
@@ -311,8 +310,8 @@ def reconstruct(
     R_l = [est.atPose3(X(k)).rotation().matrix() for k in range(n)]
     p_l = [np.asarray(est.atPose3(X(k)).translation(), float) for k in range(n)]
     # Every point again from the refined poses (vectorised DLT, depth and reprojection checks).
-    R_w[:] = R_l
-    p_w[:] = p_l
+    R_w.update(enumerate(R_l))
+    p_w.update(enumerate(p_l))
     points.clear()
     done[:] = False
     triangulate_new(list(range(n)))

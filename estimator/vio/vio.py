@@ -372,8 +372,10 @@ class VioEstimator:
                 backend_ms=backend_ms,
                 is_keyframe=True,
             )
-        st = self.window.latest
-        self._set_last(st, self.window.marginal_covariance())
+        window = self.window
+        assert window is not None  # a successful initialisation sets it
+        st = window.latest
+        self._set_last(st, window.marginal_covariance())
         self._last_kf_frame = tracked
         return self._output(
             tracked,
@@ -387,7 +389,7 @@ class VioEstimator:
             init_report=report,
             frontend_ms=frontend_ms,
             backend_ms=backend_ms,
-            n_tracked_landmarks=self.window.n_tracked_landmarks(tracked),
+            n_tracked_landmarks=window.n_tracked_landmarks(tracked),
         )
 
     def _gravity_reference(self) -> tuple[int, np.ndarray, float, str] | None:
@@ -524,7 +526,6 @@ class VioEstimator:
         if not sfm.success:
             return None, f"sfm: {sfm.reason}"
         g_prior = self._gravity_prior_c0(int(frames[0].t_ns), seed)
-        static_g = g_prior is not None and g_prior.source == "static"
         bg_sigma, stage1_force, strict = self._stage1_priors(int(frames[0].t_ns), g_prior)
         al = align_visual_inertial(
             sfm.R_c0_cam,
@@ -558,7 +559,7 @@ class VioEstimator:
             # the accelerometer bias relative to the seed is known as well as the gravity its
             # horizontal part was absorbed into (the prior's sigma); with the factor, the window
             # leaves the bias to initialisation.static_accel_bias_prior_mps2 and ignores this.
-            ba_sigma = g_prior.sigma_mps2 if static_g else None
+            ba_sigma = g_prior.sigma_mps2 if g_prior is not None and g_prior.source == "static" else None
             info = window.initialize(
                 frames,
                 al.R_w_body,

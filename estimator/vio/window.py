@@ -175,6 +175,7 @@ class SlidingWindow:
         if config.window.smoother_factorization.upper() == "QR":
             isam.setFactorization("QR")
         self.lag = float(config.window.keyframes) - 0.5
+        self.smoother: gtsam.FixedLagSmoother
         if config.window.smoother_type == "batch":
             lm = gtsam.LevenbergMarquardtParams()
             lm.setMaxIterations(config.window.batch_smoother_iterations)
@@ -423,7 +424,7 @@ class SlidingWindow:
         path_after = float(np.sum(np.linalg.norm(np.diff(p_after, axis=0), axis=1)))
         for track in self.landmarks:
             self.landmark_points[track] = np.asarray(optimized.atPoint3(L(track)), float)
-        self.smoother.update(graph, optimized, stamps)
+        self.smoother.update(graph, optimized, stamps)  # type: ignore[arg-type]  # the stub rejects dict[int, float]
         if cfg.initialisation.ba_iterations == 0:
             for _ in range(cfg.initialisation.smoother_iterations):
                 self.smoother.update()
@@ -506,7 +507,7 @@ class SlidingWindow:
             stamps[L(t)] = 0.0
             self.landmarks[t] = 0
             self.landmark_points[t] = np.asarray(p_w, float)
-        self.smoother.update(graph, values, stamps)
+        self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # the stub rejects dict[int, float]
         self._read_states(self.smoother.calculateEstimate(), [0])
 
     # ----------------------------------------------------------------------------------------
@@ -615,7 +616,7 @@ class SlidingWindow:
             n_new += 1
             n_seen += 1
         t0 = time.perf_counter()
-        self.smoother.update(graph, values, stamps)
+        self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # the stub rejects dict[int, float]
         est = self.smoother.calculateEstimate()
         self.index = k
         # Forget what the smoother marginalised.
