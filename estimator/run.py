@@ -68,7 +68,9 @@ class RunResult:
 
     @property
     def log_duration_s(self) -> float:
-        return (self.last_t_ns - self.first_t_ns) * 1e-9 if self.first_t_ns is not None else 0.0
+        if self.first_t_ns is None or self.last_t_ns is None:
+            return 0.0
+        return (self.last_t_ns - self.first_t_ns) * 1e-9
 
     @property
     def causal(self) -> list[tuple[int, np.ndarray]]:
