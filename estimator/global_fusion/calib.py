@@ -1,4 +1,4 @@
-"""GNSS factor with an unknown time offset and lever arm (online calibration, issue 6).
+"""GNSS factor with an unknown time offset and lever arm (online calibration).
 
 Model. A fix stamped ``t_fix`` measures the antenna at the true time ``t_fix - t_d``. With a
 body state x_k = (R_k, p_k) at ``t_k = t_fix`` and the body-frame velocity ``v_b`` and angular
@@ -159,9 +159,9 @@ def native_gnss_calib_factors(
     sigma ``equality_sigma_m`` (far below the fix noise). Linearising the rate at ``lever0_m``
     (L_0, the current estimate) drops (t_d - t_0) w_b x (L - L_0): sub-millimetre once t_0 is the
     current offset estimate. A Python ``CustomFactor`` is re-linearised on most updates of the
-    fixed-lag smoother (~150 calls per update on urban_loop, 5x the time of the whole re-fusion);
-    these are not. Returns the two factors and the initial value of ``e_key`` (at t_0, L_0).
-    Without ``lever_key`` the lever arm is ``lever0_m``, without ``offset_key`` t_d = t_0.
+    fixed-lag smoother (the cost measured is in docs/global-estimator.md); these are not.
+    Returns the two factors and the initial value of ``e_key`` (at t_0, L_0). Without
+    ``lever_key`` the lever arm is ``lever0_m``, without ``offset_key`` t_d = t_0.
     """
     T_r = np.eye(4) if T_node_body is None else np.asarray(T_node_body, dtype=float)
     R_r, p_r = T_r[:3, :3], T_r[:3, 3]

@@ -1,14 +1,16 @@
-"""Online calibration of the GNSS time offset t_d and lever arm in the pose graph (issue 6).
+"""Online calibration of the GNSS time offset t_d and lever arm in the pose graph.
 
-``OnlineCalibration`` owns the calibration variables of the fixed-lag graph and the GNSS
-factors that use them (``calib.native_gnss_calib_factors``: the model of ``calib.gnss_calib_factor``
+``OnlineCalibration`` holds the calibration states of the fixed-lag graph and builds the GNSS
+factors that use them; it is owned by ``writer.GraphWriter``, the graph's one writer, and
+reached through it only (``calib.native_gnss_calib_factors``: the model of ``calib.gnss_calib_factor``
 in gtsam's C++ factors).
 
 Variables and marginalisation. Time is cut into epochs of ``epoch_s``; each epoch has its own
 offset key (Vector1, s) and lever-arm key (Vector3, m, body frame), re-stamped at every update
-while its epoch lasts (so it leaves the window after the poses it connects to), linked to the previous epoch by a random-walk ``BetweenFactorVector`` (sigma =
-random_walk * sqrt(epoch length)). The prior sits on the first epoch only. When an old epoch
-leaves the smoother's window, gtsam marginalises it: its prior, the random walk and every fix
+while its epoch lasts (so it leaves the window after the poses it connects to), linked to the
+previous epoch by a random-walk ``BetweenFactorVector`` (sigma = random_walk * sqrt(epoch
+length)). The prior sits on the first epoch only. When an old epoch leaves the smoother's
+window, gtsam marginalises it: its prior, the random walk and every fix
 it saw are folded into a Gaussian on the next epoch's key, so nothing is lost or counted twice,
 the prior still holds where the data say nothing (standing still, straight road), and the
 estimate can follow a slowly drifting offset. (A single never-marginalised key would need no

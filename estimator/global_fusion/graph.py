@@ -128,8 +128,7 @@ class PoseGraph:
         The calibration keys are re-stamped while they take factors, so that the smoother
         marginalises them only after every pose they connect to (a leaf then). Stamped at their
         creation instead, they left while their fixes' poses were still in the window, and the
-        fixed-lag smoother re-linearised every factor of the affected cliques on every update
-        (~150 Python factor calls per update on urban_loop instead of a few).
+        fixed-lag smoother re-linearised every factor of the affected cliques on every update.
         """
         if key in self._vec_t and t_s > self._vec_t[key]:
             self._stamps.insert((key, t_s))

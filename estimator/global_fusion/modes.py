@@ -15,12 +15,22 @@ GNSS_ONLY     0      1      GNSS position, heading from GNSS course (degraded)
 GNSS_ONLY     0      0      coasting on the last GNSS velocity (degraded)
 ============  =====  =====  ===================================================
 
-INITIALIZING is left once and never re-entered.
+INITIALIZING is left once and never re-entered. ``ModeLogic`` ties the three together with the
+odometry failure detector (``failure``) and the fusion strategy: gnss-only holds Phi at 0,
+odom-only holds Psi at 0 once aligned, always detects no failures.
 """
 
 from __future__ import annotations
 
-from gvio.estimator.types import FusionMode, ModeChange, seconds
+import logging
+from dataclasses import dataclass
+
+from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.global_fusion.failure import FailureDetector, OdomCheck, OdomEvent
+from gvio.estimator.global_fusion.strategy import FusionStrategy
+from gvio.estimator.types import FusionMode, ModeChange, OdometrySample, seconds
+
+log = logging.getLogger(__name__)
 
 
 def mode_for(aligned: bool, phi: int, psi: int) -> FusionMode:
@@ -108,3 +118,73 @@ class ModeManager:
     def drain(self) -> list[ModeChange]:
         out, self._pending = self._pending, []
         return out
+
+
+@dataclass(frozen=True, slots=True)
+class OdomVerdict:
+    """What to do with an odometry sample, and the reason to give a mode change it causes."""
+
+    event: OdomEvent
+    reason: str
+
+
+class ModeLogic:
+    """Failure detection, Phi, Psi and the mode, under one fusion strategy."""
+
+    def __init__(self, config: GlobalFusionConfig, strategy: FusionStrategy) -> None:
+        self._strategy = strategy
+        self.failures = FailureDetector(config.failure)
+        self.phi = PhiTracker(config.failure.recovery_s)
+        self.psi = PsiTracker(config.gnss_timeout_s, config.psi_recover_fixes)
+        self.modes = ModeManager()
+        self.next_reason = ""  # reason for the next mode change, set by the alignment parts
+
+    def set_config(self, config: GlobalFusionConfig) -> None:
+        self.failures.config = config.failure
+        self.phi.recovery_s = config.failure.recovery_s
+        self.psi.timeout_s = config.gnss_timeout_s
+        self.psi.recover_fixes = config.psi_recover_fixes
+
+    @property
+    def mode(self) -> FusionMode:
+        return self.modes.mode
+
+    def judge_odometry(self, o: OdometrySample, in_piece: bool) -> OdomVerdict:
+        """Classify a valid sample (failure, break, first, healthy) and update Phi accordingly."""
+        self.psi.tick(o.t_ns)
+        reason = self.psi.reason
+        if self._strategy.detects_failures:
+            chk = self.failures.check(o)
+        else:
+            chk = OdomCheck(OdomEvent.HEALTHY if in_piece else OdomEvent.FIRST, "")
+        if not self._strategy.uses_odometry:
+            self.phi.failure(o.t_ns, "odometry not used (gnss-only)")
+            chk = OdomCheck(OdomEvent.FAILED, chk.reason)
+        if chk.event == OdomEvent.FAILED:
+            if self.phi.phi:
+                reason = chk.reason
+            self.phi.failure(o.t_ns, chk.reason)
+        elif chk.event == OdomEvent.BREAK:
+            self.phi.failure(o.t_ns, chk.reason)
+            reason = chk.reason
+            log.info("odometry break at %.3f s: %s", seconds(o.t_ns), chk.reason)
+        return OdomVerdict(chk.event, reason)
+
+    def odometry_healthy(self, t_ns: int, reason: str) -> str:
+        """A healthy sample of an aligned piece (Phi may recover); returns the mode-change reason."""
+        was = self.phi.phi
+        self.phi.healthy(t_ns)
+        return self.phi.reason if not was and self.phi.phi else reason
+
+    def update(self, t_ns: int, aligned: bool, reason: str) -> None:
+        """Apply Phi and Psi (as the strategy allows them) to the mode."""
+        if self.next_reason:
+            reason, self.next_reason = self.next_reason, ""
+        phi = self.phi.phi if self._strategy.uses_odometry else 0
+        psi = self.psi.psi if self._strategy.fuses_gnss_once_aligned or not aligned else 0
+        self.modes.update(t_ns, aligned, phi, psi, reason)
+
+    def fix(self, t_ns: int, accepted: bool, reason: str, aligned: bool) -> None:
+        """A fix was accepted or refused: Psi, then the mode."""
+        self.psi.fix(t_ns, accepted, reason)
+        self.update(t_ns, aligned, self.psi.reason)

@@ -1,0 +1,310 @@
+"""The local odometry as the global estimator keeps it: pieces, keyframes, scale correction.
+
+A *piece* is a stretch of odometry with one frame {W} and no break inside (a source segment,
+cut again at every detected jump). Its samples are kept for ``smoother_lag_s + 5`` s so that a
+fix can be tied to the trajectory at its own stamp (interpolated between samples, or
+extrapolated a little past the newest one). Keyframes, every ``keyframe_interval_s`` /
+``keyframe_distance_m`` / ``keyframe_rotation_deg`` of the odometry, are the nodes of the pose
+graph; ``between_cov`` is the covariance of the odometry factor between two of them.
+"""
+
+from __future__ import annotations
+
+import bisect
+import dataclasses
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.geometry import interpolate_T, is_pd, relative_T, ros_to_tangent_cov, rotation_angle_rad
+from gvio.estimator.global_fusion.records import AlignPair, CheckedFix, ScalePair
+from gvio.estimator.types import OdometrySample, seconds
+
+_I3 = np.eye(3)
+
+
+@dataclass
+class OdomPiece:
+    """A stretch of odometry with one frame {W} and no break inside."""
+
+    id: int
+    source_segment: int
+    t_start_ns: int
+    samples_t: list[int] = field(default_factory=list)
+    samples_T: list[np.ndarray] = field(default_factory=list)
+    samples_raw: list[np.ndarray] = field(default_factory=list)  # the source's own (unscaled) poses
+    kfs: list[int] = field(default_factory=list)  # keyframe indices, oldest first
+    in_graph: bool = False  # nodes of this piece are in the pose graph
+    T_enu_odom: np.ndarray | None = None  # latest alignment
+    path_m: float = 0.0
+    cov_acc: np.ndarray | None = None  # sum of per-sample covariances since the last keyframe (ROS order)
+    cov_ok: bool = True
+    scale: float = 1.0  # odometry scale correction (estimated from GNSS), applied to increments
+    raw_last: np.ndarray | None = None  # newest raw (unscaled) source pose
+    scale_pairs: list[ScalePair] = field(default_factory=list)
+    scale_count: int = 0
+    awaiting_alignment: bool = False  # started after a long gap: aligned to GNSS afresh
+    align_pairs: list[AlignPair] = field(default_factory=list)  # while awaiting that alignment
+
+    def add_cov(self, cov: np.ndarray | None) -> None:
+        if cov is None or not np.all(np.isfinite(cov)):
+            self.cov_ok = False
+            return
+        self.cov_acc = np.array(cov, dtype=float) if self.cov_acc is None else self.cov_acc + cov
+
+    def take_cov(self) -> np.ndarray | None:
+        out = self.cov_acc if self.cov_ok else None
+        self.cov_acc, self.cov_ok = None, True
+        return out
+
+    def add_sample(self, t_ns: int, T: np.ndarray, keep_s: float, T_raw: np.ndarray | None = None) -> None:
+        if self.samples_T:
+            self.path_m += float(np.linalg.norm(T[:3, 3] - self.samples_T[-1][:3, 3]))
+        self.samples_t.append(t_ns)
+        self.samples_T.append(T)
+        self.samples_raw.append(T if T_raw is None else T_raw)
+        if len(self.samples_t) > 64 and seconds(t_ns - self.samples_t[0]) > keep_s:
+            cut = bisect.bisect_left(self.samples_t, t_ns - int(keep_s * 1e9))
+            cut = min(cut, len(self.samples_t) - 2)
+            if cut > 0:
+                del self.samples_t[:cut]
+                del self.samples_T[:cut]
+                del self.samples_raw[:cut]
+
+    def local_pose_at(self, t_ns: int, max_gap_s: float, max_extrap_s: float, raw: bool = False) -> np.ndarray | None:
+        """Odometry pose at ``t_ns``: interpolated, or extrapolated past the newest sample."""
+        ts = self.samples_t
+        if not ts:
+            return None
+        Ts = self.samples_raw if raw else self.samples_T
+        if len(Ts) != len(ts):
+            return None
+        i = bisect.bisect_left(ts, t_ns)
+        if i < len(ts) and ts[i] == t_ns:
+            return Ts[i]
+        if i == 0:
+            return None
+        if i == len(ts):
+            dt_s = seconds(t_ns - ts[-1])
+            if dt_s > max_extrap_s:
+                return None
+            if len(ts) < 2:
+                return Ts[-1] if dt_s <= 0.05 else None
+            span = ts[-1] - ts[-2]
+            if seconds(span) > max_gap_s:
+                return None
+            return interpolate_T(Ts[-2], Ts[-1], (t_ns - ts[-2]) / span)
+        span = ts[i] - ts[i - 1]
+        if seconds(span) > max_gap_s:
+            return None
+        return interpolate_T(Ts[i - 1], Ts[i], (t_ns - ts[i - 1]) / span)
+
+
+@dataclass
+class Keyframe:
+    t_ns: int
+    piece: int
+    T_odom_body: np.ndarray
+    cov_ros: np.ndarray | None  # the source's covariance of this sample
+    cov_sum_ros: np.ndarray | None = None  # sum of the per-sample covariances since the previous keyframe
+    fixed_T_enu: np.ndarray | None = None  # for keyframes that never entered the graph
+
+
+class OdometryTrack:
+    """Every piece and keyframe so far, the current piece, and the newest valid sample."""
+
+    def __init__(self, config: GlobalFusionConfig, skipped: Counter[str]) -> None:
+        self.config = config
+        self._skipped = skipped
+        self.pieces: list[OdomPiece] = []
+        self.piece: OdomPiece | None = None  # the current piece (None while the odometry is down)
+        self.kfs: list[Keyframe] = []
+        self.last: OdometrySample | None = None  # newest valid sample (scaled when in a piece)
+        self._rates_cache: tuple | None = None
+
+    # ------------------------------------------------------------------ samples
+    def valid(self, o: OdometrySample) -> bool:
+        """Whether ``o`` is usable (else counted in ``skipped`` by reason)."""
+        T = np.asarray(o.T_odom_body)
+        if T.shape != (4, 4) or not math.isfinite(float(T.sum())):
+            self._skipped["odometry: non-finite or malformed pose"] += 1
+            return False
+        R = T[:3, :3]
+        if float(np.abs(R.T @ R - _I3).max()) > 1e-3:
+            self._skipped["odometry: rotation not orthonormal"] += 1
+            return False
+        if self.last is not None and o.t_ns <= self.last.t_ns:
+            what = "duplicate" if o.t_ns == self.last.t_ns else "backwards"
+            self._skipped[f"odometry: {what} stamp"] += 1
+            return False
+        return True
+
+    def start_piece(self, o: OdometrySample) -> OdomPiece:
+        """A new current piece from its first sample."""
+        p = OdomPiece(len(self.pieces), o.segment_id, o.t_ns)
+        p.raw_last = o.T_odom_body
+        p.add_sample(o.t_ns, o.T_odom_body, self.config.smoother_lag_s + 5.0)
+        self.pieces.append(p)
+        self.piece = p
+        return p
+
+    def split_piece(self, t_from_ns: int) -> OdomPiece:
+        """A new current piece holding the current one's samples from just before ``t_from_ns``."""
+        old = self.piece
+        i0 = max(bisect.bisect_left(old.samples_t, t_from_ns) - 1, 0)
+        p = OdomPiece(len(self.pieces), old.source_segment, old.samples_t[i0])
+        p.samples_t = old.samples_t[i0:]
+        p.samples_T = old.samples_T[i0:]
+        p.samples_raw = old.samples_raw[i0:]
+        p.scale, p.raw_last = old.scale, old.raw_last
+        self.pieces.append(p)
+        self.piece = p
+        return p
+
+    def continue_piece(self, o: OdometrySample) -> OdometrySample:
+        """Add a healthy sample to the current piece; returns it with the scale correction applied."""
+        p = self.piece
+        T_raw = o.T_odom_body
+        o = self._scaled(p, o)
+        self.last = o
+        p.add_sample(o.t_ns, o.T_odom_body, self.config.smoother_lag_s + 5.0, T_raw)
+        p.add_cov(o.cov_pose)
+        return o
+
+    def _scaled(self, p: OdomPiece, o: OdometrySample) -> OdometrySample:
+        """The sample with the piece's scale correction applied to its increment."""
+        raw_prev, p.raw_last = p.raw_last, o.T_odom_body
+        if p.scale == 1.0 or raw_prev is None:
+            if p.scale == 1.0 and raw_prev is not None and p.samples_T and p.samples_T[-1] is raw_prev:
+                return o
+        inc = relative_T(raw_prev, o.T_odom_body) if raw_prev is not None else np.eye(4)
+        inc[:3, 3] *= p.scale
+        return dataclasses.replace(o, T_odom_body=p.samples_T[-1] @ inc)
+
+    def local_pose_at(self, p: OdomPiece, t_ns: int, raw: bool = False) -> np.ndarray | None:
+        """Pose of piece ``p`` at ``t_ns`` within the configured gap and extrapolation limits."""
+        c = self.config
+        return p.local_pose_at(t_ns, c.gating.max_fix_to_odom_gap_s, c.max_extrapolation_s, raw=raw)
+
+    # ------------------------------------------------------------------ keyframes
+    def keyframe_due(self, o: OdometrySample) -> bool:
+        """Whether ``o`` is far enough (time, distance, rotation) from the piece's newest keyframe."""
+        last = self.kfs[self.piece.kfs[-1]]
+        rel = relative_T(last.T_odom_body, o.T_odom_body)
+        c = self.config
+        return (
+            seconds(o.t_ns - last.t_ns) >= c.keyframe_interval_s
+            or np.linalg.norm(rel[:3, 3]) >= c.keyframe_distance_m
+            or math.degrees(rotation_angle_rad(rel[:3, :3])) >= c.keyframe_rotation_deg
+        )
+
+    def add_keyframe(self, p: OdomPiece, kf: Keyframe) -> int:
+        """Append ``kf`` to piece ``p``; returns its index."""
+        idx = len(self.kfs)
+        self.kfs.append(kf)
+        p.kfs.append(idx)
+        return idx
+
+    # ------------------------------------------------------------------ rates and scale
+    def body_rates(self, p: OdomPiece, t_ns: int, T_at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Body-frame velocity and angular rate at ``t_ns`` from finite differences of the odometry."""
+        key = (p.id, t_ns, p.samples_t[-1] if p.samples_t else 0)  # the gating and the attachment of a fix ask twice
+        if self._rates_cache is not None and self._rates_cache[0] == key:
+            return self._rates_cache[1]
+        out = self._body_rates_uncached(p, t_ns, T_at)
+        self._rates_cache = (key, out)
+        return out
+
+    def _body_rates_uncached(self, p: OdomPiece, t_ns: int, T_at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        h = int(c.calibration.velocity_window_s * 1e9)
+        gap, ex = c.gating.max_fix_to_odom_gap_s, c.max_extrapolation_s
+        Ta, Tb = p.local_pose_at(t_ns - h, gap, ex), p.local_pose_at(t_ns + h, gap, ex)
+        if Tb is None:
+            Ta, Tb = p.local_pose_at(t_ns - 2 * h, gap, ex), T_at
+        if Ta is None:
+            return np.zeros(3), np.zeros(3)
+        dt = 2 * h * 1e-9
+        v_b = T_at[:3, :3].T @ (Tb[:3, 3] - Ta[:3, 3]) / dt
+        w_b = np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(Ta[:3, :3].T @ Tb[:3, :3])), dtype=float) / dt
+        return v_b, w_b
+
+    def add_scale_fix(self, p: OdomPiece, fix: CheckedFix, t_true_ns: int, lever_m: np.ndarray) -> None:
+        """A fused fix for the residual-scale fit of piece ``p`` with the raw odometry antenna
+        position at its true time; the fit runs every 50 pairs (it costs ~1 ms)."""
+        T_loc = self.local_pose_at(p, t_true_ns, raw=True)
+        if T_loc is None:
+            return
+        p.scale_pairs.append(ScalePair(fix.t_ns, T_loc[:3, :3] @ lever_m + T_loc[:3, 3], fix.p_enu_m, fix.sigma_rms_m))
+        p.scale_count += 1
+        if p.scale_count % 50 == 0:
+            self._update_scale(p)
+
+    def _update_scale(self, p: OdomPiece) -> None:
+        """Residual odometry scale from the GNSS track (weighted 2-D similarity fit over a window)."""
+        c = self.config
+        t_end = p.scale_pairs[-1].t_ns
+        pairs = [q for q in p.scale_pairs if seconds(t_end - q.t_ns) <= c.scale_window_s]
+        p.scale_pairs = pairs
+        if len(pairs) < 20:
+            return
+        a = np.array([q.p_odom_antenna_m[:2] for q in pairs])
+        b = np.array([q.p_enu_m[:2] for q in pairs])
+        w = 1.0 / np.maximum(np.array([q.sigma_rms_m for q in pairs]), 0.1) ** 2
+        wn = w / w.sum()
+        A = a - wn @ a
+        B = b - wn @ b
+        var_a = float(np.sum(wn * np.sum(A * A, axis=1)))
+        if math.sqrt(var_a) < c.scale_min_distance_m / 3.0:
+            return
+        num = float(np.sum(wn * (B[:, 1] * A[:, 0] - B[:, 0] * A[:, 1])))
+        den = float(np.sum(wn * (B[:, 0] * A[:, 0] + B[:, 1] * A[:, 1])))
+        s_abs = math.hypot(num, den) / var_a  # raw odometry -> ENU scale over the window
+        s_abs = min(max(s_abs, 0.8), 1.25)
+        p.scale += 0.5 * (s_abs - p.scale)  # low-pass: fits on overlapping windows
+
+
+def between_cov(a: Keyframe, b: Keyframe, config: GlobalFusionConfig, scale_in_graph: bool) -> np.ndarray:
+    """Relative-pose covariance (Pose3 tangent order) of keyframes a -> b.
+
+    From the source's covariance when it has one (``odom_covariance``), plus the per-metre
+    terms ``odom_sigma_*_per_m`` for what sources do not report (scale error); otherwise the
+    configured floors plus the per-metre terms. While the odometry scale is a state of the
+    graph (``calibration.estimate_odom_scale``) the translation per-metre term is left out of
+    the source's covariance: it stood for that scale error, and counted twice it lets the track
+    bend to the fixes.
+    """
+    rel = relative_T(a.T_odom_body, b.T_odom_body)
+    c = config
+    dist = float(np.linalg.norm(rel[:3, 3]))
+    st_m = c.odom_sigma_translation_per_m * dist
+    sr_m = c.odom_sigma_rotation_rad_per_m * dist
+    ft, fr = c.odom_min_sigma_translation_m, c.odom_min_sigma_rotation_rad
+    st_src = 0.0 if scale_in_graph else st_m  # on a source covariance
+    extra = np.diag([sr_m * sr_m + fr * fr] * 3 + [st_src * st_src + ft * ft] * 3)
+    mode = c.odom_covariance
+    if mode in ("auto", "absolute") and a.cov_ros is not None and b.cov_ros is not None:
+        # a growing (dead-reckoning) covariance: the increment's covariance is the difference,
+        # expressed in the odometry frame; the factor's tangent is in body a
+        d = ros_to_tangent_cov(np.asarray(b.cov_ros) - np.asarray(a.cov_ros))
+        Ra = a.T_odom_body[:3, :3]
+        G = np.zeros((6, 6))
+        G[:3, :3] = Ra.T
+        G[3:, 3:] = Ra.T
+        d = G @ d @ G.T
+        d = 0.5 * (d + d.T)
+        if is_pd(d):
+            return d + extra
+    if mode in ("auto", "per-step") and b.cov_sum_ros is not None:
+        # per-sample covariances of each pose relative to the previous one: they add up
+        d = ros_to_tangent_cov(b.cov_sum_ros)
+        d = 0.5 * (d + d.T)
+        if is_pd(d):
+            return d + extra
+    st = math.hypot(c.odom_sigma_translation_m, st_m)
+    sr = math.hypot(c.odom_sigma_rotation_rad, sr_m)
+    return np.diag([sr * sr] * 3 + [st * st] * 3)

@@ -1,0 +1,231 @@
+"""``GraphWriter``: the one door to the pose graph, its calibration states included.
+
+Everything that goes into the fixed-lag graph passes here: keyframe nodes and their anchoring
+priors, odometry factors (with the piece's scale error when the scale is a state), GNSS factors
+(queued by ``attach`` and added at the next ``solve``; with the online time offset and lever
+arm when those are states), and the solve itself, after which the current piece's alignment
+``T_enu_odom`` and the newest keyframe's marginal covariance are read back. The calibration
+variables (``OnlineCalibration``) belong to the writer and are reached through it only.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.geometry import antenna_jacobian, inv_T, relative_T, yaw_of
+from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
+from gvio.estimator.global_fusion.calibration import OnlineCalibration
+from gvio.estimator.global_fusion.graph import PoseGraph
+from gvio.estimator.global_fusion.odometry import OdometryTrack, OdomPiece, between_cov
+from gvio.estimator.global_fusion.records import CalibratedTie, FixTie, PendingGnss
+from gvio.estimator.global_fusion.strategy import FusionStrategy
+from gvio.estimator.types import seconds
+
+
+class GraphWriter:
+    """The pose graph, the calibration states, the queue of GNSS factors and the readout."""
+
+    def __init__(
+        self,
+        config: GlobalFusionConfig,
+        strategy: FusionStrategy,
+        lever_m: np.ndarray,
+        odom: OdometryTrack,
+        skipped: Counter[str],
+    ) -> None:
+        self.config = config
+        self.lever_configured_m = lever_m
+        self._odom = odom
+        self._skipped = skipped
+        self.graph = PoseGraph(
+            config.smoother_lag_s,
+            config.relinearize_threshold,
+            keep_all=strategy.batch,
+            relinearize_skip=config.relinearize_skip,
+            factorization=config.factorization,
+        )
+        cc = config.calibration
+        # online GNSS time offset / lever arm / odometry scale: in the adaptive and batch
+        # estimators only; the 'always' baseline stays VINS-Fusion-like
+        self._calib = (
+            OnlineCalibration(cc, lever_m, self.graph)
+            if (cc.estimate_time_offset or cc.estimate_lever_arm or cc.estimate_odom_scale)
+            and strategy.calibrates_online
+            else None
+        )
+        self.scale_in_graph = self._calib is not None and self._calib.est_scale
+        self._pending: list[PendingGnss] = []
+        self.last_cov: np.ndarray | None = None  # newest keyframe's marginal covariance (Pose3 tangent)
+        self._kf_since_cov = 0
+        self._batch_cache: dict[int, np.ndarray] | None = None
+
+    # ------------------------------------------------------------------ calibration states
+    @property
+    def calibrated(self) -> bool:
+        """Whether the GNSS time offset / lever arm / odometry scale are states of the graph."""
+        return self._calib is not None
+
+    @property
+    def lever_arm_sigma_m(self) -> np.ndarray | None:
+        """Std of the lever-arm estimate (body frame, m); None when the lever arm is not a state."""
+        return self._calib.lever_arm_sigma_m if self._calib is not None and self._calib.est_lever else None
+
+    @property
+    def time_offset_sigma_s(self) -> float | None:
+        """Std of the time-offset estimate (s); None when the offset is not a state."""
+        return self._calib.time_offset_sigma_s if self._calib is not None and self._calib.est_offset else None
+
+    def time_offset_s(self) -> float:
+        """Current time-offset estimate (0 when not estimated)."""
+        return self._calib.time_offset_s if self._calib is not None and self._calib.est_offset else 0.0
+
+    def lever_now(self) -> np.ndarray:
+        """Current lever-arm estimate (the configured one when not estimated)."""
+        return self._calib.lever_arm_m if self._calib is not None else self.lever_configured_m
+
+    def true_time_ns(self, t_ns: int) -> int:
+        """A fix's true time: its stamp minus the current time-offset estimate."""
+        return t_ns - int(round(self.time_offset_s() * 1e9)) if self._calib is not None else t_ns
+
+    @property
+    def calibration_estimate(self) -> GnssCalibrationEstimate | None:
+        return self._calib.latest if self._calib is not None else None
+
+    @property
+    def calibration_history(self) -> list[GnssCalibrationEstimate]:
+        return list(self._calib.history) if self._calib is not None else []
+
+    # ------------------------------------------------------------------ nodes and odometry
+    def add_node(self, index: int, t_ns: int, T_enu_body: np.ndarray) -> None:
+        self.graph.add_node(index, seconds(t_ns), T_enu_body)
+
+    def add_prior(self, index: int, T_enu_body: np.ndarray, cov_tangent: np.ndarray) -> None:
+        self.graph.add_prior(index, T_enu_body, cov_tangent)
+
+    def add_between(self, i: int, j: int) -> None:
+        """The odometry factor between keyframes ``i`` and ``j`` (same piece)."""
+        a, b = self._odom.kfs[i], self._odom.kfs[j]
+        T_i_j, cov = relative_T(a.T_odom_body, b.T_odom_body), between_cov(a, b, self.config, self.scale_in_graph)
+        if self.scale_in_graph:  # with the piece's odometry scale error (calibration.estimate_odom_scale)
+            self._calib.add_between(i, j, a.piece, seconds(b.t_ns), T_i_j, cov)
+        else:
+            self.graph.add_between(i, j, T_i_j, cov)
+
+    # ------------------------------------------------------------------ GNSS factors
+    def fix_tie(self, t_ns: int) -> FixTie | None:
+        """Where a fix stamped ``t_ns`` meets the current piece: the nearest keyframe at or before
+        its true time (stamp - t_d)."""
+        p = self._odom.piece
+        if p is None or not p.kfs:
+            return None
+        t0 = self.time_offset_s()
+        t_true = self.true_time_ns(t_ns)  # propagated with the current t_d
+        T_fix = self._odom.local_pose_at(p, t_true)
+        if T_fix is None:
+            return None
+        kfs = self._odom.kfs
+        tail = p.kfs[-256:]
+        j = len(tail) - 1
+        while j > 0 and kfs[tail[j]].t_ns > t_true:
+            j -= 1
+        k = tail[j]
+        return FixTie(k, relative_T(kfs[k].T_odom_body, T_fix), T_fix, t_true, t0)
+
+    def attach(self, t_ns: int, p_enu: np.ndarray, cov: np.ndarray, note_motion: bool = True) -> bool:
+        """Queue a GNSS factor on the nearest earlier keyframe with the lever arm moved to it."""
+        tie = self.fix_tie(t_ns)
+        if tie is None:
+            return False
+        T_rel = tie.T_kf_fix
+        if self._calib is None:
+            lever_k = T_rel[:3, :3] @ self.lever_configured_m + T_rel[:3, 3]
+            self._pending.append(PendingGnss(tie.keyframe, p_enu, lever_k, cov))
+            return True
+        v_b, w_b = self._odom.body_rates(self._odom.piece, tie.t_true_ns, tie.T_odom_fix)
+        lever_k = T_rel[:3, :3] @ self.lever_now() + T_rel[:3, 3]
+        self._pending.append(
+            PendingGnss(tie.keyframe, p_enu, lever_k, cov, CalibratedTie(T_rel, v_b, w_b, tie.t_offset_s))
+        )
+        if note_motion:
+            self._calib.note_motion(seconds(t_ns), float(np.linalg.norm(v_b)), yaw_of(tie.T_odom_fix[:3, :3]))
+        return True
+
+    @property
+    def has_pending(self) -> bool:
+        return bool(self._pending)
+
+    def drop_pending(self) -> None:
+        """Forget the queued GNSS factors (a new piece starts)."""
+        self._pending.clear()
+
+    # ------------------------------------------------------------------ solving and readout
+    def solve(self, t_ns: int) -> None:
+        """Add the queued GNSS factors, update the smoother, and read back the current piece's
+        alignment and (every ``covariance_every_n_keyframes``) its newest keyframe's covariance."""
+        kfs = self._odom.kfs
+        if self._calib is not None:
+            self._calib.ensure_keys(seconds(t_ns))
+        for g in self._pending:
+            if not self.graph.in_window(g.keyframe):
+                self._skipped["gnss: keyframe already marginalised"] += 1
+            elif g.calibrated is not None:
+                c = g.calibrated
+                self._calib.add_gnss(
+                    g.keyframe,
+                    kfs[g.keyframe].t_ns * 1e-9,
+                    g.p_enu_m,
+                    g.cov_enu_m2,
+                    self.config.huber_k,
+                    c.T_kf_fix,
+                    c.v_body_mps,
+                    c.omega_body_radps,
+                    c.t_offset_s,
+                )
+            else:
+                self.graph.add_gnss(g.keyframe, g.p_enu_m, g.lever_kf_m, g.cov_enu_m2, self.config.huber_k)
+        self._pending.clear()
+        self.graph.update(seconds(t_ns))
+        if self._calib is not None:
+            self._calib.after_update(t_ns)
+        self._batch_cache = None
+        p = self._odom.piece
+        newest = p.kfs[-1]
+        T = self.graph.refresh(newest)
+        p.T_enu_odom = T @ inv_T(kfs[newest].T_odom_body)
+        self._kf_since_cov += 1
+        if self.last_cov is None or self._kf_since_cov >= self.config.covariance_every_n_keyframes:
+            cov = self.graph.marginal_covariance(newest)
+            if cov is not None:
+                self.last_cov = cov
+            self._kf_since_cov = 0
+
+    def solve_if_pending(self, p: OdomPiece | None, t_ns: int) -> None:
+        """Solve when GNSS factors wait and the current piece is in the graph (end of a log)."""
+        if self._pending and p is not None and p.in_graph:
+            self.solve(t_ns)
+
+    def antenna_cov(self, R_enu_body: np.ndarray, lever_body_m: np.ndarray) -> np.ndarray | None:
+        """The newest keyframe's marginal covariance moved to the antenna (ENU, m^2); None before the first."""
+        if self.last_cov is None:
+            return None
+        J = antenna_jacobian(R_enu_body, lever_body_m)
+        return J @ self.last_cov @ J.T
+
+    def estimate_in_window(self, k: int) -> np.ndarray | None:
+        """The current estimate of keyframe ``k`` while it can still take factors (else None)."""
+        if not self.graph.in_window(k) or k not in self.graph.estimates:
+            return None
+        return self.graph.estimates[k]
+
+    def final_estimates(self, batch: bool) -> dict[int, np.ndarray]:
+        """Every keyframe's latest estimate (window read afresh); with ``batch`` the offline solve."""
+        self.graph.refresh_window()
+        est = self.graph.estimates
+        if batch:
+            if self._batch_cache is None:
+                self._batch_cache = self.graph.batch_estimate()
+            est = {**est, **self._batch_cache}
+        return est
