@@ -79,18 +79,25 @@ def write_lla_csv(
     Path(path).write_text("\n".join(lla_lines(poses, covs, origin_lla)) + "\n")
 
 
-GNSS_HEADER = "t,e_m,n_m,u_m,sigma_rms_m,chi2_stat,chi2_threshold,accepted,reason"
+GNSS_HEADER = "t,e_m,n_m,u_m,sigma_rms_m,chi2_stat,chi2_threshold,accepted,reason,revises_t"
 
 
 def write_gnss_csv(path: str | Path, decisions: Iterable[GnssDecision]) -> None:
-    """Every fix with its ENU position, sigma_RMS, chi-square statistic, decision and reason."""
+    """The decision history: a row per fix (ENU position, sigma_RMS, chi-square statistic,
+    decision, reason) and a row per later revision of one, in the order they were made.
+
+    A revision's row has ``t`` = when it was made and ``revises_t`` = the stamp of the fix it
+    revises (empty on a fix's own row). The ``accepted`` column sums to the fixes finally fused.
+    """
     rows = [GNSS_HEADER]
     for d in decisions:
         e, n, u = (f"{v:.4f}" if np.isfinite(v) else "" for v in d.p_enu_m)
         f = lambda v: f"{v:.4f}" if np.isfinite(v) else ""  # noqa: E731
         reason = d.reason.replace('"', "'")
+        revises = _t(d.revises_t_ns) if d.revises_t_ns is not None else ""
         rows.append(
-            f'{_t(d.t_ns)},{e},{n},{u},{f(d.sigma_rms_m)},{f(d.chi2_stat)},{f(d.chi2_threshold)},{int(d.accepted)},"{reason}"'
+            f"{_t(d.t_ns)},{e},{n},{u},{f(d.sigma_rms_m)},{f(d.chi2_stat)},{f(d.chi2_threshold)},{int(d.accepted)},"
+            f'"{reason}",{revises}'
         )
     Path(path).write_text("\n".join(rows) + "\n")
 

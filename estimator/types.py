@@ -205,7 +205,18 @@ class GlobalPose:
 
 @dataclass(frozen=True, slots=True)
 class GnssDecision:
-    """What the gating did with one fix."""
+    """What the global estimator did with one fix; final once returned.
+
+    ``accepted``: the fix is fused (or, for the first alignment, used by its fit). A fix kept
+    for the first alignment is not accepted yet ("provisional: kept for the initial alignment").
+
+    A later change of mind is a new decision, a *revision*, with ``revises_t_ns`` = the stamp of
+    the fix it revises: ``t_ns`` is then the log time at which it was made, position and sigma
+    are the fix's, ``accepted`` says whether the fix is fused from then on, and the chi-square
+    fields hold the test that made the revision (NaN when none). Revisions: the first alignment's
+    verdict on each fix it was fitted to ("accepted by the initial alignment", "outlier of the
+    initial alignment") and a chi-square refusal fused in hindsight ("accepted in hindsight ...").
+    """
 
     t_ns: int
     p_enu_m: np.ndarray
@@ -214,6 +225,11 @@ class GnssDecision:
     chi2_threshold: float
     accepted: bool
     reason: str
+    revises_t_ns: int | None = None  # set on a revision: the stamp of the fix it revises
+
+    @property
+    def is_revision(self) -> bool:
+        return self.revises_t_ns is not None
 
 
 @dataclass(frozen=True, slots=True)

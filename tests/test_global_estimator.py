@@ -7,6 +7,7 @@ import pytest
 from test_global_synth import (
     Drive,
     make_drive,
+    per_fix,
     position_errors,
     replace_fix,
     shift_fix,
@@ -48,8 +49,9 @@ def test_fusion_beats_gnss_and_odometry(drive, adaptive):
     assert adaptive.mode_changes[0].mode == FusionMode.FUSED
     assert "aligned to ENU" in adaptive.mode_changes[0].reason
     # clean fixes: the 95 % chi-square test rejects about 5 % of them, no more
-    rejected = sum(not d.accepted for d in adaptive.decisions)
-    assert rejected / len(adaptive.decisions) < 0.08
+    final = per_fix(adaptive.decisions)
+    rejected = sum(not d.accepted for d in final)
+    assert rejected / len(final) < 0.08
 
 
 def test_batch_matches_fixed_lag_smoother(drive, adaptive):
@@ -92,10 +94,11 @@ def test_30m_outlier_with_optimistic_covariance_is_rejected(drive):
     for i in bad:
         fixes[i] = shift_fix(fixes[i], [30.0, 0.0, 0.0])  # still reports 1 m sigma
     r = refuse(GlobalFusionConfig(), drive.odometry, fixes, drive.calibration)
+    final = per_fix(r.decisions)
     for i in bad:
-        assert not r.decisions[i].accepted and r.decisions[i].reason.startswith("chi2")
+        assert not final[i].accepted and final[i].reason.startswith("chi2")
     always = refuse(GlobalFusionConfig(fusion="always"), drive.odometry, fixes, drive.calibration)
-    assert all(always.decisions[i].accepted for i in bad)
+    assert all(per_fix(always.decisions)[i].accepted for i in bad)
     tru = truth_in_estimator_enu(drive, r.enu_origin_lla)
     t0, t1 = fixes[450].t_ns, fixes[459].t_ns + 3 * 10**9
     e_ad = position_errors([p for p in r.poses if t0 <= p.t_ns <= t1], tru)
@@ -114,11 +117,17 @@ def test_clean_fixes_refused_after_a_burst_are_fused_in_hindsight(drive):
     after = range(470, 470 + GlobalFusionConfig().gating.chi2_window - 1)
     off = refuse(GlobalFusionConfig(gating={"hindsight_regate": False}), drive.odometry, fixes, drive.calibration)
     on = refuse(GlobalFusionConfig(), drive.odometry, fixes, drive.calibration)
-    assert all(not off.decisions[i].accepted for i in after)
-    assert all(on.decisions[i].accepted and on.decisions[i].reason.startswith("accepted in hindsight") for i in after)
-    assert all(not on.decisions[i].accepted for i in burst)
-    refused = [i for i, d in enumerate(off.decisions) if not d.accepted]
-    regated = [i for i, d in enumerate(on.decisions) if d.reason.startswith("accepted in hindsight")]
+    off_final, on_final = per_fix(off.decisions), per_fix(on.decisions)
+    assert all(not off_final[i].accepted for i in after)
+    assert all(on_final[i].accepted and on_final[i].reason.startswith("accepted in hindsight") for i in after)
+    assert all(not on_final[i].accepted for i in burst)
+    refused = [i for i, d in enumerate(off_final) if not d.accepted]
+    regated = [i for i, d in enumerate(on_final) if d.reason.startswith("accepted in hindsight")]
+    # each is a revision made after the refusal, which stays in the history as it was returned
+    on_refusals = {d.t_ns: d for d in on.decisions if d.revises_t_ns is None}
+    for i in regated:
+        assert on_final[i].revises_t_ns == fixes[i].t_ns and on_final[i].t_ns > fixes[i].t_ns
+        assert on_refusals[fixes[i].t_ns].reason.startswith("chi2") and not on_refusals[fixes[i].t_ns].accepted
     assert set(regated) <= set(refused) and not set(regated) & set(burst)
     tru = truth_in_estimator_enu(drive, on.enu_origin_lla)
     assert rmse(position_errors(on.smoothed, tru)) <= rmse(position_errors(off.smoothed, tru)) + 1e-3
@@ -277,7 +286,7 @@ def test_bad_input_is_skipped_with_counted_reasons(drive):
     assert s["odometry: non-finite or malformed pose"] == 1
     reasons = [d.reason for d in ge.decisions]
     assert "invalid status -1" in reasons
-    assert len(ge.decisions) == 202
+    assert len(ge.latest_decisions()) == 202
     assert ge.mode == FusionMode.FUSED  # and it kept working
 
 
@@ -293,8 +302,47 @@ def test_live_threshold_change_applies_from_now(drive):
             cfg.gating.sigma_rms_threshold_m = 0.5  # every fix (sigma_rms 1.22 m) now fails Eq. 21
             ge.set_config(cfg)
         ge.feed_odometry(m) if kind == 0 else ge.feed_gnss(m)
-    before = [d for d in ge.decisions if 20e9 < d.t_ns < 50e9]
-    after = [d for d in ge.decisions if d.t_ns > 50e9]
+    before = [d for d in ge.latest_decisions() if 20e9 < d.t_ns < 50e9]
+    after = [d for d in ge.latest_decisions() if d.t_ns > 50e9]
     assert sum(d.accepted for d in before) > 0.85 * len(before)
     assert not any(d.accepted for d in after) and after[0].reason.startswith("sigma_rms")
     assert ge.mode == FusionMode.VIO_ONLY
+
+
+def test_decisions_are_final_and_revisions_are_new_events(drive):
+    """A returned decision is never changed: the first alignment's verdict on the fixes it was
+    fitted to, and a fix accepted in hindsight, are new decisions naming the fix they revise,
+    drained at the step that made them; the history's accepted count is what was finally fused."""
+    fixes = list(drive.fixes[:400])
+    fixes[3] = shift_fix(fixes[3], [40.0, 0.0, 0.0])  # an outlier while initialising
+    ge = GlobalEstimator(GlobalFusionConfig(), drive.calibration)
+    ev = sorted([(o.t_ns, 0, o) for o in drive.odometry[:1600]] + [(f.t_ns, 1, f) for f in fixes], key=lambda e: e[:2])
+    returned, drained = {}, []
+    for _, kind, m in ev:
+        if kind == 0:
+            ge.feed_odometry(m)
+        else:
+            d = ge.feed_gnss(m)
+            returned[m.t_ns] = (d, d.accepted, d.reason)
+        for r in ge.drain_gnss_revisions():
+            assert r.t_ns == m.t_ns  # made at this step
+            drained.append(r)
+    assert ge.drain_gnss_revisions() == []
+    revisions = [d for d in ge.decisions if d.is_revision]
+    assert revisions == drained and revisions
+    firsts = [d for d in ge.decisions if not d.is_revision]
+    assert [d.t_ns for d in firsts] == [f.t_ns for f in fixes]
+    for d in firsts:  # the history holds each decision as it was returned, unchanged
+        got, accepted, reason = returned[d.t_ns]
+        assert got is d and d.accepted == accepted and d.reason == reason
+    by_fix = {d.t_ns: d for d in firsts}
+    fitted = [r for r in revisions if "initial alignment" in r.reason]
+    assert fitted and len({r.revises_t_ns for r in fitted}) == len(fitted)
+    for r in fitted:
+        assert by_fix[r.revises_t_ns].reason.startswith("provisional") and not by_fix[r.revises_t_ns].accepted
+    outlier = [r for r in fitted if r.revises_t_ns == fixes[3].t_ns]
+    assert len(outlier) == 1 and not outlier[0].accepted and outlier[0].reason == "outlier of the initial alignment"
+    assert sum(r.accepted for r in fitted) >= 0.9 * len(fitted)
+    latest = ge.latest_decisions()
+    assert len(latest) == len(fixes) and latest == per_fix(ge.decisions)
+    assert sum(d.accepted for d in ge.decisions) == sum(d.accepted for d in latest)

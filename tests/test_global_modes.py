@@ -109,4 +109,4 @@ def test_estimator_modes_are_legal_under_random_faults(faults):
             assert np.all(np.isfinite(out.T_enu_body))
             assert out.orientation_degraded == (out.mode == FusionMode.GNSS_ONLY)
     check_history(ge.mode_history)
-    assert len(ge.decisions) == len(fixes)
+    assert len(ge.latest_decisions()) == len(fixes)

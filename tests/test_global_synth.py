@@ -152,6 +152,19 @@ def shift_fix(fix: GnssFix, d_enu) -> GnssFix:
 
 
 # ------------------------------------------------------------------ tests of the generator
+def per_fix(decisions) -> list:
+    """One decision per fix from a decision history: a revision (``revises_t_ns``) replaces the
+    decision of the fix it names."""
+    out, at = [], {}
+    for d in decisions:
+        if d.revises_t_ns is None:
+            at[d.t_ns] = len(out)
+            out.append(d)
+        else:
+            out[at[d.revises_t_ns]] = d
+    return out
+
+
 def test_drive_is_a_closed_loop_with_drifting_odometry():
     d = make_drive(duration_s=72.0, seed=1)
     p_end = d.truth[-1].T_enu_body[:3, 3]

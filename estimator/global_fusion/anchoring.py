@@ -4,7 +4,8 @@
   (``alignment.fit_alignment``; roll and pitch from the static accelerometer mean when the IMU
   is fed) once ``align_min_fixes`` fixes span ``align_min_distance_m``. Its keyframes of the
   last ``0.9 smoother_lag_s`` enter the graph under a prior from the fit; older ones keep the
-  fit's pose (``Keyframe.fixed_T_enu``). The fit's outliers are revised in the decision history.
+  fit's pose (``Keyframe.fixed_T_enu``). Each fix of the fit gets a revision in the decision
+  history: accepted by the alignment (and fused) or its outlier.
 * A later piece is anchored by a loose prior from continuity: the last fused pose, moved on
   with its velocity over the gap, sigmas growing with the gap; the keyframes of the piece so
   far and the fixes accepted since its start are added at once, so the GNSS factors pull the
@@ -91,9 +92,12 @@ class EnuAnchoring:
         self._imu_n += 1
 
     # ------------------------------------------------------------------ fixes for the fits
-    def piece_started(self) -> None:
-        """A new piece: before the first alignment its fixes start afresh."""
+    def piece_started(self, t_ns: int) -> None:
+        """A new piece at ``t_ns``: before the first alignment its fixes start afresh (those kept
+        so far get a revision: not used)."""
         if not self.aligned:
+            for q in self._init_pairs:
+                self._decisions.dropped_before_alignment(q.decision, t_ns)
             self._init_pairs.clear()
 
     def add_initial_pair(self, fix: CheckedFix, decision: int) -> bool:
@@ -105,6 +109,10 @@ class EnuAnchoring:
         p_odom_ant = T_local[:3, :3] @ self._writer.lever_configured_m + T_local[:3, 3]
         self._init_pairs.append(AlignPair(p_odom_ant, fix.p_enu_m, fix.sigma_rms_m, fix.cov_enu_m2, fix.t_ns, decision))
         return True
+
+    def holds_for_alignment(self, t_ns: int) -> bool:
+        """Whether the fix stamped ``t_ns`` was just kept for the first alignment."""
+        return not self.aligned and bool(self._init_pairs) and self._init_pairs[-1].t_ns == t_ns
 
     def add_realign_pair(self, piece: OdomPiece, fix: CheckedFix) -> None:
         """Keep an accepted fix for the fit of a piece awaiting its own alignment."""
@@ -167,8 +175,8 @@ class EnuAnchoring:
             prev = k
         p.kfs = [k for k in p.kfs if kfs[k].fixed_T_enu is None]
         for q, ok in zip(pairs, fit.inliers):
+            self._decisions.judged_by_alignment(q.decision, t_ns, bool(ok))
             if not ok:
-                self._decisions.outlier_of_alignment(q.decision)
                 continue
             if self._strategy.fuses_gnss_once_aligned:
                 w.attach(q.t_ns, q.p_enu_m, q.cov_enu_m2)

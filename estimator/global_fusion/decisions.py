@@ -1,33 +1,68 @@
-"""The decision history: every fix's ``GnssDecision``, in the order the fixes came."""
+"""The decision history: every fix's ``GnssDecision``, and every later revision of one.
+
+A decision is final once returned. When the estimator changes its mind about a fix later (the
+first alignment judges the fixes it was fitted to; a refused fix passes the chi-square test in
+hindsight), it appends a *revision*: a new ``GnssDecision`` with ``revises_t_ns`` naming the fix
+and its own reason. The history holds both, in the order they were made, so summing
+``accepted`` over it counts the fixes finally fused (a fix kept for the first alignment is not
+accepted until the alignment's revision says so).
+"""
 
 from __future__ import annotations
 
-import dataclasses
-
 from gvio.estimator.types import GnssDecision
+
+_NAN = float("nan")
+
+PROVISIONAL = "provisional: kept for the initial alignment"
 
 
 class DecisionLog:
-    """Every decision so far; later revisions of a decision (the first alignment's outliers,
-    fixes accepted in hindsight) go through ``outlier_of_alignment`` / ``accepted_in_hindsight``."""
+    """Decisions and revisions in order; the latest word on each fix; revisions not yet drained."""
 
     def __init__(self) -> None:
-        self.decisions: list[GnssDecision] = []
+        self.history: list[GnssDecision] = []
+        self._latest: list[GnssDecision] = []  # per fix, in fix order
+        self._fix_t: list[int] = []  # stamp of each fix
+        self._undrained: list[GnssDecision] = []
 
     def __len__(self) -> int:
-        return len(self.decisions)
+        """Number of fixes decided (the index the next fix will have)."""
+        return len(self._latest)
 
     def append(self, d: GnssDecision) -> None:
-        self.decisions.append(d)
+        """A fix's own decision."""
+        self.history.append(d)
+        self._latest.append(d)
+        self._fix_t.append(d.t_ns)
 
-    def outlier_of_alignment(self, index: int) -> None:
-        """The fix at ``index``, provisionally accepted, is an outlier of the first alignment."""
-        d = self.decisions[index]
-        self.decisions[index] = GnssDecision(
-            d.t_ns, d.p_enu_m, d.sigma_rms_m, d.chi2_stat, d.chi2_threshold, False, "outlier of the initial alignment"
-        )
+    def latest(self) -> list[GnssDecision]:
+        """One per fix, in fix order: its revision when it had one, else its decision."""
+        return list(self._latest)
 
-    def accepted_in_hindsight(self, index: int) -> None:
-        """The fix at ``index``, refused by the chi-square test, passed it in hindsight and was fused."""
-        d = self.decisions[index]
-        self.decisions[index] = dataclasses.replace(d, accepted=True, reason=f"accepted in hindsight ({d.reason})")
+    def drain_revisions(self) -> list[GnssDecision]:
+        """Revisions made since the last call."""
+        out, self._undrained = self._undrained, []
+        return out
+
+    def judged_by_alignment(self, index: int, t_ns: int, inlier: bool) -> None:
+        """The first alignment's verdict on fix ``index`` (kept provisionally for it), at ``t_ns``."""
+        reason = "accepted by the initial alignment" if inlier else "outlier of the initial alignment"
+        self._revise(index, t_ns, inlier, reason, _NAN, _NAN)
+
+    def dropped_before_alignment(self, index: int, t_ns: int) -> None:
+        """Fix ``index``, kept for the first alignment, is dropped: the odometry restarted before it."""
+        self._revise(index, t_ns, False, "not used: the odometry restarted before the initial alignment", _NAN, _NAN)
+
+    def accepted_in_hindsight(self, index: int, t_ns: int, chi2_stat: float, chi2_threshold: float) -> None:
+        """Fix ``index``, refused by the chi-square test, passed it in hindsight at ``t_ns`` and is fused."""
+        was = self._latest[index].reason
+        reason = f"accepted in hindsight: chi2 {chi2_stat:.1f} <= {chi2_threshold:.1f} (was {was})"
+        self._revise(index, t_ns, True, reason, chi2_stat, chi2_threshold)
+
+    def _revise(self, index: int, t_ns: int, accepted: bool, reason: str, stat: float, thr: float) -> None:
+        d = self._latest[index]
+        r = GnssDecision(t_ns, d.p_enu_m, d.sigma_rms_m, stat, thr, accepted, reason, revises_t_ns=self._fix_t[index])
+        self.history.append(r)
+        self._latest[index] = r
+        self._undrained.append(r)

@@ -30,7 +30,7 @@ import numpy as np
 from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.global_fusion.anchoring import EnuAnchoring
 from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
-from gvio.estimator.global_fusion.decisions import DecisionLog
+from gvio.estimator.global_fusion.decisions import PROVISIONAL, DecisionLog
 from gvio.estimator.global_fusion.failure import OdomEvent
 from gvio.estimator.global_fusion.intake import GnssIntake, refusal
 from gvio.estimator.global_fusion.modes import ModeLogic
@@ -58,10 +58,11 @@ log = logging.getLogger(__name__)
 class GlobalEstimator:
     """Global (ENU) pose estimator over a local odometry source and GNSS fixes.
 
-    Public state: ``mode``, ``enu_origin_lla``, ``decisions`` (every fix, in order; decisions
-    made while INITIALIZING are provisional and revised by the first alignment), ``mode_history``,
-    ``skipped`` (counted bad inputs by reason), ``collapses`` (odometry failures detected),
-    ``update_times_s`` (wall time of every graph update).
+    Public state: ``mode``, ``enu_origin_lla``, ``decisions`` (the decision history: every fix's
+    decision, final once returned, and every later revision of one, in order;
+    ``drain_gnss_revisions`` gives the revisions per step), ``mode_history``, ``skipped``
+    (counted bad inputs by reason), ``collapses`` (odometry failures detected), ``update_times_s``
+    (wall time of every graph update).
     """
 
     def __init__(self, config: GlobalFusionConfig, calibration: Calibration) -> None:
@@ -105,8 +106,18 @@ class GlobalEstimator:
 
     @property
     def decisions(self) -> list[GnssDecision]:
-        """Every fix's decision, in the order the fixes came."""
-        return self._decisions.decisions
+        """The decision history: each fix's decision as returned by ``feed_gnss`` and each later
+        revision (``revises_t_ns`` set), in the order they were made. ``sum(d.accepted)`` over it
+        is the number of fixes finally fused."""
+        return self._decisions.history
+
+    def latest_decisions(self) -> list[GnssDecision]:
+        """One per fix, in fix order: its latest revision when it had one, else its decision."""
+        return self._decisions.latest()
+
+    def drain_gnss_revisions(self) -> list[GnssDecision]:
+        """Revisions of earlier decisions made since the last call (by any ``feed_*`` call)."""
+        return self._decisions.drain_revisions()
 
     @property
     def enu_origin_lla(self) -> tuple[float, float, float] | None:
@@ -203,9 +214,8 @@ class GlobalEstimator:
         """Gate one fix (every fix gets a decision with its reason) and fuse it when accepted."""
         d = self._decide(fix)
         self._decisions.append(d)
-        if not self._anchor.aligned and self._odom.piece is not None and d.accepted:
-            self._anchor.try_align(fix.t_ns)
-            d = self._decisions.decisions[-1]
+        if self._anchor.holds_for_alignment(fix.t_ns):
+            self._anchor.try_align(fix.t_ns)  # its verdict on this fix is a revision (drain_gnss_revisions)
         return d
 
     def coast(self, t_ns: int) -> GlobalPose | None:
@@ -235,7 +245,7 @@ class GlobalEstimator:
     def _start_piece(self, o: OdometrySample) -> None:
         self._odom.start_piece(o)
         self._writer.drop_pending()
-        self._anchor.piece_started()
+        self._anchor.piece_started(o.t_ns)
 
     def _advance_piece(self, o: OdometrySample) -> None:
         """Keyframe selection, graph growth and solving for the current (usable) piece."""
@@ -307,7 +317,7 @@ class GlobalEstimator:
                         refusal(t, "no odometry near the fix time (initialising)", fix.p_enu_m, fix.sigma_rms_m)
                     )
                 )
-            reason = "accepted (provisional: initialising)"
+            return self._held_for_alignment(fix, stat, thr)
         elif piece is not None and piece.awaiting_alignment:
             self._anchor.add_realign_pair(piece, fix)
         elif self._modes.phi.phi and piece is not None and piece.in_graph:
@@ -319,7 +329,7 @@ class GlobalEstimator:
                 )
             if self._refusals.fused():
                 for r in self._refusals.regate(piece):
-                    self._decisions.accepted_in_hindsight(r.decision)
+                    self._decisions.accepted_in_hindsight(r.fix.decision, t, r.chi2_stat, r.chi2_threshold)
             if self.config.estimate_odom_scale and self.strategy.corrects_scale and not self._writer.scale_in_graph:
                 self._odom.add_scale_fix(piece, fix, self._writer.true_time_ns(t), self._writer.lever_now())
         self._track.append(TrackedFix(t, fix.p_enu_m, fix.sigma_rms_m, fix.cov_enu_m2))
@@ -327,6 +337,13 @@ class GlobalEstimator:
             self._anchor.aligned = True
         self._modes.fix(t, True, reason, self._anchor.aligned)
         return GnssDecision(t, fix.p_enu_m, fix.sigma_rms_m, stat, thr, True, reason)
+
+    def _held_for_alignment(self, fix: CheckedFix, stat: float, thr: float) -> GnssDecision:
+        """A fix kept for the first alignment: GNSS counts as available (Psi); the fix is not
+        fused yet, and the alignment's verdict on it will be a revision."""
+        self._track.append(TrackedFix(fix.t_ns, fix.p_enu_m, fix.sigma_rms_m, fix.cov_enu_m2))
+        self._modes.fix(fix.t_ns, True, PROVISIONAL, self._anchor.aligned)
+        return GnssDecision(fix.t_ns, fix.p_enu_m, fix.sigma_rms_m, stat, thr, False, PROVISIONAL)
 
     def _refused(self, d: GnssDecision) -> GnssDecision:
         """Psi and the mode after a refusal."""

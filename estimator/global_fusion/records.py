@@ -125,3 +125,13 @@ class LastFused:
     t_ns: int
     T_enu_body: np.ndarray
     v_enu_mps: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class HindsightPass:
+    """A kept refusal that passed the chi-square tests in hindsight, with its own statistic and
+    the threshold it passed (3 dof)."""
+
+    fix: RefusedFix
+    chi2_stat: float
+    chi2_threshold: float

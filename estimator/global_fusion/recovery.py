@@ -28,7 +28,7 @@ import numpy as np
 from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.global_fusion.gating import chi2_threshold, mahalanobis_sq
 from gvio.estimator.global_fusion.odometry import OdomPiece
-from gvio.estimator.global_fusion.records import RefusedFix, RejectedFix
+from gvio.estimator.global_fusion.records import HindsightPass, RefusedFix, RejectedFix
 from gvio.estimator.global_fusion.writer import GraphWriter
 from gvio.estimator.types import seconds
 
@@ -80,9 +80,9 @@ class RefusedFixes:
         """The refusals of the last 3 s of the run (what re-anchoring moves onto)."""
         return [r for r in self.run if seconds(self.run[-1].t_ns - r.t_ns) <= 3.0]
 
-    def regate(self, piece: OdomPiece | None) -> list[RefusedFix]:
+    def regate(self, piece: OdomPiece | None) -> list[HindsightPass]:
         """Test the kept refusals again against the estimate as it is now (module docstring);
-        fuses those that pass and returns them."""
+        fuses those that pass and returns them with the statistic they passed with."""
         gate = self.config.gating
         w = self._writer
         L = w.lever_now()
@@ -103,7 +103,7 @@ class RefusedFixes:
                 )
             )
         keep: deque[RefusedFix] = deque()
-        accepted: list[RefusedFix] = []
+        accepted: list[HindsightPass] = []
         p = gate.chi2_window
         thr = [chi2_threshold(gate.chi2_confidence, 3 * n) for n in range(1, p + 1)]  # by run length
         for j, item in enumerate(items):
@@ -114,7 +114,7 @@ class RefusedFixes:
                 continue
             if not w.attach(item.t_ns, item.p_enu_m, item.cov_enu_m2, note_motion=False):
                 continue
-            accepted.append(item)
+            accepted.append(HindsightPass(item, stats[j], thr[0]))
             self.hindsight_accepted += 1
         self._hindsight = keep
         return accepted
