@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 
 from gvio.app.cli import main as cli
+from gvio.app.export import write_gnss_csv
+from gvio.estimator.types import GnssDecision
 
 FILES = [
     "global.tum",
@@ -137,3 +139,16 @@ def test_odometry_sources():
     assert odom.segment_id == 2 and odom.t_ns == 5 and not odom.failed
     out["failed"] = True
     assert _vio_result(SimpleNamespace(status="failed", **out))[0].failed
+
+
+def test_gnss_csv_writes_a_revision_as_its_own_row(tmp_path):
+    p = np.array([1.0, 2.0, 3.0])
+    nan = float("nan")
+    d = GnssDecision(5_000_000_000, p, 1.2, 2.5, 11.3, False, "chi2 14.1 > 11.3")
+    r = GnssDecision(6_500_000_000, p, 1.2, 3.1, 7.8, True, "accepted in hindsight", revises_t_ns=d.t_ns)
+    write_gnss_csv(tmp_path / "gnss.csv", [d, GnssDecision(5_100_000_000, p, 1.2, nan, nan, True, "accepted"), r])
+    rows = (tmp_path / "gnss.csv").read_text().splitlines()
+    assert rows[0].endswith(",accepted,reason,revises_t")
+    assert rows[1] == '5.000000000,1.0000,2.0000,3.0000,1.2000,2.5000,11.3000,0,"chi2 14.1 > 11.3",'
+    assert rows[2].endswith(',,1,"accepted",')
+    assert rows[3] == '6.500000000,1.0000,2.0000,3.0000,1.2000,3.1000,7.8000,1,"accepted in hindsight",5.000000000'
