@@ -96,7 +96,7 @@ def score(scenario: str, seed: int, data, overrides: list[str], modes=MODES) -> 
             "causal_max_m": a["max_m"],
             "smoothed_rmse_m": s["rmse_m"],
             "refusion_wall_s": r.wall_time_s,
-            "accepted_pct": 100.0 * np.mean([d.accepted for d in r.decisions]),
+            "accepted_pct": 100.0 * np.mean([d.accepted for d in r.fix_decisions]),
             "collapses": r.collapses,
             "refusion_cpu_s": cpu_s,
             "solver_failures": r.solver_failures,
@@ -112,8 +112,8 @@ def score(scenario: str, seed: int, data, overrides: list[str], modes=MODES) -> 
         ]
         mp_all = [(f["t_start_ns"], f["t_end_ns"]) for f in faults if f["kind"] == "gnss_multipath"]
         bad = mp_all + [(f["t_start_ns"], f["t_end_ns"]) for f in faults if f["kind"] in ("gnss_no_fix", "gnss_outage")]
-        corrupted = [d for d in r.decisions if in_any(d.t_ns, mp5)]
-        clean = [d for d in r.decisions if not in_any(d.t_ns, bad)]
+        corrupted = [d for d in r.fix_decisions if in_any(d.t_ns, mp5)]
+        clean = [d for d in r.fix_decisions if not in_any(d.t_ns, bad)]
         row[mode]["gating_recall_5m"] = float(np.mean([not d.accepted for d in corrupted])) if corrupted else None
         row[mode]["clean_rejected"] = float(np.mean([not d.accepted for d in clean])) if clean else None
         gd = dict(g)

@@ -53,6 +53,8 @@ class StepOutput:
     global_pose: GlobalPose | None = None
     gnss_decision: GnssDecision | None = None
     mode_changes: list[ModeChange] = field(default_factory=list)
+    #: later revisions of earlier fixes' decisions made in this step (``GnssDecision.revises_t_ns``)
+    gnss_revisions: list[GnssDecision] = field(default_factory=list)
     odom: OdometrySample | None = None
     vio_status: Any | None = None
     tracks: Any | None = None
@@ -186,6 +188,7 @@ class Pipeline:
         if out.odom is not None:
             out.global_pose = ge.feed_odometry(out.odom)
         out.mode_changes = ge.drain_mode_changes()
+        out.gnss_revisions = ge.drain_gnss_revisions()
         t3 = clock()
         out.global_ms = (t3 - t2) * 1e3 + ((t2 - t0) * 1e3 if isinstance(m, GnssFix) else 0.0)
         return out

@@ -51,7 +51,8 @@ class RunResult:
     local: list[OdometrySample]  # the odometry fed to the global estimator (the log's or the VIO's)
     ground_truth: list[tuple[int, np.ndarray]]  # (t_ns, T_enu_body) in the log's ENU frame
     smoothed: list[tuple[int, np.ndarray]]  # (t_ns, T_enu_body) after the whole input
-    decisions: list[GnssDecision]  # one per fix fed, final
+    decisions: list[GnssDecision]  # the history: each fix's decision as returned, then each later revision
+    fix_decisions: list[GnssDecision]  # one per fix fed: its latest revision, else its decision
     mode_changes: list[ModeChange]
     enu_origin_lla: tuple[float, float, float] | None  # of the estimator's ENU frame
     collapses: int
@@ -123,6 +124,7 @@ class Recorder:
             ground_truth=self.ground_truth,
             smoothed=ge.smoothed_trajectory(),
             decisions=list(ge.decisions),
+            fix_decisions=ge.latest_decisions(),
             mode_changes=list(ge.mode_history),
             enu_origin_lla=ge.enu_origin_lla,
             collapses=ge.collapses,

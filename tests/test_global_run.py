@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 
 from gvio.app.cli import main as cli
+from gvio.app.export import write_gnss_csv
+from gvio.estimator.types import GnssDecision
 
 FILES = [
     "global.tum",
@@ -185,9 +187,24 @@ def test_one_loop_incremental_batch_and_refusion_agree():
         assert tum_lines(other.causal) == tum_lines(batch.causal)
         assert tum_lines(other.smoothed) == tum_lines(batch.smoothed)
         assert [x.reason for x in other.decisions] == [x.reason for x in batch.decisions]
-    assert batch.fixes_fed == len(d.fixes) == len(batch.decisions) and len(batch.local) == len(d.odometry)
+    assert batch.fixes_fed == len(d.fixes) == sum(not x.is_revision for x in batch.decisions) and len(
+        batch.local
+    ) == len(d.odometry)
     assert len(batch.ground_truth) == len(truth) and not again.ground_truth
     assert batch.first_t_ns == stream[0].t_ns and batch.last_t_ns == stream[-1].t_ns
     assert len(batch.poses) > 0.9 * len(d.odometry)
     s = Streams.split(stream)
     assert (len(s.odometry), len(s.fixes), len(s.ground_truth)) == (len(d.odometry), len(d.fixes), len(truth))
+
+
+def test_gnss_csv_writes_a_revision_as_its_own_row(tmp_path):
+    p = np.array([1.0, 2.0, 3.0])
+    nan = float("nan")
+    d = GnssDecision(5_000_000_000, p, 1.2, 2.5, 11.3, False, "chi2 14.1 > 11.3")
+    r = GnssDecision(6_500_000_000, p, 1.2, 3.1, 7.8, True, "accepted in hindsight", revises_t_ns=d.t_ns)
+    write_gnss_csv(tmp_path / "gnss.csv", [d, GnssDecision(5_100_000_000, p, 1.2, nan, nan, True, "accepted"), r])
+    rows = (tmp_path / "gnss.csv").read_text().splitlines()
+    assert rows[0].endswith(",accepted,reason,revises_t")
+    assert rows[1] == '5.000000000,1.0000,2.0000,3.0000,1.2000,2.5000,11.3000,0,"chi2 14.1 > 11.3",'
+    assert rows[2].endswith(',,1,"accepted",')
+    assert rows[3] == '6.500000000,1.0000,2.0000,3.0000,1.2000,3.1000,7.8000,1,"accepted in hindsight",5.000000000'

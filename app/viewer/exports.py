@@ -23,7 +23,7 @@ TRAJECTORIES: dict[str, str] = {
     "global_smoothed": "global trajectory re-smoothed over everything so far (ENU)",
     "local": "local odometry/VIO trajectory in its own frame (geodetic formats: through each segment's alignment)",
     "ground_truth": "ground truth of the log (ENU)",
-    "gnss": "GNSS fixes as received (ENU), with the gate's decision",
+    "gnss": "GNSS fixes as received (ENU), with the gate's decision, and each later revision of one as its own row",
     "refused": "global trajectory of the last 're-fuse from start' (ENU)",
 }
 FORMATS = tuple(F.FORMATS)
@@ -102,6 +102,8 @@ def trajectory_arrays(session, name: str, geodetic: bool = False) -> TrajectoryA
             "chi2_stat": np.array([r.chi2_stat for r in recs]),
             "chi2_threshold": np.array([r.chi2_threshold for r in recs]),
             "reason": np.array([r.reason for r in recs], dtype=object),
+            # a row that revises an earlier fix's decision names that fix's stamp (-1: a decision)
+            "revises_t_ns": np.array([-1 if r.revises_t_ns is None else r.revises_t_ns for r in recs], dtype=np.int64),
         }
         return TrajectoryArrays(t, p, None, extra, points=True)
     if name == "global_smoothed":

@@ -356,19 +356,38 @@ class ViewerRecorder(Recorder):
         if d is not None and isinstance(m, GnssFix):
             res.fixes_received += 1
             res.fixes_accepted += int(bool(d.accepted))
-            res.gnss.append(
-                GnssRecord(
-                    m.t_ns,
-                    self.data.fix_enu(m),
-                    m.cov_enu_m2,
-                    bool(d.accepted),
-                    False,
-                    float(d.sigma_rms_m),
-                    float(d.chi2_stat),
-                    float(d.chi2_threshold),
-                    d.reason,
-                )
+            rec = GnssRecord(
+                m.t_ns,
+                self.data.fix_enu(m),
+                m.cov_enu_m2,
+                bool(d.accepted),
+                False,
+                float(d.sigma_rms_m),
+                float(d.chi2_stat),
+                float(d.chi2_threshold),
+                d.reason,
             )
+            res.gnss.append(rec)
+            res.gnss_latest[m.t_ns] = rec
+        for rv in step.gnss_revisions:  # a new event each, drawn over the fix it revises
+            prev = res.gnss_latest.get(rv.revises_t_ns) if rv.revises_t_ns is not None else None
+            if prev is None:
+                continue
+            res.fixes_accepted += int(bool(rv.accepted)) - int(prev.accepted)
+            rec = GnssRecord(
+                rv.t_ns,
+                prev.p_enu_m,
+                prev.cov_enu_m2,
+                bool(rv.accepted),
+                False,
+                float(rv.sigma_rms_m),
+                float(rv.chi2_stat),
+                float(rv.chi2_threshold),
+                rv.reason,
+                revises_t_ns=rv.revises_t_ns,
+            )
+            res.gnss.append(rec)
+            res.gnss_latest[rv.revises_t_ns] = rec
         gp = step.global_pose
         if gp is None:
             return
@@ -805,14 +824,15 @@ class ReplaySession:
         causal, smoothed = result.causal, result.smoothed
         if origin is not None and log_origin is not None:
             causal, smoothed = reexpress_enu(causal, origin, log_origin), reexpress_enu(smoothed, origin, log_origin)
-        n_acc = sum(1 for d in result.decisions if d.accepted)
+        n_acc = sum(1 for d in result.decisions if d.accepted)  # revisions included: what was finally fused
+        n_fixes = sum(1 for d in result.decisions if not d.is_revision)
         return {
             "result": result,
             "wall_s": wall,
             "rmse": trajectory_rmse(causal, gt),
             "smoothed": smoothed,
             "smoothed_rmse": trajectory_rmse(smoothed, gt),
-            "rate": n_acc / len(result.decisions) if result.decisions else math.nan,
+            "rate": n_acc / n_fixes if n_fixes else math.nan,
         }
 
     # ---- worker --------------------------------------------------------------------------

@@ -203,6 +203,8 @@ class GnssRecord:
     chi2_stat: float = math.nan
     chi2_threshold: float = math.nan
     reason: str = ""
+    #: a revision of an earlier fix's decision (that fix's stamp; ``t_ns`` is when it was made)
+    revises_t_ns: int | None = None
 
 
 @dataclass
@@ -215,6 +217,8 @@ class RunResults:
     #: latest T_enu_odom per odometry segment (global pose @ inverse(local pose) at one time)
     seg_T_enu_odom: dict[int, np.ndarray] = field(default_factory=dict)
     gnss: list[GnssRecord] = field(default_factory=list)
+    #: the newest record of each fix (its decision or its latest revision), by the fix's stamp
+    gnss_latest: dict[int, GnssRecord] = field(default_factory=dict)
     mode_changes: list[ModeChange] = field(default_factory=list)
     # per global pose, against ground truth (NaN where there is none)
     err_t_ns: list[int] = field(default_factory=list)
