@@ -32,7 +32,7 @@ import numpy as np
 from gvio.app.config import GvioConfig, load_config
 from gvio.app.errors import UserError
 from gvio.app.logio import schema as S
-from gvio.app.logio.reader import KINDS, LogReader, open_log
+from gvio.app.logio.reader import LogReader, ReaderSettings, open_log
 from gvio.estimator.types import Calibration, GnssFix, GroundTruthPose, ImuSample, OdometrySample
 
 HELP = "show topics, rates, gaps, metadata, calibration and problems of a log (exit 0 ok, 1 problems, 2 unreadable)"
@@ -91,6 +91,9 @@ class LogInfo:
     static_transforms: list[tuple[str, str]]
     problems: list[tuple[str, int]]  # (first example or reason, count)
     readable_messages: int
+    topic_notes: list[str] = field(default_factory=list)  # topics found by type, or ambiguous
+    vio_missing: list[str] = field(default_factory=list)  # what our VIO needs and the log lacks
+    odom_covariance: str = ""  # what the log's odometry covariance looks like
 
     @property
     def duration_s(self) -> float:
@@ -108,15 +111,23 @@ def _cdr_stamp_ns(data: bytes) -> int | None:
     return sec * 1_000_000_000 + nsec
 
 
-def _usable_topics(reader: LogReader) -> dict[str, str]:
-    """kind -> topic for every reader kind whose topic exists with an accepted type."""
-    types = {t.topic: t.msgtype for t in reader.summary().topics}
-    out = {}
-    for kind, (field_name, accepted) in KINDS.items():
-        topic = getattr(reader.topics, field_name)
-        if types.get(topic) in accepted:
-            out[kind] = topic
-    return out
+def _odom_covariance_form(reader: LogReader, covs: list[np.ndarray | None], segments: list[int]) -> str:
+    """What the log says its odometry covariance means, and what the first poses' covariances look
+    like: all zero, growing along a segment (the ROS meaning) or not growing (per-step)."""
+    note = reader.metadata.get("odom_covariance")
+    said = f"metadata: {note!r}" if note else "metadata: silent"
+    if not covs:
+        return f"no odometry ({said})"
+    have = [(c, s) for c, s in zip(covs, segments) if c is not None]
+    if not have:
+        return f"zero in all of the first {len(covs)} poses ({said})"
+    seg0 = have[0][1]
+    tr = np.array([float(np.trace(c[:3, :3])) for c, s in have if s == seg0])
+    if tr.size >= 10 and tr[-1] > 2.0 * max(tr[0], 1e-12) and np.mean(np.diff(tr) >= 0) > 0.9:
+        form = "growing along the segment (absolute, the ROS meaning)"
+    else:
+        form = "not growing (per-step or a bounded absolute)"
+    return f"{form} in the first {len(covs)} poses ({said})"
 
 
 def _timing(topic: str, msgtype: str, t_ns: list[int], stamps: str, count: int, n_gaps: int) -> TopicStats:
@@ -156,7 +167,7 @@ def _static_transforms(reader: LogReader) -> list[tuple[str, str]]:
 
 def _calibration_sources(reader: LogReader, cal: Calibration, tfs: list[tuple[str, str]]) -> dict[str, str]:
     """Where each calibration item came from: the log, the metadata record or a config default."""
-    fr = reader.config.frames
+    fr = reader.settings.frames
     md = reader.metadata
     tf_topic = reader.topics.tf_static
     src = {
@@ -171,7 +182,7 @@ def _calibration_sources(reader: LogReader, cal: Calibration, tfs: list[tuple[st
     if in_md("gyro_noise_density_radps_rthz") and in_md("accel_noise_density_mps2_rthz"):
         src["imu_noise"] = "metadata"
     else:
-        cfg = reader.config.calibration
+        cfg = reader.settings.calibration_defaults
         n = cal.imu_noise
         if (
             n.gyro_noise_density_radps_rthz == cfg.gyro_noise_density_radps_rthz
@@ -200,11 +211,14 @@ def inspect_log(
 
     Raises ``LogError`` (a ``UserError``) when the log cannot be used at all.
     """
-    reader = open_log(path, config=config)
+    if config is None:
+        reader = open_log(path)
+    else:
+        reader = open_log(path, config.topics, ReaderSettings.from_config(config))
     summary = reader.summary()
     types = {t.topic: t.msgtype for t in summary.topics}
     counts = {t.topic: t.count for t in summary.topics}
-    usable = _usable_topics(reader)
+    usable = reader.usable_topics
     # timing and validation of the small topics from decoded measurements; images are timed from
     # their CDR header bytes (below) and decoded only with check_images, for validation
     decoded_topics = {usable[k]: k for k in _DECODED_KINDS if k in usable}
@@ -226,10 +240,15 @@ def inspect_log(
         OdometrySample: usable.get("odom"),
         GroundTruthPose: usable.get("ground_truth"),
     }
+    odom_covs: list[np.ndarray | None] = []
+    odom_segments: list[int] = []
     # 1) validated measurements (NaN/inf, duplicate/backwards stamps counted by the reader)
     if decoded_topics:
         for m in reader.measurements(kinds=list(decoded_topics.values())):
             stamps[topic_of_type[type(m)]].append(m.t_ns)
+            if isinstance(m, OdometrySample) and len(odom_covs) < 400:
+                odom_covs.append(m.cov_pose)
+                odom_segments.append(m.segment_id)
             readable += 1
             if bar is not None:
                 bar.update(1)
@@ -297,6 +316,9 @@ def inspect_log(
         static_transforms=tfs,
         problems=problems,
         readable_messages=readable,
+        topic_notes=list(reader.topic_notes),
+        vio_missing=reader.missing_for_vio(),
+        odom_covariance=_odom_covariance_form(reader, odom_covs, odom_segments) if reader.has("odom") else "",
     )
 
 
@@ -348,8 +370,8 @@ def format_info(info: LogInfo) -> str:
             f"{_fmt(t.first_s, '.3f'):>12}  {_fmt(t.duration_s, '.2f'):>9}  {gaps}"
         )
     out.append(
-        "(gaps: intervals > 3x the median interval: how many, then the longest with their start relative to the log start;"
-        " stamps are header stamps, or log time for types without a header)"
+        "(gaps: intervals > 3x the median interval: how many, then the longest with their start relative to the "
+        "log start; stamps are header stamps, or log time for types without a header)"
     )
     out.append("")
     if not info.metadata:
@@ -391,6 +413,16 @@ def format_info(info: LogInfo) -> str:
         f"accel {n.accel_random_walk_mps3_rthz:.3g} m/s^3/rtHz"
     )
     out.append(f"  gravity [{src['gravity_mps2']}]: {cal.gravity_mps2:.5f} m/s^2")
+    out.append("")
+    if info.topic_notes:
+        out.append("topics found by message type:")
+        out.extend(f"  {n}" for n in info.topic_notes)
+    if info.odom_covariance:
+        out.append(f"odometry covariance: {info.odom_covariance}")
+    if info.vio_missing:
+        out.append("VIO: cannot run, missing " + "; ".join(info.vio_missing))
+    else:
+        out.append("VIO: has what it needs (images, IMU, camera intrinsics and extrinsics)")
     out.append("")
     if info.problems:
         out.append(f"problems ({sum(n for _, n in info.problems)} in {len(info.problems)} kinds):")
@@ -454,6 +486,9 @@ def info_to_json(info: LogInfo) -> dict[str, Any]:
             "static_transforms": [list(p) for p in info.static_transforms],
         },
         "problems": [{"message": text, "count": c} for text, c in info.problems],
+        "topic_notes": info.topic_notes,
+        "vio_missing": info.vio_missing,
+        "odom_covariance": info.odom_covariance,
     }
 
 

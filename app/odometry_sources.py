@@ -74,16 +74,19 @@ class SpeedGyroOdometryConfig(BaseModel):
     stationary_min_s: float = Field(1.0, gt=0)
 
 
-def resolve_odom_source(requested: str, *, has_odom: bool, has_images: bool, has_imu: bool) -> str:
+def resolve_odom_source(
+    requested: str, *, has_odom: bool, has_images: bool, has_imu: bool, vio_ready: bool = True
+) -> str:
     """The local odometry to fuse: ``log`` (the log's /odom) or ``vio`` (our VIO on IMU + images).
 
     ``auto`` (the default of ``gvio run`` / ``gvio serve``) takes the VIO whenever the log has
-    camera images and IMU, otherwise the log's /odom; ``log`` / ``vio`` are returned as asked (the
-    caller checks that the log has what they need).
+    camera images and IMU and the VIO has its calibration (``vio_ready``: camera intrinsics and
+    extrinsics), otherwise the log's /odom (or none: GNSS only); ``log`` / ``vio`` are returned as
+    asked (the caller checks that the log has what they need).
     """
     if requested != "auto":
         return requested
-    return "vio" if has_images and has_imu else "log"
+    return "vio" if has_images and has_imu and vio_ready else "log"
 
 
 def _R_level_body(up_body: np.ndarray) -> np.ndarray:

@@ -59,7 +59,7 @@ NO_CALIBRATION = [
 
 def main(args: argparse.Namespace) -> int:
     from gvio.app import export, metrics
-    from gvio.app.logio.reader import open_log
+    from gvio.app.logio.reader import ReaderSettings, open_log
     from gvio.estimator.pipeline import OdometrySourceUnavailable, Pipeline
     from gvio.estimator.types import CameraFrame, GnssFix, GroundTruthPose, ImuSample
 
@@ -71,18 +71,37 @@ def main(args: argparse.Namespace) -> int:
 
         args.log = str(SAMPLE_LOG)
     out_dir = Path(args.out) if args.out else Path("runs") / Path(args.log).stem
-    reader = open_log(args.log, config=cfg)
+    reader = open_log(args.log, cfg.topics, ReaderSettings.from_config(cfg))
+    vio_missing = reader.missing_for_vio() if (args.odom_source == "vio" or reader.has("image")) else []
     if args.odom_source == "auto":
         from gvio.app.odometry_sources import resolve_odom_source
 
         args.odom_source = resolve_odom_source(
-            "auto", has_odom=reader.has("odom"), has_images=reader.has("image"), has_imu=reader.has("imu")
+            "auto",
+            has_odom=reader.has("odom"),
+            has_images=reader.has("image"),
+            has_imu=reader.has("imu"),
+            vio_ready=not vio_missing,
         )
         log.info("%s: odometry source %s", args.log, args.odom_source)
+        if vio_missing and reader.has("image"):
+            log.warning(
+                "%s: the VIO cannot run, missing %s: fusing %s",
+                args.log,
+                "; ".join(vio_missing),
+                f"the log's {reader.topics.odom}" if reader.has("odom") else "GNSS only",
+            )
+    if args.odom_source == "vio" and vio_missing:
+        raise UserError(f"{args.log}: the VIO cannot run, missing " + "; ".join(vio_missing))
     if args.odom_source == "log" and not reader.has("odom"):
-        raise UserError(f"{args.log}: no usable odometry topic {cfg.topics.odom}; try --odom-source vio")
+        if not reader.has("gnss"):
+            raise UserError(f"{args.log}: no usable odometry topic {reader.topics.odom} and no GNSS: nothing to fuse")
+        if not vio_missing:  # else the line above said it
+            log.warning("%s: no odometry topic %s: GNSS-only global poses", args.log, reader.topics.odom)
+        if not args.fusion:  # the fusion modes that need odometry would publish nothing
+            cfg.global_fusion.fusion = "gnss-only"
     if not reader.has("gnss"):
-        log.warning("%s: no GNSS topic %s: no global output possible", args.log, cfg.topics.gnss)
+        log.warning("%s: no GNSS topic %s: no global output possible", args.log, reader.topics.gnss)
     calib = reader.calibration
     if args.odom_source == "log":  # the metadata describes the log's /odom, not our VIO
         _odom_covariance_from_metadata(cfg, reader.metadata)
@@ -93,11 +112,11 @@ def main(args: argparse.Namespace) -> int:
     kinds = ["imu", "gnss", "ground_truth"] + (["odom"] if args.odom_source == "log" else ["image"])
     counts = {t.topic: t.count for t in reader.summary().topics}
     topics = {
-        "imu": cfg.topics.imu,
-        "gnss": cfg.topics.gnss,
-        "ground_truth": cfg.topics.ground_truth,
-        "odom": cfg.topics.odom,
-        "image": cfg.topics.image_compressed,
+        "imu": reader.topics.imu,
+        "gnss": reader.topics.gnss,
+        "ground_truth": reader.topics.ground_truth,
+        "odom": reader.topics.odom,
+        "image": reader.topics.image_compressed,
     }
     total = sum(counts.get(topics[k], 0) for k in kinds) or None
 
@@ -324,10 +343,10 @@ def calibration_line(c: dict) -> str:
 
 def load_streams(path, config=None):
     """Read a log into lists: (odometry, fixes, imu, ground truth (t_ns, T) in the log's ENU, reader)."""
-    from gvio.app.logio.reader import open_log
+    from gvio.app.logio.reader import ReaderSettings, open_log
     from gvio.estimator.types import GnssFix, GroundTruthPose, ImuSample, OdometrySample
 
-    reader = open_log(path, config=config)
+    reader = open_log(path, config.topics if config else None, ReaderSettings.from_config(config) if config else None)
     odo, fixes, imu, gt = [], [], [], []
     for m in reader.measurements(("imu", "gnss", "odom", "ground_truth")):
         if isinstance(m, OdometrySample):

@@ -37,7 +37,7 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gvio.app.config import load_config  # noqa: E402
-from gvio.app.logio.reader import open_log  # noqa: E402
+from gvio.app.logio.reader import ReaderSettings, open_log  # noqa: E402
 from gvio.app.metrics import ape_metrics  # noqa: E402
 from gvio.estimator.geometry import reexpress_enu  # noqa: E402
 from gvio.estimator.pipeline import Pipeline, refuse  # noqa: E402
@@ -63,7 +63,7 @@ def vio_run(log: Path, cfg, cache: Path) -> dict:
     pk = cache / f"{log.stem}_{_cache_key(log, cfg)}.pkl"
     if pk.exists():
         return pickle.loads(pk.read_bytes())
-    rd = open_log(log, config=cfg)
+    rd = open_log(log, cfg.topics, ReaderSettings.from_config(cfg))
     pipe = Pipeline(cfg, rd.calibration, odom_source="vio")
     odo, fixes, imu, gt = [], [], [], []
     total = sum(

@@ -21,7 +21,7 @@ from gvio.app import REPO_ROOT, cli
 from gvio.app.config import TopicsConfig
 from gvio.app.errors import LogError
 from gvio.app.logio import schema as S
-from gvio.app.logio.reader import open_log
+from gvio.app.logio.reader import ReaderSettings, open_log
 from gvio.app.logio.writer import LogWriter
 from gvio.estimator.types import CameraFrame, CameraIntrinsics, GnssFix, GroundTruthPose, ImuSample, OdometrySample
 
@@ -307,11 +307,19 @@ def test_no_expected_topics(tmp_path, capsys):
         ),
     )
     with pytest.raises(LogError) as e:
-        open_log(p)
+        open_log(p, settings=ReaderSettings(find_topics_by_type=False))
     msg = str(e.value)
     assert str(p) in msg and "none of the expected topics" in msg and "/foo/imu (sensor_msgs/msg/Imu)" in msg
-    rc, _, err = run_info(p, capsys)
-    assert rc == 2 and "none of the expected topics" in err and err.count("\n") == 1
+    # by default the absent topics are found by their type, one candidate per kind
+    r = open_log(p)
+    assert r.topic("imu") == "/foo/imu" and r.topic("gnss") == "/foo/fix"
+    assert r.topics.imu == "/foo/imu" and any("--set topics.imu=TOPIC" in n for n in r.topic_notes)
+    # two Odometry topics: neither is taken, both are named with the flag that picks one
+    assert r.topic("odom") is None
+    assert any("/foo/gt, /foo/odom" in n and "--set topics.odom=TOPIC" in n for n in r.topic_notes)
+    assert r.topic("tf_static") is None  # /foo/tf may carry moving frames: not taken for /tf_static
+    rc, out, _ = run_info(p, capsys)
+    assert rc in (0, 1) and "/foo/imu (sensor_msgs/msg/Imu) used for the absent /imu" in out
     # the same log is fine once the topics are mapped
     rc, out, _ = run_info(p, capsys, "--set", "topics.imu=/foo/imu", "--set", "topics.gnss=/foo/fix")
     assert rc in (0, 1) and "/foo/imu" in out
@@ -414,7 +422,7 @@ def test_missing_tf_static_and_camera_info(tmp_path, capsys):
     r = open_log(p)
     cal = r.calibration
     assert cal.camera is None
-    np.testing.assert_allclose(cal.p_body_gnss_m, r.config.calibration.p_body_gnss_m)
+    np.testing.assert_allclose(cal.p_body_gnss_m, r.settings.calibration_defaults.p_body_gnss_m)
     joined = "\n".join(r.calibration_problems)
     assert "no /tf_static" in joined and "no usable /camera/camera_info" in joined
     assert str(p) in joined

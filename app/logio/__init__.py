@@ -4,7 +4,7 @@ The format is specified in docs/log-format.md. ``LogWriter`` writes it, ``open_l
 ``LogReader`` read it (and ROS 2 bag directories) into ``estimator.types`` measurements.
 """
 
-from gvio.app.logio.reader import LogReader, LogSummary, open_log
+from gvio.app.logio.reader import LogReader, LogSummary, ReaderSettings, open_log
 from gvio.app.logio.writer import LogWriter
 
-__all__ = ["LogReader", "LogSummary", "LogWriter", "open_log"]
+__all__ = ["LogReader", "LogSummary", "LogWriter", "ReaderSettings", "open_log"]

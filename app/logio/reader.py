@@ -1,10 +1,18 @@
 """Reading gvio logs: an MCAP file (ROS 2 profile, CDR) or a ROS 2 bag directory.
 
-``open_log(path)`` validates the file and returns a ``LogReader``. ``measurements()`` yields
-``estimator.types`` measurements in log-time order. Bad messages (undecodable, NaN/inf,
-duplicate or backwards stamps, unsupported encodings) are skipped and counted in
-``problems``; each first occurrence is logged with file, topic and message index. A log that
-cannot be used at all raises ``LogError`` naming the file and what is wrong.
+``open_log(path, topics, settings)`` validates the file and returns a ``LogReader``; it takes
+the topic names (``TopicsConfig``) and its own ``ReaderSettings`` (frame names, the calibration
+defaults used where the log is silent), not the whole configuration tree. ``measurements()``
+yields ``estimator.types`` measurements in log-time order. Bad messages (undecodable, NaN/inf,
+duplicate or backwards stamps, unsupported encodings) are skipped and counted in ``problems``;
+each first occurrence is logged with file, topic and message index. A log that cannot be used at
+all raises ``LogError`` naming the file and what is wrong.
+
+When a configured topic is absent, the reader looks for the kind by message type (a bag recorded
+by someone else: ``/imu/data_raw``, ``/gps/fix``, ``/camera/image_raw/compressed``). With one
+candidate it is used (``reader.topics`` holds the names in use, ``topic_notes`` says which were
+found so); with several, none is taken and the note names them and the ``--set topics.X=TOPIC``
+flag that picks one.
 """
 
 from __future__ import annotations
@@ -18,7 +26,7 @@ import re
 import struct
 from collections import Counter
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,9 +40,10 @@ from mcap.records import Channel, Chunk, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, breakup_chunk
 from mcap_ros2.decoder import DecoderFactory
 
-from gvio.app.config import GvioConfig, TopicsConfig
+from gvio.app.config import FramesConfig, GvioConfig, TopicsConfig
 from gvio.app.errors import LogError
 from gvio.app.logio import schema as S
+from gvio.estimator.config import CalibrationDefaults
 from gvio.estimator.types import (
     Calibration,
     CameraFrame,
@@ -64,6 +73,9 @@ KINDS: dict[str, tuple[str, tuple[str, ...]]] = {
     "ground_truth": ("ground_truth", (S.ODOMETRY,)),
 }
 MEASUREMENT_KINDS = ("imu", "image", "gnss", "odom", "ground_truth")
+#: kinds looked up by message type when their configured topic is absent (ground truth is not:
+#: another Odometry topic is far more likely the odometry than a truth)
+DISCOVERED_KINDS = ("imu", "image", "image_raw", "camera_info", "gnss", "tf_static", "odom")
 _ODOM_SEGMENT = re.compile(r"^(.*?)_(\d+)$")
 MAX_EXAMPLES = 50
 
@@ -290,6 +302,21 @@ def _iter_indexed(
                 heapq.heappush(heap, (rec.log_time, ci.chunk_start_offset, i, rec))
 
 
+@dataclass(frozen=True)
+class ReaderSettings:
+    """What the reader needs besides the topic names: the frame names of the static transforms,
+    the calibration defaults used where the log is silent, and whether absent topics are looked
+    up by message type."""
+
+    frames: FramesConfig = field(default_factory=FramesConfig)
+    calibration_defaults: CalibrationDefaults = field(default_factory=CalibrationDefaults)
+    find_topics_by_type: bool = True
+
+    @classmethod
+    def from_config(cls, config: GvioConfig) -> ReaderSettings:
+        return cls(frames=config.frames, calibration_defaults=config.calibration)
+
+
 class _Skip(Exception):
     """A message that is skipped; the text is the counted reason."""
 
@@ -297,10 +324,14 @@ class _Skip(Exception):
 class LogReader:
     """A validated log. Construct with ``open_log``."""
 
-    def __init__(self, path: str | Path, config: GvioConfig | None = None, topics: TopicsConfig | None = None) -> None:
+    def __init__(
+        self, path: str | Path, topics: TopicsConfig | None = None, settings: ReaderSettings | None = None
+    ) -> None:
         self.path = Path(path)
-        self.config = config or GvioConfig()
-        self.topics = topics or self.config.topics
+        self.settings = settings or ReaderSettings()
+        self.configured_topics = topics or TopicsConfig()
+        self.topics = self.configured_topics  # the names in use (found by type where absent)
+        self.topic_notes: list[str] = []  # one line per kind found by type or left ambiguous
         self.files = _mcap_files(self.path)
         for f in self.files:
             _check_magic(f)
@@ -371,7 +402,9 @@ class LogReader:
                 self._problem(key[0], "", text)
 
     def _check_topics(self) -> None:
-        expected = {getattr(self.topics, field_name): (kind, types) for kind, (field_name, types) in KINDS.items()}
+        expected = {
+            getattr(self.configured_topics, field_name): (kind, types) for kind, (field_name, types) in KINDS.items()
+        }
         self._usable: dict[str, str] = {}  # kind -> topic
         for topic, (kind, types) in expected.items():
             if topic not in self._channels:
@@ -381,14 +414,87 @@ class LogReader:
                 self._problem(topic, "", f"has type {got!r}, expected {' or '.join(types)}: topic ignored")
                 continue
             self._usable[kind] = topic
+        if self.settings.find_topics_by_type:
+            self._find_topics_by_type()
         if not any(k in self._usable for k in MEASUREMENT_KINDS + ("image_raw",)):
             have = ", ".join(f"{t} ({ty})" for t, ty in sorted(self._channels.items()))
-            want = ", ".join(f"{getattr(self.topics, KINDS[k][0])}" for k in MEASUREMENT_KINDS)
+            want = ", ".join(f"{getattr(self.configured_topics, KINDS[k][0])}" for k in MEASUREMENT_KINDS)
+            notes = "".join(f"; {n}" for n in self.topic_notes)
             raise LogError(
-                f"{self.path}: none of the expected topics ({want}) with the expected types; the log has: {have}"
+                f"{self.path}: none of the expected topics ({want}) with the expected types; the log has: {have}{notes}"
             )
 
-    def _problem(self, topic: str, index: int | str, reason: str) -> None:
+    def _find_topics_by_type(self) -> None:
+        """Kinds whose configured topic is absent: the one topic of their type, if there is one."""
+        claimed = set(self._usable.values()) | {
+            getattr(self.configured_topics, KINDS[k][0]) for k in KINDS
+        }  # configured names stay theirs even when absent or of another type
+        found: dict[str, str] = {}
+        for kind in DISCOVERED_KINDS:
+            field_name, types = KINDS[kind]
+            if kind in self._usable or getattr(self.configured_topics, field_name) in self._channels:
+                continue
+            cands = sorted(t for t, ty in self._channels.items() if ty in types and t not in claimed)
+            if kind == "tf_static":  # /tf carries moving frames; only a latched static topic will do
+                cands = [t for t in cands if t.rstrip("/").endswith("tf_static")]
+            if not cands:
+                continue
+            want = getattr(self.configured_topics, field_name)
+            if len(cands) == 1:
+                self._usable[kind] = found[field_name] = cands[0]
+                claimed.add(cands[0])
+                self.topic_notes.append(
+                    f"{kind}: {cands[0]} ({types[0]}) used for the absent {want} "
+                    f"(--set topics.{field_name}=TOPIC picks another)"
+                )
+            else:
+                self.topic_notes.append(
+                    f"{kind}: no {want}, and {len(cands)} topics of type {types[0]} ({', '.join(cands)}): "
+                    f"none used; pick one with --set topics.{field_name}=TOPIC"
+                )
+        if found:
+            self.topics = self.configured_topics.model_copy(update=found)
+        for n in self.topic_notes:
+            log.warning("%s: %s", self.path, n)
+
+    @property
+    def usable_topics(self) -> dict[str, str]:
+        """kind -> topic for every kind the reader reads (configured, or found by type)."""
+        return dict(self._usable)
+
+    def topic(self, kind: str) -> str | None:
+        """The topic read for a kind (``imu``, ``image``, ``gnss``, ...), or None when there is none."""
+        if kind == "image" and "image" not in self._usable:
+            return self._usable.get("image_raw")
+        return self._usable.get(kind)
+
+    def missing_for_vio(self) -> list[str]:
+        """What our VIO needs and this log lacks, each with the flag or topic that supplies it."""
+        fr = self.settings.frames
+        out = []
+        if not self.has("image"):
+            out.append(
+                f"camera images (no {self.topics.image_compressed} or {self.topics.image_raw}: "
+                f"--set topics.image_compressed=TOPIC)"
+            )
+        if not self.has("imu"):
+            out.append(f"IMU (no {self.topics.imu} of type {S.IMU}: --set topics.imu=TOPIC)")
+        if self.has("image"):
+            cal = self.calibration
+            if cal.camera is None:
+                out.append(
+                    f"camera intrinsics (no usable {self.topics.camera_info} of type {S.CAMERA_INFO}: "
+                    f"record it, or --set topics.camera_info=TOPIC)"
+                )
+            if not self._have_camera_tf:
+                out.append(
+                    f"camera extrinsics (no {fr.body}->{fr.camera} in {self.topics.tf_static}: "
+                    f"--set topics.tf_static=TOPIC, --set frames.body=FRAME / frames.camera=FRAME)"
+                )
+        return out
+
+    def _problem(self, topic: str, index: int | str, reason: str, warn: bool = True) -> None:
+        """Counts a problem; the first of its kind is kept as an example and (``warn``) logged."""
         key = (topic, reason)
         first = key not in self.problems
         self.problems[key] += 1
@@ -398,7 +504,10 @@ class LogReader:
             text = f"{where}: {reason}"
             if len(self.problem_examples) < MAX_EXAMPLES:
                 self.problem_examples.append(text)
-            log.warning("%s (further ones counted)", text)
+            if warn:
+                log.warning("%s (further ones counted)", text)
+            else:
+                log.info("%s", text)
 
     # ------------------------------------------------------------------ metadata
     @property
@@ -532,8 +641,8 @@ class LogReader:
         return self._calibration
 
     def _read_calibration(self) -> Calibration:
-        cfg = self.config.calibration
-        fr = self.config.frames
+        cfg = self.settings.calibration_defaults
+        fr = self.settings.frames
         T_body_camera: np.ndarray | None = None
         p_body_gnss = np.array(cfg.p_body_gnss_m, dtype=float)
         have_gnss_tf = False
@@ -572,7 +681,9 @@ class LogReader:
                 break
         if "tf_static" not in self._usable:
             self.calibration_problems.append(
-                f"{self.path}: no {self.topics.tf_static}: lever arm from the config {tuple(p_body_gnss)}, camera extrinsics unknown"
+                f"{self.path}: no {self.topics.tf_static}: lever arm from the config "
+                f"calibration.p_body_gnss_m = ({', '.join(f'{v:g}' for v in p_body_gnss)}) m"
+                + (", camera extrinsics unknown" if self.has("image") else "")
             )
         elif not have_gnss_tf:
             self.calibration_problems.append(
@@ -584,8 +695,9 @@ class LogReader:
             )
         if self.has("image") and camera is None:
             self.calibration_problems.append(f"{self.path}: images but no usable {self.topics.camera_info}")
-        for p in self.calibration_problems:
-            self._problem("calibration", "", p.split(": ", 1)[-1])
+        for p in self.calibration_problems:  # the camera's are said in one line by ``missing_for_vio``'s caller
+            self._problem("calibration", "", p.split(": ", 1)[-1], warn=": images but " not in p)
+        self._have_camera_tf = T_body_camera is not None
         rate = None
         if len(imu_t) >= 3:
             dt = np.diff(np.asarray(imu_t, dtype=np.int64))
@@ -623,7 +735,7 @@ class LogReader:
         return v if v is not None else self.metadata_float(name)
 
     def _imu_noise(self, msgs: list[Any], rate_hz: float | None) -> ImuNoise:
-        cfg = self.config.calibration
+        cfg = self.settings.calibration_defaults
         gyro_nd = self._imu_meta("gyro_noise_density_radps_rthz")
         accel_nd = self._imu_meta("accel_noise_density_mps2_rthz")
         if (gyro_nd is None or accel_nd is None) and msgs and rate_hz:
@@ -692,6 +804,8 @@ class LogReader:
             # Status and covariance validity are judged by the estimator's gating (counted there);
             # here only values that no consumer could use are dropped.
             if not _finite(m.latitude, m.longitude, m.altitude):
+                if int(m.status.status) < 0:  # what NMEA drivers publish in an outage
+                    raise _Skip(f"no fix (status {int(m.status.status)}) with a NaN position")
                 raise _Skip("NaN or infinite latitude/longitude/altitude")
             if not (-90.0 <= m.latitude <= 90.0 and -180.0 <= m.longitude <= 360.0):
                 raise _Skip(f"latitude/longitude out of range ({m.latitude}, {m.longitude})")
@@ -714,8 +828,14 @@ class LogReader:
             if kind == "ground_truth":
                 return GroundTruthPose(t_ns, T, v_parent, w_child if np.all(np.isfinite(w_child)) else None)
             cov = np.asarray(m.pose.covariance, dtype=float).reshape(6, 6)
-            if not np.all(np.isfinite(cov)) or not np.any(cov):
+            if not np.all(np.isfinite(cov)):
+                self._problem(raw.topic, raw.index, "NaN or infinite pose covariance: pose kept without covariance")
                 cov = None
+            elif not np.any(cov):
+                cov = None
+            elif np.linalg.eigvalsh(0.5 * (cov + cov.T))[0] < -1e-9 * max(1.0, float(np.abs(cov).max())):
+                what = "negative variance" if np.any(np.diag(cov) < 0) else "not positive semi-definite"
+                self._problem(raw.topic, raw.index, f"pose covariance {what}: passed on as it is")
             frame = m.header.frame_id
             mt = _ODOM_SEGMENT.match(frame)
             if mt:
@@ -795,6 +915,9 @@ def _raw_image_gray(m) -> np.ndarray:
     return cv2.cvtColor(img, code)
 
 
-def open_log(path: str | Path, config: GvioConfig | None = None, topics: TopicsConfig | None = None) -> LogReader:
-    """Open and validate a log (MCAP file or ROS 2 bag directory); raises ``LogError``."""
-    return LogReader(path, config=config, topics=topics)
+def open_log(path: str | Path, topics: TopicsConfig | None = None, settings: ReaderSettings | None = None) -> LogReader:
+    """Open and validate a log (MCAP file or ROS 2 bag directory); raises ``LogError``.
+
+    ``topics``: the topic names (default ``TopicsConfig()``); ``settings``: frames, calibration
+    defaults and topic lookup (``ReaderSettings.from_config(cfg)`` takes them from a config tree)."""
+    return LogReader(path, topics=topics, settings=settings)

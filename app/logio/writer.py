@@ -198,16 +198,16 @@ class LogWriter:
         }
         self._write(topic, S.ODOMETRY, msg, t_ns)
 
-    def write_odom(self, o: OdometrySample) -> None:
-        """Local odometry; the segment id is carried in ``header.frame_id`` as ``odom_<id>``.
+    def write_odom(self, o: OdometrySample, frame_id: str | None = None) -> None:
+        """Local odometry; the segment id is carried in ``header.frame_id`` as ``odom_<id>``, or
+        ``frame_id`` is written for every pose (a source that does not name its restarts).
 
         A failure flag is signalled by a child frame ``<body>_failed`` (a source that has no such
         flag just writes ``base_link``).
         """
         child = self.frames.body + ("_failed" if o.failed else "")
-        self._odometry(
-            self.topics.odom, o.t_ns, f"odom_{int(o.segment_id)}", o.T_odom_body, o.cov_pose, o.v_odom_mps, None, child
-        )
+        frame = frame_id if frame_id is not None else f"odom_{int(o.segment_id)}"
+        self._odometry(self.topics.odom, o.t_ns, frame, o.T_odom_body, o.cov_pose, o.v_odom_mps, None, child)
 
     def write_ground_truth(self, gt: GroundTruthPose) -> None:
         self._odometry(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+from gvio.app.sim.config import VARIANTS
 from gvio.app.sim.scenarios import SCENARIOS
 
 HELP = "simulate a drive (IMU, camera, GNSS with faults, synthetic odometry, ground truth) into an MCAP log"
@@ -37,6 +38,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override one simulator config value, e.g. gnss.latency_s=0.15 (repeatable)",
     )
+    p.add_argument(
+        "--variant",
+        default=None,
+        metavar="NAME",
+        help=f"a preset of config overrides applied over the scenario's ({', '.join(sorted(VARIANTS))}; "
+        "docs/simulator.md); --config and --set override it",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     p.add_argument("--out", default=None, metavar="FILE.mcap", help="output log (required)")
@@ -66,6 +74,7 @@ def main(args: argparse.Namespace) -> int:
         config_path=args.config,
         sets=args.set,
         progress=not args.no_progress,
+        variant=args.variant,
     )
     size_mb = res.path.stat().st_size / 1e6
     counts = ", ".join(f"{k} {v}" for k, v in res.counts.items())

@@ -7,7 +7,7 @@ some fields; a YAML file (``gvio simulate --config``) and ``--set key.sub=value`
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -59,6 +59,18 @@ class ImuSimConfig(_Section):
     accel_bias_init_sigma_mps2: float = Field(3.0e-2, ge=0)
 
 
+class EpisodesConfig(_Section):
+    """``count`` episodes of ``duration_s``, the first starting at ``first_s`` (s since the log
+    start), then one every ``spacing_s`` (start to start); ``spacing_s = 0`` spreads them evenly
+    over the rest of the drive. An episode that would overlap one placed before it (outages are
+    placed first, then multipath jumps, then optimistic stretches) is moved to just after it."""
+
+    count: int = Field(0, ge=0)
+    duration_s: float = Field(10.0, gt=0)
+    first_s: float = Field(30.0, ge=0)
+    spacing_s: float = Field(0.0, ge=0)
+
+
 class GnssSimConfig(_Section):
     rate_hz: float = Field(10.0, gt=0)
     sigma_enu_m: tuple[float, float, float] = (1.0, 1.0, 1.0)  # per-axis error sigma, nominal
@@ -69,6 +81,21 @@ class GnssSimConfig(_Section):
     latency_drift_s_per_s: float = 0.0  # linear drift of t_d
     latency_sin_amplitude_s: float = Field(0.0, ge=0)  # slow sinusoidal drift of t_d
     latency_sin_period_s: float = Field(600.0, gt=0)
+    # receiver outages; "no_fix_nan": NO_FIX messages with NaN position and covariance (what an NMEA
+    # driver publishes from empty GGA fields), "no_fix_frozen": NO_FIX at the last position with a
+    # zero covariance, "absent": no messages at all
+    outages: EpisodesConfig = Field(default_factory=lambda: EpisodesConfig(duration_s=45.0))
+    outage_messages: Literal["no_fix_nan", "no_fix_frozen", "absent"] = "no_fix_nan"
+    # multipath jumps: a constant offset of a magnitude drawn in [min, max] m per episode, in a
+    # random horizontal direction (vertical part up to up_fraction of it), reported with the nominal sigma
+    multipath: EpisodesConfig = Field(default_factory=lambda: EpisodesConfig(duration_s=4.0))
+    multipath_min_m: float = Field(15.0, ge=0)
+    multipath_max_m: float = Field(40.0, ge=0)
+    multipath_up_fraction: float = Field(0.3, ge=0)
+    # optimistic stretches: the receiver reports its nominal sigma while it errs by error_m
+    # (a horizontal offset in a random direction on top of the nominal noise)
+    optimistic: EpisodesConfig = Field(default_factory=lambda: EpisodesConfig(duration_s=30.0))
+    optimistic_error_m: float = Field(5.0, ge=0)
 
 
 class OdomSimConfig(_Section):
@@ -82,6 +109,18 @@ class OdomSimConfig(_Section):
     roll_pitch_sigma_rad: float = Field(2.0e-3, ge=0)  # white (gravity keeps them bounded)
     floor_position_sigma_m: float = Field(1.0e-3, ge=0)  # per step, also when standing
     floor_yaw_sigma_rad: float = Field(1.0e-4, ge=0)
+    scale_error: float = Field(0.0, gt=-0.5, lt=0.5)  # fixed scale error added to the random one
+    yaw_drift_rad_per_s: float = 0.0  # constant yaw rate error (a gyro-bias-like heading drift)
+    # the covariance written with each pose: "per-step" (relative to the previous pose), "absolute"
+    # (ROS: of the pose in the odometry frame, growing with the distance since the segment start)
+    # or "zero" (all zeros, as VINS-Fusion publishes)
+    covariance: Literal["per-step", "absolute", "zero"] = "per-step"
+    covariance_in_metadata: bool = True  # False: the log's metadata says nothing about it
+    # silent restarts back to the origin (s since the log start): the pose jumps to identity and
+    # the source goes on in a new frame, with no failure flag (VINS-Fusion after a failure)
+    origin_resets_s: tuple[float, ...] = ()
+    # header.frame_id of every pose; None: odom_<segment id> (a source that names its restarts)
+    frame_id: str | None = None
 
 
 class SimConfig(_Section):
@@ -104,13 +143,50 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
+#: Named presets of config overrides (``gvio simulate --variant NAME``), applied over the
+#: scenario's. ``foreign`` stands for drives recorded by other means: 5 Hz fixes with 1.5 m
+#: horizontal and 3 m vertical sigma, a VINS-like /odom (zero covariance, not described in the
+#: metadata, 1.2 % scale error, slow yaw drift, one silent reset to its origin, one frame name),
+#: two 45 s outages written as NaN NO_FIX messages, four 15-40 m multipath jumps and a 30 s
+#: stretch whose receiver reports 1.5 m while it errs by 5 m.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "foreign": {
+        "vehicle": {"v_cruise_mps": 10.0, "v_max_mps": 12.0},
+        "gnss": {
+            "rate_hz": 5.0,
+            "sigma_enu_m": [1.5, 1.5, 3.0],
+            "outages": {"count": 2, "duration_s": 45.0, "first_s": 70.0},
+            "outage_messages": "no_fix_nan",
+            "multipath": {"count": 4, "duration_s": 4.0, "first_s": 40.0},
+            "optimistic": {"count": 1, "duration_s": 30.0, "first_s": 290.0},
+            "optimistic_error_m": 5.0,
+        },
+        "odom": {
+            "covariance": "zero",
+            "covariance_in_metadata": False,
+            "scale_error": 0.012,
+            "scale_error_sigma": 0.0,
+            "yaw_drift_rad_per_s": 2.0e-4,
+            "origin_resets_s": [160.0],
+            "frame_id": "world",
+        },
+    },
+}
+
+
 def make_sim_config(
     scenario_overrides: dict[str, Any] | None = None,
     yaml_path: str | None = None,
     sets: list[str] | None = None,
+    variant: str | None = None,
 ) -> SimConfig:
-    """Defaults, then the scenario's overrides, then a YAML file, then ``key.sub=value`` sets."""
+    """Defaults, then the scenario's overrides, then a named variant, then a YAML file, then
+    ``key.sub=value`` sets."""
     tree: dict = _merge({}, scenario_overrides or {})
+    if variant is not None:
+        if variant not in VARIANTS:
+            raise UserError(f"--variant {variant!r}: unknown; valid: {', '.join(sorted(VARIANTS))}")
+        tree = _merge(tree, VARIANTS[variant])
     if yaml_path:
         tree = _merge(tree, read_yaml_mapping(yaml_path, "simulator config file"))
     apply_overrides(tree, sets)
@@ -121,6 +197,12 @@ def make_sim_config(
             f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']} (got {err.get('input')!r})" for err in e.errors()
         )
         raise UserError(f"invalid simulator configuration: {what}") from None
+    g = cfg.gnss
+    if g.multipath_max_m < g.multipath_min_m:
+        raise UserError(
+            f"invalid simulator configuration: gnss.multipath_max_m {g.multipath_max_m} "
+            f"< gnss.multipath_min_m {g.multipath_min_m}"
+        )
     if cfg.odom.rate_hz is None:
         cfg = cfg.model_copy(update={"odom": cfg.odom.model_copy(update={"rate_hz": cfg.camera.rate_hz})})
     return cfg

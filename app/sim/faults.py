@@ -9,6 +9,9 @@ GNSS (applied by fix stamp time):
 * ``gnss_outage``: no fix messages at all.
 * ``gnss_no_fix``: messages with status -1 (NO_FIX), position frozen at the last fix, covariance
   type UNKNOWN with a zero covariance (ROS convention).
+* ``gnss_no_fix_nan``: messages with status -1 (NO_FIX), NaN latitude, longitude, altitude and
+  covariance, covariance type UNKNOWN: what nmea_navsat_driver publishes from a GGA sentence
+  with quality 0 and empty fields.
 
 Vision (hard for a VIO; the synthetic odometry reacts only to the ``odom_*`` faults):
 * ``camera_blackout``: frames are (near-)black.
@@ -20,6 +23,12 @@ Local odometry:
   jump in ``params``) and continues in the same segment, with no failure flag (silent failure).
 * ``odom_reset``: the source fails at ``t_start_s`` (poses frozen, failure flag set) and restarts
   at ``t_end_s`` in a new local frame with a new segment id.
+* ``odom_origin_reset``: at ``t_start_s`` the source restarts silently in a new local frame at the
+  current body pose (its pose jumps back to the identity), with no failure flag and no gap.
+
+Faults come from a scenario's script (``FaultSpec``) and from the simulator config's episode
+sections (``config_faults``: ``gnss.outages``, ``gnss.multipath``, ``gnss.optimistic``,
+``odom.origin_resets_s``); the latter carry ``params["source"]`` naming the config key.
 """
 
 from __future__ import annotations
@@ -30,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
-GNSS_KINDS = ("gnss_degraded", "gnss_multipath", "gnss_outage", "gnss_no_fix")
+GNSS_KINDS = ("gnss_degraded", "gnss_multipath", "gnss_outage", "gnss_no_fix", "gnss_no_fix_nan")
 VISION_KINDS = ("camera_blackout", "textureless", "underpass", "aggressive_manoeuvre")
-ODOM_KINDS = ("odom_jump", "odom_reset")
+ODOM_KINDS = ("odom_jump", "odom_reset", "odom_origin_reset")
 ALL_KINDS = GNSS_KINDS + VISION_KINDS + ODOM_KINDS
 
 UNITS = {
@@ -127,6 +136,58 @@ def resolve_faults(
             continue
         out.append(Fault(sp.kind, float(t0), float(min(t1, duration_s)), float(sp.magnitude), params))
     out.sort(key=lambda f: (f.t_start_s, f.kind))
+    return out
+
+
+def _place(
+    count: int, duration_s: float, first_s: float, spacing_s: float, drive_s: float, taken: list[tuple[float, float]]
+) -> list[tuple[float, float]]:
+    """Start and end of ``count`` episodes (see ``EpisodesConfig``), shifted past the ``taken``
+    intervals they would overlap; those that no longer start inside the drive are dropped."""
+    if count == 0:
+        return []
+    step = spacing_s if spacing_s > 0 else (drive_s - first_s) / count
+    out: list[tuple[float, float]] = []
+    for k in range(count):
+        t0 = first_s + k * step
+        moved = True
+        while moved:
+            moved = False
+            for a, b in taken + out:
+                if t0 < b and t0 + duration_s > a:
+                    t0, moved = b, True
+        if t0 < drive_s:
+            out.append((t0, min(t0 + duration_s, drive_s)))
+    return out
+
+
+def config_faults(cfg, drive_s: float, rng: np.random.Generator) -> list[Fault]:
+    """The faults the simulator config asks for (``cfg``: a ``SimConfig``) on a drive of
+    ``drive_s`` seconds; multipath magnitudes and directions are drawn from ``rng``."""
+    g, o = cfg.gnss, cfg.odom
+    out: list[Fault] = []
+    taken: list[tuple[float, float]] = []
+    kind = {"no_fix_nan": "gnss_no_fix_nan", "no_fix_frozen": "gnss_no_fix", "absent": "gnss_outage"}[g.outage_messages]
+    ep = g.outages
+    for a, b in _place(ep.count, ep.duration_s, ep.first_s, ep.spacing_s, drive_s, taken):
+        out.append(Fault(kind, a, b, 0.0, {"source": "gnss.outages"}))
+    taken += [(f.t_start_s, f.t_end_s) for f in out]
+    for key, ep, lo, hi in (
+        ("gnss.multipath", g.multipath, g.multipath_min_m, g.multipath_max_m),
+        ("gnss.optimistic", g.optimistic, g.optimistic_error_m, g.optimistic_error_m),
+    ):
+        placed = _place(ep.count, ep.duration_s, ep.first_s, ep.spacing_s, drive_s, taken)
+        for a, b in placed:
+            mag = float(rng.uniform(lo, hi))
+            ang = float(rng.uniform(-np.pi, np.pi))
+            up = g.multipath_up_fraction * float(rng.uniform(-1, 1)) if key == "gnss.multipath" else 0.0
+            d = np.array([np.cos(ang), np.sin(ang), up])
+            offset = [float(x) for x in mag * d]
+            out.append(Fault("gnss_multipath", a, b, round(mag, 6), {"source": key, "offset_enu_m": offset}))
+        taken += placed
+    for t in o.origin_resets_s:
+        if 0.0 < t < drive_s:
+            out.append(Fault("odom_origin_reset", float(t), float(t), 0.0, {"source": "odom.origin_resets_s"}))
     return out
 
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from gvio.app.errors import UserError
+from gvio.app.sim.config import VARIANTS
 from gvio.app.sim.faults import FaultSpec
 from gvio.app.sim.route import Manoeuvre
 from gvio.app.sim.town import TownLayout, Zone
@@ -152,6 +153,18 @@ SCENARIOS: dict[str, Scenario] = {
                 "vehicle": {"v_cruise_mps": 8.0, "a_accel_mps2": 1.2, "turn_length_m": 24.0},
                 "gnss": {"sigma_enu_m": [1.5, 1.5, 2.5]},
             },
+        ),
+        Scenario(
+            name="foreign_loop",
+            description="The urban loop at ~10 m/s with the 'foreign' variant and no other scripted faults: "
+            "5 Hz fixes, 1.5/3 m sigma, VINS-like /odom, two 45 s NaN outages, multipath, an optimistic "
+            "receiver (~360 s, ~2.5 km)",
+            layout=CARLA_LIKE,
+            nodes=LOOP_NODES,
+            laps=None,
+            duration_s=360.0,
+            stops_per_lap=(Stop(2, 0.8, 9.0), Stop(4, 0.75, 6.0)),
+            config=VARIANTS["foreign"],
         ),
         Scenario(
             name="long_drive",

@@ -103,7 +103,8 @@ def simulate_gnss(
 ) -> GnssData:
     """Fixes of the antenna at ``p + R p_body_gnss`` (the TRUE lever arm), per-axis Gaussian noise
     with the nominal sigma (raised honestly in ``gnss_degraded``), multipath offsets with an
-    optimistic (nominal) covariance, outages and NO_FIX messages. ENU -> WGS84 with pymap3d.
+    optimistic (nominal) covariance, outages and NO_FIX messages (frozen or NaN). ENU -> WGS84
+    with pymap3d.
     """
     t_true_ns = sample_times_ns(cfg.rate_hz, duration_s)
     t_true = t_true_ns / NS
@@ -125,6 +126,7 @@ def simulate_gnss(
     status = np.full(len(t_true), int(GnssStatus.FIX))
     keep = (stamp_s >= 0.0) & (stamp_s <= duration_s)
     corrupted = np.zeros(len(t_true), dtype=bool)
+    nan_fix = np.zeros(len(t_true), dtype=bool)
     for f in faults:
         m = f.active(stamp_s)
         if f.kind == "gnss_degraded":
@@ -134,8 +136,9 @@ def simulate_gnss(
             corrupted |= m
         elif f.kind == "gnss_outage":
             keep &= ~m
-        elif f.kind == "gnss_no_fix":
+        elif f.kind in ("gnss_no_fix", "gnss_no_fix_nan"):
             status[m] = int(GnssStatus.NO_FIX)
+            nan_fix[m] = f.kind == "gnss_no_fix_nan"
     err = (sigma * w if noise else np.zeros_like(w)) + offset
     p_rep = p_ant + err
     lat0, lon0, alt0 = origin_lla
@@ -145,6 +148,19 @@ def simulate_gnss(
     idx = np.flatnonzero(keep)
     last = None
     for i in idx:
+        if nan_fix[i]:
+            fixes.append(
+                GnssFix(
+                    int(stamp_ns[i]),
+                    float("nan"),
+                    float("nan"),
+                    float("nan"),
+                    cov_enu_m2=np.diag([np.nan, np.nan, np.nan]),
+                    status=int(GnssStatus.NO_FIX),
+                    covariance_type=int(CovarianceType.UNKNOWN),
+                )
+            )
+            continue
         if status[i] == GnssStatus.NO_FIX:
             pos = last if last is not None else (float(lat[i]), float(lon[i]), float(alt[i]))
             fixes.append(
@@ -204,9 +220,12 @@ def simulate_odometry(
     """Local odometry like a VIO: each segment's frame is gravity-aligned at the body pose where it
     (re)starts, with yaw zero along the body heading. Per step, the true increment (in the heading
     frame) is scaled by ``1 + scale_error`` and perturbed (translation noise ~ sqrt(step length),
-    yaw noise ~ sqrt(step length) and ~ angle turned); roll and pitch get white noise (they stay
-    bounded, as gravity keeps them so in a VIO). The covariance written with each pose is the
-    honest covariance of its error relative to the previous pose (ROS order, m^2 / rad^2).
+    yaw noise ~ sqrt(step length) and ~ angle turned, plus the configured constant yaw drift);
+    roll and pitch get white noise (they stay bounded, as gravity keeps them so in a VIO). The
+    covariance written with each pose (``cfg.covariance``, ROS order, m^2 / rad^2) is the honest
+    covariance of the noise: of its error relative to the previous pose (``per-step``), of its
+    error in the segment's frame, propagated from the segment start (``absolute``), or none
+    (``zero``). The scale error and the yaw drift are systematic: no covariance describes them.
     """
     t_ns = sample_times_ns(cfg.rate_hz, duration_s)
     t = t_ns / NS
@@ -217,13 +236,14 @@ def simulate_odometry(
     draws = rng.normal(0.0, 1.0, (n, 6))  # unconditional: 3 translation, yaw, roll, pitch
     g = 1.0 if noise else 0.0
     resets = sorted((f for f in faults if f.kind == "odom_reset"), key=lambda f: f.t_start_s)
+    origin_resets = sorted(f.t_start_s for f in faults if f.kind == "odom_origin_reset")
     jumps = sorted((f for f in faults if f.kind == "odom_jump"), key=lambda f: f.t_start_s)
     seg_id = 0
     samples: list[OdometrySample] = []
     segments: list[dict] = []
 
     def new_segment(k: int) -> tuple[np.ndarray, float, float]:
-        scale = 1.0 + g * cfg.scale_error_sigma * float(rng.normal())
+        scale = 1.0 + cfg.scale_error + g * cfg.scale_error_sigma * float(rng.normal())
         segments.append(
             {
                 "id": seg_id,
@@ -237,6 +257,9 @@ def simulate_odometry(
         return np.zeros(3), 0.0, scale
 
     p_hat, yaw_hat, scale = new_segment(0)
+    P_abs = _abs_cov_start(cfg)  # covariance of (x, y, z, yaw) in the segment frame ("absolute")
+    origin_i = 0
+    dt = 1.0 / float(cfg.rate_hz)
     failed_since: Fault | None = None
     jump_i = 0
     last_T = None
@@ -249,13 +272,20 @@ def simulate_odometry(
             if last_T is None:
                 last_T = np.eye(4)
             samples.append(
-                OdometrySample(int(t_ns[k]), last_T.copy(), seg_id, _cov(cfg, 0.0, 0.0, noise), np.zeros(3), True)
+                OdometrySample(
+                    int(t_ns[k]), last_T.copy(), seg_id, _written_cov(cfg, 0.0, 0.0, noise, P_abs), np.zeros(3), True
+                )
             )
             continue
-        if failed_since is not None:  # restart in a new frame
-            segments[-1]["t_end_s"] = float(failed_since.t_start_s)
+        origin_reset = False
+        while origin_i < len(origin_resets) and origin_resets[origin_i] <= tk:
+            origin_reset = True
+            origin_i += 1
+        if failed_since is not None or origin_reset:  # restart in a new frame
+            segments[-1]["t_end_s"] = float(failed_since.t_start_s if failed_since is not None else tk)
             seg_id += 1
             p_hat, yaw_hat, scale = new_segment(k)
+            P_abs = _abs_cov_start(cfg)
             failed_since = None
         elif k > 0:
             dp_world = p[k] - p[k - 1]
@@ -266,8 +296,13 @@ def simulate_odometry(
             var_p, var_yaw = _step_var(cfg, step, dyaw)
             n_p = g * np.sqrt(var_p) * draws[k, :3]
             n_yaw = g * np.sqrt(var_yaw) * draws[k, 3]
-            p_hat = p_hat + _rz(yaw_hat) @ (scale * dp_head + n_p)
-            yaw_hat = yaw_hat + dyaw + n_yaw
+            dp_odom = _rz(yaw_hat) @ (scale * dp_head + n_p)
+            p_hat = p_hat + dp_odom
+            yaw_hat = yaw_hat + dyaw + n_yaw + cfg.yaw_drift_rad_per_s * dt
+            if cfg.covariance == "absolute":
+                F = np.eye(4)
+                F[0, 3], F[1, 3] = -dp_odom[1], dp_odom[0]  # a yaw error swings the step sideways
+                P_abs = F @ P_abs @ F.T + np.diag([var_p, var_p, var_p, var_yaw])
         while jump_i < len(jumps) and jumps[jump_i].t_start_s <= tk:
             jf = jumps[jump_i]
             p_hat = p_hat + np.asarray(jf.params["translation_odom_m"], dtype=float)
@@ -286,7 +321,8 @@ def simulate_odometry(
         else:
             step_k = float(np.linalg.norm(p[k] - p[k - 1]))
             dyaw_k = float(yaw[k] - yaw[k - 1])
-        samples.append(OdometrySample(int(t_ns[k]), T, seg_id, _cov(cfg, step_k, dyaw_k, noise), v_odom, False))
+        cov = _written_cov(cfg, step_k, dyaw_k, noise, P_abs)
+        samples.append(OdometrySample(int(t_ns[k]), T, seg_id, cov, v_odom, False))
     return OdomData(samples=samples, segments=segments, distance_m=dist)
 
 
@@ -304,6 +340,26 @@ def _cov(cfg: OdomSimConfig, step_m: float, dyaw_rad: float, noise: bool) -> np.
     var_rp = 2.0 * cfg.roll_pitch_sigma_rad**2 if noise else 0.0
     var_rp = max(var_rp, cfg.floor_yaw_sigma_rad**2)
     return np.diag([var_p, var_p, var_p, var_rp, var_rp, var_yaw])
+
+
+def _abs_cov_start(cfg: OdomSimConfig) -> np.ndarray:
+    return np.diag([cfg.floor_position_sigma_m**2] * 3 + [cfg.floor_yaw_sigma_rad**2])
+
+
+def _written_cov(
+    cfg: OdomSimConfig, step_m: float, dyaw_rad: float, noise: bool, P_abs: np.ndarray
+) -> np.ndarray | None:
+    """The 6x6 covariance written with a pose, in the form ``cfg.covariance`` asks for."""
+    if cfg.covariance == "zero":
+        return None
+    if cfg.covariance == "per-step":
+        return _cov(cfg, step_m, dyaw_rad, noise)
+    var_rp = max(2.0 * cfg.roll_pitch_sigma_rad**2 if noise else 0.0, cfg.floor_yaw_sigma_rad**2)
+    C = np.zeros((6, 6))
+    idx = [0, 1, 2, 5]
+    C[np.ix_(idx, idx)] = P_abs
+    C[3, 3] = C[4, 4] = var_rp
+    return C
 
 
 # --------------------------------------------------------------------------------------- camera

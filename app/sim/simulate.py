@@ -31,7 +31,7 @@ from tqdm import tqdm
 from gvio.app.errors import UserError
 from gvio.app.logio.writer import LogWriter
 from gvio.app.sim.config import SimConfig, make_sim_config
-from gvio.app.sim.faults import Fault, FaultSpec, faults_json, intervals, resolve_faults
+from gvio.app.sim.faults import Fault, FaultSpec, config_faults, faults_json, intervals, resolve_faults
 from gvio.app.sim.route import RoadSurface, Route, build_route
 from gvio.app.sim.scenarios import Scenario, get_scenario
 from gvio.app.sim.sensors import (
@@ -52,7 +52,7 @@ log = logging.getLogger(__name__)
 NS = 1_000_000_000
 
 # independent random streams (SeedSequence(seed).spawn order: never reorder, only append)
-_STREAMS = ("route", "faults", "imu", "gnss", "odom", "camera")
+_STREAMS = ("route", "faults", "imu", "gnss", "odom", "camera", "config_faults")
 
 
 def _rngs(seed: int) -> dict[str, SeedSequence]:
@@ -173,6 +173,9 @@ def build_drive(
                 )
             )
     faults = resolve_faults(tuple(specs), events, duration, Generator(PCG64(streams["faults"])))
+    if with_faults:
+        faults += config_faults(cfg, duration, Generator(PCG64(streams["config_faults"])))
+        faults.sort(key=lambda f: (f.t_start_s, f.kind))
     return Drive(scn, cfg, route, profile, traj, duration, laps, events, faults)
 
 
@@ -206,8 +209,23 @@ def _j(x) -> str:
     return json.dumps(x, separators=(",", ":"))
 
 
+_ODOM_COVARIANCE_NOTE = {
+    "per-step": "per-step: covariance of each pose's error relative to the previous /odom pose",
+    "absolute": "absolute: covariance of the pose in the odometry frame (ROS), growing from the segment start",
+    "zero": "zero: no covariance (all zeros)",
+}
+
+
 def build_metadata(
-    drive: Drive, seed: int, noise: bool, images: bool, with_faults: bool, imu: ImuData, gnss: GnssData, odom: OdomData
+    drive: Drive,
+    seed: int,
+    noise: bool,
+    images: bool,
+    with_faults: bool,
+    imu: ImuData,
+    gnss: GnssData,
+    odom: OdomData,
+    variant: str | None = None,
 ) -> dict[str, object]:
     """The ``gvio`` metadata record (keys documented in docs/simulator.md)."""
     cfg = drive.config
@@ -219,7 +237,7 @@ def build_metadata(
 
     st = drive.trajectory.state(np.arange(0.0, drive.duration_s, 0.1))
     length = float(np.sum(np.linalg.norm(np.diff(st.p_world_m, axis=0), axis=1)))
-    return {
+    meta: dict[str, object] = {
         "format_version": 1,
         "generator": "gvio simulate",
         "enu_origin_lat_deg": float(cfg.enu_origin_lat_deg),
@@ -227,6 +245,7 @@ def build_metadata(
         "enu_origin_alt_m": float(cfg.enu_origin_alt_m),
         "enu_frame": "world frame of the simulated town = ENU at the origin (x east, y north, z up)",
         "scenario": drive.scenario.name,
+        "variant": variant or "",
         "seed": int(seed),
         "start_time_ns": int(t0),
         "duration_s": float(drive.duration_s),
@@ -253,8 +272,8 @@ def build_metadata(
         "gnss_time_offset_drift_s_per_s": float(cfg.gnss.latency_drift_s_per_s),
         "gnss_time_offset_sin_amplitude_s": float(cfg.gnss.latency_sin_amplitude_s),
         "gnss_time_offset_sin_period_s": float(cfg.gnss.latency_sin_period_s),
-        "gnss_time_offset_model": "stamp = t_true + t_d(t_true), t_d(t) = offset + drift*t + amplitude*sin(2*pi*t/period), "
-        "t in s since start_time_ns",
+        "gnss_time_offset_model": "stamp = t_true + t_d(t_true), "
+        "t_d(t) = offset + drift*t + amplitude*sin(2*pi*t/period), t in s since start_time_ns",
         "p_body_gnss_true_m": _j(list(cfg.gnss.p_body_gnss_m)),
         "p_body_gnss_written_m": _j(written_lever),
         "lever_arm_error_m": _j(list(cfg.gnss.lever_arm_error_m)),
@@ -263,15 +282,18 @@ def build_metadata(
         "gnss_corrupted_intervals": iv(("gnss_multipath",)),
         "gnss_degraded_intervals": iv(("gnss_degraded",)),
         "gnss_outage_intervals": iv(("gnss_outage",)),
-        "gnss_no_fix_intervals": iv(("gnss_no_fix",)),
+        "gnss_no_fix_intervals": iv(("gnss_no_fix", "gnss_no_fix_nan")),
         "gnss_corrupted_fixes": int(np.sum(gnss.corrupted)),
         "gnss_epochs": int(gnss.n_epochs),
         "vio_collapse_times_ns": _j(
-            [t0 + round(f.t_start_s * NS) for f in drive.faults if f.kind in ("odom_jump", "odom_reset")]
+            [
+                t0 + round(f.t_start_s * NS)
+                for f in drive.faults
+                if f.kind in ("odom_jump", "odom_reset", "odom_origin_reset")
+            ]
         ),
         "odom_source": "synthetic",
         "odom_segments": _j(odom.segments),
-        "odom_covariance": "per-step: covariance of each pose's error relative to the previous /odom pose",
         "route": _j(
             {
                 "nodes": [list(n) for n in drive.scenario.nodes],
@@ -283,6 +305,9 @@ def build_metadata(
         "town_layout": _j(dataclasses.asdict(drive.scenario.layout)),
         "sim_config": drive.config.model_dump_json(),
     }
+    if cfg.odom.covariance_in_metadata:
+        meta["odom_covariance"] = _ODOM_COVARIANCE_NOTE[cfg.odom.covariance]
+    return meta
 
 
 # ---------------------------------------------------------------------------------- simulate
@@ -312,10 +337,12 @@ def simulate(
     config_path: str | None = None,
     sets: list[str] | None = None,
     progress: bool = True,
+    variant: str | None = None,
 ) -> SimulationResult:
-    """Simulate scenario ``scenario`` with ``seed`` and write the log to ``out`` (see module doc)."""
+    """Simulate scenario ``scenario`` with ``seed`` and write the log to ``out`` (see module doc);
+    ``variant`` names a preset of config overrides (``sim.config.VARIANTS``)."""
     scn = get_scenario(scenario)
-    cfg = make_sim_config(scn.config, config_path, sets)
+    cfg = make_sim_config(scn.config, config_path, sets, variant)
     upd: dict[str, object] = {}
     if colour is not None:
         upd["colour"] = bool(colour)
@@ -338,7 +365,7 @@ def simulate(
         drive.trajectory, cfg.odom, drive.faults, drive.duration_s, Generator(PCG64(streams["odom"])), noise
     )
     renderer = _make_renderer(drive, seed) if images else None
-    meta = build_metadata(drive, seed, noise, images, with_faults, imu, gnss, odom)
+    meta = build_metadata(drive, seed, noise, images, with_faults, imu, gnss, odom, variant)
     out = Path(out)
     if out.parent and not out.parent.exists():
         raise UserError(f"{out}: directory {out.parent} does not exist")
@@ -420,7 +447,7 @@ def _write(
                 w.write_gnss(dataclasses.replace(f, t_ns=t_ns))
             elif k == 3:
                 o = odom.samples[i]
-                w.write_odom(dataclasses.replace(o, t_ns=t_ns))
+                w.write_odom(dataclasses.replace(o, t_ns=t_ns), frame_id=cfg.odom.frame_id)
             else:
                 t_s = cam_t[i] / NS
                 img = _frame(renderer, cam_T[i], t_s, blackout, cfg, cam_rng)

@@ -199,10 +199,10 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
     """
     if odom_source not in ODOM_SOURCES:
         raise UserError(f"odometry source {odom_source!r}: expected one of {', '.join(ODOM_SOURCES)}")
-    from gvio.app.logio import open_log
+    from gvio.app.logio import ReaderSettings, open_log
 
     path = Path(path)
-    reader = open_log(path, config=config)
+    reader = open_log(path, config.topics, ReaderSettings.from_config(config))
     calibration = reader.calibration
     odometry: list[OdometrySample] = []
     fixes: list[GnssFix] = []
@@ -342,7 +342,7 @@ class ReplayEngine:
     # ---- run control ---------------------------------------------------------------------
     def restart(self) -> None:
         """Start again from the first measurement (new results generation)."""
-        from gvio.app.logio import open_log
+        from gvio.app.logio import ReaderSettings, open_log
 
         st = self.state
         p0 = st.params_at(self.data.info.start_ns)
@@ -356,7 +356,7 @@ class ReplayEngine:
                     f"{self.data.odom_source!r}: {type(e).__name__}: {e}"
                 ) from e
         self._applied = p0
-        reader = open_log(self.data.path, config=self.config)
+        reader = open_log(self.data.path, self.config.topics, ReaderSettings.from_config(self.config))
         self._it = reader.measurements(kinds=self.data.kinds)
         self._next = next(self._it, None)
         self._local_odom = []
