@@ -79,7 +79,8 @@ def test_tiny_has_what_unit_tests_need():
 def test_unknown_scenario_lists_valid_ones():
     with pytest.raises(
         UserError,
-        match="valid scenarios: calibration_figure8, calibration_loop, long_drive, sample, tiny, urban_canyon, urban_loop",
+        match="valid scenarios: calibration_figure8, calibration_loop, foreign_loop, long_drive, sample, tiny, "
+        "urban_canyon, urban_loop",
     ):
         get_scenario("carla")
 
