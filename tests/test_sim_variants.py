@@ -202,3 +202,19 @@ def test_episodes_do_not_overlap_and_stay_in_the_drive():
     gnss = sorted((f.t_start_s, f.t_end_s) for f in faults if f.kind.startswith("gnss"))
     assert all(b0 <= a1 for (a0, b0), (a1, b1) in zip(gnss, gnss[1:]))
     assert all(0 <= a < b <= 300.0 for a, b in gnss)
+
+
+def test_gvio_info_says_what_the_odometry_covariance_looks_like(variant_log, tmp_path):
+    from gvio.app.info import format_info, inspect_log
+
+    path, _ = variant_log
+    info = inspect_log(path)
+    assert info.odom_covariance.startswith("zero in all of the first") and "metadata: silent" in info.odom_covariance
+    p = tmp_path / "abs.mcap"
+    simulate("calibration_loop", 1, p, duration_s=25.0, images=False, sets=["odom.covariance=absolute"], progress=False)
+    info = inspect_log(p)
+    assert info.odom_covariance.startswith("growing along the segment") and "absolute:" in info.odom_covariance
+    assert "odometry covariance: growing" in format_info(info)
+    p = tmp_path / "step.mcap"
+    simulate("calibration_loop", 1, p, duration_s=25.0, images=False, progress=False)
+    assert inspect_log(p).odom_covariance.startswith("not growing")
