@@ -67,7 +67,7 @@ def main(args: argparse.Namespace) -> int:
         cfg.global_fusion.fusion = args.fusion
     log_path = str(args.log) if args.log is not None else str(_sample_log())
     out_dir = Path(args.out) if args.out else Path("runs") / Path(log_path).stem
-    reader, odom_source = open_run_log(log_path, cfg, args.odom_source)
+    reader, odom_source, cfg = open_run_log(log_path, cfg, args.odom_source, fusion_given=bool(args.fusion))
     cfg = effective_config(cfg, odom_source, reader.metadata)
     pipeline = build_pipeline(cfg, reader.calibration, odom_source)
     timer = StageTimer(vio=pipeline.vio is not None)
@@ -100,21 +100,48 @@ def _sample_log() -> Path:
     return SAMPLE_LOG
 
 
-def open_run_log(path: str, cfg: GvioConfig, requested_source: str = "auto"):
-    """Open a log for a run and choose its odometry source: (reader, ``log`` or ``vio``)."""
-    from gvio.app.logio.reader import open_log
+def open_run_log(path: str, cfg: GvioConfig, requested_source: str = "auto", fusion_given: bool = False):
+    """Open a log for a run and choose what it can do: (reader, odometry source, config).
 
-    reader = open_log(path, config=cfg)
+    The odometry source is ``vio`` when the log has images and the VIO has what it needs (camera
+    intrinsics, IMU: ``reader.missing_for_vio()``), else the log's odometry, else none: then the
+    run is GNSS-only (the returned config says so unless a fusion mode was given).
+    """
+    from gvio.app.logio.reader import ReaderSettings, open_log
+
+    reader = open_log(path, cfg.topics, ReaderSettings.from_config(cfg))
+    vio_missing = reader.missing_for_vio() if (requested_source == "vio" or reader.has("image")) else []
     source = resolve_odom_source(
-        requested_source, has_odom=reader.has("odom"), has_images=reader.has("image"), has_imu=reader.has("imu")
+        requested_source,
+        has_odom=reader.has("odom"),
+        has_images=reader.has("image"),
+        has_imu=reader.has("imu"),
+        vio_ready=not vio_missing,
     )
     if requested_source == "auto":
         log.info("%s: odometry source %s", path, source)
+        if vio_missing and reader.has("image"):
+            log.warning(
+                "%s: the VIO cannot run, missing %s: fusing %s",
+                path,
+                "; ".join(vio_missing),
+                f"the log's {reader.topics.odom}" if reader.has("odom") else "GNSS only",
+            )
+    if source == "vio" and vio_missing:
+        raise UserError(f"{path}: the VIO cannot run, missing " + "; ".join(vio_missing))
     if source == "log" and not reader.has("odom"):
-        raise UserError(f"{path}: no usable odometry topic {cfg.topics.odom}; try --odom-source vio")
+        if not reader.has("gnss"):
+            raise UserError(f"{path}: no usable odometry topic {reader.topics.odom} and no GNSS: nothing to fuse")
+        if not vio_missing:  # else the warning above said it
+            log.warning("%s: no odometry topic %s: GNSS-only global poses", path, reader.topics.odom)
+        if not fusion_given:  # the fusion modes that need odometry would publish nothing
+            cfg = cfg.model_copy(deep=True)
+            cfg.global_fusion.fusion = "gnss-only"
     if not reader.has("gnss"):
-        log.warning("%s: no GNSS topic %s: no global output possible", path, cfg.topics.gnss)
-    return reader, source
+        log.warning("%s: no GNSS topic %s: no global output possible", path, reader.topics.gnss)
+    if reader.topics != cfg.topics:  # found by message type: the saved config names what was read
+        cfg = cfg.model_copy(update={"topics": reader.topics})
+    return reader, source, cfg
 
 
 def build_pipeline(cfg: GvioConfig, calibration, odom_source: str):
@@ -135,11 +162,11 @@ def run_kinds(odom_source: str) -> list[str]:
 def _message_total(reader, cfg: GvioConfig, kinds: list[str]) -> int | None:
     counts = {t.topic: t.count for t in reader.summary().topics}
     topics = {
-        "imu": cfg.topics.imu,
-        "gnss": cfg.topics.gnss,
-        "ground_truth": cfg.topics.ground_truth,
-        "odom": cfg.topics.odom,
-        "image": cfg.topics.image_compressed,
+        "imu": reader.topics.imu,
+        "gnss": reader.topics.gnss,
+        "ground_truth": reader.topics.ground_truth,
+        "odom": reader.topics.odom,
+        "image": reader.topics.image_compressed,
     }
     return sum(counts.get(topics[k], 0) for k in kinds) or None
 
@@ -400,8 +427,8 @@ def calibration_line(c: dict) -> str:
 
 def load_streams(path, config=None, kinds=("imu", "gnss", "odom", "ground_truth")):
     """Read a log's streams into lists: (``estimator.run.Streams``, reader)."""
-    from gvio.app.logio.reader import open_log
+    from gvio.app.logio.reader import ReaderSettings, open_log
     from gvio.estimator.run import Streams
 
-    reader = open_log(path, config=config)
+    reader = open_log(path, config.topics if config else None, ReaderSettings.from_config(config) if config else None)
     return Streams.split(reader.measurements(kinds)), reader
