@@ -125,3 +125,18 @@ def test_several_candidates_are_named(drive, tmp_path):
     assert "/imu/data, /imu/data_raw" in note and "--set topics.imu=TOPIC" in note
     r3 = open_log(two, FOREIGN.model_copy(update={"imu": "/imu/data_raw"}))
     assert r3.topic("imu") == "/imu/data_raw" and not any(n.startswith("imu:") for n in r3.topic_notes)
+
+
+def test_viewer_opens_it_gnss_only(foreign_bag):
+    """The viewer replays what ``gvio run`` runs: GNSS-only global poses, the same count."""
+    from gvio.app.config import GvioConfig
+    from gvio.app.viewer.replay import load_log
+    from gvio.estimator.pipeline import Pipeline
+    from gvio.estimator.run import merge_streams, run
+
+    data = load_log(foreign_bag, GvioConfig())
+    assert data.gnss_only and data.odom_source == "log" and not data.odometry
+    cfg = data.config_for(GvioConfig())
+    assert cfg.global_fusion.fusion == "gnss-only"
+    result = run(Pipeline(cfg, data.calibration, odom_source="log"), merge_streams(data.fixes))
+    assert len(result.poses) == 61

@@ -511,11 +511,21 @@ def test_bad_uploads_are_rejected_and_server_keeps_serving(client, viewer, logs)
     assert client.post("/api/logs/open", json={"name": "clean.mcap"}).status_code == 200
 
 
-def test_log_without_odometry_is_refused_with_a_clear_message(client, tmp_path):
-    """A valid MCAP the replay cannot use (GNSS only: no /odom, no images) -> 422, old log kept."""
+def test_log_without_odometry_opens_gnss_only_and_one_with_nothing_is_refused(client, tmp_path):
+    """A GNSS-only log (no /odom, no images) replays GNSS-only, as ``gvio run`` runs it; a valid
+    MCAP with nothing the replay can use (IMU only) -> 422 naming what is missing, old log kept."""
     from gvio.app.logio import LogWriter
-    from gvio.estimator.types import GnssFix
+    from gvio.estimator.types import GnssFix, ImuSample
 
+    imu_only = tmp_path / "imu_only.mcap"
+    with LogWriter(imu_only) as w:
+        for i in range(20):
+            w.write_imu(ImuSample(1_700_000_000_000_000_000 + i * 10_000_000, np.zeros(3), np.array([0, 0, 9.81])))
+    r = client.post(
+        "/api/logs/upload", files={"file": ("imu_only.mcap", imu_only.read_bytes(), "application/octet-stream")}
+    )
+    assert r.status_code == 422 and "odom" in r.json()["detail"] and "GNSS" in r.json()["detail"]
+    assert _status(client)["log"] == "clean.mcap"
     path = tmp_path / "gnss_only.mcap"
     with LogWriter(path) as w:
         for i in range(20):
@@ -523,5 +533,5 @@ def test_log_without_odometry_is_refused_with_a_clear_message(client, tmp_path):
     r = client.post(
         "/api/logs/upload", files={"file": ("gnss_only.mcap", path.read_bytes(), "application/octet-stream")}
     )
-    assert r.status_code == 422 and "odom" in r.json()["detail"]
-    assert _status(client)["log"] == "clean.mcap"
+    assert r.status_code == 200, r.text
+    assert _status(client)["log"].endswith("gnss_only.mcap")

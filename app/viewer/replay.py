@@ -171,11 +171,16 @@ class LogData:
     kinds: tuple[str, ...]  # what the replay streams into the pipeline
     odom_source: str
     metadata: dict = field(default_factory=dict)  # the log's metadata (its odometry covariance convention)
+    gnss_only: bool = False  # no odometry and no usable VIO: GNSS-only global poses, as ``gvio run``
     serial: int = field(default_factory=lambda: next(_LOG_SERIAL))  # unique per load (export cache key)
 
     def config_for(self, config: GvioConfig) -> GvioConfig:
         """The config a run of this log uses (``odometry_sources.effective_config``), as ``gvio run``."""
-        return effective_config(config, self.odom_source, self.metadata)
+        cfg = effective_config(config, self.odom_source, self.metadata)
+        if self.gnss_only and cfg.global_fusion.fusion != "gnss-only":
+            cfg = cfg.model_copy(deep=True)
+            cfg.global_fusion.fusion = "gnss-only"
+        return cfg
 
     def fix_enu(self, fix: GnssFix) -> np.ndarray:
         if self.enu_origin_lla is None:
@@ -218,16 +223,28 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
     streams = Streams.split(reader.measurements(kinds=("gnss", "odom", "ground_truth")))
     odometry, fixes, gt = streams.odometry, streams.fixes, streams.ground_truth
     has_images = reader.has("image")
+    vio_missing = reader.missing_for_vio() if has_images else []
+    vio_ready = has_images and reader.has("imu") and not vio_missing
+    gnss_only = False
     if odom_source == "auto":
-        if not odometry and not (has_images and reader.has("imu")):
-            raise LogError(
-                f"{path}: no {config.topics.odom} odometry, and no camera images with {config.topics.imu} "
-                "for the VIO: nothing to replay"
+        if not odometry and not vio_ready:
+            if not fixes:
+                raise LogError(
+                    f"{path}: no {reader.topics.odom} odometry, no GNSS and no camera images with "
+                    f"{reader.topics.imu} for the VIO: nothing to replay"
+                )
+            gnss_only = True
+            log.warning(
+                "%s: no odometry%s: GNSS-only global poses",
+                path,
+                (", and the VIO cannot run, missing " + "; ".join(vio_missing)) if vio_missing else "",
             )
         odom_source = resolve_odom_source(
-            "auto", has_odom=bool(odometry), has_images=has_images, has_imu=reader.has("imu")
+            "auto", has_odom=bool(odometry), has_images=has_images, has_imu=reader.has("imu"), vio_ready=vio_ready
         )
-    if odom_source == "log" and not odometry:
+    if odom_source == "vio" and vio_missing:
+        raise LogError(f"{path}: the VIO cannot run, missing " + "; ".join(vio_missing))
+    if odom_source == "log" and not odometry and not gnss_only:
         raise LogError(
             f"{path}: no usable {config.topics.odom} odometry"
             + (" (try the VIO: --odom-source vio)" if has_images else "")
@@ -271,6 +288,7 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
         kinds,
         odom_source,
         dict(reader.metadata),
+        gnss_only=gnss_only,
     )
 
 
