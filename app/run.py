@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from gvio.app import odom_cache
 from gvio.app.config import load_config, save_config
 from gvio.app.errors import UserError
 from gvio.estimator.geometry import reexpress_enu
@@ -48,6 +49,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="do not estimate the GNSS time offset, lever arm and odometry scale (use the log's calibration as it is)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    odom_cache.add_arguments(p)  # --no-cache, --cache-dir
 
 
 NO_CALIBRATION = [
@@ -90,6 +92,7 @@ def main(args: argparse.Namespace) -> int:
         pipe = Pipeline(cfg, calib, odom_source=args.odom_source)
     except OdometrySourceUnavailable as e:
         raise UserError(str(e)) from None
+    cache = odom_cache.session_for_run(args, cfg, reader, pipe)  # VIO outputs replayed (hit) or recorded
     kinds = ["imu", "gnss", "ground_truth"] + (["odom"] if args.odom_source == "log" else ["image"])
     counts = {t.topic: t.count for t in reader.summary().topics}
     topics = {
@@ -107,7 +110,7 @@ def main(args: argparse.Namespace) -> int:
     t_wall, t_cpu = clock(), time.process_time()
     t_first = t_last = None
     with tqdm(total=total, unit="msg", desc="gvio run", disable=args.no_progress, mininterval=0.5) as bar:
-        it = iter(reader.measurements(kinds))
+        it = iter(cache.measurements(kinds) if cache else reader.measurements(kinds))
         while True:
             t0 = clock()
             m = next(it, None)
@@ -205,6 +208,8 @@ def main(args: argparse.Namespace) -> int:
                 m["ape_local"]["segments"] = len(set(seg_ids))
     (out_dir / "metrics.json").write_text(json.dumps(m, indent=2, sort_keys=False) + "\n")
     _print_summary(out_dir, m)
+    if cache:
+        cache.close()  # odometry cache: store the entry after a cold run
     return 0
 
 

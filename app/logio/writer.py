@@ -50,6 +50,7 @@ class LogWriter:
         self._schemas: dict[str, object] = {}
         self._imu_cov = ([0.0] * 9, [0.0] * 9)
         self._seq: dict[str, int] = {}
+        self._raw_channels: dict[str, int] = {}
         self.closed = False
 
     # ---------------------------------------------------------------- plumbing
@@ -66,6 +67,27 @@ class LogWriter:
         self._w.write_message(
             topic, self._schema(msgtype), msg, log_time=int(t_ns), publish_time=int(t_ns), sequence=seq
         )
+
+    def write_message(self, topic: str, msgtype: str, msg: dict, t_ns: int) -> None:
+        """Any ROS 2 message type of rosbags' Humble store, given as a dict."""
+        self._write(topic, msgtype, msg, t_ns)
+
+    def write_raw(self, topic: str, msgtype: str, schema_text: str, cdr: bytes, t_ns: int) -> None:
+        """An already CDR-encoded message (copied from another log) on its own channel."""
+        ch = self._raw_channels.get(topic)
+        if ch is None:
+            mw = self._w._writer  # mcap_ros2 registers channels only for messages it encodes
+            sid = mw.register_schema(msgtype, "ros2msg", schema_text.encode())
+            ch = self._raw_channels[topic] = mw.register_channel(topic=topic, message_encoding="cdr", schema_id=sid)
+        seq = self._seq.get(topic, 0)
+        self._seq[topic] = seq + 1
+        self._w._writer.add_message(
+            channel_id=ch, log_time=int(t_ns), publish_time=int(t_ns), sequence=seq, data=bytes(cdr)
+        )
+
+    def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream") -> None:
+        """An MCAP attachment (a file carried in the log, with its own CRC)."""
+        self._w.add_attachment(0, 0, name, media_type, data)
 
     def add_metadata(self, metadata: dict[str, object], name: str = METADATA_NAME) -> None:
         """A metadata record; values are stringified (floats with repr, so they round-trip)."""

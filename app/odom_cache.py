@@ -1,0 +1,891 @@
+"""The odometry cache: the VIO's output for a log, computed once and kept as an MCAP log.
+
+The VIO's output depends on the log, the VIO's configuration and the code, never on a gating
+threshold, an outage or a fusion setting. So ``gvio run`` records it on a cold run and replays
+it on the next ones: the global estimator is fed the same odometry at the same place in the
+measurement sequence (after the same IMU samples and fixes), and gives the same bytes.
+
+An entry is ``<cache>/odometry/<key>.mcap``, itself a valid gvio log:
+
+- the source log's non-image topics (IMU, GNSS, ground truth, tf, camera info), copied byte for
+  byte, and its metadata; ``/odom`` is the VIO (``nav_msgs/Odometry``, segment id in
+  ``header.frame_id`` as ``odom_<id>``, covariance convention in the ``gvio`` metadata key
+  ``odom_covariance``), so ``gvio run entry.mcap --odom-source log`` fuses it;
+- ``/vio/status`` (``diagnostic_msgs/DiagnosticArray``, one per frame: status, segment, track
+  statistics), ``/vio/events`` (the same type: failures and new segments) and ``/vio/tracks``
+  (``visualization_msgs/ImageMarker`` points in pixels, coloured by track age): Foxglove opens them;
+- the attachment ``vio_replay.npz``: every camera frame's VIO output in full float64 (a quaternion
+  in a ROS message does not give back the rotation matrix bit for bit) and its position in the
+  measurement stream; the metadata record ``gvio_odom_cache`` holds the key and its SHA-256.
+
+The key hashes the log's content (BLAKE2b of the file bytes, memoised per file by device, inode,
+size, mtime and ctime: a rewrite changes ctime, which no user tool can set back), the effective
+configuration without ``global_fusion`` (the VIO, calibration defaults, topics, frames) and the
+code: the sources the VIO's output depends on, ``gvio.__version__`` and the numpy, OpenCV and
+gtsam versions.
+
+An entry is written to a temporary name and renamed when complete (two writers: the last rename
+wins, both entries are whole); on reading, the MCAP summary, the key and the payload's SHA-256
+are checked and anything wrong means recompute. A read-only or full cache folder costs the cache
+and a one-line warning, never the result. The folder has a size bound (least recently used
+entries evicted; a hit refreshes an entry's mtime).
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import hashlib
+import io
+import json
+import logging
+import os
+import tempfile
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gvio.estimator.types import CameraFrame, GnssFix, GroundTruthPose, ImuSample, OdometrySample
+
+log = logging.getLogger(__name__)
+
+FORMAT = 1
+ENV_DIR = "GVIO_CACHE_DIR"
+ENV_MAX_MB = "GVIO_CACHE_MAX_MB"
+DEFAULT_MAX_MB = 4096
+META_NAME = "gvio_odom_cache"
+REPLAY_NAME = "vio_replay.npz"
+ODOM_COVARIANCE_NOTE = (
+    "absolute in the odometry frame: the VIO's marginal covariance of its newest keyframe pose "
+    "(ROS order x, y, z, rot_x, rot_y, rot_z), neither per-step nor growing with distance"
+)
+DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
+IMAGE_MARKER = "visualization_msgs/msg/ImageMarker"
+STATUS_TOPIC, EVENTS_TOPIC, TRACKS_TOPIC = "/vio/status", "/vio/events", "/vio/tracks"
+
+#: the sources whose behaviour the VIO's output depends on (relative to the gvio namespace
+#: folders): the VIO, the types, geometry and config it reads, the pipeline's output rule, the
+#: log reader that decodes its input, and this file (the entry format)
+_CODE_GLOBS = (
+    ("estimator", "vio/*.py"),
+    ("estimator", "types.py"),
+    ("estimator", "geometry.py"),
+    ("estimator", "config.py"),
+    ("estimator", "pipeline.py"),
+    ("app", "logio/reader.py"),
+    ("app", "logio/schema.py"),
+    ("app", "config.py"),
+    ("app", "odom_cache.py"),
+)
+
+_KIND_CODE = {ImuSample: 1, GnssFix: 2, GroundTruthPose: 3, OdometrySample: 4}
+
+
+class CacheEntryInvalid(Exception):
+    """A cache entry that cannot be used (truncated, corrupt, another key or format)."""
+
+
+# ---------------------------------------------------------------------------------- the folder
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """``--no-cache`` and ``--cache-dir`` (for ``gvio run`` and ``gvio serve``)."""
+    p.add_argument("--no-cache", action="store_true", help="do not read or write the odometry cache")
+    p.add_argument(
+        "--cache-dir",
+        default=None,
+        help=f"odometry cache folder (default: ${ENV_DIR}, else $XDG_CACHE_HOME/gvio or ~/.cache/gvio)",
+    )
+
+
+def cache_root(override: str | Path | None = None) -> Path:
+    """The cache folder: ``override``, else ``$GVIO_CACHE_DIR``, else the user's cache dir + ``gvio``."""
+    if override:
+        return Path(override).expanduser()
+    if os.environ.get(ENV_DIR):
+        return Path(os.environ[ENV_DIR]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "gvio"
+
+
+def max_bytes() -> int:
+    try:
+        return int(float(os.environ.get(ENV_MAX_MB, DEFAULT_MAX_MB)) * 1024 * 1024)
+    except ValueError:
+        log.warning("%s=%r is not a number: using %d MB", ENV_MAX_MB, os.environ[ENV_MAX_MB], DEFAULT_MAX_MB)
+        return DEFAULT_MAX_MB * 1024 * 1024
+
+
+@dataclass
+class EntryInfo:
+    path: Path
+    size_bytes: int
+    used: float  # last use, epoch seconds (the file's mtime)
+    meta: dict[str, str] | None  # None: unreadable / incomplete
+
+
+class OdomCache:
+    """The cache folder: look up, store (atomically), list, evict, clear."""
+
+    def __init__(self, root: str | Path | None = None, limit_bytes: int | None = None) -> None:
+        self.root = cache_root(root)
+        self.dir = self.root / "odometry"
+        self.limit_bytes = max_bytes() if limit_bytes is None else int(limit_bytes)
+        self._warned = False
+
+    def entry_path(self, key: str) -> Path:
+        return self.dir / f"{key}.mcap"
+
+    def warn_once(self, what: str, e: OSError | None = None) -> None:
+        """The single line a user sees when the cache cannot be written."""
+        if self._warned:
+            return
+        self._warned = True
+        reason = f" ({e.strerror or e})" if e is not None else ""
+        log.warning("odometry cache %s: %s%s; the result is computed but not cached", self.dir, what, reason)
+
+    def entries(self) -> list[EntryInfo]:
+        if not self.dir.is_dir():
+            return []
+        out = []
+        for p in sorted(self.dir.glob("*.mcap")):
+            try:
+                st = p.stat()
+            except OSError:
+                continue
+            try:
+                meta = read_entry_meta(p)
+            except CacheEntryInvalid:
+                meta = None
+            out.append(EntryInfo(p, st.st_size, st.st_mtime, meta))
+        return out
+
+    def clear(self) -> tuple[int, int]:
+        """Delete every entry and leftover temporary file: (files removed, bytes freed)."""
+        n = freed = 0
+        if not self.dir.is_dir():
+            return 0, 0
+        for p in list(self.dir.iterdir()):
+            if p.suffix in (".mcap", ".tmp") or p.name.startswith("."):
+                try:
+                    size = p.stat().st_size
+                    p.unlink()
+                except OSError as e:
+                    log.warning("cannot remove %s: %s", p, e.strerror or e)
+                    continue
+                n += 1
+                freed += size
+        return n, freed
+
+    def evict(self, keep: Path | None = None) -> list[Path]:
+        """Remove the least recently used entries until the folder is within ``limit_bytes``."""
+        items = []
+        for p in self.dir.glob("*.mcap"):
+            try:
+                st = p.stat()
+            except OSError:
+                continue
+            items.append((st.st_mtime, p, st.st_size))
+        total = sum(s for _, _, s in items)
+        removed = []
+        for _, p, size in sorted(items):
+            if total <= self.limit_bytes:
+                break
+            if keep is not None and p == keep and len(items) > 1:
+                continue
+            try:
+                p.unlink()
+            except OSError:
+                continue
+            removed.append(p)
+            total -= size
+        for p in removed:
+            log.info("odometry cache: evicted %s (least recently used; bound %d MB)", p.name, self.limit_bytes >> 20)
+        return removed
+
+    def touch(self, path: Path) -> None:
+        """Mark an entry as used now (LRU order); a read-only folder just keeps the old order."""
+        try:
+            os.utime(path)
+        except OSError:
+            pass
+
+    def store(self, key: str, write) -> Path | None:
+        """``write(stream)`` into a temporary file, then rename to the entry's name (atomic).
+
+        Returns the entry path, or None (with one warning) when the folder cannot take it.
+        """
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{key}.", suffix=".tmp", dir=self.dir)
+        except OSError as e:
+            self.warn_once("cannot be written", e)
+            return None
+        final = self.entry_path(key)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                write(f)
+                f.flush()
+                os.fsync(f.fileno())
+            size = os.path.getsize(tmp)
+            if size > self.limit_bytes:
+                os.unlink(tmp)
+                self.warn_once(f"the entry ({size >> 20} MB) is larger than the bound ({self.limit_bytes >> 20} MB)")
+                return None
+            os.chmod(tmp, 0o644)  # mkstemp makes it 0600
+            os.replace(tmp, final)
+        except OSError as e:
+            _unlink_quietly(tmp)
+            what = "is full" if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG) else "cannot be written"
+            self.warn_once(what, e)
+            return None
+        except BaseException:
+            _unlink_quietly(tmp)
+            raise
+        self.evict(keep=final)
+        return final
+
+
+def _unlink_quietly(p) -> None:
+    try:
+        os.unlink(p)
+    except OSError:
+        pass
+
+
+# ---------------------------------------------------------------------------------- the key
+def _hash_files(files: list[Path]) -> str:
+    h = hashlib.blake2b(digest_size=20)
+    for f in files:
+        h.update(f.name.encode() + b"\0")
+        with open(f, "rb") as fh:
+            while block := fh.read(8 << 20):
+                h.update(block)
+    return h.hexdigest()
+
+
+def _stat_token(files: list[Path]) -> list[list[int]]:
+    out = []
+    for f in files:
+        st = f.stat()
+        out.append([st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns])
+    return out
+
+
+def content_hash(files: list[Path], cache: OdomCache | None = None) -> str:
+    """BLAKE2b of the log's files, memoised in the cache folder by their stat (see module doc)."""
+    files = [Path(f) for f in files]
+    name = str(Path(files[0]).resolve()) if len(files) == 1 else str(Path(files[0]).resolve().parent)
+    token = _stat_token(files)
+    memo_path = cache.root / "content-hashes.json" if cache is not None else None
+    memo: dict = {}
+    if memo_path is not None:
+        try:
+            memo = json.loads(memo_path.read_text())
+        except (OSError, ValueError):
+            memo = {}
+        hit = memo.get(name)
+        if isinstance(hit, dict) and hit.get("stat") == token and isinstance(hit.get("hash"), str):
+            return hit["hash"]
+    digest = _hash_files(files)
+    if memo_path is not None:
+        memo = {k: v for k, v in memo.items() if _still_there(k)}
+        memo[name] = {"stat": token, "hash": digest}
+        try:
+            memo_path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=".hashes.", suffix=".tmp", dir=memo_path.parent)
+            with os.fdopen(fd, "w") as f:
+                json.dump(memo, f)
+            os.replace(tmp, memo_path)
+        except OSError:
+            pass  # read-only: hash again next time
+    return digest
+
+
+def _still_there(name: str) -> bool:
+    return os.path.exists(name)
+
+
+def code_version() -> str:
+    """Hash of the sources the VIO's output depends on and of the library versions."""
+    import gvio
+
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"format {FORMAT}; gvio {gvio.__version__}".encode())
+    here = Path(__file__).resolve().parent  # app/
+    roots = {"app": here, "estimator": Path(__import__("gvio.estimator").estimator.__file__).resolve().parent}
+    for root, pattern in _CODE_GLOBS:
+        for f in sorted(roots[root].glob(pattern)):
+            h.update(f"{root}/{f.relative_to(roots[root])}\0".encode())
+            h.update(f.read_bytes())
+    for dist in ("numpy", "opencv-python", "opencv-python-headless", "gtsam"):
+        h.update(f"{dist}={_dist_version(dist)};".encode())
+    return h.hexdigest()
+
+
+def _dist_version(dist: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return "-"
+
+
+def vio_config_section(cfg) -> dict:
+    """The effective configuration the VIO's output depends on: everything but ``global_fusion``."""
+    return cfg.model_dump(mode="json", exclude={"global_fusion"})
+
+
+def entry_key(content: str, cfg, code: str) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    h.update(content.encode() + b"\0")
+    h.update(json.dumps(vio_config_section(cfg), sort_keys=True).encode() + b"\0")
+    h.update(code.encode())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------- one frame's VIO output
+@dataclass
+class ReplayedOutput:
+    """A camera frame's VIO output as recorded (the attributes ``Pipeline`` and the viewer read)."""
+
+    t_ns: int
+    status: str
+    segment_id: int
+    T_odom_body: np.ndarray
+    v_odom_mps: np.ndarray
+    bias_gyro_radps: np.ndarray
+    bias_accel_mps2: np.ndarray
+    cov_pose: np.ndarray | None
+    failed: bool
+    is_keyframe: bool
+    detail: str
+    frontend_status: str
+    track_ids: np.ndarray
+    track_uv_px: np.ndarray
+    track_ages: np.ndarray
+    n_tracked_landmarks: int = 0
+    init_report: Any = None
+    frontend_ms: float = 0.0  # no VIO time is spent on a replayed frame
+    backend_ms: float = 0.0
+    timings_ms: dict = field(default_factory=dict)
+
+
+class _Frames:
+    """Column store of the per-frame VIO outputs (what goes into ``vio_replay.npz``)."""
+
+    SCALARS = ("t_ns", "pos", "segment_id", "failed", "is_keyframe", "has_cov", "n_landmarks")
+    TEXTS = ("status", "detail", "frontend_status")
+
+    def __init__(self) -> None:
+        self.cols: dict[str, list] = {k: [] for k in self.SCALARS + self.TEXTS}
+        self.T: list[np.ndarray] = []
+        self.v: list[np.ndarray] = []
+        self.bg: list[np.ndarray] = []
+        self.ba: list[np.ndarray] = []
+        self.cov: list[np.ndarray] = []
+        self.ids: list[np.ndarray] = []
+        self.uv: list[np.ndarray] = []
+        self.ages: list[np.ndarray] = []
+
+    def add(self, pos: int, t_ns: int, res: Any) -> None:
+        c = self.cols
+        c["t_ns"].append(int(t_ns))
+        c["pos"].append(int(pos))
+        if res is None:  # a VIO that returned nothing for this frame
+            z3, no_ids = np.zeros(3), np.zeros(0, np.int64)
+            res = ReplayedOutput(
+                int(t_ns), "", -1, np.eye(4), z3, z3, z3, None, False, False, "", "", no_ids, np.zeros((0, 2)), no_ids
+            )
+            c["status"].append("\0none")
+        else:
+            c["status"].append(str(getattr(res.status, "value", res.status)))
+        c["segment_id"].append(int(res.segment_id))
+        c["failed"].append(bool(res.failed))
+        c["is_keyframe"].append(bool(getattr(res, "is_keyframe", False)))
+        c["n_landmarks"].append(int(getattr(res, "n_tracked_landmarks", 0) or 0))
+        c["detail"].append(str(getattr(res, "detail", "") or ""))
+        c["frontend_status"].append(str(getattr(res, "frontend_status", "") or ""))
+        cov = res.cov_pose
+        c["has_cov"].append(cov is not None)
+        self.T.append(np.asarray(res.T_odom_body, dtype=np.float64).reshape(4, 4))
+        self.v.append(_vec3(res.v_odom_mps))
+        self.bg.append(_vec3(getattr(res, "bias_gyro_radps", None)))
+        self.ba.append(_vec3(getattr(res, "bias_accel_mps2", None)))
+        self.cov.append(np.zeros((6, 6)) if cov is None else np.asarray(cov, dtype=np.float64).reshape(6, 6))
+        ids = np.asarray(getattr(res, "track_ids", np.zeros(0)), dtype=np.int64).reshape(-1)
+        self.ids.append(ids)
+        self.uv.append(np.asarray(getattr(res, "track_uv_px", np.zeros((0, 2))), dtype=np.float64).reshape(-1, 2))
+        self.ages.append(np.asarray(getattr(res, "track_ages", np.zeros(0)), dtype=np.int64).reshape(-1))
+
+    def __len__(self) -> int:
+        return len(self.cols["t_ns"])
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        c = self.cols
+        n_tracks = [len(x) for x in self.ids]
+        a = {
+            "t_ns": np.asarray(c["t_ns"], np.int64),
+            "pos": np.asarray(c["pos"], np.int64),
+            "segment_id": np.asarray(c["segment_id"], np.int64),
+            "failed": np.asarray(c["failed"], bool),
+            "is_keyframe": np.asarray(c["is_keyframe"], bool),
+            "has_cov": np.asarray(c["has_cov"], bool),
+            "n_landmarks": np.asarray(c["n_landmarks"], np.int64),
+            "T_odom_body": np.asarray(self.T, np.float64).reshape(-1, 4, 4),
+            "v_odom_mps": np.asarray(self.v, np.float64).reshape(-1, 3),
+            "bias_gyro_radps": np.asarray(self.bg, np.float64).reshape(-1, 3),
+            "bias_accel_mps2": np.asarray(self.ba, np.float64).reshape(-1, 3),
+            "cov_pose": np.asarray(self.cov, np.float64).reshape(-1, 6, 6),
+            "track_offsets": np.concatenate([[0], np.cumsum(n_tracks)]).astype(np.int64),
+            "track_ids": np.concatenate(self.ids) if self.ids else np.zeros(0, np.int64),
+            "track_uv_px": np.concatenate(self.uv) if self.uv else np.zeros((0, 2)),
+            "track_ages": np.concatenate(self.ages) if self.ages else np.zeros(0, np.int64),
+        }
+        for k in self.TEXTS:
+            a[k] = np.asarray(c[k], dtype=str) if c[k] else np.zeros(0, dtype="<U1")
+        return a
+
+
+def _vec3(v) -> np.ndarray:
+    return np.zeros(3) if v is None else np.asarray(v, dtype=np.float64).reshape(3)
+
+
+def _outputs_from_arrays(a: dict[str, np.ndarray]) -> list[ReplayedOutput | None]:
+    n = len(a["t_ns"])
+    for k, v in a.items():
+        if k != "track_offsets" and k not in ("track_ids", "track_uv_px", "track_ages") and len(v) != n:
+            raise CacheEntryInvalid(f"replay array {k!r} has {len(v)} rows, expected {n}")
+    off = a["track_offsets"]
+    if len(off) != n + 1 or off[-1] != len(a["track_ids"]) or len(a["track_uv_px"]) != off[-1]:
+        raise CacheEntryInvalid("replay track arrays are inconsistent")
+    out: list[ReplayedOutput | None] = []
+    for i in range(n):
+        status = str(a["status"][i])
+        if status == "\0none":
+            out.append(None)
+            continue
+        s, e = int(off[i]), int(off[i + 1])
+        out.append(
+            ReplayedOutput(
+                int(a["t_ns"][i]),
+                status,
+                int(a["segment_id"][i]),
+                a["T_odom_body"][i].copy(),
+                a["v_odom_mps"][i].copy(),
+                a["bias_gyro_radps"][i].copy(),
+                a["bias_accel_mps2"][i].copy(),
+                a["cov_pose"][i].copy() if a["has_cov"][i] else None,
+                bool(a["failed"][i]),
+                bool(a["is_keyframe"][i]),
+                str(a["detail"][i]),
+                str(a["frontend_status"][i]),
+                a["track_ids"][s:e].copy(),
+                a["track_uv_px"][s:e].copy(),
+                a["track_ages"][s:e].copy(),
+                int(a["n_landmarks"][i]),
+            )
+        )
+    return out
+
+
+def _fingerprint(codes: Iterable[int], stamps: Iterable[int]) -> str:
+    """Hash of the non-image measurement sequence (kind and stamp of each, in order)."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.asarray(list(codes), np.int64).tobytes())
+    h.update(np.asarray(list(stamps), np.int64).tobytes())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------- reading an entry
+def read_entry_meta(path: Path) -> dict[str, str]:
+    """The ``gvio_odom_cache`` record of a complete entry (raises CacheEntryInvalid)."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                raise CacheEntryInvalid("no MCAP summary (incomplete file)")
+            for rec in reader.iter_metadata():
+                if rec.name == META_NAME:
+                    return dict(rec.metadata)
+    except CacheEntryInvalid:
+        raise
+    except Exception as e:  # noqa: BLE001 - any parse failure means the entry is unusable
+        raise CacheEntryInvalid(f"not a readable MCAP file ({type(e).__name__}: {str(e)[:100]})") from None
+    raise CacheEntryInvalid(f"no {META_NAME} metadata record")
+
+
+def load_entry(path: Path, key: str) -> tuple[dict[str, str], dict[str, np.ndarray]]:
+    """Metadata and replay arrays of the entry ``path`` for ``key``; CacheEntryInvalid if unusable."""
+    from mcap.reader import make_reader
+
+    meta = read_entry_meta(path)
+    if meta.get("key") != key or meta.get("format") != str(FORMAT):
+        raise CacheEntryInvalid(f"entry is for key {meta.get('key')} format {meta.get('format')}")
+    payload = None
+    try:
+        with open(path, "rb") as f:
+            for att in make_reader(f).iter_attachments():
+                if att.name == REPLAY_NAME:
+                    payload = bytes(att.data)
+    except Exception as e:  # noqa: BLE001
+        raise CacheEntryInvalid(f"attachment unreadable ({type(e).__name__}: {str(e)[:100]})") from None
+    if payload is None:
+        raise CacheEntryInvalid(f"no {REPLAY_NAME} attachment")
+    if hashlib.sha256(payload).hexdigest() != meta.get("replay_sha256"):
+        raise CacheEntryInvalid(f"{REPLAY_NAME}: SHA-256 mismatch (corrupt data)")
+    try:
+        with np.load(io.BytesIO(payload), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001
+        raise CacheEntryInvalid(f"{REPLAY_NAME}: {type(e).__name__}: {str(e)[:100]}") from None
+    return meta, arrays
+
+
+# ---------------------------------------------------------------------------------- writing an entry
+def _status_msg(t_ns: int, frame_id: str, level: int, message: str, values: dict[str, object]) -> dict:
+    from gvio.app.logio import schema as S
+
+    return {
+        "header": S.header(t_ns, frame_id),
+        "status": [
+            {
+                "level": int(level),
+                "name": "gvio/vio",
+                "message": message,
+                "hardware_id": "",
+                "values": [{"key": k, "value": str(v)} for k, v in values.items()],
+            }
+        ],
+    }
+
+
+def _age_colour(age: int) -> dict:
+    x = min(1.0, float(age) / 20.0)  # young tracks red, old ones green
+    return {"r": 1.0 - x, "g": x, "b": 0.2, "a": 1.0}
+
+
+def _tracks_msg(t_ns: int, frame_id: str, uv: np.ndarray, ages: np.ndarray) -> dict:
+    from gvio.app.logio import schema as S
+
+    return {
+        "header": S.header(t_ns, frame_id),
+        "ns": "vio_tracks",
+        "id": 0,
+        "type": 8,  # POINTS
+        "action": 0,
+        "position": {"x": 0.0, "y": 0.0, "z": 0.0},
+        "scale": 4.0,
+        "outline_color": {"r": 0.0, "g": 1.0, "b": 0.0, "a": 1.0},
+        "filled": 0,
+        "fill_color": {"r": 0.0, "g": 0.0, "b": 0.0, "a": 0.0},
+        "lifetime": {"sec": 0, "nanosec": 0},
+        "points": [{"x": float(u), "y": float(v), "z": 0.0} for u, v in uv],
+        "outline_colors": [_age_colour(int(a)) for a in ages],
+    }
+
+
+def _source_schemas(files: list[Path]) -> dict[str, tuple[str, str]]:
+    """topic -> (schema name, schema text) from the source files' summaries (when indexed)."""
+    from mcap.reader import make_reader
+
+    out: dict[str, tuple[str, str]] = {}
+    for f in files:
+        try:
+            with open(f, "rb") as fh:
+                s = make_reader(fh).get_summary()
+        except Exception:  # noqa: BLE001 - unindexed or damaged: fall back to the standard definitions
+            continue
+        if s is None:
+            continue
+        for ch in s.channels.values():
+            sch = s.schemas.get(ch.schema_id)
+            if sch is not None and ch.topic not in out:
+                try:
+                    out[ch.topic] = (sch.name, sch.data.decode())
+                except UnicodeDecodeError:
+                    continue
+    return out
+
+
+def write_entry(stream, reader, cfg, frames: _Frames, meta: dict[str, str]) -> None:
+    """The whole entry: copied source topics, the VIO as ROS messages, the replay attachment."""
+    import heapq
+
+    from gvio.app.logio import schema as S
+    from gvio.app.logio.writer import LogWriter
+
+    arrays = frames.to_arrays()
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    payload = buf.getvalue()
+    topics = cfg.topics
+    skip = {topics.image_compressed, topics.image_raw, topics.odom, STATUS_TOPIC, EVENTS_TOPIC, TRACKS_TOPIC}
+    copy_topics = [t.topic for t in reader.summary().topics if t.topic not in skip]
+    schemas = _source_schemas(list(reader.files))
+
+    w = LogWriter(stream, topics=topics, frames=cfg.frames)
+    records = dict(reader.metadata_records)
+    gvio_meta = dict(records.pop("gvio", {}))
+    gvio_meta["odom_covariance"] = ODOM_COVARIANCE_NOTE
+    gvio_meta["odom_source"] = "vio (gvio odometry cache)"
+    w.add_metadata(gvio_meta)
+    for name, rec in records.items():
+        if name != META_NAME:
+            w.add_metadata(dict(rec), name=name)
+
+    def copied() -> Iterator[tuple[int, int, Any]]:
+        for topic, msgtype, _i, t_ns, data in reader.iter_raw_undecoded(copy_topics):
+            yield t_ns, 0, (topic, msgtype, data)
+
+    def vio() -> Iterator[tuple[int, int, Any]]:
+        for i, out in enumerate(_outputs_from_arrays(arrays)):
+            if out is not None:
+                yield int(arrays["t_ns"][i]), 1, out
+
+    prev_seg = None
+    for t_ns, kind, item in heapq.merge(copied(), vio(), key=lambda x: (x[0], x[1])):
+        if kind == 0:
+            topic, msgtype, data = item
+            name, text = schemas.get(topic) or (msgtype, None)
+            if text is None:
+                try:
+                    text = S.msgdef(msgtype)
+                except Exception:  # noqa: BLE001 - a type rosbags does not know: not copied
+                    continue
+            w.write_raw(topic, name, text, data, t_ns)
+            continue
+        out: ReplayedOutput = item
+        valid = out.status in ("tracking", "failed") or out.failed
+        if valid:
+            w.write_odom(
+                OdometrySample(t_ns, out.T_odom_body, out.segment_id, out.cov_pose, out.v_odom_mps, out.failed)
+            )
+        ages = out.track_ages
+        stats = {
+            "segment_id": out.segment_id,
+            "failed": out.failed,
+            "keyframe": out.is_keyframe,
+            "tracks": len(out.track_ids),
+            "tracks_mean_age": f"{float(np.mean(ages)):.2f}" if len(ages) else "0",
+            "tracks_new": int(np.sum(ages <= 1)) if len(ages) else 0,
+            "landmarks": out.n_tracked_landmarks,
+            "frontend_status": out.frontend_status,
+            "detail": out.detail,
+        }
+        level = 2 if out.failed else 0 if out.status == "tracking" else 1
+        w.write_message(
+            STATUS_TOPIC, DIAGNOSTIC_ARRAY, _status_msg(t_ns, cfg.frames.body, level, out.status, stats), t_ns
+        )
+        if out.failed or (valid and out.segment_id != prev_seg):
+            what = "failure" if out.failed else "new segment"
+            w.write_message(
+                EVENTS_TOPIC,
+                DIAGNOSTIC_ARRAY,
+                _status_msg(
+                    t_ns,
+                    cfg.frames.body,
+                    2 if out.failed else 0,
+                    what,
+                    {"segment_id": out.segment_id, "detail": out.detail},
+                ),
+                t_ns,
+            )
+        if valid:
+            prev_seg = out.segment_id
+        w.write_message(TRACKS_TOPIC, IMAGE_MARKER, _tracks_msg(t_ns, cfg.frames.camera, out.track_uv_px, ages), t_ns)
+    w.add_attachment(REPLAY_NAME, payload, "application/x-npz")
+    w.add_metadata({**meta, "replay_sha256": hashlib.sha256(payload).hexdigest()}, name=META_NAME)
+    w.close()
+
+
+# ---------------------------------------------------------------------------------- sessions
+class _RecordingVio:
+    """Wraps the VIO: passes everything through and records each camera frame's output."""
+
+    def __init__(self, vio, session: Recording) -> None:
+        self._vio = vio
+        self._session = session
+
+    def feed_imu(self, m):
+        return self._vio.feed_imu(m)
+
+    def feed_camera(self, frame):
+        res = self._vio.feed_camera(frame)
+        self._session.frames.add(self._session.n_other, frame.t_ns, res)
+        return res
+
+    def __getattr__(self, name):
+        return getattr(self._vio, name)
+
+
+class _ReplayVio:
+    """Stands in for the VIO: returns the recorded output of each camera frame, in order."""
+
+    def __init__(self, outputs: list, t_ns: np.ndarray) -> None:
+        self._outputs = outputs
+        self._t_ns = t_ns
+        self._i = 0
+
+    def feed_imu(self, m):
+        return None
+
+    def feed_camera(self, frame):
+        i = self._i
+        if i >= len(self._outputs) or int(self._t_ns[i]) != frame.t_ns:
+            raise RuntimeError(f"odometry cache replay out of step at the frame t_ns={frame.t_ns}")
+        self._i += 1
+        return self._outputs[i]
+
+
+class Recording:
+    """A cold run: the VIO runs; its outputs are recorded and stored on ``close()``."""
+
+    hit = False
+
+    def __init__(self, cache: OdomCache, key: str, reader, cfg, pipe, meta: dict[str, str]) -> None:
+        self.cache, self.key, self.reader, self.cfg, self.meta = cache, key, reader, cfg, meta
+        self.frames = _Frames()
+        self.n_other = 0  # non-image measurements yielded so far
+        self._codes: list[int] = []
+        self._stamps: list[int] = []
+        self._complete = False
+        pipe.vio = _RecordingVio(pipe.vio, self)
+
+    def measurements(self, kinds: Iterable[str]) -> Iterator:
+        for m in self.reader.measurements(kinds):
+            if not isinstance(m, CameraFrame):
+                self._codes.append(_KIND_CODE.get(type(m), 0))
+                self._stamps.append(m.t_ns)
+                self.n_other += 1
+            yield m
+        self._complete = True
+
+    def close(self) -> Path | None:
+        """Store the entry (never raises on a cache problem; the run's result is already made)."""
+        if not self._complete:
+            return None
+        image_topics = {self.cfg.topics.image_compressed, self.cfg.topics.image_raw}
+        problems = [[t, r, int(n)] for (t, r), n in sorted(self.reader.problems.items()) if t in image_topics]
+        meta = {
+            **self.meta,
+            "frames": str(len(self.frames)),
+            "non_image_measurements": str(self.n_other),
+            "non_image_fingerprint": _fingerprint(self._codes, self._stamps),
+            "image_problems": json.dumps(problems),
+            "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        t0 = time.perf_counter()
+        try:
+            path = self.cache.store(self.key, lambda f: write_entry(f, self.reader, self.cfg, self.frames, meta))
+        except Exception as e:  # noqa: BLE001 - a bug in writing the cache must not cost the run's result
+            log.warning("odometry cache: entry not written (%s: %s)", type(e).__name__, e)
+            return None
+        if path is not None:
+            log.info("odometry cache: stored %s (%.1f s)", path, time.perf_counter() - t0)
+        return path
+
+
+class Replay:
+    """A warm run: the recorded VIO outputs stand in for the VIO; images are not read.
+
+    The non-image measurements are read first and checked against the sequence the entry was
+    made from; if they differ the entry is dropped and the run falls back to a cold recording.
+    """
+
+    hit = True
+
+    def __init__(self, cache: OdomCache, path: Path, meta, arrays, reader, cfg, pipe, cold_meta) -> None:
+        self.cache, self.path, self.meta, self.reader, self.cfg = cache, path, meta, reader, cfg
+        self.t_ns = arrays["t_ns"]
+        self.pos = arrays["pos"]
+        self.outputs = _outputs_from_arrays(arrays)
+        self._pipe = pipe
+        self._cold_meta = cold_meta
+        self._fallback: Recording | None = None
+
+    def _check(self, others: list) -> None:
+        fp = _fingerprint((_KIND_CODE.get(type(m), 0) for m in others), (m.t_ns for m in others))
+        if len(others) != int(self.meta.get("non_image_measurements", -1)) or fp != self.meta.get(
+            "non_image_fingerprint"
+        ):
+            raise CacheEntryInvalid("the log's measurements are not those the entry was made from")
+        if len(self.pos) and (np.any(np.diff(self.pos) < 0) or self.pos[-1] > len(others)):
+            raise CacheEntryInvalid("frame positions out of range")
+
+    def measurements(self, kinds: Iterable[str]) -> Iterator:
+        kinds = list(kinds)
+        others = list(self.reader.measurements([k for k in kinds if k != "image"]))
+        try:
+            self._check(others)
+        except CacheEntryInvalid as e:
+            log.warning("odometry cache: %s is unusable (%s): recomputing", self.path.name, e)
+            _unlink_quietly(self.path)
+            self.reader.problems.clear()  # counted again by the cold pass
+            self._fallback = Recording(
+                self.cache, self._cold_meta["key"], self.reader, self.cfg, self._pipe, self._cold_meta
+            )
+            yield from self._fallback.measurements(kinds)
+            return
+        self.cache.touch(self.path)
+        self._pipe.vio = _ReplayVio(self.outputs, self.t_ns)
+        for t, r, n in json.loads(self.meta.get("image_problems", "[]")):
+            self.reader.problems[(t, r)] += int(n)
+        empty = np.zeros((0, 0), np.uint8)
+        pos, t_ns = self.pos, self.t_ns
+        j, n_frames = 0, len(pos)
+        for i, m in enumerate(others):
+            while j < n_frames and pos[j] == i:
+                yield CameraFrame(int(t_ns[j]), empty)
+                j += 1
+            yield m
+        while j < n_frames:
+            yield CameraFrame(int(t_ns[j]), empty)
+            j += 1
+
+    def close(self) -> Path | None:
+        return self._fallback.close() if self._fallback is not None else None
+
+
+def session_for_run(args, cfg, reader, pipe) -> Recording | Replay | None:
+    """The cache session of a ``gvio run`` with the VIO (None: no cache for this run).
+
+    A hit replaces ``pipe.vio`` by the recorded outputs; a miss wraps it to record them.
+    """
+    if getattr(args, "no_cache", False) or getattr(pipe, "vio", None) is None:
+        return None
+    cache = OdomCache(getattr(args, "cache_dir", None))
+    t0 = time.perf_counter()
+    try:
+        content = content_hash(list(reader.files), cache)
+    except OSError as e:
+        log.warning("odometry cache: cannot read %s to hash it (%s): not cached", reader.path, e.strerror or e)
+        return None
+    key = entry_key(content, cfg, code_version())
+    path = cache.entry_path(key)
+    meta = {
+        "format": str(FORMAT),
+        "key": key,
+        "source": str(reader.path),
+        "source_content_blake2b": content,
+        "code_version": code_version(),
+        "vio_config": json.dumps(vio_config_section(cfg), sort_keys=True),
+    }
+    if path.exists():
+        try:
+            entry_meta, arrays = load_entry(path, key)
+            replay = Replay(cache, path, entry_meta, arrays, reader, cfg, pipe, meta)
+        except CacheEntryInvalid as e:
+            log.warning("odometry cache: %s is unusable (%s): recomputing", path.name, e)
+            _unlink_quietly(path)
+        else:
+            log.info("odometry cache: hit %s (%.2f s to open)", path, time.perf_counter() - t0)
+            return replay
+    log.info("odometry cache: miss for %s (key %s): running the VIO", reader.path, key[:12])
+    return Recording(cache, key, reader, cfg, pipe, meta)
