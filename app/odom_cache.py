@@ -872,7 +872,7 @@ def session_for_run(args, cfg, reader, pipe) -> Recording | Replay | None:
     meta = {
         "format": str(FORMAT),
         "key": key,
-        "source": str(reader.path),
+        "source": str(Path(reader.path).resolve()),
         "source_content_blake2b": content,
         "code_version": code_version(),
         "vio_config": json.dumps(vio_config_section(cfg), sort_keys=True),
