@@ -42,6 +42,7 @@ import logging
 import os
 import tempfile
 import time
+from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,7 +54,7 @@ from gvio.estimator.types import CameraFrame, GnssFix, GroundTruthPose, ImuSampl
 
 log = logging.getLogger(__name__)
 
-FORMAT = 1
+FORMAT = 2
 ENV_DIR = "GVIO_CACHE_DIR"
 ENV_MAX_MB = "GVIO_CACHE_MAX_MB"
 DEFAULT_MAX_MB = 4096
@@ -68,8 +69,8 @@ IMAGE_MARKER = "visualization_msgs/msg/ImageMarker"
 STATUS_TOPIC, EVENTS_TOPIC, TRACKS_TOPIC = "/vio/status", "/vio/events", "/vio/tracks"
 
 #: the sources whose behaviour the VIO's output depends on (relative to the gvio namespace
-#: folders): the VIO, the types, geometry and config it reads, the pipeline's output rule, the
-#: log reader that decodes its input, and this file (the entry format)
+#: folders): the VIO, the types, geometry and config it reads, the pipeline's output rule and the
+#: log reader that decodes its input. The entry's layout is versioned by ``FORMAT``.
 _CODE_GLOBS = (
     ("estimator", "vio/*.py"),
     ("estimator", "types.py"),
@@ -79,9 +80,10 @@ _CODE_GLOBS = (
     ("app", "logio/reader.py"),
     ("app", "logio/schema.py"),
     ("app", "config.py"),
-    ("app", "odom_cache.py"),
 )
 
+#: the measurement kinds of a ``gvio run`` with the VIO: what an entry replays
+CACHED_KINDS = ("imu", "gnss", "ground_truth", "image")
 _KIND_CODE = {ImuSample: 1, GnssFix: 2, GroundTruthPose: 3, OdometrySample: 4}
 
 
@@ -377,7 +379,17 @@ class ReplayedOutput:
 class _Frames:
     """Column store of the per-frame VIO outputs (what goes into ``vio_replay.npz``)."""
 
-    SCALARS = ("t_ns", "pos", "segment_id", "failed", "is_keyframe", "has_cov", "n_landmarks")
+    SCALARS = (
+        "t_ns",
+        "pos",
+        "segment_id",
+        "failed",
+        "is_keyframe",
+        "has_cov",
+        "n_landmarks",
+        "T_fortran",
+        "cov_fortran",
+    )
     TEXTS = ("status", "detail", "frontend_status")
 
     def __init__(self) -> None:
@@ -411,6 +423,8 @@ class _Frames:
         c["frontend_status"].append(str(getattr(res, "frontend_status", "") or ""))
         cov = res.cov_pose
         c["has_cov"].append(cov is not None)
+        c["T_fortran"].append(_fortran(res.T_odom_body))
+        c["cov_fortran"].append(_fortran(cov))
         self.T.append(np.asarray(res.T_odom_body, dtype=np.float64).reshape(4, 4))
         self.v.append(_vec3(res.v_odom_mps))
         self.bg.append(_vec3(getattr(res, "bias_gyro_radps", None)))
@@ -435,6 +449,8 @@ class _Frames:
             "is_keyframe": np.asarray(c["is_keyframe"], bool),
             "has_cov": np.asarray(c["has_cov"], bool),
             "n_landmarks": np.asarray(c["n_landmarks"], np.int64),
+            "T_fortran": np.asarray(c["T_fortran"], bool),
+            "cov_fortran": np.asarray(c["cov_fortran"], bool),
             "T_odom_body": np.asarray(self.T, np.float64).reshape(-1, 4, 4),
             "v_odom_mps": np.asarray(self.v, np.float64).reshape(-1, 3),
             "bias_gyro_radps": np.asarray(self.bg, np.float64).reshape(-1, 3),
@@ -450,15 +466,27 @@ class _Frames:
         return a
 
 
+def _fortran(a) -> bool:
+    """Whether ``a`` is laid out column-major (gtsam's matrices are): a replay gives the same layout,
+    because numpy's products of a column-major operand round differently in the last bit."""
+    return isinstance(a, np.ndarray) and a.ndim == 2 and a.flags.f_contiguous and not a.flags.c_contiguous
+
+
+def _layout(a: np.ndarray, fortran: bool) -> np.ndarray:
+    return np.asfortranarray(a) if fortran else a.copy()
+
+
 def _vec3(v) -> np.ndarray:
     return np.zeros(3) if v is None else np.asarray(v, dtype=np.float64).reshape(3)
 
 
 def _outputs_from_arrays(a: dict[str, np.ndarray]) -> list[ReplayedOutput | None]:
     n = len(a["t_ns"])
-    for k, v in a.items():
-        if k != "track_offsets" and k not in ("track_ids", "track_uv_px", "track_ages") and len(v) != n:
-            raise CacheEntryInvalid(f"replay array {k!r} has {len(v)} rows, expected {n}")
+    per_frame = _Frames.SCALARS + _Frames.TEXTS + ("T_odom_body", "v_odom_mps", "bias_gyro_radps")
+    per_frame += ("bias_accel_mps2", "cov_pose")
+    for k in per_frame:
+        if k not in a or len(a[k]) != n:
+            raise CacheEntryInvalid(f"replay array {k!r} missing or not {n} rows")
     off = a["track_offsets"]
     if len(off) != n + 1 or off[-1] != len(a["track_ids"]) or len(a["track_uv_px"]) != off[-1]:
         raise CacheEntryInvalid("replay track arrays are inconsistent")
@@ -474,11 +502,11 @@ def _outputs_from_arrays(a: dict[str, np.ndarray]) -> list[ReplayedOutput | None
                 int(a["t_ns"][i]),
                 status,
                 int(a["segment_id"][i]),
-                a["T_odom_body"][i].copy(),
+                _layout(a["T_odom_body"][i], bool(a["T_fortran"][i])),
                 a["v_odom_mps"][i].copy(),
                 a["bias_gyro_radps"][i].copy(),
                 a["bias_accel_mps2"][i].copy(),
-                a["cov_pose"][i].copy() if a["has_cov"][i] else None,
+                _layout(a["cov_pose"][i], bool(a["cov_fortran"][i])) if a["has_cov"][i] else None,
                 bool(a["failed"][i]),
                 bool(a["is_keyframe"][i]),
                 str(a["detail"][i]),
@@ -498,6 +526,94 @@ def _fingerprint(codes: Iterable[int], stamps: Iterable[int]) -> str:
     h.update(np.asarray(list(codes), np.int64).tobytes())
     h.update(np.asarray(list(stamps), np.int64).tobytes())
     return h.hexdigest()
+
+
+class _Stream:
+    """The non-image measurements as the reader gave them (IMU, GNSS, ground truth), as arrays.
+
+    A warm run rebuilds them from the entry instead of decoding the log again (the entry's key
+    holds the log's content hash, so they are the log's measurements).
+    """
+
+    def __init__(self) -> None:
+        self.kind: list[int] = []
+        self.imu: list[ImuSample] = []
+        self.gnss: list[GnssFix] = []
+        self.gt: list[GroundTruthPose] = []
+        self.unsupported: str | None = None
+
+    def add(self, m) -> None:
+        if isinstance(m, ImuSample):
+            self.imu.append(m)
+        elif isinstance(m, GnssFix):
+            self.gnss.append(m)
+        elif isinstance(m, GroundTruthPose):
+            self.gt.append(m)
+        else:
+            self.unsupported = type(m).__name__
+            return
+        self.kind.append(_KIND_CODE[type(m)])
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        f64 = np.float64
+        gt_v = [g.v_enu_mps for g in self.gt]
+        gt_w = [g.omega_body_radps for g in self.gt]
+        return {
+            "m_kind": np.asarray(self.kind, np.int8),
+            "imu_t_ns": np.asarray([m.t_ns for m in self.imu], np.int64),
+            "imu_gyro_radps": np.asarray([m.gyro_radps for m in self.imu], f64).reshape(-1, 3),
+            "imu_accel_mps2": np.asarray([m.accel_mps2 for m in self.imu], f64).reshape(-1, 3),
+            "gnss_t_ns": np.asarray([m.t_ns for m in self.gnss], np.int64),
+            "gnss_lla": np.asarray([(m.lat_deg, m.lon_deg, m.alt_m) for m in self.gnss], f64).reshape(-1, 3),
+            "gnss_cov_enu_m2": np.asarray([m.cov_enu_m2 for m in self.gnss], f64).reshape(-1, 3, 3),
+            "gnss_status": np.asarray([int(m.status) for m in self.gnss], np.int64),
+            "gnss_covariance_type": np.asarray([int(m.covariance_type) for m in self.gnss], np.int64),
+            "gt_t_ns": np.asarray([m.t_ns for m in self.gt], np.int64),
+            "gt_T_enu_body": np.asarray([m.T_enu_body for m in self.gt], f64).reshape(-1, 4, 4),
+            "gt_has_v": np.asarray([v is not None for v in gt_v], bool),
+            "gt_v_enu_mps": np.asarray([np.zeros(3) if v is None else v for v in gt_v], f64).reshape(-1, 3),
+            "gt_has_w": np.asarray([w is not None for w in gt_w], bool),
+            "gt_omega_body_radps": np.asarray([np.zeros(3) if w is None else w for w in gt_w], f64).reshape(-1, 3),
+        }
+
+
+def _stream_from_arrays(a: dict[str, np.ndarray]) -> list:
+    """The measurement sequence ``_Stream.to_arrays`` stored, rebuilt in its order."""
+    try:
+        imu = [
+            ImuSample(int(t), g.copy(), ac.copy())
+            for t, g, ac in zip(a["imu_t_ns"], a["imu_gyro_radps"], a["imu_accel_mps2"], strict=True)
+        ]
+        gnss = [
+            GnssFix(int(t), float(lla[0]), float(lla[1]), float(lla[2]), cov.copy(), int(st), int(ct))
+            for t, lla, cov, st, ct in zip(
+                a["gnss_t_ns"],
+                a["gnss_lla"],
+                a["gnss_cov_enu_m2"],
+                a["gnss_status"],
+                a["gnss_covariance_type"],
+                strict=True,
+            )
+        ]
+        gt = [
+            GroundTruthPose(int(t), T.copy(), v.copy() if hv else None, w.copy() if hw else None)
+            for t, T, hv, v, hw, w in zip(
+                a["gt_t_ns"],
+                a["gt_T_enu_body"],
+                a["gt_has_v"],
+                a["gt_v_enu_mps"],
+                a["gt_has_w"],
+                a["gt_omega_body_radps"],
+                strict=True,
+            )
+        ]
+    except (KeyError, ValueError) as e:
+        raise CacheEntryInvalid(f"measurement arrays inconsistent ({e})") from None
+    by_kind = {1: iter(imu), 2: iter(gnss), 3: iter(gt)}
+    kinds = a["m_kind"]
+    if [int(np.sum(kinds == k)) for k in (1, 2, 3)] != [len(imu), len(gnss), len(gt)]:
+        raise CacheEntryInvalid("measurement kinds and arrays disagree")
+    return [next(by_kind[int(k)]) for k in kinds]
 
 
 # ---------------------------------------------------------------------------------- reading an entry
@@ -614,7 +730,7 @@ def _source_schemas(files: list[Path]) -> dict[str, tuple[str, str]]:
     return out
 
 
-def write_entry(stream, reader, cfg, frames: _Frames, meta: dict[str, str]) -> None:
+def write_entry(stream, reader, cfg, frames: _Frames, meta: dict[str, str], measurements: _Stream) -> None:
     """The whole entry: copied source topics, the VIO as ROS messages, the replay attachment."""
     import heapq
 
@@ -623,7 +739,7 @@ def write_entry(stream, reader, cfg, frames: _Frames, meta: dict[str, str]) -> N
 
     arrays = frames.to_arrays()
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    np.savez_compressed(buf, **arrays, **measurements.to_arrays())
     payload = buf.getvalue()
     topics = cfg.topics
     skip = {topics.image_compressed, topics.image_raw, topics.odom, STATUS_TOPIC, EVENTS_TOPIC, TRACKS_TOPIC}
@@ -745,23 +861,28 @@ class _ReplayVio:
 
 
 class Recording:
-    """A cold run: the VIO runs; its outputs are recorded and stored on ``close()``."""
+    """A cold run: the VIO runs; its outputs and the measurements are recorded, stored on ``close()``."""
 
     hit = False
 
     def __init__(self, cache: OdomCache, key: str, reader, cfg, pipe, meta: dict[str, str]) -> None:
         self.cache, self.key, self.reader, self.cfg, self.meta = cache, key, reader, cfg, meta
         self.frames = _Frames()
+        self.stream = _Stream()
         self.n_other = 0  # non-image measurements yielded so far
-        self._codes: list[int] = []
         self._stamps: list[int] = []
+        self._problems_before: Counter = Counter()
         self._complete = False
         pipe.vio = _RecordingVio(pipe.vio, self)
 
     def measurements(self, kinds: Iterable[str]) -> Iterator:
+        kinds = list(kinds)
+        if set(kinds) != set(CACHED_KINDS):
+            self.stream.unsupported = f"{sorted(kinds)}"
+        self._problems_before = Counter(self.reader.problems)
         for m in self.reader.measurements(kinds):
             if not isinstance(m, CameraFrame):
-                self._codes.append(_KIND_CODE.get(type(m), 0))
+                self.stream.add(m)
                 self._stamps.append(m.t_ns)
                 self.n_other += 1
             yield m
@@ -771,19 +892,25 @@ class Recording:
         """Store the entry (never raises on a cache problem; the run's result is already made)."""
         if not self._complete:
             return None
-        image_topics = {self.cfg.topics.image_compressed, self.cfg.topics.image_raw}
-        problems = [[t, r, int(n)] for (t, r), n in sorted(self.reader.problems.items()) if t in image_topics]
+        if self.stream.unsupported:
+            log.info("odometry cache: %s measurements are not cached: no entry written", self.stream.unsupported)
+            return None
+        delta = Counter(self.reader.problems)
+        delta.subtract(self._problems_before)
+        problems = [[t, r, int(n)] for (t, r), n in sorted(delta.items()) if n > 0]
         meta = {
             **self.meta,
             "frames": str(len(self.frames)),
             "non_image_measurements": str(self.n_other),
-            "non_image_fingerprint": _fingerprint(self._codes, self._stamps),
-            "image_problems": json.dumps(problems),
+            "non_image_fingerprint": _fingerprint(self.stream.kind, self._stamps),
+            "measurement_problems": json.dumps(problems),
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
         t0 = time.perf_counter()
         try:
-            path = self.cache.store(self.key, lambda f: write_entry(f, self.reader, self.cfg, self.frames, meta))
+            path = self.cache.store(
+                self.key, lambda f: write_entry(f, self.reader, self.cfg, self.frames, meta, self.stream)
+            )
         except Exception as e:  # noqa: BLE001 - a bug in writing the cache must not cost the run's result
             log.warning("odometry cache: entry not written (%s: %s)", type(e).__name__, e)
             return None
@@ -793,16 +920,18 @@ class Recording:
 
 
 class Replay:
-    """A warm run: the recorded VIO outputs stand in for the VIO; images are not read.
+    """A warm run: the recorded VIO outputs stand in for the VIO; the log's measurements are
+    rebuilt from the entry (no image, IMU or GNSS message is decoded again).
 
-    The non-image measurements are read first and checked against the sequence the entry was
-    made from; if they differ the entry is dropped and the run falls back to a cold recording.
+    The rebuilt sequence is checked against the fingerprint recorded with it; anything wrong
+    drops the entry and the run falls back to a cold recording.
     """
 
     hit = True
 
     def __init__(self, cache: OdomCache, path: Path, meta, arrays, reader, cfg, pipe, cold_meta) -> None:
         self.cache, self.path, self.meta, self.reader, self.cfg = cache, path, meta, reader, cfg
+        self.arrays = arrays
         self.t_ns = arrays["t_ns"]
         self.pos = arrays["pos"]
         self.outputs = _outputs_from_arrays(arrays)
@@ -810,32 +939,33 @@ class Replay:
         self._cold_meta = cold_meta
         self._fallback: Recording | None = None
 
-    def _check(self, others: list) -> None:
-        fp = _fingerprint((_KIND_CODE.get(type(m), 0) for m in others), (m.t_ns for m in others))
+    def _rebuild(self) -> list:
+        others = _stream_from_arrays(self.arrays)
+        fp = _fingerprint((_KIND_CODE[type(m)] for m in others), (m.t_ns for m in others))
         if len(others) != int(self.meta.get("non_image_measurements", -1)) or fp != self.meta.get(
             "non_image_fingerprint"
         ):
-            raise CacheEntryInvalid("the log's measurements are not those the entry was made from")
+            raise CacheEntryInvalid("the stored measurements do not match their fingerprint")
         if len(self.pos) and (np.any(np.diff(self.pos) < 0) or self.pos[-1] > len(others)):
             raise CacheEntryInvalid("frame positions out of range")
+        return others
 
     def measurements(self, kinds: Iterable[str]) -> Iterator:
         kinds = list(kinds)
-        others = list(self.reader.measurements([k for k in kinds if k != "image"]))
         try:
-            self._check(others)
+            if set(kinds) != set(CACHED_KINDS):
+                raise CacheEntryInvalid(f"measurement kinds {sorted(kinds)} are not those the cache holds")
+            others = self._rebuild()
         except CacheEntryInvalid as e:
             log.warning("odometry cache: %s is unusable (%s): recomputing", self.path.name, e)
             _unlink_quietly(self.path)
-            self.reader.problems.clear()  # counted again by the cold pass
-            self._fallback = Recording(
-                self.cache, self._cold_meta["key"], self.reader, self.cfg, self._pipe, self._cold_meta
-            )
+            cold_meta, key = self._cold_meta, self._cold_meta["key"]
+            self._fallback = Recording(self.cache, key, self.reader, self.cfg, self._pipe, cold_meta)
             yield from self._fallback.measurements(kinds)
             return
         self.cache.touch(self.path)
         self._pipe.vio = _ReplayVio(self.outputs, self.t_ns)
-        for t, r, n in json.loads(self.meta.get("image_problems", "[]")):
+        for t, r, n in json.loads(self.meta.get("measurement_problems", "[]")):
             self.reader.problems[(t, r)] += int(n)
         empty = np.zeros((0, 0), np.uint8)
         pos, t_ns = self.pos, self.t_ns
