@@ -1019,3 +1019,54 @@ def session_for_run(args, cfg, reader, pipe) -> Recording | Replay | None:
             return replay
     log.info("odometry cache: miss for %s (key %s): running the VIO", reader.path, key[:12])
     return Recording(cache, key, reader, cfg, pipe, meta)
+
+
+# ---------------------------------------------------------------------------------- the viewer
+_viewer_settings: dict[str, Any] = {"no_cache": False, "cache_dir": None}
+
+
+def configure_viewer(no_cache: bool, cache_dir: str | None) -> None:
+    """``gvio serve``'s ``--no-cache`` / ``--cache-dir`` for the replays it starts."""
+    _viewer_settings.update(no_cache=bool(no_cache), cache_dir=cache_dir)
+
+
+class LiveReplay:
+    """The viewer's replay with a cached entry: the log is read as usual (images included, for
+    the camera panel) and the recorded VIO outputs stand in for the VIO, frame by frame."""
+
+    hit = True
+
+    def __init__(self, path: Path, arrays: dict[str, np.ndarray], reader, pipe) -> None:
+        self.path, self.reader = path, reader
+        pipe.vio = _ReplayVio(_outputs_from_arrays(arrays), arrays["t_ns"])
+
+    def measurements(self, kinds: Iterable[str]) -> Iterator:
+        return self.reader.measurements(kinds)
+
+    def close(self) -> None:
+        return None
+
+
+def session_for_viewer(cfg, reader, pipe) -> LiveReplay | None:
+    """A replay of the cached VIO outputs for the viewer, or None (no entry: the VIO runs live).
+
+    The viewer does not write entries (its measurement stream has no ground truth, so the
+    positions ``gvio run`` replays cannot be recorded exactly); ``gvio run`` on the log does.
+    """
+    if _viewer_settings["no_cache"] or getattr(pipe, "vio", None) is None:
+        return None
+    cache = OdomCache(_viewer_settings["cache_dir"])
+    try:
+        key = entry_key(content_hash(list(reader.files), cache), cfg, code_version())
+        path = cache.entry_path(key)
+        if not path.exists():
+            return None
+        _, arrays = load_entry(path, key)
+    except OSError:
+        return None
+    except CacheEntryInvalid as e:
+        log.warning("odometry cache: %s is unusable (%s): the VIO runs live", path.name, e)
+        return None
+    cache.touch(path)
+    log.info("odometry cache: the viewer replays %s", path)
+    return LiveReplay(path, arrays, reader, pipe)

@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gvio.app import odom_cache
@@ -29,28 +30,12 @@ def _figures(m: dict) -> dict:
     return {k: v for k, v in m.items() if k not in TIMING_KEYS}
 
 
-def _close(x, y) -> bool:
-    if isinstance(x, dict) and isinstance(y, dict):
-        return x.keys() == y.keys() and all(_close(x[k], y[k]) for k in x)
-    if isinstance(x, list) and isinstance(y, list):
-        return len(x) == len(y) and all(_close(a, b) for a, b in zip(x, y))
-    if isinstance(x, float) and isinstance(y, float):
-        return x == pytest.approx(y, rel=1e-12, abs=1e-15)
-    return x == y
-
-
 def _same_outputs(a: Path, b: Path) -> None:
-    """Trajectories, decisions and modes byte for byte; metrics figure for figure.
-
-    The metrics' sums over trajectories (evo's path length, APE) use numpy reductions whose last
-    bit depends on the arrays' memory alignment, which differs between two runs in one process
-    (the tests) though not between two fresh processes (``benchmarks/compare_outputs.py``,
-    which compares exactly): so the figures are compared to 1e-12 here.
-    """
+    """Trajectories, decisions and modes byte for byte; metrics figure for figure (timings aside)."""
     for f in BYTE_FILES:
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
     ma, mb = (_figures(json.loads((d / "metrics.json").read_text())) for d in (a, b))
-    assert _close(ma, mb), (ma, mb)
+    assert ma == mb
 
 
 def _run(log: Path, out: Path, cache_dir: Path | None, *extra: str) -> None:
@@ -312,3 +297,35 @@ def test_lru_eviction_and_the_cache_command(tmp_path, capsys):
     assert cli(["cache", "clear", "--cache-dir", str(tmp_path)]) == 0
     assert "removed 2 file(s)" in capsys.readouterr().out
     assert not list(cache.dir.glob("*.mcap"))
+
+
+def _viewer_replay(log: Path, cfg) -> tuple[np.ndarray, np.ndarray, list]:
+    """Run the viewer's replay engine over the whole log: (global t, global p, VIO statuses)."""
+    from gvio.app.viewer.replay import ReplayEngine, load_log
+    from gvio.app.viewer.state import ViewerState
+
+    data = load_log(log, cfg, odom_source="vio")
+    engine = ReplayEngine(ViewerState(cfg.global_fusion), data, cfg)
+    engine.restart()
+    statuses = []
+    while engine.feed_next():
+        statuses.append(engine.results.vio_status)
+    t, p, _, _ = engine.results.global_poses.view()
+    return t.copy(), p.copy(), statuses
+
+
+def test_viewer_replays_the_entry(drive, warm_cache, caplog):
+    """``gvio serve`` with an entry: the recorded VIO outputs, the same global poses as live."""
+    log, _ = drive
+    cfg = load_config(None, [])
+    try:
+        odom_cache.configure_viewer(True, None)
+        t_live, p_live, s_live = _viewer_replay(log, cfg)
+        odom_cache.configure_viewer(False, str(warm_cache))
+        with caplog.at_level(logging.INFO, logger="gvio.app.odom_cache"):
+            t_warm, p_warm, s_warm = _viewer_replay(log, cfg)
+    finally:
+        odom_cache.configure_viewer(False, None)
+    assert "the viewer replays" in caplog.text
+    assert len(t_live) > 10 and np.array_equal(t_live, t_warm) and np.array_equal(p_live, p_warm)
+    assert s_live == s_warm

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import pymap3d
 
+from gvio.app import odom_cache
 from gvio.app.config import GvioConfig
 from gvio.app.errors import LogError, UserError
 from gvio.app.viewer.state import (
@@ -357,7 +358,9 @@ class ReplayEngine:
                 ) from e
         self._applied = p0
         reader = open_log(self.data.path, config=self.config)
-        self._it = reader.measurements(kinds=self.data.kinds)
+        # odometry cache: with an entry for this log the recorded VIO outputs stand in for the VIO
+        cache = odom_cache.session_for_viewer(cfg, reader, self.pipeline)
+        self._it = (cache or reader).measurements(kinds=self.data.kinds)
         self._next = next(self._it, None)
         self._local_odom = []
         self.T_disp_est = None

@@ -7,6 +7,8 @@ import logging
 import sys
 from pathlib import Path
 
+from gvio.app import odom_cache
+
 HELP = "replay a log in the interactive web viewer (3D scene + JSON API on one port)"
 
 log = logging.getLogger(__name__)
@@ -37,6 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="local odometry: the log's /odom, our VIO on IMU + images, or auto (the VIO when the log has images and IMU, else /odom)",
     )
     parser.add_argument("--play", action="store_true", help="start playing immediately")
+    odom_cache.add_arguments(parser)  # --no-cache, --cache-dir
 
 
 def parse_speed(text: str) -> float:
@@ -68,6 +71,7 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"--port {args.port}: must be 1..65535")
     config = load_config(args.config, list(args.set) + (NO_CALIBRATION if args.no_gnss_calibration else []))
     speed = parse_speed(args.speed)
+    odom_cache.configure_viewer(args.no_cache, args.cache_dir)
     _check_port_free(args.host, args.port)
     print(f"gvio serve: reading {log_path} ...", file=sys.stderr, flush=True)
     viewer = ViewerApp(
