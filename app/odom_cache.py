@@ -96,6 +96,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """``--no-cache`` and ``--cache-dir`` (for ``gvio run`` and ``gvio serve``)."""
     p.add_argument("--no-cache", action="store_true", help="do not read or write the odometry cache")
     p.add_argument(
+        "--vio-worker",
+        action="store_true",
+        help="run the VIO in a worker process, pipelined with the global fusion (gvio run, cold cache)",
+    )
+    p.add_argument(
         "--cache-dir",
         default=None,
         help=f"odometry cache folder (default: ${ENV_DIR}, else $XDG_CACHE_HOME/gvio or ~/.cache/gvio)",
@@ -988,8 +993,11 @@ def session_for_run(args, cfg, reader, pipe) -> Recording | Replay | None:
 
     A hit replaces ``pipe.vio`` by the recorded outputs; a miss wraps it to record them.
     """
-    if getattr(args, "no_cache", False) or getattr(pipe, "vio", None) is None:
+    if getattr(pipe, "vio", None) is None:
         return None
+    worker = bool(getattr(args, "vio_worker", False))
+    if getattr(args, "no_cache", False):
+        return _worker_session(reader, cfg, pipe, None, None, {}) if worker else None
     cache = OdomCache(getattr(args, "cache_dir", None))
     t0 = time.perf_counter()
     try:
@@ -1018,7 +1026,15 @@ def session_for_run(args, cfg, reader, pipe) -> Recording | Replay | None:
             log.info("odometry cache: hit %s (%.2f s to open)", path, time.perf_counter() - t0)
             return replay
     log.info("odometry cache: miss for %s (key %s): running the VIO", reader.path, key[:12])
+    if worker:
+        return _worker_session(reader, cfg, pipe, str(cache.root), key, meta)
     return Recording(cache, key, reader, cfg, pipe, meta)
+
+
+def _worker_session(reader, cfg, pipe, cache_root: str | None, key: str | None, meta: dict):
+    from gvio.app.vio_worker import WorkerSession
+
+    return WorkerSession(Path(reader.path), cfg, reader, pipe, cache_root, key, meta)
 
 
 # ---------------------------------------------------------------------------------- the viewer

@@ -329,3 +329,35 @@ def test_viewer_replays_the_entry(drive, warm_cache, caplog):
     assert "the viewer replays" in caplog.text
     assert len(t_live) > 10 and np.array_equal(t_live, t_warm) and np.array_equal(p_live, p_warm)
     assert s_live == s_warm
+
+
+def test_vio_worker_gives_the_same_bytes_and_the_entry(drive, tmp_path, caplog):
+    """``--vio-worker``: the VIO in another process, pipelined; same outputs; it writes the entry."""
+    log, ref = drive
+    cache = tmp_path / "cache"
+    _run(log, tmp_path / "worker", cache, "--vio-worker")
+    _same_outputs(ref, tmp_path / "worker")
+    assert len(_entries(cache)) == 1
+    with caplog.at_level(logging.INFO, logger="gvio.app.odom_cache"):
+        _run(log, tmp_path / "warm", cache)
+    assert "odometry cache: hit" in caplog.text
+    _same_outputs(ref, tmp_path / "warm")
+
+
+def test_dead_vio_worker_is_reported(drive):
+    from gvio.app.errors import UserError
+    from gvio.app.logio.reader import open_log
+    from gvio.app.vio_worker import WorkerSession
+
+    log, _ = drive
+    cfg = load_config(None, [])
+    reader = open_log(log, config=cfg)
+
+    class Pipe:
+        vio = None
+
+    # the worker cannot open this log: it dies at once, and the run says so instead of waiting
+    session = WorkerSession(log.parent / "missing.mcap", cfg, reader, Pipe(), None, None, {})
+    with pytest.raises(UserError, match=r"VIO worker process died \(exit code 1\)"):
+        for _ in session.measurements(odom_cache.CACHED_KINDS):
+            pass
