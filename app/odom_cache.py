@@ -15,14 +15,16 @@ An entry is ``<cache>/odometry/<key>.mcap``, itself a valid gvio log:
   statistics), ``/vio/events`` (the same type: failures and new segments) and ``/vio/tracks``
   (``visualization_msgs/ImageMarker`` points in pixels, coloured by track age): Foxglove opens them;
 - the attachment ``vio_replay.npz``: every camera frame's VIO output in full float64 (a quaternion
-  in a ROS message does not give back the rotation matrix bit for bit) and its position in the
-  measurement stream; the metadata record ``gvio_odom_cache`` holds the key and its SHA-256.
+  in a ROS message does not give back the rotation matrix bit for bit) with its memory layout and
+  its position in the measurement stream, and the decoded IMU, GNSS and ground-truth
+  measurements (a warm run decodes no message); the metadata record ``gvio_odom_cache`` holds
+  the key and the attachment's SHA-256.
 
 The key hashes the log's content (BLAKE2b of the file bytes, memoised per file by device, inode,
 size, mtime and ctime: a rewrite changes ctime, which no user tool can set back), the effective
 configuration without ``global_fusion`` (the VIO, calibration defaults, topics, frames) and the
-code: the sources the VIO's output depends on, ``gvio.__version__`` and the numpy, OpenCV and
-gtsam versions.
+code: the sources the VIO's output depends on, ``gvio.__version__``, the numpy, OpenCV and
+gtsam versions and ``FORMAT``. docs/odometry-cache.md has the details and figures.
 
 An entry is written to a temporary name and renamed when complete (two writers: the last rename
 wins, both entries are whole); on reading, the MCAP summary, the key and the payload's SHA-256
