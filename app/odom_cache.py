@@ -94,14 +94,15 @@ class CacheEntryInvalid(Exception):
 
 
 # ---------------------------------------------------------------------------------- the folder
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """``--no-cache`` and ``--cache-dir`` (for ``gvio run`` and ``gvio serve``)."""
+def add_arguments(p: argparse.ArgumentParser, worker: bool = True) -> None:
+    """``--no-cache`` and ``--cache-dir`` (``gvio run`` and ``gvio serve``); ``--vio-worker`` (``gvio run``)."""
     p.add_argument("--no-cache", action="store_true", help="do not read or write the odometry cache")
-    p.add_argument(
-        "--vio-worker",
-        action="store_true",
-        help="run the VIO in a worker process, pipelined with the global fusion (gvio run, cold cache)",
-    )
+    if worker:
+        p.add_argument(
+            "--vio-worker",
+            action="store_true",
+            help="run the VIO in a worker process, pipelined with the global fusion (gvio run, cold cache)",
+        )
     p.add_argument(
         "--cache-dir",
         default=None,

@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="local odometry: the log's /odom, our VIO on IMU + images, or auto (the VIO when the log has images and IMU, else /odom)",
     )
     parser.add_argument("--play", action="store_true", help="start playing immediately")
-    odom_cache.add_arguments(parser)  # --no-cache, --cache-dir
+    odom_cache.add_arguments(parser, worker=False)  # --no-cache, --cache-dir
 
 
 def parse_speed(text: str) -> float:
