@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from gvio.app import odom_cache
 from gvio.app.config import GvioConfig, load_config, save_config
 from gvio.app.errors import UserError
 from gvio.app.odometry_sources import effective_config, resolve_odom_source
@@ -49,6 +50,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="do not estimate the GNSS time offset, lever arm and odometry scale (use the log's calibration as it is)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    odom_cache.add_arguments(p)  # --no-cache, --cache-dir
 
 
 NO_CALIBRATION = [
@@ -70,6 +72,8 @@ def main(args: argparse.Namespace) -> int:
     reader, odom_source, cfg = open_run_log(log_path, cfg, args.odom_source, fusion_given=bool(args.fusion))
     cfg = effective_config(cfg, odom_source, reader.metadata)
     pipeline = build_pipeline(cfg, reader.calibration, odom_source)
+    # odometry cache: the VIO's outputs replayed (hit) or recorded (miss; in a worker with --vio-worker)
+    cache = odom_cache.session_for_run(args, cfg, reader, pipeline, worker_session=_worker_session_class(args))
     timer = StageTimer(vio=pipeline.vio is not None)
     kinds = run_kinds(odom_source)
     with tqdm(
@@ -79,7 +83,8 @@ def main(args: argparse.Namespace) -> int:
         disable=args.no_progress,
         mininterval=0.5,
     ) as bar:
-        result = run(pipeline, timer.timed(reader.measurements(kinds)), on_step=timer.on_step(bar))
+        measurements = cache.measurements(kinds) if cache else reader.measurements(kinds)
+        result = run(pipeline, timer.timed(measurements), on_step=timer.on_step(bar))
     timer.stop()
     metrics = run_metrics(
         result,
@@ -91,7 +96,17 @@ def main(args: argparse.Namespace) -> int:
     )
     write_run(result, out_dir, pipeline.config, metrics, reader.enu_origin)
     _print_summary(out_dir, metrics)
+    if cache:
+        cache.close()  # odometry cache: store the entry after a cold run
     return 0
+
+
+def _worker_session_class(args):
+    if not getattr(args, "vio_worker", False):
+        return None
+    from gvio.app.vio_worker import WorkerSession
+
+    return WorkerSession
 
 
 def _sample_log() -> Path:

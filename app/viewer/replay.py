@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import pymap3d
 
-from gvio.app import metrics
+from gvio.app import metrics, odom_cache
 from gvio.app.config import GvioConfig
 from gvio.app.errors import LogError, UserError
 from gvio.app.odometry_sources import effective_config, resolve_odom_source
@@ -473,7 +473,9 @@ class ReplayEngine:
             self.run = Run(self.pipeline, self.recorder)
         self._applied = p0
         reader = open_log(self.data.path, self.config.topics, ReaderSettings.from_config(self.config))
-        self._it = reader.measurements(kinds=self.data.kinds)
+        # odometry cache: with an entry for this log the recorded VIO outputs stand in for the VIO
+        cache = odom_cache.session_for_viewer(self._config_at(p0), reader, self.pipeline)
+        self._it = (cache or reader).measurements(kinds=self.data.kinds)
         self._next = next(self._it, None)
         self.generation += 1
         with st.lock:
