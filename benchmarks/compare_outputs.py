@@ -129,7 +129,25 @@ def _diff_json(a, b, path="") -> list[str]:
     return []
 
 
-def compare(base: Path, new: Path, cases: list[str]) -> bool:
+def _gnss_final(path: Path) -> tuple[dict[str, tuple], int]:
+    """Per fix stamp: (e, n, u, sigma, final accepted flag), and the number of revision rows.
+
+    A revision row (column ``revises_t`` set) changes the accepted flag of the fix it names."""
+    import csv
+
+    rows, n_rev = {}, 0
+    with path.open() as f:
+        for r in csv.DictReader(f):
+            rev = r.get("revises_t") or ""
+            if rev:
+                n_rev += 1
+                rows[rev] = rows[rev][:4] + (r["accepted"],)
+            else:
+                rows[r["t"]] = (r["e_m"], r["n_m"], r["u_m"], r["sigma_rms_m"], r["accepted"])
+    return rows, n_rev
+
+
+def compare(base: Path, new: Path, cases: list[str], allow_revision_rows: bool = False) -> bool:
     ok = True
     for case in cases:
         b, n = base / case, new / case
@@ -137,12 +155,17 @@ def compare(base: Path, new: Path, cases: list[str]) -> bool:
             print(f"{case}: no baseline")
             ok = False
             continue
-        problems = []
+        problems, notes = [], []
         for f in BYTE_FILES:
             fb, fn = b / f, n / f
             if fb.exists() != fn.exists():
                 problems.append(f"{f}: present only in {'baseline' if fb.exists() else 'new'}")
             elif fb.exists() and fb.read_bytes() != fn.read_bytes():
+                if f == "gnss.csv" and allow_revision_rows:
+                    (old, _), (now, n_rev) = _gnss_final(fb), _gnss_final(fn)
+                    if old == now and n_rev:
+                        notes.append(f"gnss.csv: {n_rev} revision rows added, each fix's final decision as before")
+                        continue
                 problems.append(f"{f}: bytes differ")
         mb = _strip(json.loads((b / "metrics.json").read_text()))
         mn = _strip(json.loads((n / "metrics.json").read_text()))
@@ -156,8 +179,9 @@ def compare(base: Path, new: Path, cases: list[str]) -> bool:
                 print(f"    {p}")
         else:
             print(
-                f"{case}: identical ({nfiles} files byte for byte, metrics.json figure for figure; "
+                f"{case}: identical ({nfiles - len(notes)} files byte for byte, metrics.json figure for figure; "
                 f"config.yaml {'identical' if same_cfg else 'differs (reported only)'})"
+                + "".join(f"; {n}" for n in notes)
             )
     return ok
 
@@ -171,16 +195,25 @@ def main() -> int:
     p.add_argument("--run-cmd", default="gvio", help="the gvio command (default: gvio)")
     p.add_argument("--pythonpath", help="prepended to PYTHONPATH (to run another checkout)")
     p.add_argument("--cases", nargs="*", help=f"a subset of {list(CASES)}")
+    p.add_argument(
+        "--allow-revision-rows",
+        action="store_true",
+        help="gnss.csv may add revision rows (revises_t) if every fix's final decision is unchanged",
+    )
+    p.add_argument("--only-compare", action="store_true", help="compare --out with --baseline without running")
     a = p.parse_args()
     run_cmd, env = shlex.split(a.run_cmd), _env(a.pythonpath)
     if a.make_logs:
         make_logs(a.logs, run_cmd, env)
     if a.out is None:
         return 0
-    cases = run_cases(a.logs, a.out, run_cmd, env, a.cases)
+    if a.only_compare:
+        cases = [c for c in CASES if (not a.cases or c in a.cases) and (a.out / c).is_dir()]
+    else:
+        cases = run_cases(a.logs, a.out, run_cmd, env, a.cases)
     if a.baseline is None:
         return 0
-    ok = compare(a.baseline, a.out, cases)
+    ok = compare(a.baseline, a.out, cases, a.allow_revision_rows)
     print("ALL IDENTICAL" if ok else "DIFFERENCES FOUND")
     return 0 if ok else 1
 
