@@ -162,7 +162,8 @@ def test_ros2_bag_directory(small_log, tmp_path):
     bag.mkdir()
     (bag / "bag_0.mcap").write_bytes(path.read_bytes())
     (bag / "metadata.yaml").write_text(
-        "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n  relative_file_paths:\n  - bag_0.mcap\n"
+        "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n"
+        "  relative_file_paths:\n  - bag_0.mcap\n"
     )
     n = sum(1 for m in open_log(bag).measurements(["gnss"]))
     assert n == len(data["gnss"])

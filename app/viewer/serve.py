@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--odom-source",
         choices=("auto", "log", "vio"),
         default="auto",
-        help="local odometry: the log's /odom, our VIO on IMU + images, or auto (the VIO when the log has images and IMU, else /odom)",
+        help="local odometry: the log's /odom, our VIO on IMU + images, "
+        "or auto (the VIO when the log has images and IMU, else /odom)",
     )
     parser.add_argument("--play", action="store_true", help="start playing immediately")
 

@@ -149,7 +149,7 @@ def native_gnss_calib_factors(
     offset_origin_s: float = 0.0,
     T_node_body: np.ndarray | None = None,
     equality_sigma_m: float = 1.0e-3,
-) -> tuple[list, np.ndarray]:
+) -> tuple[list[gtsam.NonlinearFactor], np.ndarray]:
     """The model of ``gnss_calib_factor`` with gtsam's C++ factors only (what the estimator uses).
 
     h = p_k + R_k e with the *effective lever arm* e = p_r + R_r (L - (t_d - t_0)(v_b + w_b x L))
@@ -168,7 +168,9 @@ def native_gnss_calib_factors(
     L0 = np.asarray(lever0_m, dtype=float).reshape(3)
     rate = np.asarray(v_body_mps, dtype=float) + cross3(np.asarray(omega_body_radps, dtype=float), L0)
     e0 = p_r + R_r @ L0
-    factors = [gtsam.GPSFactorArmCalib(pose_key, e_key, np.asarray(z_enu_m, dtype=float), noise)]
+    factors: list[gtsam.NonlinearFactor] = [
+        gtsam.GPSFactorArmCalib(pose_key, e_key, np.asarray(z_enu_m, dtype=float), noise)
+    ]
     keys, blocks, lin = [e_key], [np.eye(3)], gtsam.Values()
     lin.insertPoint3(e_key, e0)
     if offset_key is not None:
@@ -181,7 +183,8 @@ def native_gnss_calib_factors(
         lin.insert(lever_key, L0.copy())
     # A delta = 0: the equality holds exactly at the linearisation point (e0, t_0, L_0)
     args = [a for kb in zip(keys, blocks) for a in kb]
-    jf = gtsam.JacobianFactor(*args, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, equality_sigma_m))
+    # the stubs' overloads take 1-3 (key, block) pairs positionally, not unpacked from a list
+    jf = gtsam.JacobianFactor(*args, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, equality_sigma_m))  # type: ignore[call-overload]
     factors.append(gtsam.LinearContainerFactor(jf, lin))
     return factors, e0
 

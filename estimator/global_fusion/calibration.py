@@ -176,7 +176,7 @@ class OnlineCalibration:
         a per-fix effective-lever-arm Point3 (stamped ``t_s``, marginalised with its keyframe),
         ``GPSFactorArmCalib`` with the fix covariance and Huber kernel, and the linear equality to
         the current epoch's offset / lever-arm keys."""
-        model = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
+        model: gtsam.noiseModel.Base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
         if huber_k is not None:
             model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), model)
         self._aux += 1

@@ -82,7 +82,7 @@ def sanitize_covariance(fix: GnssFix, default_sigma_m: float) -> CheckedCovarian
             np.linalg.cholesky(cov)
         except np.linalg.LinAlgError:
             reason = "covariance not positive definite"
-    if reason is not None:
+    if reason is not None or cov is None:  # (no matrix: a reason was given)
         cov = np.eye(3) * default_sigma_m**2
     return CheckedCovariance(cov, float(math.sqrt(np.trace(cov) / 3.0)), reason)
 

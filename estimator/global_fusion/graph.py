@@ -97,12 +97,12 @@ class PoseGraph:
         self._stamps.insert((k, t_s))
         self._t_s[index] = t_s
         self.estimates[index] = T_enu_body
-        if self.keep_all:
+        if self.all_values is not None:
             self.all_values.insert(k, pose3(T_enu_body))
 
     def _add(self, f) -> None:
         self._factors.add(f)
-        if self.keep_all:
+        if self.all_factors is not None:
             self.all_factors.add(f)
 
     def add_prior(self, index: int, T_enu_body: np.ndarray, cov_tangent: np.ndarray) -> None:
@@ -119,7 +119,7 @@ class PoseGraph:
         self._vec_t[key] = t_s
         self.vec_estimates[key] = v
         self.vec_sigmas[key] = np.asarray(prior_sigma, dtype=float)
-        if self.keep_all:
+        if self.all_values is not None:
             self.all_values.insert(key, v)
 
     def touch_vector(self, key: int, t_s: float) -> None:
@@ -140,7 +140,7 @@ class PoseGraph:
         self._values.insertPoint3(key, v)
         self._stamps.insert((key, t_s))
         self._aux_t[key] = t_s
-        if self.keep_all:
+        if self.all_values is not None:
             self.all_values.insertPoint3(key, v)
             self.aux_values[key] = v
 
@@ -281,7 +281,7 @@ class PoseGraph:
 
     def batch_estimate(self) -> dict[int, np.ndarray]:
         """Levenberg-Marquardt over every factor ever added (requires ``keep_all``)."""
-        if not self.keep_all or self.all_values.size() == 0:
+        if self.all_values is None or self.all_factors is None or self.all_values.size() == 0:
             return {}
         init = gtsam.Values()
         for i in self.estimates:

@@ -155,6 +155,7 @@ class OdometryTrack:
     def split_piece(self, t_from_ns: int) -> OdomPiece:
         """A new current piece holding the current one's samples from just before ``t_from_ns``."""
         old = self.piece
+        assert old is not None, "split_piece needs a current piece"
         i0 = max(bisect.bisect_left(old.samples_t, t_from_ns) - 1, 0)
         p = OdomPiece(len(self.pieces), old.source_segment, old.samples_t[i0])
         p.samples_t = old.samples_t[i0:]
@@ -168,6 +169,7 @@ class OdometryTrack:
     def continue_piece(self, o: OdometrySample) -> OdometrySample:
         """Add a healthy sample to the current piece; returns it with the scale correction applied."""
         p = self.piece
+        assert p is not None, "continue_piece needs a current piece"
         T_raw = o.T_odom_body
         o = self._scaled(p, o)
         self.last = o
@@ -193,6 +195,7 @@ class OdometryTrack:
     # ------------------------------------------------------------------ keyframes
     def keyframe_due(self, o: OdometrySample) -> bool:
         """Whether ``o`` is far enough (time, distance, rotation) from the piece's newest keyframe."""
+        assert self.piece is not None, "keyframe_due needs a current piece"
         last = self.kfs[self.piece.kfs[-1]]
         rel = relative_T(last.T_odom_body, o.T_odom_body)
         c = self.config

@@ -110,6 +110,7 @@ class GraphWriter:
         a, b = self._odom.kfs[i], self._odom.kfs[j]
         T_i_j, cov = relative_T(a.T_odom_body, b.T_odom_body), between_cov(a, b, self.config, self.scale_in_graph)
         if self.scale_in_graph:  # with the piece's odometry scale error (calibration.estimate_odom_scale)
+            assert self._calib is not None  # the scale is a state of the calibration
             self._calib.add_between(i, j, a.piece, seconds(b.t_ns), T_i_j, cov)
         else:
             self.graph.add_between(i, j, T_i_j, cov)
@@ -172,6 +173,7 @@ class GraphWriter:
             if not self.graph.in_window(g.keyframe):
                 self._skipped["gnss: keyframe already marginalised"] += 1
             elif g.calibrated is not None:
+                assert self._calib is not None  # a calibrated tie is made with the calibration states only
                 c = g.calibrated
                 self._calib.add_gnss(
                     g.keyframe,
