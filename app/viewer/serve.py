@@ -36,7 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--odom-source",
         choices=("auto", "log", "vio"),
         default="auto",
-        help="local odometry: the log's /odom, our VIO on IMU + images, or auto (the VIO when the log has images and IMU, else /odom)",
+        help="local odometry: the log's /odom, our VIO on IMU + images, "
+        "or auto (the VIO when the log has images and IMU, else /odom)",
     )
     parser.add_argument("--play", action="store_true", help="start playing immediately")
     odom_cache.add_arguments(parser, worker=False)  # --no-cache, --cache-dir
