@@ -1,0 +1,1 @@
+../../gvio/_version.py
