@@ -237,5 +237,7 @@ def refusion(
     """
     cfg = config if isinstance(config, EstimatorConfig) else EstimatorConfig(global_fusion=config)
     pipeline = Pipeline(effective_config(cfg, odom_source), calibration, odom_source="log")
-    streams: list[Iterable[Measurement]] = [odometry, fixes] + ([imu] if imu is not None else [])
+    streams: list[Iterable[Measurement]] = [odometry, fixes]
+    if imu is not None:
+        streams.append(imu)
     return run(pipeline, merge_streams(*streams), on_step=on_step)
