@@ -15,6 +15,7 @@ COMMANDS: dict[str, str] = {
     "run": "gvio.app.run",
     "eval": "gvio.app.evaluate",
     "serve": "gvio.app.viewer.serve",
+    "sweep": "gvio.app.sweep.cli",
 }
 
 
