@@ -296,3 +296,60 @@ def test_sweep_joins_a_separate_ray_head_by_address(logs, tmp_path):
     finally:
         _stop_head(temp_dir)
         shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+def test_report_writes_a_best_yaml_that_gvio_run_takes(logs, good_sweep, tmp_path):
+    from gvio.app.sweep.report import write_report
+
+    db, _ = good_sweep
+    rep = write_report(db, out_dir=tmp_path / "report")
+    assert rep.best_id in ("defaults", setting_id(SETTING))
+    assert rep.html.exists() and "Best settings" in rep.html.read_text()
+    assert "objective ape_global.rmse_m:mean" in rep.summary_text
+    out = tmp_path / "run"
+    subprocess.run(
+        GVIO + ["run", str(logs["good"]), "--config", str(rep.best_yaml), "--out", str(out), "--no-progress"],
+        check=True,
+        capture_output=True,
+    )
+    row = _runs(db)[(rep.best_id, str(logs["good"]))]
+    assert _without_timings(json.loads((out / "metrics.json").read_text())) == _without_timings(
+        json.loads(row["metrics"])
+    )
+    # export
+    d = SweepDB(db, read_only=True)
+    written = d.export(tmp_path / "export", fmt="csv")
+    d.close()
+    assert {p.name for p in written} >= {"runs.csv", "aggregates.csv"}
+    assert (tmp_path / "export" / "runs.csv").read_text().count("\n") == 3  # header + 2 rows
+
+
+def test_tpe_search_runs_its_trials_and_resumes(logs, ray_local, tmp_path):
+    space = parse_space(
+        {
+            "parameters": {
+                "global_fusion.gating.chi2_confidence": {"low": 0.8, "high": 0.999},
+                "global_fusion.gating.chi2_window": {"low": 2, "high": 8, "int": True},
+            }
+        }
+    )
+    plan = SweepPlan(
+        logs=[LogSpec(str(logs["good"]), str(logs["good"]), "search")],
+        space=space,
+        objective=Objective.parse("ape_global.rmse_m:mean"),
+        search="tpe",
+        trials=3,
+    )
+    db = tmp_path / "tpe.duckdb"
+    s1 = run_sweep(plan, db, jobs=2, progress=False)
+    assert s1.rows_written == 4 and s1.rows_failed == 0  # 3 trials + the defaults
+    d = SweepDB(db, read_only=True)
+    trials = d.con.execute("SELECT overrides FROM settings WHERE origin = 'tpe'").fetchall()
+    d.close()
+    for (ov,) in trials:
+        v = json.loads(ov)
+        assert 0.8 <= v["global_fusion.gating.chi2_confidence"] <= 0.999
+        assert isinstance(v["global_fusion.gating.chi2_window"], int)
+    plan.trials = 5  # resume: the 3 trials are given back to the sampler, 2 more are run
+    s2 = run_sweep(plan, db, jobs=2, resume=True, progress=False)
+    assert (s2.rows_written, s2.rows_skipped) == (2, 4)
