@@ -224,9 +224,11 @@ def test_ctrl_c_leaves_a_consistent_database_that_resume_completes(logs, tmp_pat
     runs = _runs(db)
     assert 2 <= len(runs) < 7
     d = SweepDB(db, read_only=True)
-    n_agg = d.con.execute("SELECT coalesce(sum(n_logs), 0) FROM aggregates").fetchone()[0]
+    agg = d.con.execute(
+        "SELECT a.setting_id, a.n_logs, count(r.log_id) FROM aggregates a JOIN runs r USING (setting_id) GROUP BY ALL"
+    ).fetchall()
     d.close()
-    assert n_agg == len(runs)  # every run row has its aggregate: the transactions were whole
+    assert agg and all(n == m for _, n, m in agg)  # each aggregate was written with its setting's last run
     r = subprocess.run(cmd + ["--resume", "--no-progress"], capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert f"{7 - len(runs)} runs written" in r.stdout

@@ -176,5 +176,8 @@ def _sweep(args: argparse.Namespace) -> int:
         f"gvio sweep: {summary.rows_written} runs written ({summary.rows_failed} failed, "
         f"{summary.rows_skipped} already done) in {summary.wall_s:.1f} s -> {args.out}"
     )
+    if summary.db_write_s:
+        ms = 1e3 * sum(summary.db_write_s) / len(summary.db_write_s)
+        print(f"  driver: {ms:.1f} ms per database transaction (mean over {len(summary.db_write_s)})")
     print(f"  gvio sweep report {args.out}   # tables, plots, best.yaml")
     return 0

@@ -172,8 +172,8 @@ class SweepDB:
             "task_time_s": result.get("task_time_s"),
             "driver_time_s": driver_time_s,
             "worker": result.get("worker"),
-            "gvio_version": code_version[0],
-            "gvio_commit": code_version[1],
+            "gvio_version": result.get("gvio_version") or code_version[0],
+            "gvio_commit": result.get("gvio_commit") or code_version[1],
             "metrics": json.dumps(m) if m is not None else None,
             "nees_series": json.dumps(nees.get("series_1hz")) if nees.get("series_1hz") else None,
         }

@@ -69,6 +69,7 @@ class SweepSummary:
     best: str | None = None
     task_times_s: list[float] = field(default_factory=list)
     driver_times_s: list[float] = field(default_factory=list)
+    db_write_s: list[float] = field(default_factory=list)  # the driver's transaction per finished task
 
 
 def code_version() -> tuple[str, str | None]:
@@ -233,6 +234,10 @@ class _Driver:
                 continue
             s.remaining.add(lg.log_id)
             self.queue.append((s.sid, lg))
+        if logs and not s.remaining:  # every run already in the file (resumed): make sure of its aggregate
+            p = self.plan
+            with self.db.transaction():
+                self.db.update_aggregate(s.sid, logs[0].role, p.objective, p.constraints)
 
     # -- phases --
     def _search_phase(self, logs: list[LogSpec]) -> None:
@@ -307,9 +312,16 @@ class _Driver:
 
     def _record(self, sid: str, lg: LogSpec, result: dict, driver_time_s: float, logs: list[LogSpec]) -> None:
         p = self.plan
+        s = self.settings[sid]
+        s.remaining.discard(lg.log_id)
+        t0 = time.perf_counter()
         with self.db.transaction():
             self.db.write_run(sid, lg.log_id, lg.role, result, p.objective, self.version, driver_time_s)
-            self.db.update_aggregate(sid, lg.role, p.objective, p.constraints)
+            # the aggregate once the setting's last log of this phase is in (the same transaction):
+            # recomputing it on every row would cost O(logs) per row on a large sweep
+            if not s.remaining:
+                self.db.update_aggregate(sid, lg.role, p.objective, p.constraints)
+        self.summary.db_write_s.append(time.perf_counter() - t0)
         self.done.add((sid, lg.log_id))
         self.summary.rows_written += 1
         if not result.get("ok"):
@@ -320,8 +332,6 @@ class _Driver:
             self.summary.driver_times_s.append(driver_time_s)
         self.bar.update(1)
         self._show()
-        s = self.settings[sid]
-        s.remaining.discard(lg.log_id)
         if not s.remaining and s.optuna_trial is not None and lg.role == "search":
             self._tell(s, logs)
 

@@ -150,7 +150,14 @@ def fusion_task(log_path: str, overrides: dict[str, Any], prepared: dict) -> dic
     """One (log, setting): ``run_one`` with the error caught (a failed row) and the timings."""
     _kill_marker_hit(log_path)
     t0 = time.perf_counter()
-    base = {"worker": worker_info(), "started_unix_s": time.time()}
+    import gvio
+
+    base = {
+        "worker": worker_info(),
+        "started_unix_s": time.time(),
+        "gvio_version": gvio.__version__,  # the worker's code: on a cluster it may differ from the driver's
+        "gvio_commit": gvio.commit(),
+    }
     if not prepared.get("ok", False):
         return base | {"ok": False, "error": prepared.get("error") or "log not prepared", "task_time_s": 0.0}
     try:
