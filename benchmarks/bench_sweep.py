@@ -148,7 +148,8 @@ def gating(args) -> dict:
     )
     load0 = _load()
     argv = ["--simulate", "urban_canyon", "--seeds", args.seeds, "--validate-seeds", args.validate_seeds]
-    argv += ["--space", str(space), "--out", args.out, "--jobs", "2", "--validate-top", "2", "--no-progress"]
+    argv += ["--space", str(space), "--out", args.out, "--jobs", "2", "--validate-top", str(args.validate_top)]
+    argv += ["--no-progress"] + (["--resume"] if args.resume else [])
     wall = _sweep_cli(argv)
     rep = subprocess.run(
         [sys.executable, "-m", "gvio.app.cli", "sweep", "report", args.out], check=True, capture_output=True, text=True
@@ -188,6 +189,8 @@ def main() -> int:
     t.add_argument("--out", required=True)
     t.add_argument("--seeds", default="1-10")
     t.add_argument("--validate-seeds", default="11-20")
+    t.add_argument("--validate-top", type=int, default=2)
+    t.add_argument("--resume", action="store_true", help="continue an interrupted gating sweep")
     p.add_argument("--json", default=None, help="append the figures to this JSON-lines file")
     args = p.parse_args()
     out = {"scaling": scaling, "overhead": overhead, "grid4x16": grid4x16, "gating": gating}[args.what](args)
