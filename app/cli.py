@@ -16,6 +16,7 @@ COMMANDS: dict[str, str] = {
     "eval": "gvio.app.evaluate",
     "serve": "gvio.app.viewer.serve",
     "cache": "gvio.app.cache_cmd",
+    "sweep": "gvio.app.sweep.cli",
 }
 
 

@@ -360,3 +360,32 @@ def test_dead_vio_worker_is_reported(drive):
     with pytest.raises(UserError, match=r"VIO worker process died \(exit code 1\)"):
         for _ in session.measurements(odom_cache.CACHED_KINDS):
             pass
+
+
+def test_sweep_runs_the_vio_once_per_log_and_its_fusion_tasks_replay_it(drive, tmp_path, monkeypatch):
+    """``gvio sweep``'s per-log preparation writes the entry; a fusion task with another gating
+    setting replays it (no VIO) and gives what ``gvio run --set ...`` gives."""
+    from gvio.app.sweep.task import prepare_odometry, run_one
+
+    log, _ = drive
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("GVIO_CACHE_DIR", str(cache))
+    prepared = prepare_odometry(str(log))
+    assert prepared["ok"] and prepared["odom_source"] == "vio" and prepared["odom_cache"] == "warmed"
+    assert len(_entries(cache)) == 1
+    setting = {"global_fusion.gating.chi2_confidence": 0.99}
+    calls = []
+    monkeypatch.setattr(odom_cache.Replay, "measurements", _spy(odom_cache.Replay.measurements, calls))
+    row = run_one(str(log), setting, prepared["odom_source"])
+    assert calls, "the fusion task did not replay the cached VIO output"
+    ref = tmp_path / "ref"
+    _run(log, ref, None, "--set", "global_fusion.gating.chi2_confidence=0.99")
+    assert _figures(row["metrics"]) == _figures(json.loads((ref / "metrics.json").read_text()))
+
+
+def _spy(fn, calls):
+    def wrapped(self, *a, **k):
+        calls.append(1)
+        return fn(self, *a, **k)
+
+    return wrapped
