@@ -86,3 +86,24 @@ def test_objective_and_constraint_parsing():
     assert c.holds(85.0) and not c.holds(79.9) and not c.holds(None)
     with pytest.raises(SpaceError, match="expected metric"):
         Constraint.parse("gnss_available_rate_pct > 80")
+
+
+def test_without_the_sweep_extra_the_message_names_it(monkeypatch, capsys):
+    """``gvio sweep`` on an install without ray/duckdb/optuna: one line naming the extra, exit 2."""
+    import builtins
+
+    from gvio.app import cli
+
+    real_import = builtins.__import__
+
+    def no_duckdb(name, *a, **k):
+        if name.split(".")[0] == "duckdb":
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return real_import(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_duckdb)
+    monkeypatch.delitem(__import__("sys").modules, "duckdb", raising=False)
+    monkeypatch.delitem(__import__("sys").modules, "gvio.app.sweep.db", raising=False)
+    assert cli.main(["sweep", "export", __file__, "/tmp"]) == 2
+    err = capsys.readouterr().err
+    assert "needs duckdb" in err and "gvio[sweep]" in err and "Traceback" not in err

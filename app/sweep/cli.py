@@ -85,7 +85,23 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+#: what ``gvio sweep`` needs beyond gvio's own dependencies (the ``sweep`` extra)
+SWEEP_MODULES = ("ray", "duckdb", "optuna")
+
+
 def main(args: argparse.Namespace) -> int:
+    try:
+        return _main(args)
+    except ModuleNotFoundError as e:
+        if e.name and e.name.split(".")[0] in SWEEP_MODULES:
+            raise UserError(
+                f"gvio sweep needs {e.name.split('.')[0]}, which is not installed: pip install 'gvio[sweep]' "
+                "(from a checkout: pip install '.[sweep]')"
+            ) from None
+        raise
+
+
+def _main(args: argparse.Namespace) -> int:
     if args.logs and args.logs[0] == "report":
         if len(args.logs) != 2:
             raise UserError("usage: gvio sweep report sweep.duckdb [--html report.html]")
