@@ -11,6 +11,12 @@ B. Live updates at 1x: a websocket client through the FastAPI proxy (as a browse
 C. Long log: one hour of global poses (10 Hz), local poses and GNSS fixes (5 Hz) is pushed
    through the real scene at 60x while the same client measures bytes per frame in the first
    and last five minutes of log time (frozen chunks: the ratio should stay ~1).
+E. The odometry cache (a log with images): warm (an entry exists: make one with ``gvio run LOG``)
+   and cold (``--no-cache``): time for the page's session to open, for the whole-run trajectory
+   (warm) to be ready, a forward and a backward seek, then warm a 16x replay (vehicle pose
+   updates/s through the websocket, target >= 10) and cold a replay at max speed (its real-time
+   factor against that of ``gvio run --no-cache`` alone on the same log, target >= 0.9x; give
+   ``--run-rtf`` to reuse a figure measured in the same session instead of running it).
 D. Export of a 300 s drive (simulated, no images, replayed through the real estimator): wall
    time of GET /api/trajectories/{name}?format=... for every trajectory and format (target < 1 s).
 """
@@ -178,6 +184,78 @@ def bench_live_updates(log: Path, seconds: float = 10.0) -> dict:
     }
 
 
+def _wait(pred, timeout_s: float) -> float:
+    t0 = time.perf_counter()
+    while not pred():
+        if time.perf_counter() - t0 > timeout_s:
+            return float("nan")
+        time.sleep(0.02)
+    return time.perf_counter() - t0
+
+
+def _timed_seek(sess, t_s: float) -> float:
+    t0 = time.perf_counter()
+    sess.seek(t_s, timeout=600.0)
+    return time.perf_counter() - t0
+
+
+def bench_cache(log: Path, warm: bool, seconds: float) -> dict:
+    from gvio.app import odom_cache
+
+    odom_cache.configure_viewer(no_cache=not warm, cache_dir=None)
+    t0 = time.perf_counter()
+    s = Served(log, speed=16.0 if warm else 1.0)
+    out: dict = {"open_s": time.perf_counter() - t0}
+    try:
+        sess = s.viewer.session
+        dur = sess.data.info.duration_s
+        out["odometry"] = sess.status()["odometry"]["source"]
+        if warm:
+            out["preview_s"] = out["open_s"] + _wait(lambda: sess.preview.get("state") != "running", 300.0)
+            out["preview"] = dict(sess.preview)
+        out["seek_forward_s"] = _timed_seek(sess, 0.8 * dur)
+        out["seek_back_s"] = _timed_seek(sess, 0.2 * dur)
+        if warm:
+            sess.play()
+            time.sleep(0.5)
+            frames = asyncio.run(record_ws(s.port, seconds + 1.0))
+            frames = [f for f in frames if f[0] - frames[0][0] >= 1.0]
+            span = frames[-1][0] - frames[0][0] if len(frames) > 1 else float("nan")
+            out["vehicle_updates_per_s"] = sum(f[2] for f in frames) / span
+            out["rtf"] = sess.status()["figures"]["real_time_factor"]
+        else:
+            sess.restart()
+            sess.set_speed(float("inf"))
+            t_log0 = sess.status()["t_s"]
+            w0 = time.perf_counter()
+            sess.play()
+            time.sleep(seconds)
+            out["rtf"] = (sess.status()["t_s"] - t_log0) / (time.perf_counter() - w0)
+            sess.pause()
+    finally:
+        s.close()
+        odom_cache.configure_viewer(no_cache=False, cache_dir=None)
+    return out
+
+
+def run_rtf(log: Path) -> float:
+    """Real-time factor of ``gvio run --no-cache`` alone on ``log`` (log seconds / wall seconds)."""
+    import subprocess
+
+    with tempfile.TemporaryDirectory(prefix="gvio-bench-") as d:
+        t0 = time.perf_counter()
+        subprocess.run(
+            [sys.executable, "-m", "gvio", "run", str(log), "--no-cache", "--out", d],
+            check=True,
+            capture_output=True,
+        )
+        wall = time.perf_counter() - t0
+    from gvio.app.config import GvioConfig
+    from gvio.app.viewer.replay import load_log
+
+    return load_log(log, GvioConfig()).info.duration_s / wall
+
+
 def bench_long_log(log: Path, hours: float, accel: float) -> dict:
     """Push `hours` of synthetic results through the live scene at `accel` x real time."""
     from gvio.app.viewer.state import GnssRecord, RunResults, mode_code
@@ -291,7 +369,10 @@ def main() -> int:
     ap.add_argument("--accel", type=float, default=60.0, help="speed-up of the long-log push in C")
     ap.add_argument("--export-log", type=Path, default=None, help="a ~300 s log for D (default: simulate one)")
     ap.add_argument("--skip-browser", action="store_true")
-    ap.add_argument("--sections", default="ABCD", help="which parts to run, e.g. AB or D")
+    ap.add_argument("--sections", default="ABCD", help="which parts to run, e.g. AB or D (E: the odometry cache)")
+    ap.add_argument("--cache-log", type=Path, default=None, help="log with images for E (default: --log)")
+    ap.add_argument("--seconds", type=float, default=8.0, help="wall seconds of replay measured in E")
+    ap.add_argument("--run-rtf", type=float, default=None, help="E: gvio run's cold real-time factor, if measured")
     args = ap.parse_args()
     import logging
 
@@ -325,6 +406,22 @@ def main() -> int:
             f"bytes/frame first 5 min median {c['early_median']:.0f} p99 {c['early_p99']:.0f}; last 5 min median "
             f"{c['late_median']:.0f} p99 {c['late_p99']:.0f}; ratio median {c['ratio_median']:.2f} "
             f"p99 {c['ratio_p99']:.2f}"
+        )
+    if "E" in sec:
+        log_e = args.cache_log or args.log
+        w = bench_cache(log_e, warm=True, seconds=args.seconds)
+        print(
+            f"E warm ({log_e.name}, odometry {w['odometry']}): open {w['open_s']:.2f} s, whole run ready "
+            f"{w.get('preview_s', float('nan')):.2f} s ({w.get('preview', {}).get('state')}), seek to 80% "
+            f"{w['seek_forward_s']:.2f} s, back to 20% {w['seek_back_s']:.2f} s (target < 1 s), 16x: vehicle "
+            f"updates {w['vehicle_updates_per_s']:.1f}/s (target >= 10), real-time factor {w['rtf']:.2f}"
+        )
+        c = bench_cache(log_e, warm=False, seconds=args.seconds)
+        ref = args.run_rtf if args.run_rtf is not None else run_rtf(log_e)
+        print(
+            f"E cold (odometry {c['odometry']}): open {c['open_s']:.2f} s, seek to 80% {c['seek_forward_s']:.2f} s, "
+            f"back to 20% {c['seek_back_s']:.2f} s; replay at max {c['rtf']:.2f}x real time vs gvio run "
+            f"{ref:.2f}x: ratio {c['rtf'] / ref:.2f} (target >= 0.9)"
         )
     if "D" not in sec:
         return 0

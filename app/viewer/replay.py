@@ -46,6 +46,7 @@ from gvio.app.viewer.state import (
 from gvio.estimator.geometry import enu_rotation, reexpress_enu, reexpress_enu_points
 from gvio.estimator.pipeline import Pipeline, StepOutput
 from gvio.estimator.run import Recorder, Run, Streams, refusion
+from gvio.estimator.run import run as run_loop
 from gvio.estimator.types import (
     NS_PER_S,
     CameraFrame,
@@ -453,6 +454,7 @@ class ReplayEngine:
         self.run: Run | None = None
         self.recorder: ViewerRecorder | None = None
         self.generation = 0
+        self.cache_entry: Path | None = None  # the odometry cache entry this run replays (None: live VIO)
 
     # ---- run control ---------------------------------------------------------------------
     def restart(self) -> None:
@@ -475,6 +477,7 @@ class ReplayEngine:
         reader = open_log(self.data.path, self.config.topics, ReaderSettings.from_config(self.config))
         # odometry cache: with an entry for this log the recorded VIO outputs stand in for the VIO
         cache = odom_cache.session_for_viewer(self._config_at(p0), reader, self.pipeline)
+        self.cache_entry = cache.path if cache is not None else None
         self._it = (cache or reader).measurements(kinds=self.data.kinds)
         self._next = next(self._it, None)
         self.generation += 1
@@ -568,6 +571,46 @@ class ReplayEngine:
         return self.data.odometry if self.data.odom_source == "log" else list(self.recorder.local)
 
 
+def _entry_stream(arrays: dict[str, np.ndarray]) -> Iterator:
+    """The measurements of a cache entry as the viewer streams them (no ground truth), with an
+    empty image at each camera frame: nothing is decoded."""
+    others = odom_cache._stream_from_arrays(arrays)
+    pos, t_ns = arrays["pos"], arrays["t_ns"]
+    empty = np.zeros((0, 0), np.uint8)
+    j, n_frames = 0, len(pos)
+    for i, m in enumerate(others):
+        while j < n_frames and pos[j] == i:
+            yield CameraFrame(int(t_ns[j]), empty)
+            j += 1
+        if not isinstance(m, GroundTruthPose):
+            yield m
+    while j < n_frames:
+        yield CameraFrame(int(t_ns[j]), empty)
+        j += 1
+
+
+def preview_trajectory(
+    data: LogData, config: GvioConfig, entry: Path, pipeline_factory: Callable[..., Any] = default_pipeline_factory
+) -> list[tuple[int, np.ndarray]]:
+    """The whole run's causal global trajectory, in the log's ENU frame, from a cached entry.
+
+    The same run loop as the replay, over the entry's recorded measurements with the recorded
+    VIO outputs standing in for the VIO (no image is decoded, no VIO runs): with the thresholds
+    and outages of the open, the replay draws these same poses. Raises on an unusable entry.
+    """
+    key = entry.stem
+    _, arrays = odom_cache.load_entry(entry, key)
+    pipe = pipeline_factory(config, data.calibration, data.odom_source)
+    if getattr(pipe, "vio", None) is None:
+        raise UserError("the estimator has no VIO to stand the cached outputs in for")
+    pipe.vio = odom_cache._ReplayVio(odom_cache._outputs_from_arrays(arrays), arrays["t_ns"])
+    result = run_loop(pipe, _entry_stream(arrays))
+    poses = result.causal
+    if result.enu_origin_lla is not None and data.enu_origin_lla is not None:
+        poses = reexpress_enu(poses, result.enu_origin_lla, data.enu_origin_lla)
+    return poses
+
+
 def _tracks_px(tracks: dict) -> np.ndarray:
     """(N, 2) pixel positions of the tracked features (``StepOutput.tracks``)."""
     uv = tracks.get("uv_px")
@@ -614,8 +657,11 @@ class ReplaySession:
         self._last_local_metrics = 0.0
         self._refuse_lock = threading.Lock()
         self.refused_trajectory: list[tuple[int, np.ndarray]] = []
+        self.preview: dict = {"state": "none"}  # the whole run's trajectory from the odometry cache
+        self.preview_trajectory: list[tuple[int, np.ndarray]] = []
         self._thread = threading.Thread(target=self._run, name="gvio-replay", daemon=True)
         self._thread.start()
+        self._start_preview()
         if autoplay:
             self.play()
 
@@ -748,6 +794,7 @@ class ReplaySession:
                 "last_reason": res.last_reason,
                 "gnss_cut": live is not None or any(o.contains(t_ns) for o in st.outages),
                 "vio_status": res.vio_status,
+                "odometry": self._odometry_status(),
                 "figures": {
                     "global_error_now_m": res.err_global_m[-1] if n_err else math.nan,
                     "global_rmse_m": res.global_rmse_m,
@@ -770,6 +817,21 @@ class ReplaySession:
                 },
             }
 
+    def _odometry_status(self) -> dict:
+        """Where the odometry comes from, for the user: the cache (and the whole-run trajectory),
+        the VIO running live (and its rate against real time), or the log. Under the state lock."""
+        data = self.data
+        if data.odom_source != "vio":
+            return {"source": data.odom_source}
+        if self.engine.cache_entry is not None:
+            return {"source": "cache", "entry": self.engine.cache_entry.name, "preview": dict(self.preview)}
+        st = self.state
+        return {
+            "source": "vio-live",
+            "rate_x": st.real_time_factor if st.playing else math.nan,
+            "processed_s": ((st.results.processed_t_ns or data.info.start_ns) - data.info.start_ns) / NS_PER_S,
+        }
+
     def mode_timeline(self) -> list[dict]:
         st = self.state
         with st.lock:
@@ -784,6 +846,42 @@ class ReplaySession:
                 }
                 for m in st.results.mode_changes
             ]
+
+    # ---- the whole run at open ------------------------------------------------------------
+    def _start_preview(self) -> None:
+        """With the odometry cached, compute the whole run's global trajectory on a background
+        thread (the page opens at once; the scene draws it faintly when it is ready)."""
+        eng = self.engine
+        with self.state.lock:
+            self.preview_trajectory = []
+            self.state.revision += 1
+            if eng.cache_entry is None:
+                self.preview = {"state": "none"}
+                return
+            self.preview = {"state": "running", "serial": eng.data.serial}
+        cfg = eng._config_at(GatingParams.from_config(self.state.base_config))
+        threading.Thread(
+            target=self._preview_run, args=(eng.data, cfg, eng.cache_entry), name="gvio-preview", daemon=True
+        ).start()
+
+    def _preview_run(self, data: LogData, cfg: GvioConfig, entry: Path) -> None:
+        t0 = time.perf_counter()
+        try:
+            poses = preview_trajectory(data, cfg, entry, self.pipeline_factory)
+        except Exception as e:  # noqa: BLE001 - the replay itself does not depend on it
+            log.warning("viewer: the whole-run trajectory from %s failed: %s: %s", entry.name, type(e).__name__, e)
+            with self.state.lock:
+                if self.data is data:
+                    self.preview = {"state": "failed", "serial": data.serial, "error": f"{type(e).__name__}: {e}"}
+            return
+        wall = time.perf_counter() - t0
+        log.info("viewer: whole-run trajectory from the odometry cache: %d poses in %.2f s", len(poses), wall)
+        with self.state.lock:
+            if self.data is not data:  # another log was opened meanwhile
+                return
+            self.preview_trajectory = poses
+            self.preview = {"state": "ready", "serial": data.serial, "poses": len(poses), "wall_s": wall}
+            self.state.revision += 1
 
     # ---- re-fuse -------------------------------------------------------------------------
     def refuse(self) -> RefuseReport:
@@ -910,6 +1008,7 @@ class ReplaySession:
                 self.engine = ReplayEngine(self.state, data, self.config, self.pipeline_factory)
                 self.state.log = data.info
             self.engine.restart()
+            self._start_preview()
 
     def _feed_until(self, t_ns: float, wall_budget_s: float | None) -> bool:
         """Feed measurements with t <= t_ns; stop early after the wall budget. True if all fed."""

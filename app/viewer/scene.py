@@ -48,6 +48,7 @@ RGB_GT = (60, 60, 60)
 RGB_FIX_TRACK = (175, 175, 195)  # the log's raw GNSS fixes, drawn at open when there is no ground truth
 RGB_LOCAL = (150, 70, 200)
 RGB_REFUSED = (220, 0, 160)
+RGB_PREVIEW = (175, 190, 215)  # the whole run from the odometry cache, under the replay
 RGB_ACCEPTED = (0, 190, 200)
 RGB_REJECTED = (230, 25, 75)
 RGB_CUT = (160, 160, 160)
@@ -589,7 +590,28 @@ def status_html(s: dict) -> str:
     return (
         f'<div id="gvio-status" style="font-size:12.5px;padding:0 8px">'
         f"<b>{html.escape(s['log'])}</b><br>t = <b>{s['t_s']:.1f}</b> / {s['duration_s']:.1f} s &middot; "
-        f"{state} &middot; {speed}</div>"
+        f"{state} &middot; {speed}{odometry_html(s.get('odometry'))}</div>"
+    )
+
+
+def odometry_html(o: dict | None) -> str:
+    """One line on where the odometry comes from: the cache, or the VIO running live and how it
+    keeps up with real time."""
+    if not o or o.get("source") not in ("cache", "vio-live"):
+        return ""
+    if o["source"] == "cache":
+        pv = o.get("preview", {})
+        what = {
+            "running": "whole run being computed...",
+            "ready": f"whole run shown ({pv.get('wall_s', math.nan):.1f} s)",
+            "failed": "whole run unavailable",
+        }.get(pv.get("state"), "")
+        return f'<br><span id="gvio-odometry">odometry cached &middot; {html.escape(what)}</span>'
+    rate = o.get("rate_x", math.nan)
+    pace = f"{rate:.2f}x real time" if math.isfinite(rate) else "paused"
+    return (
+        f'<br><span id="gvio-odometry">VIO running live: {pace} &middot; '
+        f"{o.get('processed_s', 0.0):.1f} s processed</span>"
     )
 
 
@@ -914,6 +936,8 @@ class ViewerScene:
             idx = _decimate_path(ref, GT_MIN_SPACING_M)
             track.extend(ref[idx], np.tile(RGB_FIX_TRACK, (len(idx), 1)))
             track.flush()
+        self.preview_line: ChunkedPolyline | None = None
+        self._preview_drawn = None
         self.global_line = ChunkedPolyline(sc, "/global", thickness=4.0)
         self.refused_line: ChunkedPolyline | None = None
         self.local_frames: dict[int, object] = {}
@@ -1013,6 +1037,8 @@ class ViewerScene:
                 self.frustum.image = self._render_image(img, tracks)
                 self._last_image_t = img_t
                 self._last_image_wall = now
+            if s.preview.get("state") == "ready" and s.preview is not self._preview_drawn:
+                self._draw_preview()
             if refuse_rep is not self._refuse_drawn:
                 self._draw_refused()
                 self._refuse_drawn = refuse_rep
@@ -1069,6 +1095,20 @@ class ViewerScene:
             self.cov.extend(items)
         self.fix_points.flush()
         self.cov.flush()
+
+    def _draw_preview(self) -> None:
+        """The whole run's global trajectory (odometry cache), thin and pale under the replay."""
+        with self.session.state.lock:
+            poses = list(self.session.preview_trajectory)
+            self._preview_drawn = self.session.preview
+        if self.preview_line is not None:
+            self.preview_line.clear()
+        if not poses:
+            return
+        p = np.array([T[:3, 3] for _, T in poses])
+        self.preview_line = ChunkedPolyline(self.scene, "/preview", thickness=2.0, chunk=2000)
+        self.preview_line.extend(p, np.tile(RGB_PREVIEW, (len(p), 1)))
+        self.preview_line.flush()
 
     def _draw_refused(self) -> None:
         if self.refused_line is not None:
