@@ -58,6 +58,12 @@ class Status(BaseModel):
     last_reason: str
     gnss_cut: bool
     vio_status: str | None = None
+    odometry: dict | None = Field(
+        None,
+        description="where the odometry comes from: source 'cache' (entry, and 'preview': the whole "
+        "run's trajectory being computed / ready), 'vio-live' (rate_x: the VIO's rate against real "
+        "time while playing; processed_s), or the log's",
+    )
     figures: Figures
     gnss_calibration: dict | None = Field(
         None,

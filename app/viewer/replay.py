@@ -313,6 +313,7 @@ class ViewerRecorder(Recorder):
         self.global_estimator = pipeline.global_estimator
         self.est_origin: tuple[float, float, float] | None = None  # the estimator's ENU origin, once known
         self._R_log_est: np.ndarray | None = None  # None: the two ENU frames are the same
+        self._p_log_est = np.zeros(3)
 
     def to_log_enu(self, T_enu_body: np.ndarray) -> np.ndarray:
         """A pose in the estimator's ENU frame -> the log's ENU frame."""
@@ -320,7 +321,7 @@ class ViewerRecorder(Recorder):
             return T_enu_body
         T = np.eye(4)
         T[:3, :3] = self._R_log_est @ T_enu_body[:3, :3]
-        T[:3, 3] = reexpress_enu_points(T_enu_body[:3, 3], self.est_origin, self.data.enu_origin_lla)[0]
+        T[:3, 3] = self._R_log_est @ T_enu_body[:3, 3] + self._p_log_est
         return T
 
     def _note_origin(self) -> None:
@@ -329,7 +330,10 @@ class ViewerRecorder(Recorder):
         self.est_origin = tuple(self.global_estimator.enu_origin_lla)
         log_origin = self.data.enu_origin_lla
         if log_origin is not None and tuple(log_origin) != self.est_origin:
+            # ENU -> ECEF -> ENU is affine: one rotation and the estimator's origin in the log's
+            # frame (within 1e-8 m of the geodetic round trip at 3 km, at a fraction of its cost)
             self._R_log_est = enu_rotation(self.est_origin, log_origin)
+            self._p_log_est = reexpress_enu_points(np.zeros(3), self.est_origin, log_origin)[0]
 
     def cut(self, fix: GnssFix) -> None:
         """A fix dropped by a GNSS outage of the viewer (not fed to the pipeline)."""
@@ -348,7 +352,8 @@ class ViewerRecorder(Recorder):
             res = self.state.results
             res.processed_t_ns = m.t_ns
             if isinstance(m, CameraFrame):
-                res.image_gray = m.image_gray
+                # an empty image: a frame replayed from the odometry cache, decoded when it is shown
+                res.image_gray = m.image_gray if m.image_gray.size else None
                 res.image_t_ns = m.t_ns
             if step is None:
                 return
@@ -455,6 +460,8 @@ class ReplayEngine:
         self.recorder: ViewerRecorder | None = None
         self.generation = 0
         self.cache_entry: Path | None = None  # the odometry cache entry this run replays (None: live VIO)
+        self._entry_arrays: dict[str, np.ndarray] | None = None  # its recorded measurements and VIO outputs
+        self.images: _ImageCursor | None = None  # the camera images, decoded only when shown (warm)
 
     # ---- run control ---------------------------------------------------------------------
     def restart(self) -> None:
@@ -476,9 +483,29 @@ class ReplayEngine:
         self._applied = p0
         reader = open_log(self.data.path, self.config.topics, ReaderSettings.from_config(self.config))
         # odometry cache: with an entry for this log the recorded VIO outputs stand in for the VIO
-        cache = odom_cache.session_for_viewer(self._config_at(p0), reader, self.pipeline)
-        self.cache_entry = cache.path if cache is not None else None
-        self._it = (cache or reader).measurements(kinds=self.data.kinds)
+        # and the entry's recorded measurements for the log's (nothing decoded: a seek, which
+        # replays from the start, runs at the global estimator's speed); the camera panel decodes
+        # only the images it shows.
+        if self._entry_arrays is None:
+            cache = odom_cache.session_for_viewer(self._config_at(p0), reader, self.pipeline)
+            if cache is not None:
+                try:
+                    _, self._entry_arrays = odom_cache.load_entry(cache.path, cache.path.stem)
+                    self.cache_entry = cache.path
+                except odom_cache.CacheEntryInvalid as e:
+                    log.warning("odometry cache: %s is unusable (%s): the VIO runs live", cache.path.name, e)
+                    self.pipeline = self.pipeline_factory(
+                        self._config_at(p0), self.data.calibration, self.data.odom_source
+                    )
+                    self.recorder = ViewerRecorder(st, self.data, self.pipeline)
+                    self.run = Run(self.pipeline, self.recorder)
+        if self._entry_arrays is not None:
+            a = self._entry_arrays
+            self.pipeline.vio = odom_cache._ReplayVio(odom_cache._outputs_from_arrays(a), a["t_ns"])
+            self._it = _entry_stream(a)
+            self.images = _ImageCursor(self.data.path, self.config) if self.data.info.has_images else None
+        else:
+            self._it = reader.measurements(kinds=self.data.kinds)
         self._next = next(self._it, None)
         self.generation += 1
         with st.lock:
@@ -569,6 +596,45 @@ class ReplayEngine:
     def odometry_for_refuse(self) -> list[OdometrySample]:
         """The log's odometry, or the VIO's as far as the replay has run."""
         return self.data.odometry if self.data.odom_source == "log" else list(self.recorder.local)
+
+
+class _ImageCursor:
+    """The log's camera images by stamp, decoded one at a time on request: it walks the image
+    topic forward (re-opening the log for an earlier stamp) and decodes only the frame asked for."""
+
+    def __init__(self, path: Path, config: GvioConfig) -> None:
+        self.path, self.config = path, config
+        self._it: Iterator | None = None
+        self._last_t = math.inf
+
+    def _open(self) -> None:
+        from gvio.app.logio import ReaderSettings, open_log
+
+        self.reader = open_log(self.path, self.config.topics, ReaderSettings.from_config(self.config))
+        kinds = {t: k for k, t in self.reader._usable.items() if k in ("image", "image_raw")}
+        self._kinds = kinds
+        self._it = self.reader.iter_raw(kinds)
+        self._last_t = -math.inf
+
+    def image_at(self, t_ns: int) -> np.ndarray | None:
+        """The gray image stamped ``t_ns``, or None (no such frame, or it cannot be decoded)."""
+        if self._it is None or t_ns <= self._last_t:
+            self._open()
+        for raw in self._it:
+            try:
+                stamp = int(raw.msg.header.stamp.sec) * NS_PER_S + int(raw.msg.header.stamp.nanosec)
+            except AttributeError:
+                continue
+            self._last_t = stamp
+            if stamp < t_ns:
+                continue
+            if stamp > t_ns:
+                return None
+            try:
+                return self.reader._convert(self._kinds[raw.topic], raw, {}).image_gray
+            except Exception:  # noqa: BLE001 - a bad image leaves the panel as it was
+                return None
+        return None
 
 
 def _entry_stream(arrays: dict[str, np.ndarray]) -> Iterator:
@@ -828,7 +894,7 @@ class ReplaySession:
         st = self.state
         return {
             "source": "vio-live",
-            "rate_x": st.real_time_factor if st.playing else math.nan,
+            "rate_x": st.real_time_factor if st.playing and math.isfinite(st.real_time_factor) else None,
             "processed_s": ((st.results.processed_t_ns or data.info.start_ns) - data.info.start_ns) / NS_PER_S,
         }
 

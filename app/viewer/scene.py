@@ -607,8 +607,8 @@ def odometry_html(o: dict | None) -> str:
             "failed": "whole run unavailable",
         }.get(pv.get("state"), "")
         return f'<br><span id="gvio-odometry">odometry cached &middot; {html.escape(what)}</span>'
-    rate = o.get("rate_x", math.nan)
-    pace = f"{rate:.2f}x real time" if math.isfinite(rate) else "paused"
+    rate = o.get("rate_x")
+    pace = f"{rate:.2f}x real time" if rate is not None and math.isfinite(rate) else "paused"
     return (
         f'<br><span id="gvio-odometry">VIO running live: {pace} &middot; '
         f"{o.get('processed_s', 0.0):.1f} s processed</span>"
@@ -1020,10 +1020,14 @@ class ViewerScene:
             aligns = dict(res.seg_T_enu_odom)
             img = res.image_gray if res.image_t_ns != self._last_image_t else None
             img_t = res.image_t_ns
+            lazy = res.image_gray is None and img_t >= 0 and img_t != self._last_image_t
             tracks = None if res.tracks_px is None else res.tracks_px.copy()
             rev = st.revision
             refuse_rep = st.refuse
         status = s.status()
+        images = s.engine.images
+        if lazy and images is not None and self.frustum is not None and now - self._last_image_wall >= 1.0 / IMAGE_HZ:
+            img = images.image_at(img_t)  # a frame replayed from the odometry cache: decoded when shown
         with self.server.atomic():
             self._update_trajectories(g, loc, recs, aligns)
             if last_T is not None and len(g[0]):  # only when the vehicle moved
