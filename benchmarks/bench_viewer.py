@@ -215,16 +215,17 @@ def bench_cache(log: Path, warm: bool, seconds: float) -> dict:
             out["preview"] = dict(sess.preview)
         out["seek_forward_s"] = _timed_seek(sess, 0.8 * dur)
         out["seek_back_s"] = _timed_seek(sess, 0.2 * dur)
-        if warm:
+        if warm:  # from 20 % (past the initialisation), measured while it plays (a short log ends soon at 16x)
+            window = min(seconds, 0.75 * dur / 16.0 - 0.5)
+            out["window_s"] = window
             sess.play()
             time.sleep(0.5)
-            frames = asyncio.run(record_ws(s.port, seconds + 1.0))
-            frames = [f for f in frames if f[0] - frames[0][0] >= 1.0]
+            frames = asyncio.run(record_ws(s.port, window))
+            out["rtf"] = sess.status()["figures"]["real_time_factor"]
+            frames = [f for f in frames if f[0] - frames[0][0] >= 0.5]  # skip the initial scene replay
             span = frames[-1][0] - frames[0][0] if len(frames) > 1 else float("nan")
             out["vehicle_updates_per_s"] = sum(f[2] for f in frames) / span
-            out["rtf"] = sess.status()["figures"]["real_time_factor"]
-        else:
-            sess.restart()
+        else:  # from 20 %, where the VIO tracks (its stationary start is cheaper than the drive)
             sess.set_speed(float("inf"))
             t_log0 = sess.status()["t_s"]
             w0 = time.perf_counter()
@@ -373,6 +374,7 @@ def main() -> int:
     ap.add_argument("--cache-log", type=Path, default=None, help="log with images for E (default: --log)")
     ap.add_argument("--seconds", type=float, default=8.0, help="wall seconds of replay measured in E")
     ap.add_argument("--run-rtf", type=float, default=None, help="E: gvio run's cold real-time factor, if measured")
+    ap.add_argument("--warm-only", action="store_true", help="E: only the warm part")
     args = ap.parse_args()
     import logging
 
@@ -414,8 +416,10 @@ def main() -> int:
             f"E warm ({log_e.name}, odometry {w['odometry']}): open {w['open_s']:.2f} s, whole run ready "
             f"{w.get('preview_s', float('nan')):.2f} s ({w.get('preview', {}).get('state')}), seek to 80% "
             f"{w['seek_forward_s']:.2f} s, back to 20% {w['seek_back_s']:.2f} s (target < 1 s), 16x: vehicle "
-            f"updates {w['vehicle_updates_per_s']:.1f}/s (target >= 10), real-time factor {w['rtf']:.2f}"
+            f"updates {w['vehicle_updates_per_s']:.1f}/s over {w['window_s']:.1f} s (target >= 10), real-time factor "
+            f"{w['rtf']:.2f}"
         )
+    if "E" in sec and not args.warm_only:
         c = bench_cache(log_e, warm=False, seconds=args.seconds)
         ref = args.run_rtf if args.run_rtf is not None else run_rtf(log_e)
         print(

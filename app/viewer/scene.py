@@ -48,7 +48,7 @@ RGB_GT = (60, 60, 60)
 RGB_FIX_TRACK = (175, 175, 195)  # the log's raw GNSS fixes, drawn at open when there is no ground truth
 RGB_LOCAL = (150, 70, 200)
 RGB_REFUSED = (220, 0, 160)
-RGB_PREVIEW = (175, 190, 215)  # the whole run from the odometry cache, under the replay
+RGB_PREVIEW = (130, 170, 235)  # the whole run from the odometry cache, under the replay
 RGB_ACCEPTED = (0, 190, 200)
 RGB_REJECTED = (230, 25, 75)
 RGB_CUT = (160, 160, 160)
@@ -1110,7 +1110,7 @@ class ViewerScene:
         if not poses:
             return
         p = np.array([T[:3, 3] for _, T in poses])
-        self.preview_line = ChunkedPolyline(self.scene, "/preview", thickness=2.0, chunk=2000)
+        self.preview_line = ChunkedPolyline(self.scene, "/preview", thickness=3.0, chunk=2000)
         self.preview_line.extend(p, np.tile(RGB_PREVIEW, (len(p), 1)))
         self.preview_line.flush()
 
