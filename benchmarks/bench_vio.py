@@ -93,13 +93,13 @@ class _RepeatedInitVio(VioEstimator):
     def _try_initialize(self, seed):
         report, why = super()._try_initialize(seed)
         if report is not None and self.repeats > 0:
-            kept = (self.window, self.segment_id, list(self.init_reports), self._init_attempts)
+            kept = (self.window, self.segment_id, list(self.init_reports), self.init.attempts)
             cpu = []
             for _ in range(self.repeats):
                 again, _ = super()._try_initialize(seed)
                 if again is not None:
                     cpu.append(again.total_cpu_ms)
-            self.window, self.segment_id, self.init_reports, self._init_attempts = kept
+            self.window, self.segment_id, self.init_reports, self.init.attempts = kept
             self.repeat_cpu_ms.append(cpu)
         return report, why
 

@@ -28,6 +28,7 @@ import logging
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import gtsam
 import numpy as np
@@ -39,12 +40,40 @@ from gvio.estimator.vio.preintegration import PreintegratedImu, bias_random_walk
 
 log = logging.getLogger(__name__)
 
-__all__ = ["KeyframeState", "SlidingWindow"]
+__all__ = ["KeyframeState", "LandmarkPrior", "SlidingWindow", "Stage1Force", "WindowInit"]
 
 X = gtsam.symbol_shorthand.X
 V = gtsam.symbol_shorthand.V
 B = gtsam.symbol_shorthand.B
 L = gtsam.symbol_shorthand.L
+
+
+class LandmarkPrior(NamedTuple):
+    """Prior on a new landmark: isotropic sigma max(``sigma_floor_m``, ``depth_fraction`` x depth)."""
+
+    sigma_floor_m: float
+    depth_fraction: float
+
+
+@dataclass(frozen=True)
+class Stage1Force:
+    """Stage 1's specific force for the first window (:func:`static_specific_force_factor`)."""
+
+    R_ref_body: np.ndarray  # gyro rotation from the standstill body to the first keyframe's body
+    f_ref_mps2: np.ndarray  # the specific force measured at the standstill (standstill body)
+    sigma_mps2: float
+
+
+@dataclass(frozen=True)
+class WindowInit:
+    """What :meth:`SlidingWindow.initialize` reports."""
+
+    graph_ms: float
+    ba_ms: float
+    smoother_ms: float
+    scale_correction: float  # path length after the visual-inertial BA / that of the alignment
+    n_landmarks: int
+    n_observations: int
 
 
 @dataclass(frozen=True)
@@ -139,7 +168,7 @@ class SlidingWindow:
         self,
         calibration: Calibration,
         config: VioConfig,
-        landmark_prior: tuple[float, float] | None = None,
+        landmark_prior: LandmarkPrior | None = None,
         max_keyframe_landmarks: int | None = None,
     ) -> None:
         """``landmark_prior`` = (sigma floor m, fraction of the depth) of the prior on a new
@@ -149,7 +178,7 @@ class SlidingWindow:
         if calibration.camera is None:
             raise ValueError("calibration has no camera intrinsics")
         self.config = config
-        self.landmark_prior = landmark_prior or (
+        self.landmark_prior = landmark_prior or LandmarkPrior(
             config.window.landmark_prior_sigma_m,
             config.window.landmark_prior_depth_fraction,
         )
@@ -212,7 +241,7 @@ class SlidingWindow:
         )
 
     def _landmark_prior(
-        self, track: int, p_w: np.ndarray, depth_m: float, prior: tuple[float, float] | None = None
+        self, track: int, p_w: np.ndarray, depth_m: float, prior: LandmarkPrior | None = None
     ) -> gtsam.PriorFactorPoint3:
         """Weak prior on a new landmark at ``p_w`` in {W}: isotropic sigma max(floor, fraction x
         depth), ``prior`` = (floor m, fraction), default the segment's ``landmark_prior``."""
@@ -304,8 +333,8 @@ class SlidingWindow:
         landmarks_w: Mapping[int, np.ndarray],
         accel_bias_prior_sigma_mps2: float | None = None,
         gyro_bias_prior_sigma_radps: float | None = None,
-        stage1_force: tuple[np.ndarray, np.ndarray, float] | None = None,
-    ) -> dict[str, float]:
+        stage1_force: Stage1Force | None = None,
+    ) -> WindowInit:
         """First window from the initialisation; returns timings and the refined scale factor.
 
         ``frames`` are the init keyframes (oldest first) with their states in {W};
@@ -362,7 +391,7 @@ class SlidingWindow:
                 )
             )
         else:
-            R_ref_body, f_ref, sigma_f = stage1_force
+            R_ref_body, f_ref, sigma_f = stage1_force.R_ref_body, stage1_force.f_ref_mps2, stage1_force.sigma_mps2
             up = np.asarray(R_w_body[0], float).T @ np.array([0.0, 0.0, 1.0])  # up in the first body
             P_up = np.outer(up, up)
             sh = cfg.initialisation.static_accel_bias_prior_mps2
@@ -389,7 +418,9 @@ class SlidingWindow:
             graph.add(p.factor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1)))
         pix = [self._pixels(f) for f in frames]
         n_obs = 0
-        init_prior = (cfg.initialisation.landmark_prior_sigma_m, cfg.initialisation.landmark_prior_depth_fraction)
+        init_prior = LandmarkPrior(
+            cfg.initialisation.landmark_prior_sigma_m, cfg.initialisation.landmark_prior_depth_fraction
+        )
         index = [{int(t): j for j, t in enumerate(f.ids)} for f in frames]
         for track, p_w in landmarks_w.items():
             seen = [(k, pix[k][j]) for k, ix in enumerate(index) if (j := ix.get(int(track))) is not None]
@@ -436,14 +467,14 @@ class SlidingWindow:
         self.n_updates += 1
         self.last_update_ms = (t3 - t2) * 1e3
         self.n_obs_last = n_obs
-        return {
-            "graph_ms": (t1 - t0) * 1e3,
-            "ba_ms": (t2 - t1) * 1e3,
-            "smoother_ms": (t3 - t2) * 1e3,
-            "scale_correction": path_after / path_before if path_before > 0 else float("nan"),
-            "n_landmarks": float(len(self.landmarks)),
-            "n_observations": float(n_obs),
-        }
+        return WindowInit(
+            graph_ms=(t1 - t0) * 1e3,
+            ba_ms=(t2 - t1) * 1e3,
+            smoother_ms=(t3 - t2) * 1e3,
+            scale_correction=path_after / path_before if path_before > 0 else float("nan"),
+            n_landmarks=len(self.landmarks),
+            n_observations=n_obs,
+        )
 
     def restart(
         self,
