@@ -1,15 +1,30 @@
 """What the VIO returns and what its parts pass each other: statuses, :class:`VioOutput`,
-:class:`InitReport`."""
+:class:`InitReport`, and the sliding window's :class:`KeyframeState`, :class:`LandmarkPrior`,
+:class:`Stage1Force`, :class:`WindowInit`."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
+import gtsam
 import numpy as np
 
 from gvio.estimator.types import OdometrySample
 
-__all__ = ["FAILED", "INIT_DYNAMIC", "INIT_STATIC", "TRACKING", "WAITING_FOR_IMU", "InitReport", "VioOutput"]
+__all__ = [
+    "FAILED",
+    "INIT_DYNAMIC",
+    "INIT_STATIC",
+    "TRACKING",
+    "WAITING_FOR_IMU",
+    "InitReport",
+    "KeyframeState",
+    "LandmarkPrior",
+    "Stage1Force",
+    "VioOutput",
+    "WindowInit",
+]
 
 TRACKING = "tracking"
 FAILED = "failed"
@@ -92,3 +107,51 @@ class VioOutput:
             v_odom_mps=self.v_odom_mps,
             failed=self.failed,
         )
+
+
+class LandmarkPrior(NamedTuple):
+    """Prior on a new landmark: isotropic sigma max(``sigma_floor_m``, ``depth_fraction`` x depth)."""
+
+    sigma_floor_m: float
+    depth_fraction: float
+
+
+@dataclass(frozen=True)
+class Stage1Force:
+    """Stage 1's specific force for the first window (:func:`static_specific_force_factor`)."""
+
+    R_ref_body: np.ndarray  # gyro rotation from the standstill body to the first keyframe's body
+    f_ref_mps2: np.ndarray  # the specific force measured at the standstill (standstill body)
+    sigma_mps2: float
+
+
+@dataclass(frozen=True)
+class WindowInit:
+    """What :meth:`SlidingWindow.initialize` reports."""
+
+    graph_ms: float
+    ba_ms: float
+    smoother_ms: float
+    scale_correction: float  # path length after the visual-inertial BA / that of the alignment
+    n_landmarks: int
+    n_observations: int
+
+
+@dataclass(frozen=True)
+class KeyframeState:
+    """Estimated state of one keyframe in {W} (the VIO odometry frame)."""
+
+    index: int
+    t_ns: int
+    T_w_body: np.ndarray
+    v_w_mps: np.ndarray
+    bias_accel_mps2: np.ndarray
+    bias_gyro_radps: np.ndarray
+
+    @property
+    def nav_state(self) -> gtsam.NavState:
+        return gtsam.NavState(gtsam.Rot3(self.T_w_body[:3, :3]), self.T_w_body[:3, 3], self.v_w_mps)
+
+    @property
+    def bias(self) -> gtsam.imuBias.ConstantBias:
+        return gtsam.imuBias.ConstantBias(self.bias_accel_mps2, self.bias_gyro_radps)
