@@ -15,9 +15,12 @@ Per seed it simulates the drive (and the same drive with a 150 ms GNSS latency),
 * NEES (3 DOF) of the causal positions against their covariance (``global_lla.csv``): mean and %
   inside the 95 % bound (chi-square, 3 DOF: 7.81);
 * gating: % of fixes 5 m or more off horizontally with a reported sigma_RMS under 3 m that were
-  rejected, and % of fixes under 2 m off that were rejected. The true error of a fix is computed
-  from the ground truth at the fix's true time (stamp minus the simulated latency) plus the true
-  lever arm (the log's metadata); the log records no per-fix error;
+  rejected, and % of fixes under 2 m off that were rejected, per fix: by its final decision (its
+  last revision in ``gnss.csv``: fused in hindsight counts as accepted) and, in brackets, by its
+  decision when made (a fix kept for the initial alignment by the alignment's verdict). The true
+  error of a fix is computed from the ground truth at the fix's true time (stamp minus the
+  simulated latency) plus the true lever arm (the log's metadata); the log records no per-fix
+  error;
 * mode changes per minute and the largest re-anchor (largest jump between consecutive causal
   poses beyond the true motion between them);
 * the GNSS time offset estimated on the 150 ms log against the truth (error / its std) and the
@@ -108,7 +111,21 @@ def figures(log: Path, run_dir: Path, m: dict) -> dict:
     # availability after the first fix the estimator saw
     gn = np.genfromtxt(run_dir / "gnss.csv", delimiter=",", names=True, dtype=None, encoding=None)
     gn = np.atleast_1d(gn)
-    t_fix = np.array([float(x) for x in gn["t"]])
+    # one entry per fix: gnss.csv writes a revision (hindsight, the initial alignment's verdict)
+    # as its own row whose revises_t is the fix's stamp
+    revises = np.array([str(x).strip() not in ("", "nan") for x in gn["revises_t"]])
+    first = np.where(~revises)[0]
+    t_fix = np.array([float(gn["t"][i]) for i in first])
+    latest = {float(gn["t"][i]): i for i in first}
+    at_once = dict(latest)  # its decision when made; "provisional" ones by the alignment's verdict
+    for i in np.where(revises)[0]:
+        t_rev = float(gn["revises_t"][i])
+        latest[t_rev] = i
+        if str(gn["reason"][at_once[t_rev]]).strip('"').startswith("provisional"):
+            at_once[t_rev] = i
+    acc_final = np.array([int(gn["accepted"][latest[t]]) == 1 for t in t_fix])
+    acc_once = np.array([int(gn["accepted"][at_once[t]]) == 1 for t in t_fix])
+    gn = gn[first]
     t0, t1 = float(t_fix.min()), float(t_gt.max())
     grid = np.arange(t0, t1, 0.1)
     j = np.searchsorted(t_est, grid, side="right") - 1
@@ -144,13 +161,15 @@ def figures(log: Path, run_dir: Path, m: dict) -> dict:
     p_fix = np.stack([gn["e_m"], gn["n_m"], gn["u_m"]], axis=1).astype(float)
     err_h = np.linalg.norm((p_fix - p_ant)[:, :2], axis=1)
     sigma = np.asarray(gn["sigma_rms_m"], dtype=float)
-    acc = np.asarray(gn["accepted"], dtype=int) == 1
     bad = (err_h >= 5.0) & (sigma < 3.0)
     clean = err_h < 2.0
     out["bad_fixes"] = int(bad.sum())
-    out["bad_rejected_pct"] = 100.0 * float(np.mean(~acc[bad])) if bad.any() else float("nan")
     out["clean_fixes"] = int(clean.sum())
-    out["clean_rejected_pct"] = 100.0 * float(np.mean(~acc[clean])) if clean.any() else float("nan")
+    # per fix, by its final decision (a chi-square refusal fused in hindsight counts as accepted),
+    # and by its decision when made (the causal output's)
+    for key, acc in (("", acc_final), ("_at_once", acc_once)):
+        out[f"bad_rejected{key}_pct"] = 100.0 * float(np.mean(~acc[bad])) if bad.any() else float("nan")
+        out[f"clean_rejected{key}_pct"] = 100.0 * float(np.mean(~acc[clean])) if clean.any() else float("nan")
     # modes and re-anchors
     minutes = max((t1 - t0) / 60.0, 1e-9)
     out["mode_changes_per_min"] = float(m.get("mode_changes", 0)) / minutes
@@ -201,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"bench_foreign: scenario {args.scenario}, no images (log odometry), seeds {args.seeds}")
     hdr = (
         "seed  causal3D  batch  ratio  outage_vert_growth_%    avail%  NEES  in95%  "
-        "bad_rej%  clean_rej%  modes/min  reanchor_m  t_d_ms(+-sd)  td_err/sd  lat_ratio"
+        "bad_rej%(once)  clean_rej%(once)  modes/min  reanchor_m  t_d_ms(+-sd)  td_err/sd  lat_ratio"
     )
     print(hdr)
     for f in rows:
@@ -209,8 +228,10 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{f['seed']:>4}  {fmt(f['rmse_m']):>8}  {fmt(f['batch_rmse_m']):>5}  {fmt(f['ratio']):>5}  "
             f"{growth:<20}  {fmt(f['availability_pct'], '.1f'):>6}  {fmt(f.get('nees_mean'), '.1f'):>4}  "
-            f"{fmt(f.get('nees_in_95_pct'), '.1f'):>5}  {fmt(f['bad_rejected_pct'], '.1f'):>8}  "
-            f"{fmt(f['clean_rejected_pct'], '.1f'):>10}  {fmt(f['mode_changes_per_min']):>9}  "
+            f"{fmt(f.get('nees_in_95_pct'), '.1f'):>5}  "
+            f"{fmt(f['bad_rejected_pct'], '.1f'):>5} ({fmt(f['bad_rejected_at_once_pct'], '.1f'):>4})  "
+            f"{fmt(f['clean_rejected_pct'], '.1f'):>7} ({fmt(f['clean_rejected_at_once_pct'], '.1f'):>4})  "
+            f"{fmt(f['mode_changes_per_min']):>9}  "
             f"{fmt(f['largest_reanchor_m']):>10}  {fmt(f['td_ms'], '.0f'):>5} +- {fmt(f['td_sigma_ms'], '.0f'):<4}  "
             f"{fmt(f['td_err_sigmas'], '.1f'):>9}  {fmt(f['latency_rmse_ratio']):>9}"
         )
@@ -226,8 +247,10 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"mean  {fmt(mean('rmse_m')):>8}  {fmt(mean('batch_rmse_m')):>5}  {fmt(mean('ratio')):>5}  {growth:<20}  "
         f"{fmt(mean('availability_pct'), '.1f'):>6}  {fmt(mean('nees_mean'), '.1f'):>4}  "
-        f"{fmt(mean('nees_in_95_pct'), '.1f'):>5}  {fmt(mean('bad_rejected_pct'), '.1f'):>8}  "
-        f"{fmt(mean('clean_rejected_pct'), '.1f'):>10}  {fmt(mean('mode_changes_per_min')):>9}  "
+        f"{fmt(mean('nees_in_95_pct'), '.1f'):>5}  "
+        f"{fmt(mean('bad_rejected_pct'), '.1f'):>5} ({fmt(mean('bad_rejected_at_once_pct'), '.1f'):>4})  "
+        f"{fmt(mean('clean_rejected_pct'), '.1f'):>7} ({fmt(mean('clean_rejected_at_once_pct'), '.1f'):>4})  "
+        f"{fmt(mean('mode_changes_per_min')):>9}  "
         f"{fmt(max(f['largest_reanchor_m'] for f in rows)):>10}  "
         f"{fmt(mean('td_ms'), '.0f'):>5} +- {fmt(mean('td_sigma_ms'), '.0f'):<4}  "
         f"{fmt(mean('td_err_sigmas'), '.1f'):>9}  {fmt(mean('latency_rmse_ratio')):>9}"
