@@ -75,7 +75,13 @@ class GnssCalibrationConfig(_Section):
     odom_scale_prior_sigma: float = Field(0.02, gt=0)  # relative scale error, e.g. 0.02 = 2 %
     odom_scale_random_walk_per_rts: float = Field(2.0e-4, ge=0)  # slow change of the scale, 1/sqrt(s)
     time_offset_prior_s: float = 0.0
-    time_offset_prior_sigma_s: float = Field(0.05, gt=0)  # rough calibration: raise (e.g. 0.2)
+    # an unknown receiver latency (tens to hundreds of ms); a well-known one: lower it
+    time_offset_prior_sigma_s: float = Field(0.2, gt=0)
+    # t_d is estimated from the first time the odometry's speed changes by this much (10th to 90th
+    # percentile over excitation_window_s)
+    # (before, at constant speed, a free t_d only trades with the along-track lever arm and the
+    # odometry's errors); 0: from the first fix
+    time_offset_min_speed_change_mps: float = Field(1.0, ge=0)
     time_offset_random_walk_s_per_rts: float = Field(5.0e-4, ge=0)  # slow drift of t_d, s/sqrt(s)
     lever_arm_prior_sigma_m: float = Field(0.2, gt=0)  # x, y around the configured one; rough: 0.5
     # z: unobservable on level roads, where a free z only trades with the height of the trajectory

@@ -16,6 +16,12 @@ the prior still holds where the data say nothing (standing still, straight road)
 estimate can follow a slowly drifting offset. (A single never-marginalised key would need no
 random walk, but could not drift.)
 
+The offset is seen only through changes of speed (at constant speed t_d * v and the along-track
+lever arm move the antenna along the same body axis, and a free t_d takes up the odometry's
+systematic errors): it gets its keys, under its prior, only once the odometry's speed has changed
+by ``time_offset_min_speed_change_mps`` (``note_speed_change``). Until then it is ``offset_held``:
+the writer widens each fix's covariance along the motion by the prior's std of t_d instead.
+
 The readout gives the estimates at every update and their joint marginal covariance every
 ``report_every_s`` (``ISAM2.jointMarginalCovariance``), with trust flags and a note on what is
 not observable: the offset is separable from the along-track lever arm only when the speed
@@ -63,6 +69,10 @@ class OnlineCalibration:
         self._graph = graph
         self.epoch = -1
         self._epoch_t_s = -math.inf
+        # the offset is seen only through changes of speed: its keys start at the first epoch
+        # after the speed has changed by time_offset_min_speed_change_mps (module docstring)
+        self.offset_active = self.est_offset and config.time_offset_min_speed_change_mps <= 0.0
+        self._offset_first_epoch = -1
         self.time_offset_s = config.time_offset_prior_s if self.est_offset else 0.0
         self.lever_arm_m = self.lever_configured_m.copy()
         self.time_offset_sigma_s = config.time_offset_prior_sigma_s if self.est_offset else 0.0
@@ -84,7 +94,8 @@ class OnlineCalibration:
     def ensure_keys(self, t_s: float) -> None:
         """Create the first epoch (with the prior) or a new one when the current is ``epoch_s`` old."""
         c = self.config
-        if self.epoch >= 0 and t_s - self._epoch_t_s < c.epoch_s and self._keys_alive():
+        activate = self.offset_active and self._offset_first_epoch < 0
+        if not activate and self.epoch >= 0 and t_s - self._epoch_t_s < c.epoch_s and self._keys_alive():
             for k in self._current_keys():  # alive until lag_s after its last fix (see PoseGraph.touch_vector)
                 self._graph.touch_vector(k, t_s)
             return
@@ -92,16 +103,19 @@ class OnlineCalibration:
         alive = prev >= 0 and self._keys_alive()
         self.epoch += 1
         self._epoch_t_s = t_s
-        if self.est_offset:
+        if self.offset_active:
+            first = self._offset_first_epoch < 0
+            if first:
+                self._offset_first_epoch = self.epoch
             # first epoch (or the chain was lost): the prior, or the current estimate and its std
-            mean = c.time_offset_prior_s if prev < 0 else self.time_offset_s
-            sig = c.time_offset_prior_sigma_s if prev < 0 else max(self.time_offset_sigma_s, 1e-4)
+            mean = c.time_offset_prior_s if first else self.time_offset_s
+            sig = c.time_offset_prior_sigma_s if first else max(self.time_offset_sigma_s, 1e-4)
             self._add_epoch_key(
                 offset_key(self.epoch),
                 t_s,
                 np.array([self.time_offset_s]),
                 np.array([self.time_offset_sigma_s]),
-                offset_key(prev) if alive else None,
+                offset_key(prev) if alive and not first else None,
                 t_s - prev_t,
                 c.time_offset_random_walk_s_per_rts,
                 np.array([mean]),
@@ -150,12 +164,27 @@ class OnlineCalibration:
         return scale_key(self._scale_n) if self._scale_n >= 0 else None
 
     def _current_keys(self) -> list[int]:
-        keys = [offset_key(self.epoch)] if self.est_offset else []
+        keys = [offset_key(self.epoch)] if self.offset_active and self._offset_first_epoch >= 0 else []
         return keys + ([lever_key(self.epoch)] if self.est_lever else [])
 
     def _lever_prior_sigma(self) -> np.ndarray:
         c = self.config
         return np.array([c.lever_arm_prior_sigma_m, c.lever_arm_prior_sigma_m, c.lever_arm_vertical_prior_sigma_m])
+
+    def note_speed_change(self, speed_change_mps: float) -> None:
+        """The odometry's recent change of speed (``OdometryTrack.speed_change_mps``): the offset gets
+        its keys at the next update once it reaches ``time_offset_min_speed_change_mps``."""
+        if self.offset_held and speed_change_mps >= self.config.time_offset_min_speed_change_mps:
+            self.offset_active = True
+
+    @property
+    def offset_held(self) -> bool:
+        """t_d is to be estimated but has no key yet (the speed has not changed enough)."""
+        return self.est_offset and not self.offset_active
+
+    def _offset_keyed(self) -> bool:
+        """Whether fixes are tied to an offset key (estimated, and the speed has changed enough)."""
+        return self.offset_active and self._offset_first_epoch >= 0
 
     def _keys_alive(self) -> bool:
         return all(self._graph.has_vector(k) for k in self._current_keys())
@@ -189,9 +218,9 @@ class OnlineCalibration:
             v_body_mps,
             omega_body_radps,
             self.lever_arm_m if self.est_lever else self.lever_configured_m,
-            offset_key=offset_key(self.epoch) if self.est_offset else None,
+            offset_key=offset_key(self.epoch) if self._offset_keyed() else None,
             lever_key=lever_key(self.epoch) if self.est_lever else None,
-            offset_origin_s=offset_origin_s if self.est_offset else 0.0,
+            offset_origin_s=offset_origin_s if self._offset_keyed() else 0.0,
             T_node_body=T_node_body,
             equality_sigma_m=self.config.effective_lever_sigma_m,
         )
@@ -310,12 +339,22 @@ class OnlineCalibration:
         if self.est_offset and self.est_lever:
             separable = corr_x < c.separability_max_corr and dv >= c.min_speed_change_mps
         off_ok = (not self.est_offset) or (
-            self._have_marginal and self.time_offset_sigma_s < c.trusted_time_offset_sigma_s and separable
+            self._offset_keyed()
+            and self._have_marginal
+            and self.time_offset_sigma_s < c.trusted_time_offset_sigma_s
+            and separable
         )
         lev_ok = (not self.est_lever) or (
             self._have_marginal and float(np.max(self.lever_arm_sigma_m[:2])) < c.trusted_lever_arm_sigma_m
         )
-        if self.est_offset and not off_ok:
+        if self.est_offset and not self._offset_keyed():
+            notes.append(
+                "time offset not estimated yet: the speed has not changed by "
+                f"{c.time_offset_min_speed_change_mps:.1f} m/s in {c.excitation_window_s:.0f} s: t_d*v and the "
+                "along-track lever arm are not separable at constant speed (prior "
+                f"{c.time_offset_prior_s * 1e3:.0f} +- {c.time_offset_prior_sigma_s * 1e3:.0f} ms kept)"
+            )
+        elif self.est_offset and not off_ok:
             why = f"std {self.time_offset_sigma_s * 1e3:.0f} ms"
             if dv < c.min_speed_change_mps:
                 why += (

@@ -210,6 +210,24 @@ class OdometryTrack:
         return idx
 
     # ------------------------------------------------------------------ rates and scale
+    def speed_change_mps(self, p: OdomPiece | None) -> float:
+        """Change of speed over the piece's kept samples (up to ``calibration.excitation_window_s``):
+        the range between the 10th and 90th percentiles of the speeds over 0.2 s steps (m/s)."""
+        if p is None or len(p.samples_t) < 2:
+            return 0.0
+        t_s = np.asarray(p.samples_t, dtype=float) * 1e-9
+        grid = np.arange(max(t_s[0], t_s[-1] - self.config.calibration.excitation_window_s), t_s[-1], 0.2)
+        if grid.size < 3:
+            return 0.0
+        idx = np.unique(np.searchsorted(t_s, grid))
+        idx = idx[idx < t_s.size]
+        if idx.size < 3:
+            return 0.0
+        P = np.array([p.samples_T[i][:3, 3] for i in idx])
+        speeds = np.linalg.norm(np.diff(P, axis=0), axis=1) / np.maximum(np.diff(t_s[idx]), 1e-3)
+        lo, hi = np.percentile(speeds, [10.0, 90.0])
+        return float(hi - lo)
+
     def body_rates(self, p: OdomPiece, t_ns: int, T_at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Body-frame velocity and angular rate at ``t_ns`` from finite differences of the odometry."""
         key = (p.id, t_ns, p.samples_t[-1] if p.samples_t else 0)  # the gating and the attachment of a fix ask twice

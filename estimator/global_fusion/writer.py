@@ -15,7 +15,7 @@ from collections import Counter
 import numpy as np
 
 from gvio.estimator.config import GlobalFusionConfig
-from gvio.estimator.geometry import antenna_jacobian, inv_T, relative_T, yaw_of
+from gvio.estimator.geometry import antenna_jacobian, cross3, inv_T, relative_T, yaw_of
 from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
 from gvio.estimator.global_fusion.calibration import OnlineCalibration
 from gvio.estimator.global_fusion.graph import PoseGraph
@@ -146,6 +146,14 @@ class GraphWriter:
             return True
         v_b, w_b = self._odom.body_rates(self._odom.piece, tie.t_true_ns, tie.T_odom_fix)
         lever_k = T_rel[:3, :3] @ self.lever_now() + T_rel[:3, 3]
+        if self._calib.offset_held:
+            self._calib.note_speed_change(self._odom.speed_change_mps(self._odom.piece))
+        if self._calib.offset_held:
+            # t_d not in the graph yet (no change of speed): the fix is as uncertain along the motion
+            # as the prior of t_d makes it, rather than tied to the prior's mean
+            R = (self._odom.piece.T_enu_odom @ tie.T_odom_fix)[:3, :3]
+            j = R @ (v_b + cross3(w_b, self.lever_now()))
+            cov = cov + np.outer(j, j) * self._calib.time_offset_sigma_s**2
         self._pending.append(
             PendingGnss(tie.keyframe, p_enu, lever_k, cov, CalibratedTie(T_rel, v_b, w_b, tie.t_offset_s))
         )
@@ -167,6 +175,8 @@ class GraphWriter:
         alignment and (every ``covariance_every_n_keyframes``) its newest keyframe's covariance."""
         kfs = self._odom.kfs
         if self._calib is not None:
+            if self._calib.offset_held:
+                self._calib.note_speed_change(self._odom.speed_change_mps(self._odom.piece))
             self._calib.ensure_keys(seconds(t_ns))
         for g in self._pending:
             if not self.graph.in_window(g.keyframe):
