@@ -279,6 +279,7 @@ def run_metrics(result, reader, *, log_path: str, fusion: str, odom_source: str,
         "skipped": {k: int(v) for k, v in sorted(result.skipped.items())},
         "log_problems": {f"{t}: {r}": int(n) for (t, r), n in sorted(reader.problems.items())},
         "gnss_calibration": _calibration_metrics(result, reader.calibration, reader.metadata),
+        "odometry_model": result.odometry_model,
     }
     if result.ground_truth and origin is not None and reader.enu_origin is None:
         log.warning("%s: ground truth present but no ENU origin in the metadata: no metrics", log_path)

@@ -111,6 +111,14 @@ class GlobalFusionConfig(_Section):
     # they add up), "auto" (absolute when the difference is positive definite, else per-step),
     # "ignore" (the sigmas below)
     odom_covariance: Literal["auto", "absolute", "per-step", "ignore"] = "auto"
+    odom_noise_adaptive: bool = True
+    """Without a usable source covariance (all zero, as VINS-Fusion publishes, or ``ignore``):
+    scale the configured ``odom_sigma_*`` online from the GNSS innovations
+    (``global_fusion.odom_noise``; adaptive and batch fusion)."""
+    odom_noise_scale_bounds: tuple[float, float] = (1.0, 4.0)
+    """Bounds of that scale (a factor on the sigmas): by default the configured sigmas are a floor."""
+    odom_noise_memory_fixes: int = Field(500, ge=10)
+    """Fixes over which the innovation sums fade (1/e)."""
     keyframe_interval_s: float = Field(0.3, gt=0)
     keyframe_distance_m: float = Field(3.0, gt=0)
     keyframe_rotation_deg: float = Field(10.0, gt=0)
@@ -140,6 +148,17 @@ class GlobalFusionConfig(_Section):
     scale_window_s: float = Field(60.0, gt=0)
     scale_min_distance_m: float = Field(100.0, gt=0)
     use_imu_gravity: bool = True  # roll/pitch of the odometry frame from static accelerometer data
+    odom_gravity_aligned: Literal["auto", "yes", "no"] = "auto"
+    """Whether the odometry frame's z axis points up (VIO and IMU-aided wheel odometry are
+    gravity-aligned, our VIO is, the simulator's /odom is). ``yes``: the odometry-to-ENU
+    alignment is yaw + translation (4 DOF, the static accelerometer's tilt left out) and every
+    keyframe's roll and pitch are held to the odometry's by a prior (``gravity_tilt_sigma_rad``),
+    so the vertical GNSS cannot tilt the graph and the height in an outage follows the odometry.
+    ``no``: roll and pitch of the first alignment from the static accelerometer mean
+    (``use_imu_gravity``), then from the graph. ``auto``: a log's metadata
+    ``odom_gravity_aligned`` (true / false) for the log's own /odom, else ``yes``."""
+    gravity_tilt_sigma_rad: float = Field(0.003, gt=0)
+    """1-sigma of the roll/pitch prior on each keyframe of gravity-aligned odometry (rad)."""
     covariance_every_n_keyframes: int = Field(1, ge=1)
     gating: GnssGatingConfig = Field(default_factory=GnssGatingConfig)
     failure: FailureDetectionConfig = Field(default_factory=FailureDetectionConfig)

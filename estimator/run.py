@@ -66,6 +66,7 @@ class RunResult:
     first_t_ns: int | None  # stamps of the first and last measurement (ground truth included)
     last_t_ns: int | None
     wall_time_s: float  # from Run() to the end of finish()
+    odometry_model: dict = field(default_factory=dict)  # GlobalEstimator.odometry_model at the end
 
     @property
     def log_duration_s(self) -> float:
@@ -138,6 +139,7 @@ class Recorder:
             first_t_ns=self.first_t_ns,
             last_t_ns=self.last_t_ns,
             wall_time_s=wall_time_s,
+            odometry_model=ge.odometry_model(),
         )
 
 

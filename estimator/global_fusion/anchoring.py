@@ -66,6 +66,7 @@ class EnuAnchoring:
         self.aligned = False
         self.last_fused: LastFused | None = None  # continuity for the next piece
         self.reanchors = 0
+        self.gravity_aligned: bool | None = None  # decided at the first alignment
         self._init_pairs: list[AlignPair] = []
         self._imu_f_sum = np.zeros(3)
         self._imu_n = 0
@@ -138,10 +139,14 @@ class EnuAnchoring:
         R_lv = None
         if c.use_imu_gravity and self._imu_n >= 50 and p.samples_T:
             R_lv = tilt_from_gravity(self._imu_f_sum / self._imu_n, p.samples_T[0][:3, :3])
+        self.gravity_aligned = self._decide_gravity_aligned()
+        if self.gravity_aligned:
+            R_lv = None  # declared level: yaw + translation only, the accelerometer's bias left out
         fit = self._fit_track(p_odom, [q.p_enu_m for q in pairs], [q.sigma_rms_m for q in pairs], R_lv)
         if fit is None:
             return
         self.aligned = True
+        self._writer.up_odom = np.array([0.0, 0.0, 1.0]) if self.gravity_aligned else None
         self._modes.next_reason = (
             f"aligned to ENU from {int(fit.inliers.sum())}/{len(pairs)} fixes over "
             f"{extent:.0f} m (yaw sigma {math.degrees(fit.yaw_sigma_rad):.2f} deg)"
@@ -183,6 +188,11 @@ class EnuAnchoring:
         self._init_pairs = []
         if p.kfs:
             w.solve(t_ns)
+
+    def _decide_gravity_aligned(self) -> bool:
+        """``odom_gravity_aligned`` resolved: ``auto`` is yes (VIO, IMU-aided wheel odometry and the
+        simulator's /odom are gravity-aligned; the app turns a log's metadata into yes / no)."""
+        return self.config.odom_gravity_aligned != "no"
 
     def try_realign(self, p: OdomPiece, o: OdometrySample) -> None:
         """Align a piece that started after a long gap to the GNSS track, like the first alignment

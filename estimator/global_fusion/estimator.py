@@ -153,6 +153,10 @@ class GlobalEstimator:
         """Estimates with their marginal std, one every ``calibration.report_every_s`` of log time."""
         return self._writer.calibration_history
 
+    def odometry_model(self) -> dict:
+        """What the odometry factors used (``GraphWriter.odometry_model``), for ``metrics.json``."""
+        return self._writer.odometry_model()
+
     @property
     def reanchors(self) -> int:
         """Times the current piece was re-anchored onto consistently disagreeing GNSS."""
@@ -286,6 +290,7 @@ class GlobalEstimator:
                     refusal(checked.t_ns, f"chi2 {E:.1f} > {thr:.1f}", checked.p_enu_m, checked.sigma_rms_m, E, thr)
                 )
             stat = E
+            self._writer.observe_innovation(checked, pred)
         self._refusals.passed()
         if not self.strategy.fuses_gnss_once_aligned and self._anchor.aligned:
             return self._refused(

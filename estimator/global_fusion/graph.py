@@ -108,6 +108,19 @@ class PoseGraph:
     def add_prior(self, index: int, T_enu_body: np.ndarray, cov_tangent: np.ndarray) -> None:
         self._add(gtsam.PriorFactorPose3(key_of(index), pose3(T_enu_body), gaussian(cov_tangent)))
 
+    def add_attitude(self, index: int, up_body: np.ndarray, sigma_rad: float) -> None:
+        """Roll/pitch prior: the body-frame direction ``up_body`` is the ENU up (2 DOF; yaw and
+        position free)."""
+        up = np.asarray(up_body, dtype=float)
+        self._add(
+            gtsam.AttitudeFactorPose3(
+                key_of(index),
+                gtsam.Unit3(np.array([0.0, 0.0, 1.0])),
+                gtsam.noiseModel.Isotropic.Sigma(2, sigma_rad),
+                gtsam.Unit3(up / np.linalg.norm(up)),
+            )
+        )
+
     def add_between(self, i: int, j: int, T_i_j: np.ndarray, cov_tangent: np.ndarray) -> None:
         self._add(gtsam.BetweenFactorPose3(key_of(i), key_of(j), pose3(T_i_j), gaussian(cov_tangent)))
 

@@ -268,15 +268,23 @@ class OdometryTrack:
         p.scale += 0.5 * (s_abs - p.scale)  # low-pass: fits on overlapping windows
 
 
-def between_cov(a: Keyframe, b: Keyframe, config: GlobalFusionConfig, scale_in_graph: bool) -> np.ndarray:
+def between_cov(
+    a: Keyframe,
+    b: Keyframe,
+    config: GlobalFusionConfig,
+    scale_in_graph: bool,
+    noise_scale: float = 1.0,
+    forms: Counter[str] | None = None,
+) -> np.ndarray:
     """Relative-pose covariance (Pose3 tangent order) of keyframes a -> b.
 
     From the source's covariance when it has one (``odom_covariance``), plus the per-metre
     terms ``odom_sigma_*_per_m`` for what sources do not report (scale error); otherwise the
-    configured floors plus the per-metre terms. While the odometry scale is a state of the
-    graph (``calibration.estimate_odom_scale``) the translation per-metre term is left out of
-    the source's covariance: it stood for that scale error, and counted twice it lets the track
-    bend to the fixes.
+    configured sigmas plus the per-metre terms, times ``noise_scale`` (``odom_noise``). The form
+    used is counted in ``forms`` ("absolute", "per-step", "configured sigmas"). While the
+    odometry scale is a state of the graph (``calibration.estimate_odom_scale``) the translation
+    per-metre term is left out of the source's covariance: it stood for that scale error, and
+    counted twice it lets the track bend to the fixes.
     """
     rel = relative_T(a.T_odom_body, b.T_odom_body)
     c = config
@@ -298,13 +306,21 @@ def between_cov(a: Keyframe, b: Keyframe, config: GlobalFusionConfig, scale_in_g
         d = G @ d @ G.T
         d = 0.5 * (d + d.T)
         if is_pd(d):
+            _count(forms, "absolute")
             return d + extra
     if mode in ("auto", "per-step") and b.cov_sum_ros is not None:
         # per-sample covariances of each pose relative to the previous one: they add up
         d = ros_to_tangent_cov(b.cov_sum_ros)
         d = 0.5 * (d + d.T)
         if is_pd(d):
+            _count(forms, "per-step")
             return d + extra
-    st = math.hypot(c.odom_sigma_translation_m, st_m)
-    sr = math.hypot(c.odom_sigma_rotation_rad, sr_m)
+    _count(forms, "configured sigmas")
+    st = noise_scale * math.hypot(c.odom_sigma_translation_m, st_m)
+    sr = noise_scale * math.hypot(c.odom_sigma_rotation_rad, sr_m)
     return np.diag([sr * sr] * 3 + [st * st] * 3)
+
+
+def _count(forms: Counter[str] | None, form: str) -> None:
+    if forms is not None:
+        forms[form] += 1

@@ -68,6 +68,12 @@ class FusionStrategy(str, Enum):
         return self is not FusionStrategy.ALWAYS
 
     @property
+    def holds_odometry_tilt(self) -> bool:
+        """Gravity-aligned odometry gives the keyframes' roll and pitch (all but always, which
+        stays VINS-Fusion-like)."""
+        return self in (FusionStrategy.ADAPTIVE, FusionStrategy.BATCH, FusionStrategy.ODOM_ONLY)
+
+    @property
     def batch(self) -> bool:
         """The smoothed trajectory is an offline solve over every factor (batch)."""
         return self is FusionStrategy.BATCH

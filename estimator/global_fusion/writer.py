@@ -19,8 +19,9 @@ from gvio.estimator.geometry import antenna_jacobian, inv_T, relative_T, yaw_of
 from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
 from gvio.estimator.global_fusion.calibration import OnlineCalibration
 from gvio.estimator.global_fusion.graph import PoseGraph
+from gvio.estimator.global_fusion.odom_noise import OdometryNoiseScale
 from gvio.estimator.global_fusion.odometry import OdometryTrack, OdomPiece, between_cov
-from gvio.estimator.global_fusion.records import CalibratedTie, FixTie, PendingGnss
+from gvio.estimator.global_fusion.records import AntennaPrediction, CalibratedTie, CheckedFix, FixTie, PendingGnss
 from gvio.estimator.global_fusion.strategy import FusionStrategy
 from gvio.estimator.types import seconds
 
@@ -57,6 +58,12 @@ class GraphWriter:
             else None
         )
         self.scale_in_graph = self._calib is not None and self._calib.est_scale
+        self._holds_tilt = strategy.holds_odometry_tilt
+        # up in the odometry frame when it is gravity-aligned (decided at the first alignment,
+        # ``EnuAnchoring.try_align``): every keyframe then gets a roll/pitch prior from it
+        self.up_odom: np.ndarray | None = None
+        self.odom_noise = OdometryNoiseScale(config, config.odom_noise_adaptive and strategy.calibrates_online)
+        self.covariance_forms: Counter[str] = Counter()  # odometry factors by the covariance they used
         self._pending: list[PendingGnss] = []
         self.last_cov: np.ndarray | None = None  # newest keyframe's marginal covariance (Pose3 tangent)
         self._kf_since_cov = 0
@@ -100,7 +107,11 @@ class GraphWriter:
 
     # ------------------------------------------------------------------ nodes and odometry
     def add_node(self, index: int, t_ns: int, T_enu_body: np.ndarray) -> None:
+        """A keyframe node; with gravity-aligned odometry its roll and pitch held to the odometry's."""
         self.graph.add_node(index, seconds(t_ns), T_enu_body)
+        if self.up_odom is not None and self._holds_tilt:
+            R_odom_body = self._odom.kfs[index].T_odom_body[:3, :3]
+            self.graph.add_attitude(index, R_odom_body.T @ self.up_odom, self.config.gravity_tilt_sigma_rad)
 
     def add_prior(self, index: int, T_enu_body: np.ndarray, cov_tangent: np.ndarray) -> None:
         self.graph.add_prior(index, T_enu_body, cov_tangent)
@@ -108,7 +119,9 @@ class GraphWriter:
     def add_between(self, i: int, j: int) -> None:
         """The odometry factor between keyframes ``i`` and ``j`` (same piece)."""
         a, b = self._odom.kfs[i], self._odom.kfs[j]
-        T_i_j, cov = relative_T(a.T_odom_body, b.T_odom_body), between_cov(a, b, self.config, self.scale_in_graph)
+        n = self.odom_noise
+        cov = between_cov(a, b, self.config, self.scale_in_graph, n.scale if n.enabled else 1.0, self.covariance_forms)
+        T_i_j = relative_T(a.T_odom_body, b.T_odom_body)
         if self.scale_in_graph:  # with the piece's odometry scale error (calibration.estimate_odom_scale)
             self._calib.add_between(i, j, a.piece, seconds(b.t_ns), T_i_j, cov)
         else:
@@ -152,6 +165,22 @@ class GraphWriter:
         if note_motion:
             self._calib.note_motion(seconds(t_ns), float(np.linalg.norm(v_b)), yaw_of(tie.T_odom_fix[:3, :3]))
         return True
+
+    def observe_innovation(self, fix: CheckedFix, pred: AntennaPrediction) -> None:
+        """An accepted fix against the odometry's prediction, for the odometry noise scale."""
+        if pred.T_odom_body is not None and self.last_cov is not None:
+            self.odom_noise.observe(fix.p_enu_m - pred.p_enu_m, fix.cov_enu_m2, pred.cov_enu_m2)
+
+    def odometry_model(self) -> dict:
+        """What the odometry factors used: their covariance forms, the noise scale, the tilt prior."""
+        n = self.odom_noise
+        return {
+            "odom_covariance": self.config.odom_covariance,
+            "factors_by_covariance": dict(sorted(self.covariance_forms.items())),
+            "noise_scale": round(n.scale, 4) if n.enabled and self.covariance_forms["configured sigmas"] else None,
+            "noise_scale_fixes": n.fixes if n.enabled else 0,
+            "gravity_aligned": self.up_odom is not None and self._holds_tilt,
+        }
 
     @property
     def has_pending(self) -> bool:
