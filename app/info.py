@@ -33,6 +33,7 @@ from gvio.app.config import GvioConfig, load_config
 from gvio.app.errors import UserError
 from gvio.app.logio import schema as S
 from gvio.app.logio.reader import LogReader, ReaderSettings, open_log
+from gvio.app.odometry_sources import gravity_aligned_from_metadata, odom_covariance_from_metadata
 from gvio.estimator.types import Calibration, GnssFix, GroundTruthPose, ImuSample, OdometrySample
 
 HELP = "show topics, rates, gaps, metadata, calibration and problems of a log (exit 0 ok, 1 problems, 2 unreadable)"
@@ -93,7 +94,8 @@ class LogInfo:
     readable_messages: int
     topic_notes: list[str] = field(default_factory=list)  # topics found by type, or ambiguous
     vio_missing: list[str] = field(default_factory=list)  # what our VIO needs and the log lacks
-    odom_covariance: str = ""  # what the log's odometry covariance looks like
+    odom_covariance: str = ""  # what the log's odometry covariance looks like, and how it is used
+    odom_gravity_aligned: str = ""  # whether the /odom frame is taken as gravity-aligned
 
     @property
     def duration_s(self) -> float:
@@ -118,16 +120,27 @@ def _odom_covariance_form(reader: LogReader, covs: list[np.ndarray | None], segm
     said = f"metadata: {note!r}" if note else "metadata: silent"
     if not covs:
         return f"no odometry ({said})"
+    setting = odom_covariance_from_metadata("auto", reader.metadata)
     have = [(c, s) for c, s in zip(covs, segments) if c is not None]
     if not have:
-        return f"zero in all of the first {len(covs)} poses ({said})"
+        used = "configured odom_sigma_* scaled online from the GNSS innovations"
+        return f"zero in all of the first {len(covs)} poses ({said}); used: {used}"
     seg0 = have[0][1]
     tr = np.array([float(np.trace(c[:3, :3])) for c, s in have if s == seg0])
     if tr.size >= 10 and tr[-1] > 2.0 * max(tr[0], 1e-12) and np.mean(np.diff(tr) >= 0) > 0.9:
-        form = "growing along the segment (absolute, the ROS meaning)"
+        form, seen = "growing along the segment (absolute, the ROS meaning)", "absolute"
     else:
-        form = "not growing (per-step or a bounded absolute)"
-    return f"{form} in the first {len(covs)} poses ({said})"
+        form, seen = "not growing (per-step or a bounded absolute)", "per-step"
+    used = f"as {setting} (metadata)" if setting != "auto" else f"as {seen} (auto: judged factor by factor)"
+    return f"{form} in the first {len(covs)} poses ({said}); used: {used}"
+
+
+def _gravity_aligned(reader: LogReader) -> str:
+    """Whether the log's /odom frame is taken as gravity-aligned, and why."""
+    setting = gravity_aligned_from_metadata("auto", reader.metadata)
+    if setting == "auto":
+        return "yes (assumed, metadata silent; --set global_fusion.odom_gravity_aligned=no if it is not)"
+    return f"{setting} (metadata: {reader.metadata.get('odom_gravity_aligned')!r})"
 
 
 def _timing(topic: str, msgtype: str, t_ns: list[int], stamps: str, count: int, n_gaps: int) -> TopicStats:
@@ -319,6 +332,7 @@ def inspect_log(
         topic_notes=list(reader.topic_notes),
         vio_missing=reader.missing_for_vio(),
         odom_covariance=_odom_covariance_form(reader, odom_covs, odom_segments) if reader.has("odom") else "",
+        odom_gravity_aligned=_gravity_aligned(reader) if reader.has("odom") else "",
     )
 
 
@@ -419,6 +433,8 @@ def format_info(info: LogInfo) -> str:
         out.extend(f"  {n}" for n in info.topic_notes)
     if info.odom_covariance:
         out.append(f"odometry covariance: {info.odom_covariance}")
+    if info.odom_gravity_aligned:
+        out.append(f"odometry frame gravity-aligned: {info.odom_gravity_aligned}")
     if info.vio_missing:
         out.append("VIO: cannot run, missing " + "; ".join(info.vio_missing))
     else:
@@ -489,6 +505,7 @@ def info_to_json(info: LogInfo) -> dict[str, Any]:
         "topic_notes": info.topic_notes,
         "vio_missing": info.vio_missing,
         "odom_covariance": info.odom_covariance,
+        "odom_gravity_aligned": info.odom_gravity_aligned,
     }
 
 

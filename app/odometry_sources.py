@@ -40,13 +40,34 @@ def odom_covariance_from_metadata(setting: str, metadata: dict) -> str:
     return setting
 
 
+def gravity_aligned_from_metadata(setting: str, metadata: dict) -> str:
+    """The ``odom_gravity_aligned`` setting to use: with ``auto``, what the log's metadata
+    ``odom_gravity_aligned`` says (true / yes / 1 -> ``yes``, false / no / 0 -> ``no``); otherwise
+    ``setting`` itself (``auto`` when the metadata is silent or says something else)."""
+    if setting != "auto":
+        return setting
+    note = str(metadata.get("odom_gravity_aligned", "")).strip().lower()
+    if note in ("true", "yes", "1"):
+        return "yes"
+    if note in ("false", "no", "0"):
+        return "no"
+    return setting
+
+
 def effective_config(config: GvioConfig, odom_source: str, metadata: dict | None = None) -> GvioConfig:
     """The config a run uses with ``odom_source`` on a log with ``metadata``: the metadata's
-    covariance convention (for the log's own /odom only: it describes that, not our VIO), then the
-    settings for the source (``estimator.pipeline.effective_config``). ``config`` is not changed."""
+    covariance convention and whether its frame is gravity-aligned (for the log's own /odom only:
+    they describe that, not our VIO), then the settings for the source
+    (``estimator.pipeline.effective_config``). ``config`` is not changed."""
     if odom_source == "log" and metadata:
         gf = config.global_fusion
+        update = {}
         cov = odom_covariance_from_metadata(gf.odom_covariance, metadata)
         if cov != gf.odom_covariance:
-            config = config.model_copy(update={"global_fusion": gf.model_copy(update={"odom_covariance": cov})})
+            update["odom_covariance"] = cov
+        up = gravity_aligned_from_metadata(gf.odom_gravity_aligned, metadata)
+        if up != gf.odom_gravity_aligned:
+            update["odom_gravity_aligned"] = up
+        if update:
+            config = config.model_copy(update={"global_fusion": gf.model_copy(update=update)})
     return effective_estimator_config(config, odom_source)
