@@ -1,11 +1,13 @@
 """Odometry-to-ENU alignment: the first alignment, and anchoring every later piece.
 
 * The first piece is aligned by a robust 4-DOF fit of the GNSS track to the odometry
-  (``alignment.fit_alignment``; roll and pitch from the static accelerometer mean when the IMU
-  is fed) once ``align_min_fixes`` fixes span ``align_min_distance_m``. Its keyframes of the
-  last ``0.9 smoother_lag_s`` enter the graph under a prior from the fit; older ones keep the
-  fit's pose (``Keyframe.fixed_T_enu``). Each fix of the fit gets a revision in the decision
-  history: accepted by the alignment (and fused) or its outlier.
+  (``alignment.fit_alignment``; with odometry that is not gravity-aligned, roll and pitch from
+  the static accelerometer mean when the IMU is fed; with gravity-aligned odometry every
+  keyframe then gets a roll/pitch prior, ``GraphWriter.add_node``) once ``align_min_fixes``
+  fixes span ``align_min_distance_m``. Its keyframes of the last ``0.9 smoother_lag_s`` enter
+  the graph under a prior from the fit; older ones keep the fit's pose
+  (``Keyframe.fixed_T_enu``). Each fix of the fit gets a revision in the decision history:
+  accepted by the alignment (and fused) or its outlier.
 * A later piece is anchored by a loose prior from continuity: the last fused pose, moved on
   with its velocity over the gap, sigmas growing with the gap; the keyframes of the piece so
   far and the fixes accepted since its start are added at once, so the GNSS factors pull the

@@ -12,7 +12,10 @@ correct fix against the odometry's prediction, ``r = z - h(x)``, has
 of the factor by which the configured odometry sigmas are off. Each fix's ratio is referred to
 the scale in use when its prediction was made (the prediction's covariance was built with it),
 sums fade over ``odom_noise_memory_fixes`` fixes, each fix's unexplained part is clipped (one
-multipath fix cannot blow it up) and the scale stays within ``odom_noise_scale_bounds``.
+multipath fix cannot blow it up), the estimate replaces 1 from the ``MIN_FIXES``-th fix on (a
+count, not a summed variance: with a confident prediction the faded sum of ``tr(H P H^T)``
+stays small, and those are the predictions that most need a larger scale) and the scale stays
+within ``odom_noise_scale_bounds``.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from gvio.estimator.config import GlobalFusionConfig
 class OdometryNoiseScale:
     """The factor applied to the configured odometry sigmas (1 until enough fixes were seen)."""
 
-    MIN_WEIGHT_M2 = 20.0  # summed predicted variance (m^2) before the estimate replaces 1
+    MIN_FIXES = 50  # innovations seen before the estimate replaces 1
 
     def __init__(self, config: GlobalFusionConfig, enabled: bool) -> None:
         self.enabled = enabled
@@ -59,5 +62,5 @@ class OdometryNoiseScale:
         self._num = self._fade * self._num + self.k2 * excess
         self._den = self._fade * self._den + tr_p
         self.fixes += 1
-        if self._den >= self.MIN_WEIGHT_M2:
+        if self.fixes >= self.MIN_FIXES:
             self.k2 = min(max(self._num / self._den, self._lo2), self._hi2)
