@@ -1,11 +1,13 @@
 """Odometry-to-ENU alignment: the first alignment, and anchoring every later piece.
 
 * The first piece is aligned by a robust 4-DOF fit of the GNSS track to the odometry
-  (``alignment.fit_alignment``; roll and pitch from the static accelerometer mean when the IMU
-  is fed) once ``align_min_fixes`` fixes span ``align_min_distance_m``. Its keyframes of the
-  last ``0.9 smoother_lag_s`` enter the graph under a prior from the fit; older ones keep the
-  fit's pose (``Keyframe.fixed_T_enu``). Each fix of the fit gets a revision in the decision
-  history: accepted by the alignment (and fused) or its outlier.
+  (``alignment.fit_alignment``; with odometry that is not gravity-aligned, roll and pitch from
+  the static accelerometer mean when the IMU is fed; with gravity-aligned odometry every
+  keyframe then gets a roll/pitch prior, ``GraphWriter.add_node``) once ``align_min_fixes``
+  fixes span ``align_min_distance_m``. Its keyframes of the last ``0.9 smoother_lag_s`` enter
+  the graph under a prior from the fit; older ones keep the fit's pose
+  (``Keyframe.fixed_T_enu``). Each fix of the fit gets a revision in the decision history:
+  accepted by the alignment (and fused) or its outlier.
 * A later piece is anchored by a loose prior from continuity: the last fused pose, moved on
   with its velocity over the gap, sigmas growing with the gap; the keyframes of the piece so
   far and the fixes accepted since its start are added at once, so the GNSS factors pull the
@@ -66,6 +68,7 @@ class EnuAnchoring:
         self.aligned = False
         self.last_fused: LastFused | None = None  # continuity for the next piece
         self.reanchors = 0
+        self.gravity_aligned: bool | None = None  # decided at the first alignment
         self._init_pairs: list[AlignPair] = []
         self._imu_f_sum = np.zeros(3)
         self._imu_n = 0
@@ -138,10 +141,14 @@ class EnuAnchoring:
         R_lv = None
         if c.use_imu_gravity and self._imu_n >= 50 and p.samples_T:
             R_lv = tilt_from_gravity(self._imu_f_sum / self._imu_n, p.samples_T[0][:3, :3])
+        self.gravity_aligned = self._decide_gravity_aligned()
+        if self.gravity_aligned:
+            R_lv = None  # declared level: yaw + translation only, the accelerometer's bias left out
         fit = self._fit_track(p_odom, [q.p_enu_m for q in pairs], [q.sigma_rms_m for q in pairs], R_lv)
         if fit is None:
             return
         self.aligned = True
+        self._writer.up_odom = np.array([0.0, 0.0, 1.0]) if self.gravity_aligned else None
         self._modes.next_reason = (
             f"aligned to ENU from {int(fit.inliers.sum())}/{len(pairs)} fixes over "
             f"{extent:.0f} m (yaw sigma {math.degrees(fit.yaw_sigma_rad):.2f} deg)"
@@ -183,6 +190,11 @@ class EnuAnchoring:
         self._init_pairs = []
         if p.kfs:
             w.solve(t_ns)
+
+    def _decide_gravity_aligned(self) -> bool:
+        """``odom_gravity_aligned`` resolved: ``auto`` is yes (VIO, IMU-aided wheel odometry and the
+        simulator's /odom are gravity-aligned; the app turns a log's metadata into yes / no)."""
+        return self.config.odom_gravity_aligned != "no"
 
     def try_realign(self, p: OdomPiece, o: OdometrySample) -> None:
         """Align a piece that started after a long gap to the GNSS track, like the first alignment
