@@ -178,6 +178,7 @@ class EnuAnchoring:
                 cov = np.diag([0.05**2, 0.05**2, sy * sy, 10.0**2, 10.0**2, 10.0**2])
                 w.add_prior(k, A @ kf.T_odom_body, cov)
             else:
+                assert prev is not None  # set with first_graph
                 w.add_between(prev, k)
             prev = k
         p.kfs = [k for k in p.kfs if kfs[k].fixed_T_enu is None]
@@ -186,6 +187,7 @@ class EnuAnchoring:
             if not ok:
                 continue
             if self._strategy.fuses_gnss_once_aligned:
+                assert q.cov_enu_m2 is not None  # the pairs of the first alignment carry their fix's covariance
                 w.attach(q.t_ns, q.p_enu_m, q.cov_enu_m2)
         self._init_pairs = []
         if p.kfs:
@@ -293,14 +295,14 @@ class EnuAnchoring:
 
     def reanchor_from_gnss(self, t_ns: int, recent: list[RejectedFix]) -> None:
         """Restart the current piece under a loose prior shifted onto the rejected-but-consistent fixes."""
-        old = self._odom.piece
+        old = self._odom.current
         offset = np.mean([r.innovation_m for r in recent], axis=0)
         p = self._odom.split_piece(recent[0].t_ns - int(0.2e9))
         T_g = old.T_enu_odom @ p.samples_T[0]
         T_g = T_g.copy()
         T_g[:3, 3] += offset
         self.last_fused = LastFused(p.samples_t[0], T_g, np.zeros(3))
-        last = self._odom.last
+        last = self._odom.newest
         self.anchor_piece(p, last)
         for r in recent:
             self._writer.attach(r.t_ns, r.p_enu_m, r.cov_enu_m2)

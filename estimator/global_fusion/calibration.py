@@ -122,8 +122,8 @@ class OnlineCalibration:
                 gtsam.noiseModel.Isotropic.Sigma(1, sig),
             )
         if self.est_lever:
-            mean = self.lever_configured_m if prev < 0 else self.lever_arm_m
-            sig = self._lever_prior_sigma() if prev < 0 else np.maximum(self.lever_arm_sigma_m, 1e-4)
+            mean_m = self.lever_configured_m if prev < 0 else self.lever_arm_m
+            sig_m = self._lever_prior_sigma() if prev < 0 else np.maximum(self.lever_arm_sigma_m, 1e-4)
             self._add_epoch_key(
                 lever_key(self.epoch),
                 t_s,
@@ -132,8 +132,8 @@ class OnlineCalibration:
                 lever_key(prev) if alive else None,
                 t_s - prev_t,
                 c.lever_arm_random_walk_m_per_rts,
-                mean,
-                gtsam.noiseModel.Diagonal.Sigmas(sig),
+                mean_m,
+                gtsam.noiseModel.Diagonal.Sigmas(sig_m),
             )
 
     def _add_epoch_key(
@@ -263,6 +263,7 @@ class OnlineCalibration:
                 gtsam.noiseModel.Isotropic.Sigma(1, max(self.odom_scale_sigma, 1e-4)),
             )
         else:
+            assert k is not None  # alive
             g.touch_vector(k, t_s)
         g.add_factor(scaled_between_factor(key_of(i), key_of(j), k, T_i_j, gaussian(cov)))
 

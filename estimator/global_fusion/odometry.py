@@ -124,6 +124,18 @@ class OdometryTrack:
         self.piece: OdomPiece | None = None  # the current piece (None while the odometry is down)
         self.kfs: list[Keyframe] = []
         self.last: OdometrySample | None = None  # newest valid sample (scaled when in a piece)
+
+    @property
+    def current(self) -> OdomPiece:
+        """The current piece, where the caller knows there is one (AssertionError otherwise)."""
+        assert self.piece is not None, "no current odometry piece"
+        return self.piece
+
+    @property
+    def newest(self) -> OdometrySample:
+        """The newest valid sample, where the caller knows there is one."""
+        assert self.last is not None, "no odometry sample yet"
+        return self.last
         self._rates_cache: tuple | None = None
 
     # ------------------------------------------------------------------ samples
@@ -199,7 +211,7 @@ class OdometryTrack:
         last = self.kfs[self.piece.kfs[-1]]
         rel = relative_T(last.T_odom_body, o.T_odom_body)
         c = self.config
-        return (
+        return bool(
             seconds(o.t_ns - last.t_ns) >= c.keyframe_interval_s
             or np.linalg.norm(rel[:3, 3]) >= c.keyframe_distance_m
             or math.degrees(rotation_angle_rad(rel[:3, :3])) >= c.keyframe_rotation_deg

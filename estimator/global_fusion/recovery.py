@@ -92,7 +92,7 @@ class RefusedFixes:
                 continue
             tie = w.fix_tie(item.t_ns)
             T_kf = None if tie is None else w.estimate_in_window(tie.keyframe)
-            if T_kf is None:
+            if tie is None or T_kf is None:
                 continue
             T = T_kf @ tie.T_kf_fix
             P = w.antenna_cov(T[:3, :3], L)

@@ -158,14 +158,14 @@ class GraphWriter:
             lever_k = T_rel[:3, :3] @ self.lever_configured_m + T_rel[:3, 3]
             self._pending.append(PendingGnss(tie.keyframe, p_enu, lever_k, cov))
             return True
-        v_b, w_b = self._odom.body_rates(self._odom.piece, tie.t_true_ns, tie.T_odom_fix)
+        v_b, w_b = self._odom.body_rates(self._odom.current, tie.t_true_ns, tie.T_odom_fix)
         lever_k = T_rel[:3, :3] @ self.lever_now() + T_rel[:3, 3]
         if self._calib.offset_held:
             self._calib.note_speed_change(self._odom.speed_change_mps(self._odom.piece))
         if self._calib.offset_held:
             # t_d not in the graph yet (no change of speed): the fix is as uncertain along the motion
             # as the prior of t_d makes it, rather than tied to the prior's mean
-            R = (self._odom.piece.T_enu_odom @ tie.T_odom_fix)[:3, :3]
+            R = (self._odom.current.T_enu_odom @ tie.T_odom_fix)[:3, :3]
             j = R @ (v_b + cross3(w_b, self.lever_now()))
             cov = cov + np.outer(j, j) * self._calib.time_offset_sigma_s**2
         self._pending.append(
@@ -232,7 +232,7 @@ class GraphWriter:
         if self._calib is not None:
             self._calib.after_update(t_ns)
         self._batch_cache = None
-        p = self._odom.piece
+        p = self._odom.current
         newest = p.kfs[-1]
         T = self.graph.refresh(newest)
         p.T_enu_odom = T @ inv_T(kfs[newest].T_odom_body)
