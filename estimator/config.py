@@ -141,6 +141,20 @@ class GlobalFusionConfig(_Section):
     scale_min_distance_m: float = Field(100.0, gt=0)
     use_imu_gravity: bool = True  # roll/pitch of the odometry frame from static accelerometer data
     covariance_every_n_keyframes: int = Field(1, ge=1)
+    # --- GNSS-only poses (before the odometry is aligned, and whenever it is lost) ---
+    gnss_only_start: bool = True
+    """Publish GNSS-only poses from the first accepted fix until the odometry is aligned (mode
+    GNSS_ONLY instead of INITIALIZING); fixes with no odometry near them are then used for those
+    poses instead of being refused. Not with odom-only."""
+    gnss_only_accel_sigma_mps2: float = Field(2.0, gt=0)
+    """Unmodelled acceleration while a GNSS-only pose is extrapolated from the last fix."""
+    gnss_only_max_speed_mps: float = Field(10.0, gt=0)
+    """Speed assumed for the position uncertainty of a GNSS-only pose while the GNSS track has no
+    velocity yet (fewer than two fixes 1.5-4 s apart)."""
+    gnss_only_heading_floor_rad: float = Field(0.1, gt=0)
+    """Least yaw sigma of a heading taken from the GNSS course (sideslip, the course's lag in turns)."""
+    gnss_only_yaw_growth_radps: float = Field(0.05, ge=0)
+    """Growth of the yaw sigma of a GNSS-only pose while no course is available (slow or stopped)."""
     gating: GnssGatingConfig = Field(default_factory=GnssGatingConfig)
     failure: FailureDetectionConfig = Field(default_factory=FailureDetectionConfig)
     calibration: GnssCalibrationConfig = Field(default_factory=GnssCalibrationConfig)

@@ -54,6 +54,8 @@ from gvio.estimator.types import (
 
 log = logging.getLogger(__name__)
 
+GNSS_ONLY_START = "accepted for GNSS-only poses (no odometry near the fix time yet)"
+
 
 class GlobalEstimator:
     """Global (ENU) pose estimator over a local odometry source and GNSS fixes.
@@ -126,7 +128,8 @@ class GlobalEstimator:
 
     @property
     def time_to_first_pose_ns(self) -> int | None:
-        """Log time from the first odometry sample to the first global pose."""
+        """Log time from the first valid input (odometry sample, or fix that passed the intake)
+        to the first global pose."""
         return self._out.time_to_first_pose_ns
 
     @property
@@ -276,6 +279,7 @@ class GlobalEstimator:
         checked = self._intake.check(fix)
         if isinstance(checked, GnssDecision):
             return self._refused(checked)
+        self._out.note_first(checked.t_ns)
         stat, thr = float("nan"), float("nan")
         pred = self._predictor.predict(checked.t_ns, self._anchor.aligned, self._modes.phi.phi)
         if pred is not None:
@@ -312,6 +316,8 @@ class GlobalEstimator:
         piece = self._odom.piece
         if not self._anchor.aligned and self.strategy.uses_odometry:
             if not self._anchor.add_initial_pair(fix, len(self._decisions)):
+                if self._modes.gnss_only_start:
+                    return self._gnss_only_start(fix, stat, thr)
                 return self._refused(
                     self._intake.counted(
                         refusal(t, "no odometry near the fix time (initialising)", fix.p_enu_m, fix.sigma_rms_m)
@@ -344,6 +350,12 @@ class GlobalEstimator:
         self._track.append(TrackedFix(fix.t_ns, fix.p_enu_m, fix.sigma_rms_m, fix.cov_enu_m2))
         self._modes.fix(fix.t_ns, True, PROVISIONAL, self._anchor.aligned)
         return GnssDecision(fix.t_ns, fix.p_enu_m, fix.sigma_rms_m, stat, thr, False, PROVISIONAL)
+
+    def _gnss_only_start(self, fix: CheckedFix, stat: float, thr: float) -> GnssDecision:
+        """A fix before the first alignment with no odometry near it: used for GNSS-only poses."""
+        self._track.append(TrackedFix(fix.t_ns, fix.p_enu_m, fix.sigma_rms_m, fix.cov_enu_m2))
+        self._modes.fix(fix.t_ns, True, GNSS_ONLY_START, self._anchor.aligned)
+        return GnssDecision(fix.t_ns, fix.p_enu_m, fix.sigma_rms_m, stat, thr, True, GNSS_ONLY_START)
 
     def _refused(self, d: GnssDecision) -> GnssDecision:
         """Psi and the mode after a refusal."""

@@ -8,14 +8,17 @@ accepted for ``gnss_timeout_s`` (a single rejected fix does not flip it) and ret
 ============  =====  =====  ===================================================
 mode          Phi    Psi    output
 ============  =====  =====  ===================================================
-INITIALIZING  any    any    none: the odometry-to-ENU alignment is not known yet
+INITIALIZING  any    any    none: no fix accepted yet, the odometry not aligned
+GNSS_ONLY     (0)    any    before the alignment: GNSS position, heading from the
+                            course or unknown (a large yaw covariance)
 FUSED         1      1      latest alignment x local pose
 VIO_ONLY      1      0      latest alignment x local pose (no GNSS factors)
 GNSS_ONLY     0      1      GNSS position, heading from GNSS course (degraded)
 GNSS_ONLY     0      0      coasting on the last GNSS velocity (degraded)
 ============  =====  =====  ===================================================
 
-INITIALIZING is left once and never re-entered. ``ModeLogic`` ties the three together with the
+INITIALIZING is left once (at the first accepted fix with ``gnss_only_start``, else at the
+alignment) and never re-entered. ``ModeLogic`` ties the three together with the
 odometry failure detector (``failure``) and the fusion strategy: gnss-only holds Phi at 0,
 odom-only holds Psi at 0 once aligned, always detects no failures.
 """
@@ -33,10 +36,14 @@ from gvio.estimator.types import FusionMode, ModeChange, OdometrySample, seconds
 log = logging.getLogger(__name__)
 
 
-def mode_for(aligned: bool, phi: int, psi: int) -> FusionMode:
-    """The mode implied by the alignment state and the two adaptive coefficients."""
+def mode_for(aligned: bool, phi: int, psi: int, gnss_started: bool = False) -> FusionMode:
+    """The mode implied by the alignment state and the two adaptive coefficients.
+
+    Not aligned yet: GNSS_ONLY once a fix has been accepted for GNSS-only poses
+    (``gnss_started``), else INITIALIZING.
+    """
     if not aligned:
-        return FusionMode.INITIALIZING
+        return FusionMode.GNSS_ONLY if gnss_started else FusionMode.INITIALIZING
     if phi:
         return FusionMode.FUSED if psi else FusionMode.VIO_ONLY
     return FusionMode.GNSS_ONLY
@@ -101,13 +108,23 @@ class ModeManager:
         self._pending: list[ModeChange] = []
         self.history: list[ModeChange] = []
 
-    def update(self, t_ns: int, aligned: bool, phi: int, psi: int, reason: str) -> ModeChange | None:
-        """Apply the current coefficients; returns the change when the mode changed."""
+    def update(
+        self, t_ns: int, aligned: bool, phi: int, psi: int, reason: str, gnss_started: bool = False
+    ) -> ModeChange | None:
+        """Apply the current coefficients; returns the change when the mode changed.
+
+        Before the alignment the odometry gives no global pose, so a GNSS_ONLY start is
+        recorded with Phi = 0.
+        """
+        new = mode_for(aligned, phi, psi, gnss_started)
+        if not aligned:
+            phi = 0
         self.phi, self.psi = phi, psi
-        new = mode_for(aligned, phi, psi)
         if new == self.mode:
             return None
-        if new == FusionMode.GNSS_ONLY and not psi:
+        if new == FusionMode.GNSS_ONLY and not aligned:
+            reason = "fix accepted: GNSS-only poses until the odometry is aligned"
+        elif new == FusionMode.GNSS_ONLY and not psi:
             reason = f"{reason}; GNSS unavailable too: coasting"
         ch = ModeChange(t_ns, new, phi, psi, reason)
         self.mode = new
@@ -138,6 +155,8 @@ class ModeLogic:
         self.psi = PsiTracker(config.gnss_timeout_s, config.psi_recover_fixes)
         self.modes = ModeManager()
         self.next_reason = ""  # reason for the next mode change, set by the alignment parts
+        self.gnss_only_start = config.gnss_only_start and strategy.fuses_gnss_once_aligned
+        self.gnss_started = False  # a fix was accepted: GNSS-only poses before the alignment
 
     def set_config(self, config: GlobalFusionConfig) -> None:
         self.failures.config = config.failure
@@ -182,9 +201,11 @@ class ModeLogic:
             reason, self.next_reason = self.next_reason, ""
         phi = self.phi.phi if self._strategy.uses_odometry else 0
         psi = self.psi.psi if self._strategy.fuses_gnss_once_aligned or not aligned else 0
-        self.modes.update(t_ns, aligned, phi, psi, reason)
+        self.modes.update(t_ns, aligned, phi, psi, reason, self.gnss_started)
 
     def fix(self, t_ns: int, accepted: bool, reason: str, aligned: bool) -> None:
         """A fix was accepted or refused: Psi, then the mode."""
         self.psi.fix(t_ns, accepted, reason)
+        if accepted and self.gnss_only_start:
+            self.gnss_started = True
         self.update(t_ns, aligned, self.psi.reason)

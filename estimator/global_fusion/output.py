@@ -9,6 +9,8 @@ re-expressed with the optimised keyframes.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from gvio.estimator.config import GlobalFusionConfig
@@ -22,6 +24,9 @@ from gvio.estimator.global_fusion.writer import GraphWriter
 from gvio.estimator.types import FusionMode, GlobalPose, OdometrySample, seconds
 
 _MISSING = object()
+_TILT_SIGMA_RAD = 0.05  # roll and pitch of a land vehicle taken as level
+_YAW_UNKNOWN_SIGMA_RAD = math.pi / math.sqrt(3.0)  # a heading uniform on the circle
+_YAW_LINEAR_RAD = 0.5  # above this yaw sigma the lever-arm term is not linearised
 
 
 class OutputTrajectory:
@@ -52,12 +57,15 @@ class OutputTrajectory:
         self.time_to_first_pose_ns: int | None = None
 
     def note_first(self, t_ns: int) -> None:
-        """Stamp of the first valid odometry sample (for ``time_to_first_pose_ns``)."""
+        """Stamp of the first valid input (for ``time_to_first_pose_ns``)."""
         if self._t_first_ns is None:
             self._t_first_ns = t_ns
 
     def pose(self, o: OdometrySample, mode: FusionMode) -> GlobalPose | None:
-        """The causal pose for odometry sample ``o`` in ``mode`` (None while INITIALIZING)."""
+        """The causal pose for odometry sample ``o`` in ``mode`` (None while INITIALIZING).
+
+        GNSS_ONLY before the first alignment gives the GNSS-only pose; the smoothed trajectory
+        keeps the odometry sample (re-expressed once its keyframe is aligned)."""
         p = self._odom.piece
         if mode == FusionMode.INITIALIZING:
             if p is not None and p.kfs:
@@ -77,12 +85,15 @@ class OutputTrajectory:
             T, cov = self._gnss_only_pose(o.t_ns)
             if T is None:
                 return None
-            self._record(o.t_ns, -1, T)
+            if self._anchoring.aligned:
+                self._record(o.t_ns, -1, T)
+            elif p is not None and p.kfs:
+                # before the first alignment the smoothed trajectory is the odometry's, as aligned later
+                self._record(o.t_ns, p.kfs[-1], o.T_odom_body)
             out = GlobalPose(o.t_ns, T, mode, p.id if p else -1, cov, True)
         self._last_out = out
         self._last_odom_out_ns = o.t_ns
-        if self.time_to_first_pose_ns is None and self._t_first_ns is not None:
-            self.time_to_first_pose_ns = o.t_ns - self._t_first_ns
+        self._first_pose(o.t_ns)
         return out
 
     def coast(self, t_ns: int, mode: FusionMode) -> GlobalPose | None:
@@ -100,7 +111,12 @@ class OutputTrajectory:
         p = self._odom.piece
         out = GlobalPose(t_ns, T, FusionMode.GNSS_ONLY, p.id if p else -1, cov, True)
         self._last_out = out
+        self._first_pose(t_ns)
         return out
+
+    def _first_pose(self, t_ns: int) -> None:
+        if self.time_to_first_pose_ns is None and self._t_first_ns is not None:
+            self.time_to_first_pose_ns = t_ns - self._t_first_ns
 
     def smoothed(self, estimates: dict[int, np.ndarray]) -> list[tuple[int, np.ndarray]]:
         """``(t_ns, T_enu_body)`` at every output sample, re-expressed with ``estimates`` (keyframe -> T_enu_body)."""
@@ -127,23 +143,71 @@ class OutputTrajectory:
         self._out_T.append(T)
 
     def _gnss_only_pose(self, t_ns: int) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """GNSS_ONLY: position from the GNSS track, heading from its course (orientation degraded)."""
+        """GNSS_ONLY: position from the GNSS track, heading from its course (orientation degraded).
+
+        The covariance says what is known: the last fix's own covariance, moved on with the
+        track's velocity (whose error comes from the same fixes) and an unmodelled acceleration;
+        the heading's sigma from the velocity's, or grown since the last known heading, or, with
+        none, that of a heading uniform on the circle (its lever-arm term too).
+        """
         last = self._last_out
-        R = last.T_enu_body[:3, :3] if last is not None else np.eye(3)
         if not self._track or not self._strategy.fuses_gnss_once_aligned:
             if last is None:
                 return None, None
             return last.T_enu_body.copy(), last.cov_tangent
+        c = self.config
         fix = self._track.last
-        v = self._track.velocity()
         dt = max(seconds(t_ns - fix.t_ns), 0.0)
-        p_ant = fix.p_enu_m + (v * min(dt, 2.0) if v is not None else 0.0)
-        course = self._track.course()
-        if course is not None:
-            R = level_with_yaw(R, course)
+        dt_x = min(dt, 2.0)  # extrapolated this long, then held
+        P = np.asarray(fix.cov_enu_m2, dtype=float)
+        pair = self._track.velocity_pair()
+        if pair is not None:
+            f0, f1 = pair
+            span = seconds(f1.t_ns - f0.t_ns)
+            v = (f1.p_enu_m - f0.p_enu_m) / span
+            k = dt_x / span
+            P = (1.0 + k) ** 2 * P + k * k * np.asarray(f0.cov_enu_m2, dtype=float)
+            speed = float(np.linalg.norm(v[:2]))
+            p_ant = fix.p_enu_m + v * dt_x
+        else:
+            v, speed, span = None, c.gnss_only_max_speed_mps, 0.0
+            p_ant = fix.p_enu_m.copy()
+            dt_x = 0.0
+        s_acc = 0.5 * c.gnss_only_accel_sigma_mps2 * dt_x * dt_x + (speed + c.gnss_only_accel_sigma_mps2) * (dt - dt_x)
+        P = P + np.eye(3) * s_acc * s_acc
+        R, sigma_yaw = self._heading(t_ns, pair, v, span)
+        lever = self._writer.lever_now()
+        Rl = R @ lever
+        if sigma_yaw < _YAW_LINEAR_RAD:
+            J = np.array([-Rl[1], Rl[0], 0.0])  # d(R l)/d yaw
+            P = P + sigma_yaw**2 * np.outer(J, J)
+        else:
+            P[:2, :2] += np.eye(2) * 0.5 * float(Rl[:2] @ Rl[:2])  # lever on a circle of unknown bearing
         T = np.eye(4)
         T[:3, :3] = R
-        T[:3, 3] = p_ant - R @ self._writer.lever_now()
-        s = fix.sigma_rms_m + 2.0 * dt
-        cov = np.diag([0.05**2, 0.05**2, 0.3**2, s * s, s * s, s * s])
+        T[:3, 3] = p_ant - Rl
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = np.diag([_TILT_SIGMA_RAD**2, _TILT_SIGMA_RAD**2, sigma_yaw**2])
+        cov[3:, 3:] = R.T @ P @ R  # tangent translation is in the body frame
         return T, cov
+
+    def _heading(self, t_ns: int, pair: tuple | None, v: np.ndarray | None, span_s: float) -> tuple[np.ndarray, float]:
+        """Orientation and yaw sigma of a GNSS-only pose."""
+        c = self.config
+        last = self._last_out
+        R = last.T_enu_body[:3, :3] if last is not None else np.eye(3)
+        course = self._track.course()
+        if course is not None and pair is not None and v is not None:
+            f0, f1 = pair
+            Pv = (np.asarray(f0.cov_enu_m2)[:2, :2] + np.asarray(f1.cov_enu_m2)[:2, :2]) / span_s**2
+            n = np.array([-math.sin(course), math.cos(course)])  # across the track
+            var = float(n @ Pv @ n) / float(v[:2] @ v[:2])
+            return level_with_yaw(R, course), math.sqrt(var + c.gnss_only_heading_floor_rad**2)
+        if last is None:
+            return R, _YAW_UNKNOWN_SIGMA_RAD
+        if last.cov_tangent is None:
+            sigma0 = _YAW_UNKNOWN_SIGMA_RAD
+        else:
+            sigma0 = math.sqrt(max(float(np.asarray(last.cov_tangent)[2, 2]), 0.0))
+        grown = sigma0 + c.gnss_only_yaw_growth_radps * max(seconds(t_ns - last.t_ns), 0.0)
+        return R, min(grown, _YAW_UNKNOWN_SIGMA_RAD)

@@ -40,17 +40,25 @@ class GnssTrack:
     def last(self) -> TrackedFix:
         return self.fixes[-1]
 
-    def velocity(self) -> np.ndarray | None:
-        """ENU velocity from the newest fix and one 1.5-4 s older (None: no such pair)."""
+    def velocity_pair(self) -> tuple[TrackedFix, TrackedFix] | None:
+        """(older, newest): the newest fix and the newest one 1.5-4 s older (None: no such pair)."""
         tr = self.fixes
         if len(tr) < 2:
             return None
-        t1, p1 = tr[-1].t_ns, tr[-1].p_enu_m
+        t1 = tr[-1].t_ns
         for f in reversed(list(tr)[:-1]):
             dt = seconds(t1 - f.t_ns)
             if dt >= 1.5:
-                return (p1 - f.p_enu_m) / dt if dt <= 4.0 else None
+                return (f, tr[-1]) if dt <= 4.0 else None
         return None
+
+    def velocity(self) -> np.ndarray | None:
+        """ENU velocity from the newest fix and one 1.5-4 s older (None: no such pair)."""
+        pair = self.velocity_pair()
+        if pair is None:
+            return None
+        f0, f1 = pair
+        return (f1.p_enu_m - f0.p_enu_m) / seconds(f1.t_ns - f0.t_ns)
 
     def course(self) -> float | None:
         """Heading of the GNSS track (rad) when the vehicle moves fast enough for it to be reliable."""

@@ -1,0 +1,172 @@
+"""GNSS-only poses from the first valid fix: before the odometry is aligned, with a covariance
+that says what is known (unknown heading: a large yaw sigma), a hand-over to FUSED within that
+covariance, the mode timeline's reasons; and the bad inputs around it (odometry covariance
+NaN, negative or not positive definite, zero receiver sigma, fixes before / after the odometry,
+no odometry at all) give a counted skip or a working run."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from test_global_synth import make_drive, replace_fix, truth_in_estimator_enu
+
+from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.global_fusion.estimator import GNSS_ONLY_START
+from gvio.estimator.run import refusion
+from gvio.estimator.types import FusionMode
+
+S = 10**9
+CHI2_3_99 = 11.345
+
+
+def position_cov_enu(pose) -> np.ndarray:
+    R = pose.T_enu_body[:3, :3]
+    return R @ np.asarray(pose.cov_tangent)[3:, 3:] @ R.T
+
+
+def nees(poses, truth_enu) -> np.ndarray:
+    """3-DOF NEES of each pose whose stamp has a truth pose (truth stamps: the odometry grid)."""
+    keys = np.array(sorted(truth_enu))
+    out = []
+    for p in poses:
+        k = keys[np.argmin(np.abs(keys - p.t_ns))]
+        if abs(int(k) - p.t_ns) > 0.01 * S:
+            continue
+        e = p.T_enu_body[:3, 3] - truth_enu[int(k)]
+        out.append(float(e @ np.linalg.solve(position_cov_enu(p), e)))
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def late_odometry():
+    """Fixes from t = 0, odometry only from t = 15 s (a VIO that initialises late)."""
+    d = make_drive(duration_s=70.0, seed=3)
+    odo = [o for o in d.odometry if o.t_ns >= 15 * S]
+    res = refusion(GlobalFusionConfig(), odo, d.fixes, d.calibration)
+    return d, res
+
+
+def test_poses_from_the_first_fix(late_odometry):
+    d, res = late_odometry
+    t_fix0 = d.fixes[0].t_ns
+    first = res.poses[0]
+    assert first.t_ns == t_fix0 and first.mode == FusionMode.GNSS_ONLY and first.orientation_degraded
+    # a pose at least every fix period from the first fix on
+    t = np.array([p.t_ns for p in res.poses])
+    assert np.max(np.diff(t)) <= 0.25 * S
+    assert res.time_to_first_pose_ns == 0
+    # the fixes before the odometry are used for the GNSS-only poses, not refused
+    early = [x for x in res.fix_decisions if x.t_ns < 15 * S]
+    assert early and all(x.accepted for x in early)
+    assert all(x.reason == GNSS_ONLY_START for x in early if x.t_ns < 14.5 * S)
+    assert not any("initialising" in k for k in res.skipped)
+
+
+def test_unknown_heading_is_a_large_yaw_sigma(late_odometry):
+    d, res = late_odometry
+    first = res.poses[0]
+    assert math.sqrt(first.cov_tangent[2, 2]) > 1.5  # no course yet: heading unknown
+    # once moving, the course gives the heading and its sigma
+    moving = [p for p in res.poses if 5 * S < p.t_ns < 11 * S]  # straight, 8 m/s
+    assert moving
+    for p in moving:
+        sy = math.sqrt(p.cov_tangent[2, 2])
+        assert 0.05 < sy < 0.5
+        yaw = math.atan2(p.T_enu_body[1, 0], p.T_enu_body[0, 0])
+        yaw_true = math.atan2(d.truth_at(p.t_ns)[1, 0], d.truth_at(p.t_ns)[0, 0])
+        err = (yaw - yaw_true + math.pi) % (2 * math.pi) - math.pi
+        assert abs(err) < 3 * sy + 0.02
+
+
+def test_gnss_only_start_covariance_is_consistent(late_odometry):
+    d, res = late_odometry
+    truth = truth_in_estimator_enu(d, res.enu_origin_lla)
+    start = [p for p in res.poses if p.mode == FusionMode.GNSS_ONLY]
+    assert len(start) > 50
+    e = nees(start, truth)
+    assert len(e) > 50
+    assert 1.5 < float(np.mean(e)) < 4.5
+    assert float(np.mean(e <= 7.815)) >= 0.9
+
+
+def test_mode_timeline_says_why_and_hand_over_is_within_the_covariance(late_odometry):
+    d, res = late_odometry
+    modes = [(c.mode, c.reason) for c in res.mode_changes]
+    assert modes[0][0] == FusionMode.GNSS_ONLY and "until the odometry is aligned" in modes[0][1]
+    assert modes[1][0] == FusionMode.FUSED and "align" in modes[1][1]
+    i = next(k for k, p in enumerate(res.poses) if p.mode == FusionMode.FUSED)
+    before, after = res.poses[i - 1], res.poses[i]
+    assert before.mode == FusionMode.GNSS_ONLY
+    jump = after.T_enu_body[:3, 3] - before.T_enu_body[:3, 3]
+    v = 8.0 * (after.t_ns - before.t_ns) / S  # what the drive itself moved
+    P = position_cov_enu(before) + np.eye(3) * v * v
+    assert float(jump @ np.linalg.solve(P, jump)) < CHI2_3_99
+
+
+def test_fixes_after_the_odometry_start():
+    """Odometry from t = 0, fixes only from t = 10 s: no pose before the first fix, then at once."""
+    d = make_drive(duration_s=50.0, seed=4)
+    fixes = [f for f in d.fixes if f.t_ns >= 10 * S]
+    res = refusion(GlobalFusionConfig(), d.odometry, fixes, d.calibration)
+    assert res.poses and res.poses[0].t_ns >= fixes[0].t_ns
+    assert res.poses[0].t_ns - fixes[0].t_ns <= 0.06 * S
+    assert any(p.mode == FusionMode.FUSED for p in res.poses)
+    assert all(np.all(np.isfinite(p.T_enu_body)) for p in res.poses)
+
+
+def test_gnss_only_start_can_be_switched_off():
+    d = make_drive(duration_s=40.0, seed=3)
+    odo = [o for o in d.odometry if o.t_ns >= 10 * S]
+    res = refusion(GlobalFusionConfig(gnss_only_start=False), odo, d.fixes, d.calibration)
+    assert res.poses[0].mode == FusionMode.FUSED
+    assert any("initialising" in k for k in res.skipped)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.full((6, 6), np.nan),
+        -np.eye(6) * 0.01,
+        np.array([[1.0 if i == j else 2.0 for j in range(6)] for i in range(6)]) * 0.01,  # not PD
+    ],
+    ids=["nan", "negative", "not-pd"],
+)
+def test_bad_odometry_covariance_in_part_of_the_log(bad):
+    d = make_drive(duration_s=60.0, seed=5)
+    good = np.eye(6) * 1e-4
+    odo = [
+        dataclasses.replace(o, cov_pose=bad if 20 * S <= o.t_ns < 30 * S else good * (1 + o.t_ns / S))
+        for o in d.odometry
+    ]
+    res = refusion(GlobalFusionConfig(), odo, d.fixes, d.calibration)
+    assert res.poses and all(np.all(np.isfinite(p.T_enu_body)) for p in res.poses)
+    truth = truth_in_estimator_enu(d, res.enu_origin_lla)
+    late = [p for p in res.poses if p.t_ns > 40 * S]
+    err = [np.linalg.norm(p.T_enu_body[:2, 3] - truth[p.t_ns][:2]) for p in late if p.t_ns in truth]
+    assert err and float(np.sqrt(np.mean(np.square(err)))) < 1.5
+    assert res.solver_failures == 0
+
+
+def test_receiver_reporting_zero_sigma_is_a_counted_skip():
+    d = make_drive(duration_s=40.0, seed=6)
+    fixes = [replace_fix(f, cov_enu_m2=np.zeros((3, 3))) if 10 * S <= f.t_ns < 20 * S else f for f in d.fixes]
+    res = refusion(GlobalFusionConfig(), d.odometry, fixes, d.calibration)
+    n = sum(1 for f in d.fixes if 10 * S <= f.t_ns < 20 * S)
+    assert res.skipped["gnss: zero or negative covariance: default covariance used"] == n
+    assert all(np.all(np.isfinite(p.T_enu_body)) for p in res.poses)
+    assert all(p.cov_tangent is None or np.all(np.isfinite(p.cov_tangent)) for p in res.poses)
+
+
+def test_gnss_only_for_the_whole_drive_has_an_honest_covariance():
+    d = make_drive(duration_s=60.0, seed=7)
+    res = refusion(GlobalFusionConfig(fusion="gnss-only"), [], d.fixes, d.calibration)
+    assert len(res.poses) == len(d.fixes)
+    assert all(p.mode == FusionMode.GNSS_ONLY for p in res.poses)
+    truth = truth_in_estimator_enu(d, res.enu_origin_lla)
+    e = nees(res.poses, truth)
+    assert len(e) > 200
+    assert 1.5 < float(np.mean(e)) < 4.5
+    assert float(np.mean(e <= 7.815)) >= 0.9
