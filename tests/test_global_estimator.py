@@ -46,8 +46,11 @@ def test_fusion_beats_gnss_and_odometry(drive, adaptive):
     assert smooth < causal
     assert causal < 0.6 * rmse(position_errors(gnss.poses, tru))
     assert causal < rmse(position_errors(odo.poses, tru))
-    assert adaptive.mode_changes[0].mode == FusionMode.FUSED
-    assert "aligned to ENU" in adaptive.mode_changes[0].reason
+    # GNSS-only poses from the first fix, FUSED once the odometry is aligned
+    assert adaptive.mode_changes[0].mode == FusionMode.GNSS_ONLY
+    assert "until the odometry is aligned" in adaptive.mode_changes[0].reason
+    assert adaptive.mode_changes[1].mode == FusionMode.FUSED
+    assert "aligned to ENU" in adaptive.mode_changes[1].reason
     # clean fixes: the 95 % chi-square test rejects about 5 % of them, no more
     final = per_fix(adaptive.decisions)
     rejected = sum(not d.accepted for d in final)
@@ -213,11 +216,14 @@ def test_silent_odometry_after_a_failure_gives_gnss_only_poses_at_fix_rate(drive
     err = [np.linalg.norm(p.T_enu_body[:2, 3] - [np.interp(p.t_ns, tt, P[:, i]) for i in range(2)]) for p in silent]
     assert rmse(err) < 3.0
     assert any(p.mode == FusionMode.FUSED for p in r.poses if p.t_ns / 1e9 > 48)
-    # with the odometry streaming, no extra poses appear at the fixes
+    # with the odometry streaming, no extra poses appear at the fixes (but the first fix, which
+    # comes before the first odometry-driven pose: the GNSS-only start)
     full = refusion(GlobalFusionConfig(), drive.odometry, drive.fixes, drive.calibration)
-    assert len(full.poses) == sum(1 for _ in drive.odometry) - sum(
-        1 for p in drive.odometry if p.t_ns < full.poses[0].t_ns
-    )
+    odo_t = {o.t_ns for o in drive.odometry}
+    first_odo_pose = next(p.t_ns for p in full.poses if p.t_ns in odo_t)
+    at_fixes = [p.t_ns for p in full.poses if p.t_ns not in odo_t]
+    assert at_fixes == [f.t_ns for f in drive.fixes if f.t_ns < first_odo_pose]
+    assert len(full.poses) - len(at_fixes) == sum(1 for o in drive.odometry if o.t_ns >= first_odo_pose)
 
 
 def test_segment_after_a_long_gap_is_aligned_to_gnss_afresh(drive):
