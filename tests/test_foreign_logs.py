@@ -9,6 +9,7 @@ import json
 import logging
 from pathlib import Path
 
+import numpy as np
 import pytest
 from log_support import rewrite_log
 
@@ -76,6 +77,10 @@ def test_gvio_run_goes_on_gnss_only(foreign_bag, tmp_path, capsys, caplog):
     m = json.loads((out_dir / "metrics.json").read_text())
     assert m["fusion"] == "gnss-only" and m["odom_source"] == "log"
     assert len((out_dir / "global.tum").read_text().splitlines()) == 61
+    # every GNSS-only pose carries the position covariance of its fix (positive, finite)
+    lla = np.genfromtxt(out_dir / "global_lla.csv", delimiter=",", names=True)
+    for name in ("cov_ee_m2", "cov_nn_m2", "cov_uu_m2"):
+        assert np.all(np.isfinite(lla[name])) and np.all(lla[name] > 0)
 
 
 def test_gvio_run_with_the_vio_asked_for_says_what_is_missing(foreign_bag, tmp_path, capsys):
