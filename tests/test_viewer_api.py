@@ -220,7 +220,9 @@ def test_status_before_play(client, viewer):
     assert s["log"] == "clean.mcap" and not s["playing"]
     assert s["t_s"] == pytest.approx(0.0, abs=0.2)
     assert s["duration_s"] == pytest.approx(viewer.session.data.info.duration_s)
-    assert s["mode"] == "INITIALIZING"
+    # a fix at the log's start: GNSS-only poses from it until the odometry is aligned
+    first_fix_s = (viewer.session.data.fixes[0].t_ns - viewer.session.data.info.start_ns) * 1e-9
+    assert s["mode"] == ("GNSS_ONLY" if first_fix_s <= s["t_s"] else "INITIALIZING")
 
 
 def test_run_to_end_produces_figures(client, viewer):
