@@ -71,6 +71,8 @@ class OutputTrajectory:
             if p is not None and p.kfs:
                 self._record(o.t_ns, p.kfs[-1], o.T_odom_body)
             return None
+        if self._last_out is not None and o.t_ns <= self._last_out.t_ns:
+            return None  # a fix at this stamp, fed first, already gave its GNSS-only pose
         if mode in (FusionMode.FUSED, FusionMode.VIO_ONLY) and p is not None and p.T_enu_odom is not None and p.kfs:
             T = p.T_enu_odom @ o.T_odom_body
             self._record(o.t_ns, p.kfs[-1], o.T_odom_body)
