@@ -18,7 +18,7 @@ from gvio.app.export import tum_lines
 from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.global_fusion.calib import gnss_calib_factor
 from gvio.estimator.run import refusion
-from gvio.estimator.types import Calibration, GnssFix, OdometrySample
+from gvio.estimator.types import Calibration, FusionMode, GnssFix, OdometrySample
 
 LAT0, LON0, ALT0 = 48.137, 11.575, 520.0
 NS = 1_000_000_000
@@ -369,7 +369,9 @@ def test_precise_receiver_with_rough_calibration_aligns_and_calibrates(align_min
     c.align_min_sigma_m = align_min_sigma_m
     res = refusion(c, odo, fixes, cal)
     if align_min_sigma_m < 0.01:
-        assert not res.poses and res.calibration is None  # the failure this floor fixes
+        # the failure this floor fixes: never aligned, nothing fused (GNSS-only poses only)
+        assert res.poses and all(p.mode == FusionMode.GNSS_ONLY for p in res.poses)
+        assert res.calibration is None
         return
     assert sum(d.accepted for d in res.decisions) > 0.95 * len(fixes)
     est = res.calibration
