@@ -148,6 +148,8 @@ class GlobalFusionConfig(_Section):
     poses instead of being refused. Not with odom-only."""
     gnss_only_accel_sigma_mps2: float = Field(2.0, gt=0)
     """Unmodelled acceleration while a GNSS-only pose is extrapolated from the last fix."""
+    gnss_only_extrapolate_s: float = Field(5.0, ge=0)
+    """A GNSS-only pose moves on from the last fix with the track's velocity this long, then holds."""
     gnss_only_max_speed_mps: float = Field(10.0, gt=0)
     """Speed assumed for the position uncertainty of a GNSS-only pose while the GNSS track has no
     velocity yet (fewer than two fixes 1.5-4 s apart)."""

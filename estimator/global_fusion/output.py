@@ -160,7 +160,7 @@ class OutputTrajectory:
         c = self.config
         fix = self._track.last
         dt = max(seconds(t_ns - fix.t_ns), 0.0)
-        dt_x = min(dt, 2.0)  # extrapolated this long, then held
+        dt_x = min(dt, c.gnss_only_extrapolate_s)  # extrapolated this long, then held
         P = np.asarray(fix.cov_enu_m2, dtype=float)
         pair = self._track.velocity_pair()
         if pair is not None:
