@@ -207,7 +207,7 @@ class GlobalEstimator:
             self._start_piece(o)
         else:
             o = self._odom.continue_piece(o)
-            piece = self._odom.piece
+            piece = self._odom.current
             if piece.awaiting_alignment:
                 self._anchor.try_realign(piece, o)
             if not piece.awaiting_alignment:
@@ -256,7 +256,7 @@ class GlobalEstimator:
 
     def _advance_piece(self, o: OdometrySample) -> None:
         """Keyframe selection, graph growth and solving for the current (usable) piece."""
-        p = self._odom.piece
+        p = self._odom.current
         if self._anchor.aligned and not p.in_graph:
             self._anchor.anchor_piece(p, o)
         elif not p.kfs or self._odom.keyframe_due(o):
@@ -265,7 +265,7 @@ class GlobalEstimator:
             self._anchor.try_align(o.t_ns)
 
     def _add_keyframe(self, o: OdometrySample) -> None:
-        p = self._odom.piece
+        p = self._odom.current
         prev = p.kfs[-1] if p.kfs else None
         idx = self._odom.add_keyframe(p, Keyframe(o.t_ns, p.id, o.T_odom_body, o.cov_pose, p.take_cov()))
         if not p.in_graph:
