@@ -124,6 +124,7 @@ class OdometryTrack:
         self.piece: OdomPiece | None = None  # the current piece (None while the odometry is down)
         self.kfs: list[Keyframe] = []
         self.last: OdometrySample | None = None  # newest valid sample (scaled when in a piece)
+        self._rates_cache: tuple | None = None
 
     @property
     def current(self) -> OdomPiece:
@@ -136,7 +137,6 @@ class OdometryTrack:
         """The newest valid sample, where the caller knows there is one."""
         assert self.last is not None, "no odometry sample yet"
         return self.last
-        self._rates_cache: tuple | None = None
 
     # ------------------------------------------------------------------ samples
     def valid(self, o: OdometrySample) -> bool:
