@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 log = logging.getLogger(__name__)
 
@@ -165,6 +165,12 @@ class GlobalFusionConfig(_Section):
     ``odom_gravity_aligned`` (true / false) for the log's own /odom, else ``yes``."""
     gravity_tilt_sigma_rad: float = Field(0.003, gt=0)
     """1-sigma of the roll/pitch prior on each keyframe of gravity-aligned odometry (rad)."""
+
+    @field_validator("odom_gravity_aligned", mode="before")
+    @classmethod
+    def _yes_no_from_bool(cls, v):
+        # YAML (config files, --set) reads a bare yes / no as a boolean
+        return ("yes" if v else "no") if isinstance(v, bool) else v
     covariance_every_n_keyframes: int = Field(1, ge=1)
     # --- GNSS-only poses (before the odometry is aligned, and whenever it is lost) ---
     gnss_only_start: bool = True

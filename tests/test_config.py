@@ -99,3 +99,12 @@ def test_missing_file():
 
 def test_root_type():
     assert isinstance(load_config(), GvioConfig)
+
+
+def test_yes_no_settings_read_from_yaml():
+    """YAML reads a bare yes / no as a boolean: the yes/no/auto settings take it as meant."""
+    from gvio.app.config import load_config
+
+    assert load_config(None, ["global_fusion.odom_gravity_aligned=no"]).global_fusion.odom_gravity_aligned == "no"
+    assert load_config(None, ["global_fusion.odom_gravity_aligned=yes"]).global_fusion.odom_gravity_aligned == "yes"
+    assert load_config(None, []).global_fusion.odom_gravity_aligned == "auto"

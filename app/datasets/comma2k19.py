@@ -216,6 +216,9 @@ def convert(
         "ground_truth_note": "global_pose (comma's INS/GNSS/vision optimizer) camera pose, ECEF -> ENU with pymap3d",
         "odom_source": "estimator/odometry.py SpeedGyroOdometry: CAN speed + gyro, planar dead reckoning, causal",
         "odom_synthetic": "false",
+        # planar dead reckoning: level by construction, so roll, pitch and height are not measured
+        # (a grade is not followed): the global poses must not take their tilt from it
+        "odom_gravity_aligned": "false",
         "odom_covariance": (
             "per-step: covariance of each pose's error relative to the previous /odom pose, in the previous body frame"
             if odo.cfg.covariance == "per-step"
