@@ -171,6 +171,7 @@ class GlobalFusionConfig(_Section):
     def _yes_no_from_bool(cls, v):
         # YAML (config files, --set) reads a bare yes / no as a boolean
         return ("yes" if v else "no") if isinstance(v, bool) else v
+
     covariance_every_n_keyframes: int = Field(1, ge=1)
     # --- GNSS-only poses (before the odometry is aligned, and whenever it is lost) ---
     gnss_only_start: bool = True
