@@ -59,13 +59,12 @@ class FailureDetectionConfig(_Section):
 
 
 class GnssCalibrationConfig(_Section):
-    """Online GNSS time offset and lever arm (issue 6; docs/global-estimator.md)."""
+    """Online GNSS time offset and lever arm (docs/global-estimator.md)."""
 
-    # On by default (issue 6); both off reproduce the estimator without calibration exactly
+    # On by default; both off reproduce the estimator without calibration exactly
     estimate_time_offset: bool = True  # t_d: fix stamp = true time + t_d
     # ... except on our VIO's odometry unless this is set: the VIO's slowly drifting scale is not
-    # in the model and both estimates take it (urban_loop seed 2, true t_d 0 and lever error 0:
-    # t_d -40 +- 16 ms, lateral lever +0.33 +- 0.10 m; fused smoothed 0.65 m against 0.33 m off)
+    # in the model and both estimates take it up (measured: docs/global-estimator.md)
     with_vio: bool = False
     estimate_lever_arm: bool = True  # p_body_gnss refined from the configured/logged value
     # the odometry's scale error as a variable of the graph (per epoch of each odometry piece), estimated
@@ -131,7 +130,7 @@ class GlobalFusionConfig(_Section):
     smoother_lag_s: float = Field(20.0, gt=0)  # fixed-lag window; older keyframes are marginalised
     relinearize_threshold: float = Field(0.05, gt=0)
     relinearize_skip: int = Field(1, ge=1)  # ISAM2 relinearisation check every n updates
-    # ISAM2 linear solver: Cholesky threw IndeterminantLinearSystem ~7 times on urban_loop (stops)
+    # ISAM2 linear solver: QR, as Cholesky throws IndeterminantLinearSystem at standstills
     factorization: Literal["CHOLESKY", "QR"] = "QR"
     align_min_distance_m: float = Field(20.0, gt=0)  # travel before the first yaw estimate
     align_min_fixes: int = Field(5, ge=3)

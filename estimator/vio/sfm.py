@@ -300,8 +300,8 @@ def reconstruct(
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(ba_iterations)
     # The DLT / PnP start is far from the optimum: from gtsam's default damping (1e-5) the
-    # first iteration rejects ~7 steps before its damping reaches ~1e2 (measured on urban_loop);
-    # starting there gives the same solution in half the time.
+    # first iteration rejects several steps before its damping reaches ~1e2; starting there
+    # gives the same solution in about half the time (docs/vio-backend.md).
     params.setlambdaInitial(ba_lambda_initial)
     try:
         est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
