@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -204,7 +205,9 @@ def test_unknown_key_is_refused_before_any_work(logs, tmp_path):
 
 
 def test_ctrl_c_leaves_a_consistent_database_that_resume_completes(logs, tmp_path):
-    space = _space_file(tmp_path, [0.8, 0.85, 0.9, 0.93, 0.97, 0.99])
+    values = [0.8, 0.82, 0.84, 0.86, 0.88, 0.9, 0.92, 0.93, 0.95, 0.97, 0.98, 0.99]
+    total = len(values) + 1  # the settings and the defaults
+    space = _space_file(tmp_path, values)
     db = tmp_path / "int.duckdb"
     cmd = GVIO + ["sweep", str(logs["good"]), "--space", str(space), "--out", str(db), "--jobs", "2"]
     env = os.environ | {"RAY_USAGE_STATS_ENABLED": "0"}
@@ -212,17 +215,22 @@ def test_ctrl_c_leaves_a_consistent_database_that_resume_completes(logs, tmp_pat
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
     seen = ""
     t_end = time.monotonic() + 240
-    while "done=2" not in seen and time.monotonic() < t_end:  # the progress bar: two runs written
+
+    def written() -> int:  # the progress bar's "done=N" (it refreshes at most twice a second: N may jump)
+        found = re.findall(r"done=(\d+)", seen)
+        return int(found[-1]) if found else 0
+
+    while written() < 2 and time.monotonic() < t_end:  # at least two runs written
         ch = proc.stderr.read(1)
         if not ch:
             break
         seen += ch
-    assert "done=2" in seen, seen[-2000:]
+    assert written() >= 2, seen[-2000:]
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-2000:]
     runs = _runs(db)
-    assert 2 <= len(runs) < 7
+    assert 2 <= len(runs) < total
     d = SweepDB(db, read_only=True)
     agg = d.con.execute(
         "SELECT a.setting_id, a.n_logs, count(r.log_id) FROM aggregates a JOIN runs r USING (setting_id) GROUP BY ALL"
@@ -231,8 +239,8 @@ def test_ctrl_c_leaves_a_consistent_database_that_resume_completes(logs, tmp_pat
     assert agg and all(n == m for _, n, m in agg)  # each aggregate was written with its setting's last run
     r = subprocess.run(cmd + ["--resume", "--no-progress"], capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert f"{7 - len(runs)} runs written" in r.stdout
-    assert len(_runs(db)) == 7
+    assert f"{total - len(runs)} runs written" in r.stdout
+    assert len(_runs(db)) == total
 
 
 def _free_port() -> int:
