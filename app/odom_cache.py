@@ -46,13 +46,16 @@ import tempfile
 import time
 from collections import Counter
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from gvio.estimator.types import CameraFrame, GnssFix, GroundTruthPose, ImuSample, OdometrySample
+
+if TYPE_CHECKING:
+    from gvio.estimator.vio.records import VioOutput
 
 log = logging.getLogger(__name__)
 
@@ -358,30 +361,8 @@ def entry_key(content: str, cfg, code: str) -> str:
 
 
 # ---------------------------------------------------------------------------------- one frame's VIO output
-@dataclass
-class ReplayedOutput:
-    """A camera frame's VIO output as recorded (the attributes ``Pipeline`` and the viewer read)."""
-
-    t_ns: int
-    status: str
-    segment_id: int
-    T_odom_body: np.ndarray
-    v_odom_mps: np.ndarray
-    bias_gyro_radps: np.ndarray
-    bias_accel_mps2: np.ndarray
-    cov_pose: np.ndarray | None
-    failed: bool
-    is_keyframe: bool
-    detail: str
-    frontend_status: str
-    track_ids: np.ndarray
-    track_uv_px: np.ndarray
-    track_ages: np.ndarray
-    n_tracked_landmarks: int = 0
-    init_report: Any = None
-    frontend_ms: float = 0.0  # no VIO time is spent on a replayed frame
-    backend_ms: float = 0.0
-    timings_ms: dict = field(default_factory=dict)
+# A replayed frame is a ``VioOutput`` (gvio.estimator.vio.records) rebuilt from the entry's arrays,
+# imported where it is built: a run on a log's own odometry does not load the VIO.
 
 
 class _Frames:
@@ -416,8 +397,10 @@ class _Frames:
         c["t_ns"].append(int(t_ns))
         c["pos"].append(int(pos))
         if res is None:  # a VIO that returned nothing for this frame
+            from gvio.estimator.vio.records import VioOutput
+
             z3, no_ids = np.zeros(3), np.zeros(0, np.int64)
-            res = ReplayedOutput(
+            res = VioOutput(
                 int(t_ns), "", -1, np.eye(4), z3, z3, z3, None, False, False, "", "", no_ids, np.zeros((0, 2)), no_ids
             )
             c["status"].append("\0none")
@@ -488,7 +471,9 @@ def _vec3(v) -> np.ndarray:
     return np.zeros(3) if v is None else np.asarray(v, dtype=np.float64).reshape(3)
 
 
-def _outputs_from_arrays(a: dict[str, np.ndarray]) -> list[ReplayedOutput | None]:
+def _outputs_from_arrays(a: dict[str, np.ndarray]) -> list[VioOutput | None]:
+    from gvio.estimator.vio.records import VioOutput
+
     n = len(a["t_ns"])
     per_frame = _Frames.SCALARS + _Frames.TEXTS + ("T_odom_body", "v_odom_mps", "bias_gyro_radps")
     per_frame += ("bias_accel_mps2", "cov_pose")
@@ -498,7 +483,7 @@ def _outputs_from_arrays(a: dict[str, np.ndarray]) -> list[ReplayedOutput | None
     off = a["track_offsets"]
     if len(off) != n + 1 or off[-1] != len(a["track_ids"]) or len(a["track_uv_px"]) != off[-1]:
         raise CacheEntryInvalid("replay track arrays are inconsistent")
-    out: list[ReplayedOutput | None] = []
+    out: list[VioOutput | None] = []
     for i in range(n):
         status = str(a["status"][i])
         if status == "\0none":
@@ -506,7 +491,7 @@ def _outputs_from_arrays(a: dict[str, np.ndarray]) -> list[ReplayedOutput | None
             continue
         s, e = int(off[i]), int(off[i + 1])
         out.append(
-            ReplayedOutput(
+            VioOutput(
                 int(a["t_ns"][i]),
                 status,
                 int(a["segment_id"][i]),
@@ -785,7 +770,7 @@ def write_entry(stream, reader, cfg, frames: _Frames, meta: dict[str, str], meas
                     continue
             w.write_raw(topic, name, text, data, t_ns)
             continue
-        out: ReplayedOutput = item
+        out: VioOutput = item
         valid = out.status in ("tracking", "failed") or out.failed
         if valid:
             w.write_odom(

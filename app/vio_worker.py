@@ -24,11 +24,11 @@ from gvio.app.odom_cache import (
     CACHED_KINDS,
     OdomCache,
     Recording,
-    ReplayedOutput,
     _fortran,
     _ReplayVio,
 )
 from gvio.estimator.types import CameraFrame, ImuSample
+from gvio.estimator.vio.records import VioOutput
 
 log = logging.getLogger(__name__)
 
@@ -36,12 +36,12 @@ BATCH_FRAMES = 10
 POLL_S = 0.5
 
 
-def _as_replayed(res) -> ReplayedOutput | None:
+def _as_replayed(res) -> VioOutput | None:
     """A picklable copy of a VIO output (numpy keeps each array's memory layout through pickle)."""
     if res is None:
         return None
     T = np.asarray(res.T_odom_body)
-    return ReplayedOutput(
+    return VioOutput(
         int(res.t_ns),
         str(getattr(res.status, "value", res.status)),
         int(res.segment_id),
@@ -118,7 +118,7 @@ class WorkerSession:
         self._proc.start()
         self._frames_seen = 0
 
-    def _frames(self) -> Iterator[tuple[int, int, ReplayedOutput | None]]:
+    def _frames(self) -> Iterator[tuple[int, int, VioOutput | None]]:
         while True:
             try:
                 item = self._q.get(timeout=POLL_S)
@@ -166,9 +166,9 @@ class _StreamVio(_ReplayVio):
 
     def __init__(self) -> None:
         super().__init__([], np.zeros(0, np.int64))
-        self._pending: list[tuple[int, ReplayedOutput | None]] = []
+        self._pending: list[tuple[int, VioOutput | None]] = []
 
-    def push(self, t_ns: int, out: ReplayedOutput | None) -> None:
+    def push(self, t_ns: int, out: VioOutput | None) -> None:
         self._pending.append((t_ns, out))
 
     def feed_camera(self, frame):
