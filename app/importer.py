@@ -104,6 +104,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="START:END",
         help="kitti: leave out the fixes in this interval (s after the first stamp), repeatable",
     )
+    p.add_argument(
+        "--odom-covariance",
+        choices=("per-step", "absolute", "none"),
+        default=None,
+        help="comma2k19: the /odom covariance written: per-step (default), absolute (ROS meaning) or none (zeros)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -232,7 +238,7 @@ def main(args: argparse.Namespace) -> int:
     elif fmt == "comma2k19":
         from gvio.app.datasets import comma2k19
 
-        report = comma2k19.convert(src, out, command=cmd, progress=progress)
+        report = comma2k19.convert(src, out, command=cmd, progress=progress, odom_covariance=args.odom_covariance)
     else:
         from gvio.app.datasets import kitti
 

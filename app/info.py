@@ -124,7 +124,7 @@ def _odom_covariance_form(reader: LogReader, covs: list[np.ndarray | None], segm
     have = [(c, s) for c, s in zip(covs, segments) if c is not None]
     if not have:
         used = "configured odom_sigma_* scaled online from the GNSS innovations"
-        return f"zero in all of the first {len(covs)} poses ({said}); used: {used}"
+        return f"zero in all of the first {len(covs)} poses ({said}); used: {used}" + _unusable_covariances(reader)
     seg0 = have[0][1]
     tr = np.array([float(np.trace(c[:3, :3])) for c, s in have if s == seg0])
     if tr.size >= 10 and tr[-1] > 2.0 * max(tr[0], 1e-12) and np.mean(np.diff(tr) >= 0) > 0.9:
@@ -132,7 +132,19 @@ def _odom_covariance_form(reader: LogReader, covs: list[np.ndarray | None], segm
     else:
         form, seen = "not growing (per-step or a bounded absolute)", "per-step"
     used = f"as {setting} (metadata)" if setting != "auto" else f"as {seen} (auto: judged factor by factor)"
-    return f"{form} in the first {len(covs)} poses ({said}); used: {used}"
+    return f"{form} in the first {len(covs)} poses ({said}); used: {used}" + _unusable_covariances(reader)
+
+
+def _unusable_covariances(reader: LogReader) -> str:
+    """How many /odom poses carry a covariance a run cannot use (the reader's problems), and what
+    a run does with them."""
+    n = sum(k for (topic, why), k in reader.problems.items() if topic == reader.topics.odom and "covariance" in why)
+    if not n:
+        return ""
+    return (
+        f"; {n} poses with a NaN, negative or not positive semi-definite covariance: a run gives their "
+        "steps the configured sigmas (counted in metrics.json 'skipped')"
+    )
 
 
 def _gravity_aligned(reader: LogReader) -> str:

@@ -43,6 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gvio.app.config import load_config  # noqa: E402
 from gvio.app.metrics import ape_metrics  # noqa: E402
+from gvio.app.odometry_sources import effective_config  # noqa: E402
 from gvio.app.run import NO_CALIBRATION as OFF  # noqa: E402  (what --no-gnss-calibration sets)
 from gvio.app.run import load_streams  # noqa: E402
 from gvio.estimator.geometry import reexpress_enu  # noqa: E402
@@ -89,7 +90,7 @@ def read_cached(log: Path) -> tuple:
 
 def fuse(data, overrides: list[str]):
     odo, fixes, imu, gt, cal, origin, md = data
-    cfg = load_config(None, overrides)
+    cfg = effective_config(load_config(None, overrides), "log", md)  # the log's metadata, as gvio run reads it
     t0 = time.perf_counter()
     res = refusion(cfg, odo, fixes, cal, imu=imu)
     wall = time.perf_counter() - t0

@@ -96,6 +96,7 @@ def test_zero_sigma_receiver_is_passed_on(drive, tmp_path, capsys):
     assert not r.problems  # judged by the estimator's gate, not dropped here
     m = _run_ok(p, tmp_path, capsys)
     assert m["gnss_fixes"] == 401
+    assert m["skipped"]["gnss: zero or negative covariance: default covariance used"] == 100
 
 
 @pytest.mark.parametrize("first", ["gnss", "odom"])
@@ -109,6 +110,9 @@ def test_one_stream_starts_late(drive, tmp_path, first, capsys):
     p = rewrite_log(drive, tmp_path / f"{first}_first.mcap", change=change)
     m = _run_ok(p, tmp_path, capsys)
     assert m["ape_global"] is not None
+    # a pose from the first fix on: GNSS-only before the odometry, at once when the fixes come late
+    assert m["time_to_first_global_pose_s"] <= (0.2 if first == "gnss" else 10.2)
+    assert not any("initialising" in k for k in m["skipped"])
 
 
 def test_gnss_without_odometry_is_a_gnss_only_run(drive, tmp_path, capsys):
@@ -123,3 +127,28 @@ def _run_ok(p: Path, tmp_path: Path, capsys) -> dict:
     o, e = capsys.readouterr()
     assert rc == 0 and "Traceback" not in o + e
     return json.loads((out / "metrics.json").read_text())
+
+
+SKIPS = {
+    "odom_cov_nan": "odometry: covariance missing in part of the stream: configured sigmas for its step",
+    "odom_cov_negative": "odometry: covariance with a negative variance: configured sigmas for its step",
+    "odom_cov_not_pd": "odometry: covariance not positive semi-definite: configured sigmas for its step",
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_odometry_covariance_problems_are_counted_skips_of_the_run(drive, tmp_path, name, capsys):
+    """The run counts each unusable covariance by name in metrics.json (the reader turns NaN into
+    none, so the estimator sees a covariance missing where the stream had one); gvio info says
+    how many there are and what a run does with them."""
+    _reason, fn = CASES[name]
+    p = _odom_cov(drive, tmp_path / f"{name}.mcap", fn)
+    m = _run_ok(p, tmp_path, capsys)
+    assert m["skipped"][SKIPS[name]] == 200
+    assert not any(k.startswith("odometry: covariance") and k != SKIPS[name] for k in m["skipped"])
+    assert m["odometry_model"]["factors_by_covariance"].get("configured sigmas", 0) > 0
+    assert m["ape_global"]["rmse_m"] < 3.0
+    assert cli.main(["info", str(p)]) == 1  # the problems make info's exit code 1
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if x.startswith("odometry covariance:"))
+    assert "200 poses with a NaN, negative or not positive semi-definite covariance" in line

@@ -134,7 +134,7 @@ def test_gnss_only_start_can_be_switched_off():
     ],
     ids=["nan", "negative", "not-pd"],
 )
-def test_bad_odometry_covariance_in_part_of_the_log(bad):
+def test_bad_odometry_covariance_in_part_of_the_log(bad, request):
     d = make_drive(duration_s=60.0, seed=5)
     good = np.eye(6) * 1e-4
     odo = [
@@ -148,6 +148,10 @@ def test_bad_odometry_covariance_in_part_of_the_log(bad):
     err = [np.linalg.norm(p.T_enu_body[:2, 3] - truth[p.t_ns][:2]) for p in late if p.t_ns in truth]
     assert err and float(np.sqrt(np.mean(np.square(err)))) < 1.5
     assert res.solver_failures == 0
+    why = {"nan": "NaN or infinite", "negative": "with a negative variance", "not-pd": "not positive semi-definite"}
+    name = f"odometry: covariance {why[request.node.callspec.id]}: configured sigmas for its step"
+    n_bad = sum(1 for o in odo if 20 * S <= o.t_ns < 30 * S)
+    assert res.skipped[name] == n_bad  # each sample counted by name
 
 
 def test_receiver_reporting_zero_sigma_is_a_counted_skip():

@@ -13,7 +13,9 @@ Output:
 * ``/ground_truth/odom``: global_pose converted to ENU with pymap3d at the first ground-truth
   position (the ENU origin in the metadata); the device frame is the body frame (camera and IMU
   are in the same phone), so the orientation is R_enu_ecef R_ecef_frd R_frd_flu.
-* ``/odom``: ``SpeedGyroOdometry`` from CAN speed + gyro (``estimator.odometry``).
+* ``/odom``: ``SpeedGyroOdometry`` from CAN speed + gyro (``estimator.odometry``), with its
+  per-step covariance (default), the absolute one (ROS meaning), or zeros (``odom_covariance=
+  "none"``: like a conversion without per-step covariance, or VINS-Fusion's /odom).
 * ``/tf_static``: lever arm 0 (the antenna-to-phone offset is unknown: said in the metadata);
   no camera (the segment's video is not converted).
 Times are boot-clock nanoseconds.
@@ -21,6 +23,7 @@ Times are boot-clock nanoseconds.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 from dataclasses import dataclass
@@ -157,9 +160,18 @@ def convert(
     command: str = "",
     progress: bool = True,
     odom_config: SpeedGyroOdometryConfig | None = None,
+    odom_covariance: str | None = None,
 ) -> ImportReport:
-    """Writes the segment at ``src`` as a gvio log at ``out``."""
+    """Writes the segment at ``src`` as a gvio log at ``out``.
+
+    ``odom_covariance``: ``per-step`` / ``absolute`` (the odometry's ``covariance`` setting) or
+    ``none`` (zeros written: the odometry's noise is left to the consumer); None: ``odom_config``'s.
+    """
+    if odom_covariance not in (None, "per-step", "absolute", "none"):
+        raise UserError(f"odometry covariance {odom_covariance!r}: use per-step, absolute or none")
     src, out = Path(src), Path(out)
+    if odom_covariance in ("per-step", "absolute"):
+        odom_config = (odom_config or SpeedGyroOdometryConfig()).model_copy(update={"covariance": odom_covariance})
     seg = load_segment(src)
     report = ImportReport(src, out)
     origin, p_enu, R_enu_body, v_enu = ground_truth_enu(seg)
@@ -175,6 +187,8 @@ def convert(
     speed_ns = _ns(seg.speed_t_s)
     odo = SpeedGyroOdometry(odom_config)
     odom = list(odo.run(imu, speed_ns, seg.speed_mps))
+    if odom_covariance == "none":
+        odom = [dataclasses.replace(o, cov_pose=np.zeros((6, 6))) for o in odom]
     # ground truth: body angular rate from consecutive orientations
     pose_ns = _ns(seg.pose_t_s)
     rots = Rotation.from_matrix(R_enu_body)
@@ -220,7 +234,10 @@ def convert(
         # (a grade is not followed): the global poses must not take their tilt from it
         "odom_gravity_aligned": "false",
         "odom_covariance": (
-            "per-step: covariance of each pose's error relative to the previous /odom pose, in the previous body frame"
+            "none: zeros written (no covariance; the consumer estimates the odometry's noise)"
+            if odom_covariance == "none"
+            else "per-step: covariance of each pose's error relative to the previous /odom pose, "
+            "in the previous body frame"
             if odo.cfg.covariance == "per-step"
             else "absolute: covariance of the pose in the odometry frame (ROS semantics), grows with distance"
         ),

@@ -197,6 +197,7 @@ class GlobalEstimator:
         """One local pose; returns the causal global pose (None while INITIALIZING or on bad input)."""
         if not self._odom.valid(o):
             return None
+        o = self._odom.checked_covariance(o)
         self._out.note_first(o.t_ns)
         self._odom.last = o
         verdict = self._modes.judge_odometry(o, self._odom.piece is not None)

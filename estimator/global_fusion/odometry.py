@@ -25,6 +25,7 @@ from gvio.estimator.global_fusion.records import AlignPair, CheckedFix, ScalePai
 from gvio.estimator.types import OdometrySample, seconds
 
 _I3 = np.eye(3)
+_SIGMAS = "configured sigmas for its step"
 
 
 @dataclass
@@ -125,6 +126,7 @@ class OdometryTrack:
         self.kfs: list[Keyframe] = []
         self.last: OdometrySample | None = None  # newest valid sample (scaled when in a piece)
         self._rates_cache: tuple | None = None
+        self._had_cov = False  # a sample with a usable covariance was seen
 
     @property
     def current(self) -> OdomPiece:
@@ -154,6 +156,33 @@ class OdometryTrack:
             self._skipped[f"odometry: {what} stamp"] += 1
             return False
         return True
+
+    def checked_covariance(self, o: OdometrySample) -> OdometrySample:
+        """``o`` with an unusable covariance taken out (its keyframe step then carries the configured
+        sigmas), counted in ``skipped`` by reason: NaN or infinite, a negative variance, not positive
+        semi-definite, or missing where the stream had one. An all-zero covariance means none."""
+        cov = o.cov_pose
+        if cov is None:
+            if self._had_cov and not o.failed:
+                self._skipped[f"odometry: covariance missing in part of the stream: {_SIGMAS}"] += 1
+            return o
+        C = np.asarray(cov, dtype=float)
+        if C.shape != (6, 6):
+            why = "malformed"
+        elif not np.all(np.isfinite(C)):
+            why = "NaN or infinite"
+        elif not np.any(C):
+            return dataclasses.replace(o, cov_pose=None)
+        elif np.any(np.diag(C) < 0.0):
+            why = "with a negative variance"
+        elif np.linalg.eigvalsh(0.5 * (C + C.T))[0] < -1e-9 * max(1.0, float(np.abs(C).max())):
+            why = "not positive semi-definite"
+        else:
+            self._had_cov = True
+            return o
+        self._had_cov = True
+        self._skipped[f"odometry: covariance {why}: {_SIGMAS}"] += 1
+        return dataclasses.replace(o, cov_pose=None)
 
     def start_piece(self, o: OdometrySample) -> OdomPiece:
         """A new current piece from its first sample."""
