@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from gvio.estimator.config import EstimatorConfig, GlobalFusionConfig
+from gvio.estimator.geometry import yaw_of
 from gvio.estimator.global_fusion.estimator import GlobalEstimator
 from gvio.estimator.types import (
     Calibration,
@@ -159,6 +160,7 @@ class Pipeline:
         self.odom_source = odom_source
         self.vio = _make_vio(self.config, calibration) if odom_source == "vio" else None
         self.global_estimator = GlobalEstimator(self.config.global_fusion, calibration)
+        self._static_passed: Any = None  # the static initialisation whose heading was passed on
 
     def feed(self, m: Measurement) -> StepOutput:
         """Route one measurement; returns what it produced."""
@@ -172,6 +174,7 @@ class Pipeline:
                 t1 = clock()
                 out.odom, out.vio_status, out.tracks = _vio_result(self.vio.feed_imu(m))
                 out.vio_ms = (clock() - t1) * 1e3
+                self._pass_static_heading()
         elif isinstance(m, CameraFrame):
             if self.vio is not None:
                 res = self.vio.feed_camera(m)
@@ -192,6 +195,17 @@ class Pipeline:
         t3 = clock()
         out.global_ms = (t3 - t2) * 1e3 + ((t2 - t0) * 1e3 if isinstance(m, GnssFix) else 0.0)
         return out
+
+    def _pass_static_heading(self) -> None:
+        """A static initialisation's heading (the VIO's double-vector solution, where the gyroscope
+        senses the earth's rotation) to the global estimator's GNSS-only poses, once per standstill."""
+        static = getattr(self.vio, "static", None)
+        res = getattr(static, "last_completed", None)
+        if res is None or res is self._static_passed or getattr(res, "R_enu_world", None) is None:
+            return
+        self._static_passed = res
+        R_enu_body = res.R_enu_world @ res.R_body_world.T
+        self.global_estimator.set_initial_heading(res.t_end_ns, yaw_of(R_enu_body), res.yaw_sigma_rad)
 
     def set_config(self, config: EstimatorConfig) -> None:
         """Live threshold change (applies from the next measurement)."""

@@ -174,3 +174,52 @@ def test_gnss_only_for_the_whole_drive_has_an_honest_covariance():
     assert len(e) > 200
     assert 1.5 < float(np.mean(e)) < 4.5
     assert float(np.mean(e <= 7.815)) >= 0.9
+
+
+def test_static_initialisation_heading_is_used_before_a_course():
+    """A static initialisation's heading (set_initial_heading) gives the first GNSS-only poses their
+    heading and a yaw sigma grown from its own, instead of an unknown heading."""
+    from gvio.estimator.global_fusion.estimator import GlobalEstimator
+
+    d = make_drive(duration_s=20.0, seed=3)
+    t0 = d.fixes[0].t_ns
+    yaw_true = math.atan2(d.truth_at(t0)[1, 0], d.truth_at(t0)[0, 0])
+    ge = GlobalEstimator(GlobalFusionConfig(), d.calibration)
+    ge.set_initial_heading(t0, yaw_true + 0.02, 0.03)
+    ge.set_initial_heading(t0, float("nan"), 0.03)  # ignored
+    poses = []
+    for f in d.fixes[:5]:
+        ge.feed_gnss(f)
+        p = ge.coast(f.t_ns)
+        if p is not None:
+            poses.append(p)
+    assert poses and poses[0].t_ns == t0
+    for p in poses:
+        sy = math.sqrt(p.cov_tangent[2, 2])
+        dt = (p.t_ns - t0) / S
+        assert sy == pytest.approx(0.03 + GlobalFusionConfig().gnss_only_yaw_growth_radps * dt)
+        yaw = math.atan2(p.T_enu_body[1, 0], p.T_enu_body[0, 0])
+        assert abs((yaw - yaw_true - 0.02 + math.pi) % (2 * math.pi) - math.pi) < 1e-6
+
+
+def test_pipeline_passes_the_static_initialisation_heading_once():
+    from types import SimpleNamespace
+
+    from gvio.estimator.config import EstimatorConfig
+    from gvio.estimator.geometry import rot_z
+    from gvio.estimator.pipeline import Pipeline
+
+    d = make_drive(duration_s=5.0, seed=3)
+    pipe = Pipeline(EstimatorConfig(), d.calibration, odom_source="log")
+    res = SimpleNamespace(R_enu_world=rot_z(0.5), R_body_world=rot_z(-0.2).T, t_end_ns=7 * S, yaw_sigma_rad=0.04)
+    pipe.vio = SimpleNamespace(static=SimpleNamespace(last_completed=res))
+    pipe._pass_static_heading()
+    t, yaw, sigma = pipe.global_estimator._out.initial_heading
+    assert t == 7 * S and yaw == pytest.approx(0.3) and sigma == 0.04
+    pipe.global_estimator._out.initial_heading = None
+    pipe._pass_static_heading()  # the same standstill: passed once
+    assert pipe.global_estimator._out.initial_heading is None
+    res_none = SimpleNamespace(R_enu_world=None, R_body_world=np.eye(3), t_end_ns=9 * S, yaw_sigma_rad=np.inf)
+    pipe.vio = SimpleNamespace(static=SimpleNamespace(last_completed=res_none))
+    pipe._pass_static_heading()  # yaw not observable: nothing passed
+    assert pipe.global_estimator._out.initial_heading is None

@@ -23,6 +23,7 @@ structure"):
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter
 
 import numpy as np
@@ -225,6 +226,14 @@ class GlobalEstimator:
         if self._anchor.holds_for_alignment(fix.t_ns):
             self._anchor.try_align(fix.t_ns)  # its verdict on this fix is a revision (drain_gnss_revisions)
         return d
+
+    def set_initial_heading(self, t_ns: int, yaw_enu_rad: float, sigma_rad: float) -> None:
+        """The body's heading in ENU at ``t_ns`` from a static initialisation (the VIO's
+        gyrocompassing): the GNSS-only poses take it, its sigma grown by
+        ``gnss_only_yaw_growth_radps`` since, until the GNSS course or the alignment gives a better
+        one. A non-finite heading or sigma is ignored."""
+        if math.isfinite(yaw_enu_rad) and math.isfinite(sigma_rad) and sigma_rad > 0.0:
+            self._out.initial_heading = (t_ns, float(yaw_enu_rad), float(sigma_rad))
 
     def coast(self, t_ns: int) -> GlobalPose | None:
         """A GNSS-only pose at ``t_ns`` while the odometry is down and nothing else produces output.

@@ -55,6 +55,8 @@ class OutputTrajectory:
         self._last_odom_out_ns: int | None = None  # stamp of the last output made with an odometry sample
         self._t_first_ns: int | None = None
         self.time_to_first_pose_ns: int | None = None
+        # (t_ns, yaw of the body in ENU, sigma) from a static initialisation, for the GNSS-only poses
+        self.initial_heading: tuple[int, float, float] | None = None
 
     def note_first(self, t_ns: int) -> None:
         """Stamp of the first valid input (for ``time_to_first_pose_ns``)."""
@@ -205,11 +207,15 @@ class OutputTrajectory:
             n = np.array([-math.sin(course), math.cos(course)])  # across the track
             var = float(n @ Pv @ n) / float(v[:2] @ v[:2])
             return level_with_yaw(R, course), math.sqrt(var + c.gnss_only_heading_floor_rad**2)
-        if last is None:
-            return R, _YAW_UNKNOWN_SIGMA_RAD
-        if last.cov_tangent is None:
-            sigma0 = _YAW_UNKNOWN_SIGMA_RAD
-        else:
+        known = []  # (sigma grown since, orientation): the last pose's heading, a static initialisation's
+        if last is not None and last.cov_tangent is not None:
             sigma0 = math.sqrt(max(float(np.asarray(last.cov_tangent)[2, 2]), 0.0))
-        grown = sigma0 + c.gnss_only_yaw_growth_radps * max(seconds(t_ns - last.t_ns), 0.0)
-        return R, min(grown, _YAW_UNKNOWN_SIGMA_RAD)
+            known.append((sigma0 + c.gnss_only_yaw_growth_radps * max(seconds(t_ns - last.t_ns), 0.0), R))
+        if self.initial_heading is not None:
+            t0, yaw0, sigma0 = self.initial_heading
+            grown = sigma0 + c.gnss_only_yaw_growth_radps * max(seconds(t_ns - t0), 0.0)
+            known.append((grown, level_with_yaw(R, yaw0)))
+        if not known:
+            return R, _YAW_UNKNOWN_SIGMA_RAD
+        sigma, R = min(known, key=lambda k: k[0])
+        return R, min(sigma, _YAW_UNKNOWN_SIGMA_RAD)
