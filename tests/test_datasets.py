@@ -180,6 +180,29 @@ def test_comma2k19_passes_the_checker(comma_log):
     _check_log(comma_log)
 
 
+def test_comma2k19_without_odometry_covariance(comma_log, tmp_path, capsys):
+    """``--odom-covariance none``: the same poses with zero covariance (as a conversion without
+    per-step covariance writes them); the run uses the configured sigmas, scaled online, and the
+    smoothed horizontal RMSE stays within issue 16's 0.6 m."""
+    import json
+
+    out = tmp_path / "comma_zero.mcap"
+    args = ["import", "--no-progress", "--format", "comma2k19", "--odom-covariance", "none", str(COMMA), str(out)]
+    assert cli.main(args) == 0
+    a = list(open_log(comma_log).measurements(("odom",)))
+    r = open_log(out)
+    b = list(r.measurements(("odom",)))
+    assert len(a) == len(b) and all(x.cov_pose is None for x in b)
+    assert all(np.array_equal(x.T_odom_body, y.T_odom_body) for x, y in zip(a, b))
+    assert r.metadata["odom_covariance"].startswith("none")
+    assert cli.main(["run", str(out), "--out", str(tmp_path / "run"), "--no-progress"]) == 0
+    capsys.readouterr()
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert list(m["odometry_model"]["factors_by_covariance"]) == ["configured sigmas"]
+    assert m["odometry_model"]["noise_scale"] is not None
+    assert m["ape_global_smoothed"]["horizontal_rmse_m"] <= 0.6
+
+
 # ------------------------------------------------------------------------------------ KITTI
 @pytest.fixture(scope="module")
 def kitti_log(tmp_path_factory) -> Path:
