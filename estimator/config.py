@@ -129,7 +129,15 @@ class GlobalFusionConfig(_Section):
     keyframe_rotation_deg: float = Field(10.0, gt=0)
     smoother_lag_s: float = Field(20.0, gt=0)  # fixed-lag window; older keyframes are marginalised
     relinearize_threshold: float = Field(0.05, gt=0)
+    relinearize_translation_m: float | None = Field(0.5, gt=0)
+    """ISAM2 relinearisation threshold of the translations (keyframe positions, the GNSS factors'
+    effective lever arms), m; None: ``relinearize_threshold`` for every variable."""
     relinearize_skip: int = Field(1, ge=1)  # ISAM2 relinearisation check every n updates
+    marginalize_every_s: float = Field(2.0, ge=0)
+    """Keyframes (and the calibration keys) older than ``smoother_lag_s`` leave the smoother in
+    chunks, once this often (0: at every update). Each marginalisation re-eliminates the whole
+    window; the updates in between only the top of the Bayes tree. The window then holds
+    ``smoother_lag_s`` to ``smoother_lag_s + marginalize_every_s`` of keyframes."""
     # ISAM2 linear solver: QR, as Cholesky throws IndeterminantLinearSystem at standstills
     factorization: Literal["CHOLESKY", "QR"] = "QR"
     align_min_distance_m: float = Field(20.0, gt=0)  # travel before the first yaw estimate
@@ -172,6 +180,9 @@ class GlobalFusionConfig(_Section):
         return ("yes" if v else "no") if isinstance(v, bool) else v
 
     covariance_every_n_keyframes: int = Field(1, ge=1)
+    solve_every_n_keyframes: int = Field(1, ge=1)
+    """One smoother update (and readout of the alignment) per this many keyframes; the GNSS
+    factors and keyframes in between wait for it. Anchoring a piece always solves at once."""
     # --- GNSS-only poses (before the odometry is aligned, and whenever it is lost) ---
     gnss_only_start: bool = True
     """Publish GNSS-only poses from the first accepted fix until the odometry is aligned (mode

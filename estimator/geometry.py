@@ -44,9 +44,16 @@ def relative_T(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
     return inv_T(T_a) @ T_b
 
 
-def interpolate_T(T_a: np.ndarray, T_b: np.ndarray, s: float) -> np.ndarray:
-    """Constant-twist interpolation (s in [0, 1]) or extrapolation (s > 1) from a towards b."""
-    xi = gtsam.Pose3.Logmap(pose3(relative_T(T_a, T_b)))
+def twist_T(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """The twist ``Log(T_a^-1 T_b)`` (Pose3 tangent: rot, trans) that carries a to b."""
+    return gtsam.Pose3.Logmap(pose3(relative_T(T_a, T_b)))
+
+
+def interpolate_T(T_a: np.ndarray, T_b: np.ndarray, s: float, xi_a_b: np.ndarray | None = None) -> np.ndarray:
+    """Constant-twist interpolation (s in [0, 1]) or extrapolation (s > 1) from a towards b.
+
+    ``xi_a_b``: ``twist_T(T_a, T_b)`` when the caller has it (the same pair asked again)."""
+    xi = twist_T(T_a, T_b) if xi_a_b is None else xi_a_b
     return T_a @ gtsam.Pose3.Expmap(s * xi).matrix()
 
 

@@ -88,7 +88,8 @@ class OnlineCalibration:
         self._aux = 0  # per-fix effective-lever-arm keys issued
         self._motion: deque[tuple[float, float, float]] = deque()  # (t_s, speed, heading) of fused fixes
         self.history: list[GnssCalibrationEstimate] = []
-        self.latest: GnssCalibrationEstimate | None = None
+        self._latest: GnssCalibrationEstimate | None = None
+        self._latest_due_ns: int | None = None  # an update since: ``latest`` is made when read
 
     # ------------------------------------------------------------------ variables
     def ensure_keys(self, t_s: float) -> None:
@@ -317,10 +318,18 @@ class OnlineCalibration:
                 if keys[-1] == k_s:
                     self.odom_scale_sigma = float(sd[-1])
                     g.vec_sigmas[k_s] = sd[-1:]
-            self.latest = self._estimate(t_ns)
-            self.history.append(self.latest)
-        elif self.latest is None or keys:
-            self.latest = self._estimate(t_ns)
+            self._latest, self._latest_due_ns = self._estimate(t_ns), None
+            self.history.append(self._latest)
+        elif self._latest is None or keys:
+            self._latest_due_ns = t_ns
+
+    @property
+    def latest(self) -> GnssCalibrationEstimate | None:
+        """The estimate after the newest update (made when first read: most updates are not read;
+        its excitation note uses the fused fixes up to then)."""
+        if self._latest_due_ns is not None:
+            self._latest, self._latest_due_ns = self._estimate(self._latest_due_ns), None
+        return self._latest
 
     def _excitation(self) -> tuple[float, float]:
         """(speed range m/s, heading range deg) of the fused fixes in the excitation window."""

@@ -275,7 +275,7 @@ class GlobalEstimator:
         self._writer.add_node(idx, o.t_ns, p.T_enu_odom @ o.T_odom_body)
         if prev is not None:
             self._writer.add_between(prev, idx)
-        self._writer.solve(o.t_ns)
+        self._writer.keyframe_added(o.t_ns)
 
     # ================================================================== the path of a fix
     def _decide(self, fix: GnssFix) -> GnssDecision:

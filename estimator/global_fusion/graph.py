@@ -11,6 +11,7 @@ trajectory.
 from __future__ import annotations
 
 import logging
+import math
 import time
 
 import gtsam
@@ -50,16 +51,20 @@ class PoseGraph:
         keep_all: bool = False,
         relinearize_skip: int = 1,
         factorization: str = "CHOLESKY",
+        marginalize_every_s: float = 0.0,
+        relinearize_translation_m: float | None = None,
     ) -> None:
         self._factorization = factorization
         self.lag_s = lag_s
+        self._quantum_s = marginalize_every_s
         self._relin = relinearize_threshold
         self._relin_skip = relinearize_skip
+        self._relin_translation_m = relinearize_translation_m
         self._smoother = self._make()
         self._factors = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._stamps = gtsam.FixedLagSmootherKeyTimestampMap()
-        self._t_s: dict[int, float] = {}  # index -> time (s) of nodes in the window (oldest first)
+        self._t_s: dict[int, float] = {}  # index -> smoother stamp (s, ``_stamp``) of nodes in the window
         self.estimates: dict[int, np.ndarray] = {}  # index -> T_enu_body (kept after marginalisation)
         self.latest_t_s = -np.inf
         self.keep_all = keep_all
@@ -69,7 +74,7 @@ class PoseGraph:
         self.update_stamps_s: list[float] = []  # log time of every update
         self._next_read_s = -np.inf
         self.failures = 0
-        # vector variables besides the poses (GNSS time offset, lever arm): key -> time (s) while
+        # vector variables besides the poses (GNSS time offset, lever arm): key -> stamp (s) while
         # in the window, their latest estimate, and the std used to re-anchor them on a rebuild
         self._vec_t: dict[int, float] = {}
         self.vec_estimates: dict[int, np.ndarray] = {}
@@ -78,13 +83,42 @@ class PoseGraph:
         self._aux_t: dict[int, float] = {}  # auxiliary Point3 variables (per-fix effective lever arms)
         self.aux_values: dict[int, np.ndarray] = {}  # their initial values (batch solve only)
 
+    def _relinearize_thresholds(self) -> float | gtsam.ISAM2ThresholdMap:
+        """ISAM2's relinearisation thresholds: one for every variable, or with
+        ``relinearize_translation_m`` a map by key letter (every letter of this graph's keys
+        must be in it) in which the translations (of the poses and of the per-fix effective
+        lever arms) have their own.
+
+        The factors are nearly linear in translation (the between, GNSS and calibration
+        factors are linear in the positions given the rotations; the rotation Jacobian of a
+        GNSS factor moves with the lever arm by its size over the lever's), so a relinearisation
+        for a few centimetres buys no accuracy, but each one re-eliminates the Bayes tree from
+        that variable's clique to the root."""
+        r, t = self._relin, self._relin_translation_m
+        if t is None:
+            return r
+        m = gtsam.ISAM2ThresholdMap()
+        m.insert(("x", np.array([r, r, r, t, t, t])))  # Pose3 tangent: rotation, translation
+        m.insert(("e", np.full(3, t)))  # per-fix effective lever arms (Point3, m)
+        for c, dim in (("d", 1), ("l", 3), ("s", 1)):  # time offset, lever arm, odometry scale
+            m.insert((c, np.full(dim, r)))
+        return m
+
     def _make(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(self._relin)
+        p.setRelinearizeThreshold(self._relinearize_thresholds())
         p.relinearizeSkip = self._relin_skip
         p.setFactorization(self._factorization)
         p.findUnusedFactorSlots = True  # reuse the slots of marginalised factors: bounded memory and cost
         return gtsam.IncrementalFixedLagSmoother(self.lag_s, p)
+
+    def _stamp(self, t_s: float) -> float:
+        """The smoother's timestamp for a variable of time ``t_s``: rounded up to the next multiple
+        of ``marginalize_every_s`` (when set), so that variables leave the window in chunks, once
+        per ``marginalize_every_s``, and the updates in between re-eliminate only the top of the
+        Bayes tree instead of the whole window."""
+        q = self._quantum_s
+        return math.ceil(t_s / q - 1e-9) * q if q > 0 else t_s
 
     # ------------------------------------------------------------------ building
     def in_window(self, index: int) -> bool:
@@ -93,9 +127,10 @@ class PoseGraph:
 
     def add_node(self, index: int, t_s: float, T_enu_body: np.ndarray) -> None:
         k = key_of(index)
+        stamp = self._stamp(t_s)
         self._values.insert(k, pose3(T_enu_body))
-        self._stamps.insert((k, t_s))
-        self._t_s[index] = t_s
+        self._stamps.insert((k, stamp))
+        self._t_s[index] = stamp
         self.estimates[index] = T_enu_body
         if self.all_values is not None:
             self.all_values.insert(k, pose3(T_enu_body))
@@ -127,9 +162,10 @@ class PoseGraph:
     def add_vector(self, key: int, t_s: float, value: np.ndarray, prior_sigma: np.ndarray) -> None:
         """A vector variable (any gtsam key) with timestamp ``t_s`` (marginalised like a node)."""
         v = np.asarray(value, dtype=float).copy()
+        stamp = self._stamp(t_s)
         self._values.insert(key, v)
-        self._stamps.insert((key, t_s))
-        self._vec_t[key] = t_s
+        self._stamps.insert((key, stamp))
+        self._vec_t[key] = stamp
         self.vec_estimates[key] = v
         self.vec_sigmas[key] = np.asarray(prior_sigma, dtype=float)
         if self.all_values is not None:
@@ -143,16 +179,18 @@ class PoseGraph:
         creation instead, they left while their fixes' poses were still in the window, and the
         fixed-lag smoother re-linearised every factor of the affected cliques on every update.
         """
-        if key in self._vec_t and t_s > self._vec_t[key]:
-            self._stamps.insert((key, t_s))
-            self._vec_t[key] = t_s
+        stamp = self._stamp(t_s)
+        if key in self._vec_t and stamp > self._vec_t[key]:
+            self._stamps.insert((key, stamp))
+            self._vec_t[key] = stamp
 
     def add_aux_point(self, key: int, t_s: float, value: np.ndarray) -> None:
         """An auxiliary Point3 variable (marginalised like a node at ``t_s``; dropped on a rebuild)."""
         v = np.asarray(value, dtype=float).reshape(3).copy()
+        stamp = self._stamp(t_s)
         self._values.insertPoint3(key, v)
-        self._stamps.insert((key, t_s))
-        self._aux_t[key] = t_s
+        self._stamps.insert((key, stamp))
+        self._aux_t[key] = stamp
         if self.all_values is not None:
             self.all_values.insertPoint3(key, v)
             self.aux_values[key] = v
@@ -203,7 +241,8 @@ class PoseGraph:
         if self._factors.size() == 0 and self._values.size() == 0:
             return 0.0
         self.latest_t_s = max(self.latest_t_s, t_now_s)
-        cutoff = self.latest_t_s - self.lag_s
+        # the smoother's rule on the stamps it was given: newest stamp - lag
+        cutoff = self._stamp(self.latest_t_s) - self.lag_s
         leaving = [i for i, t in self._t_s.items() if t < cutoff]
         leaving_vec = [k for k, t in self._vec_t.items() if t < cutoff]
         leaving_aux = [k for k, t in self._aux_t.items() if t < cutoff]
@@ -251,7 +290,7 @@ class PoseGraph:
         self._aux_t = {}  # per-fix auxiliaries: their factors are gone with the old smoother
         if not self._t_s:
             return
-        newest = max(self._t_s, key=lambda i: self._t_s[i])
+        newest = max(self._t_s)  # keyframe indices grow with time
         T = self.estimates[newest]
         self._t_s = {newest: self._t_s[newest]}
         f = gtsam.NonlinearFactorGraph()

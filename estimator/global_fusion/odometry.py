@@ -20,7 +20,7 @@ import gtsam
 import numpy as np
 
 from gvio.estimator.config import GlobalFusionConfig
-from gvio.estimator.geometry import interpolate_T, is_pd, relative_T, ros_to_tangent_cov, rotation_angle_rad
+from gvio.estimator.geometry import interpolate_T, is_pd, relative_T, ros_to_tangent_cov, rotation_angle_rad, twist_T
 from gvio.estimator.global_fusion.records import AlignPair, CheckedFix, ScalePair
 from gvio.estimator.types import OdometrySample, seconds
 
@@ -49,6 +49,9 @@ class OdomPiece:
     scale_count: int = 0
     awaiting_alignment: bool = False  # started after a long gap: aligned to GNSS afresh
     align_pairs: list[AlignPair] = field(default_factory=list)  # while awaiting that alignment
+    # twists between neighbouring samples, by (stamp of the older, raw): a fix's gate, attachment
+    # and body rates interpolate within the same few pairs
+    _twists: dict[tuple[int, bool], np.ndarray] = field(default_factory=dict, repr=False)
 
     def add_cov(self, cov: np.ndarray | None) -> None:
         if cov is None or not np.all(np.isfinite(cov)):
@@ -97,11 +100,22 @@ class OdomPiece:
             span = ts[-1] - ts[-2]
             if seconds(span) > max_gap_s:
                 return None
-            return interpolate_T(Ts[-2], Ts[-1], (t_ns - ts[-2]) / span)
+            return interpolate_T(Ts[-2], Ts[-1], (t_ns - ts[-2]) / span, self._twist(len(ts) - 1, raw))
         span = ts[i] - ts[i - 1]
         if seconds(span) > max_gap_s:
             return None
-        return interpolate_T(Ts[i - 1], Ts[i], (t_ns - ts[i - 1]) / span)
+        return interpolate_T(Ts[i - 1], Ts[i], (t_ns - ts[i - 1]) / span, self._twist(i, raw))
+
+    def _twist(self, i: int, raw: bool) -> np.ndarray:
+        """``twist_T`` from sample ``i - 1`` to sample ``i`` (kept for the pairs asked recently)."""
+        key = (self.samples_t[i - 1], raw)
+        xi = self._twists.get(key)
+        if xi is None:
+            if len(self._twists) >= 64:
+                self._twists.clear()
+            Ts = self.samples_raw if raw else self.samples_T
+            xi = self._twists[key] = twist_T(Ts[i - 1], Ts[i])
+        return xi
 
 
 @dataclass
@@ -125,6 +139,7 @@ class OdometryTrack:
         self.kfs: list[Keyframe] = []
         self.last: OdometrySample | None = None  # newest valid sample (scaled when in a piece)
         self._rates_cache: tuple | None = None
+        self._pose_cache: tuple | None = None
 
     @property
     def current(self) -> OdomPiece:
@@ -200,9 +215,16 @@ class OdometryTrack:
         return dataclasses.replace(o, T_odom_body=p.samples_T[-1] @ inc)
 
     def local_pose_at(self, p: OdomPiece, t_ns: int, raw: bool = False) -> np.ndarray | None:
-        """Pose of piece ``p`` at ``t_ns`` within the configured gap and extrapolation limits."""
+        """Pose of piece ``p`` at ``t_ns`` within the configured gap and extrapolation limits
+        (the gate and the attachment of a fix ask for the same one: the last answer is kept
+        while the piece has no new sample)."""
+        key = (p.id, t_ns, raw, p.samples_t[-1] if p.samples_t else 0)
+        if self._pose_cache is not None and self._pose_cache[0] == key:
+            return self._pose_cache[1]
         c = self.config
-        return p.local_pose_at(t_ns, c.gating.max_fix_to_odom_gap_s, c.max_extrapolation_s, raw=raw)
+        T = p.local_pose_at(t_ns, c.gating.max_fix_to_odom_gap_s, c.max_extrapolation_s, raw=raw)
+        self._pose_cache = (key, T)
+        return T
 
     # ------------------------------------------------------------------ keyframes
     def keyframe_due(self, o: OdometrySample) -> bool:

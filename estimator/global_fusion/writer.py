@@ -47,6 +47,8 @@ class GraphWriter:
             keep_all=strategy.batch,
             relinearize_skip=config.relinearize_skip,
             factorization=config.factorization,
+            marginalize_every_s=config.marginalize_every_s,
+            relinearize_translation_m=config.relinearize_translation_m,
         )
         cc = config.calibration
         # online GNSS time offset / lever arm / odometry scale: in the adaptive and batch
@@ -67,6 +69,7 @@ class GraphWriter:
         self._pending: list[PendingGnss] = []
         self.last_cov: np.ndarray | None = None  # newest keyframe's marginal covariance (Pose3 tangent)
         self._kf_since_cov = 0
+        self._kf_unsolved = 0  # keyframes added to the graph since the last solve
         self._batch_cache: dict[int, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ calibration states
@@ -200,6 +203,13 @@ class GraphWriter:
         self._pending.clear()
 
     # ------------------------------------------------------------------ solving and readout
+    def keyframe_added(self, t_ns: int) -> None:
+        """A keyframe joined the graph with its odometry factor: solve once every
+        ``solve_every_n_keyframes`` of them (the others wait in the graph's next update)."""
+        self._kf_unsolved += 1
+        if self._kf_unsolved >= self.config.solve_every_n_keyframes:
+            self.solve(t_ns)
+
     def solve(self, t_ns: int) -> None:
         """Add the queued GNSS factors, update the smoother, and read back the current piece's
         alignment and (every ``covariance_every_n_keyframes``) its newest keyframe's covariance."""
@@ -228,6 +238,7 @@ class GraphWriter:
             else:
                 self.graph.add_gnss(g.keyframe, g.p_enu_m, g.lever_kf_m, g.cov_enu_m2, self.config.huber_k)
         self._pending.clear()
+        self._kf_unsolved = 0
         self.graph.update(seconds(t_ns))
         if self._calib is not None:
             self._calib.after_update(t_ns)
@@ -244,8 +255,8 @@ class GraphWriter:
             self._kf_since_cov = 0
 
     def solve_if_pending(self, p: OdomPiece | None, t_ns: int) -> None:
-        """Solve when GNSS factors wait and the current piece is in the graph (end of a log)."""
-        if self._pending and p is not None and p.in_graph:
+        """Solve when GNSS factors or keyframes wait and the current piece is in the graph (end of a log)."""
+        if (self._pending or self._kf_unsolved) and p is not None and p.in_graph:
             self.solve(t_ns)
 
     def antenna_cov(self, R_enu_body: np.ndarray, lever_body_m: np.ndarray) -> np.ndarray | None:

@@ -1,0 +1,118 @@
+"""Re-fusion of one log from its odometry and fixes (the viewer's "re-fuse" button): CPU and wall.
+
+    python benchmarks/bench_refusion.py --log /tmp/cmp/logs/urban_loop_odom.mcap --repeats 5
+    python benchmarks/bench_refusion.py --log LOG --set global_fusion.calibration.estimate_odom_scale=false
+    python benchmarks/bench_refusion.py --log LOG --profile /tmp/refusion.prof --repeats 1
+
+Reads the log's odometry (its ``/odom``) and fixes once, then runs ``estimator.run.refusion``
+``--repeats`` times with the default configuration (online GNSS calibration on) plus any
+``--set`` overrides, as ``benchmarks/bench_global.py`` does, and prints the median CPU and wall
+time. Before and after, in the same process, it times the fixed reference workload of
+``benchmarks/reference_workload.py`` and gives the median re-fusion CPU time in reference units,
+so that a figure from a busy machine can be set beside one from an idle one. The target: a 300 s
+log re-fused in <= 2 s CPU. ``--profile FILE`` writes a cProfile of the first re-fusion
+(``python -m pstats FILE``) and prints its top functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import pstats
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from reference_workload import ReferenceWorkload, summarise, time_reference  # noqa: E402
+
+from gvio.app.config import load_config  # noqa: E402
+from gvio.app.run import load_streams  # noqa: E402
+from gvio.estimator.run import refusion  # noqa: E402
+
+TARGET_CPU_S = 2.0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--log", type=Path, default=Path("/tmp/cmp/logs/urban_loop_odom.mcap"))
+    ap.add_argument("--repeats", type=int, default=5, help="re-fusions to time (the median is reported)")
+    ap.add_argument("--set", action="append", default=[], help="config override, e.g. global_fusion.fusion=always")
+    ap.add_argument("--profile", type=Path, help="write a cProfile of the first re-fusion here")
+    ap.add_argument("--no-reference", action="store_true", help="skip the reference workload")
+    ap.add_argument("--json", type=Path, help="write the figures to this file")
+    a = ap.parse_args()
+
+    streams, _reader = load_streams(a.log, kinds=("odom", "gnss"))
+    cal = _reader.calibration
+    cfg = load_config(None, a.set)
+    span_s = (streams.odometry[-1].t_ns - streams.odometry[0].t_ns) * 1e-9 if streams.odometry else 0.0
+    print(f"{a.log}: {len(streams.odometry)} odometry samples, {len(streams.fixes)} fixes, {span_s:.0f} s")
+
+    workload = None if a.no_reference else ReferenceWorkload()
+    ref_passes = []
+    if workload is not None:
+        _, ref_passes = time_reference(workload=workload)
+
+    cpu, wall = [], []
+    result = None
+    for i in range(a.repeats):
+        prof = cProfile.Profile(time.process_time) if (a.profile and i == 0) else None  # CPU time
+        c0, w0 = time.process_time(), time.perf_counter()
+        if prof is not None:
+            prof.enable()
+        result = refusion(cfg, streams.odometry, streams.fixes, cal)
+        if prof is not None:
+            prof.disable()
+        cpu.append(time.process_time() - c0)
+        wall.append(time.perf_counter() - w0)
+        print(f"  re-fusion {i + 1}: {cpu[-1]:.2f} s CPU, {wall[-1]:.2f} s wall{' (profiled)' if prof else ''}")
+        if prof is not None:
+            prof.dump_stats(str(a.profile))
+            pstats.Stats(str(a.profile)).sort_stats("cumulative").print_stats(30)
+            pstats.Stats(str(a.profile)).sort_stats("tottime").print_stats(25)
+    timed_cpu = cpu[1:] if a.profile and len(cpu) > 1 else cpu  # a profiled run is slower
+    timed_wall = wall[1:] if a.profile and len(wall) > 1 else wall
+    med_cpu, med_wall = statistics.median(timed_cpu), statistics.median(timed_wall)
+
+    out = {
+        "log": str(a.log),
+        "log_s": span_s,
+        "overrides": a.set,
+        "refusion_cpu_s": timed_cpu,
+        "refusion_wall_s": timed_wall,
+        "median_cpu_s": med_cpu,
+        "median_wall_s": med_wall,
+        "graph_updates": len(result.update_times_s) if result else 0,
+    }
+    print(f"median of {len(timed_cpu)}: {med_cpu:.2f} s CPU, {med_wall:.2f} s wall for {span_s:.0f} s of log")
+    if workload is not None:
+        _, ref_passes = time_reference(passes=ref_passes, workload=workload, repeats_min=len(ref_passes) + 5)
+        ref = summarise(ref_passes)
+        print("  " + ref.summary())
+        out["reference_cpu_s"] = ref.cpu_s
+        out["refusion_reference_units_cpu"] = med_cpu / ref.cpu_s
+        out["refusion_reference_units_wall"] = med_wall / ref.wall_s
+        print(
+            f"  re-fusion: {med_cpu / ref.cpu_s:.1f} reference units (CPU), "
+            f"{med_wall / ref.wall_s:.1f} on the wall clock"
+        )
+    if result is not None and result.calibration is not None:
+        c = result.calibration
+        print(
+            f"  calibration at the end: t_d {c.time_offset_s * 1e3:.1f} +- {c.time_offset_sigma_s * 1e3:.1f} ms, "
+            f"lever arm {[round(float(x), 3) for x in c.lever_arm_m]} m, odometry scale {c.odom_scale:.4f}"
+        )
+    ok = med_cpu <= TARGET_CPU_S
+    print(f"  {'PASS' if ok else 'FAIL'}  re-fusion <= {TARGET_CPU_S:.0f} s CPU (median)")
+    if a.json:
+        a.json.write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
