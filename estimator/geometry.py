@@ -63,6 +63,12 @@ def rotation_angle_rad(R: np.ndarray) -> float:
     return float(math.acos(max(-1.0, min(1.0, c))))
 
 
+def rotation_angle_between_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle of ``R_a^T R_b`` (0..pi), from its trace ``sum(R_a * R_b)`` without the product."""
+    c = 0.5 * (float(np.vdot(R_a, R_b)) - 1.0)
+    return float(math.acos(max(-1.0, min(1.0, c))))
+
+
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Angle of a rotation matrix in degrees (0..180)."""
     return math.degrees(rotation_angle_rad(R))
@@ -121,6 +127,8 @@ def is_pd(P: np.ndarray) -> bool:
     d = np.diag(P)
     if not np.count_nonzero(P - np.diag(d)):
         return bool(d.min() > 1e-12)
+    if d.min() <= 0.0:  # a positive definite matrix has a positive diagonal (no factorisation needed)
+        return False
     try:
         np.linalg.cholesky(P)
     except np.linalg.LinAlgError:

@@ -26,7 +26,7 @@ analytic; ``tests/test_global_calib_factor.py`` checks them numerically.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import partial
+from functools import lru_cache, partial
 
 import gtsam
 import numpy as np
@@ -136,6 +136,15 @@ def gnss_calib_factor(
     return gtsam.CustomFactor(noise, keys, fn)
 
 
+_I4 = np.eye(4)
+_ZERO3 = np.zeros(3)
+
+
+@lru_cache(maxsize=8)
+def _equality_noise(sigma_m: float) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Isotropic.Sigma(3, sigma_m)
+
+
 def native_gnss_calib_factors(
     pose_key: int,
     e_key: int,
@@ -163,7 +172,7 @@ def native_gnss_calib_factors(
     Returns the two factors and the initial value of ``e_key`` (at t_0, L_0). Without
     ``lever_key`` the lever arm is ``lever0_m``, without ``offset_key`` t_d = t_0.
     """
-    T_r = np.eye(4) if T_node_body is None else np.asarray(T_node_body, dtype=float)
+    T_r = _I4 if T_node_body is None else np.asarray(T_node_body, dtype=float)
     R_r, p_r = T_r[:3, :3], T_r[:3, 3]
     L0 = np.asarray(lever0_m, dtype=float).reshape(3)
     rate = np.asarray(v_body_mps, dtype=float) + cross3(np.asarray(omega_body_radps, dtype=float), L0)
@@ -171,7 +180,7 @@ def native_gnss_calib_factors(
     factors: list[gtsam.NonlinearFactor] = [
         gtsam.GPSFactorArmCalib(pose_key, e_key, np.asarray(z_enu_m, dtype=float), noise)
     ]
-    keys, blocks, lin = [e_key], [np.eye(3)], gtsam.Values()
+    keys, blocks, lin = [e_key], [_I3], gtsam.Values()
     lin.insertPoint3(e_key, e0)
     if offset_key is not None:
         keys.append(offset_key)
@@ -184,7 +193,7 @@ def native_gnss_calib_factors(
     # A delta = 0: the equality holds exactly at the linearisation point (e0, t_0, L_0)
     args = [a for kb in zip(keys, blocks) for a in kb]
     # the stubs' overloads take 1-3 (key, block) pairs positionally, not unpacked from a list
-    jf = gtsam.JacobianFactor(*args, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, equality_sigma_m))  # type: ignore[call-overload]
+    jf = gtsam.JacobianFactor(*args, _ZERO3, _equality_noise(equality_sigma_m))  # type: ignore[call-overload]
     factors.append(gtsam.LinearContainerFactor(jf, lin))
     return factors, e0
 

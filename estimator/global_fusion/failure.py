@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from enum import Enum
 
 from gvio.estimator.config import FailureDetectionConfig
-from gvio.estimator.geometry import rotation_angle_rad
+from gvio.estimator.geometry import rotation_angle_between_rad
 from gvio.estimator.types import OdometrySample, seconds
 
 
@@ -66,7 +66,7 @@ class FailureDetector:
         elif abs(dp[2]) > c.max_vertical_jump_m:
             reason = f"vertical jump {abs(dp[2]):.2f} m > {c.max_vertical_jump_m:.2f} m"
         else:
-            ang = math.degrees(rotation_angle_rad(last.T_odom_body[:3, :3].T @ o.T_odom_body[:3, :3]))
+            ang = math.degrees(rotation_angle_between_rad(last.T_odom_body[:3, :3], o.T_odom_body[:3, :3]))
             if ang > c.max_rotation_jump_deg:
                 reason = f"rotation jump {ang:.1f} deg > {c.max_rotation_jump_deg:.1f} deg"
             elif dist / dt > c.max_speed_mps and dist > 0.5:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from functools import lru_cache
 
 import gtsam
 import numpy as np
@@ -25,6 +26,14 @@ log = logging.getLogger(__name__)
 def key_of(index: int) -> int:
     """gtsam key of keyframe ``index``."""
     return gtsam.symbol("x", index)
+
+
+_ENU_UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
+
+
+@lru_cache(maxsize=8)
+def _attitude_noise(sigma_rad: float) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Isotropic.Sigma(2, sigma_rad)
 
 
 def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
@@ -53,6 +62,7 @@ class PoseGraph:
         factorization: str = "CHOLESKY",
         marginalize_every_s: float = 0.0,
         relinearize_translation_m: float | None = None,
+        wildfire_threshold: float = 0.001,
     ) -> None:
         self._factorization = factorization
         self.lag_s = lag_s
@@ -60,6 +70,7 @@ class PoseGraph:
         self._relin = relinearize_threshold
         self._relin_skip = relinearize_skip
         self._relin_translation_m = relinearize_translation_m
+        self._wildfire = wildfire_threshold
         self._smoother = self._make()
         self._factors = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
@@ -73,6 +84,7 @@ class PoseGraph:
         self.update_times_s: list[float] = []  # wall time of every update
         self.update_stamps_s: list[float] = []  # log time of every update
         self._next_read_s = -np.inf
+        self._cutoff_s = -np.inf  # the smoother's marginalisation cutoff at the last update
         self.failures = 0
         # vector variables besides the poses (GNSS time offset, lever arm): key -> stamp (s) while
         # in the window, their latest estimate, and the std used to re-anchor them on a rebuild
@@ -110,7 +122,18 @@ class PoseGraph:
         p.relinearizeSkip = self._relin_skip
         p.setFactorization(self._factorization)
         p.findUnusedFactorSlots = True  # reuse the slots of marginalised factors: bounded memory and cost
+        # back-substitution stops where the change falls below this (read: the newest pose and the
+        # calibration keys at the root; the nodes about to leave are read with a full one)
+        p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(self._wildfire))
         return gtsam.IncrementalFixedLagSmoother(self.lag_s, p)
+
+    def _stamped(self, key: int, t_s: float) -> float:
+        """Give ``key`` its smoother timestamp; returns it."""
+        stamp = self._stamp(t_s)
+        self._stamps.insert((key, stamp))
+        if stamp < self._cutoff_s:  # older than the last cutoff: the next update looks again
+            self._cutoff_s = -np.inf
+        return stamp
 
     def _stamp(self, t_s: float) -> float:
         """The smoother's timestamp for a variable of time ``t_s``: rounded up to the next multiple
@@ -127,10 +150,8 @@ class PoseGraph:
 
     def add_node(self, index: int, t_s: float, T_enu_body: np.ndarray) -> None:
         k = key_of(index)
-        stamp = self._stamp(t_s)
         self._values.insert(k, pose3(T_enu_body))
-        self._stamps.insert((k, stamp))
-        self._t_s[index] = stamp
+        self._t_s[index] = self._stamped(k, t_s)
         self.estimates[index] = T_enu_body
         if self.all_values is not None:
             self.all_values.insert(k, pose3(T_enu_body))
@@ -149,10 +170,7 @@ class PoseGraph:
         up = np.asarray(up_body, dtype=float)
         self._add(
             gtsam.AttitudeFactorPose3(
-                key_of(index),
-                gtsam.Unit3(np.array([0.0, 0.0, 1.0])),
-                gtsam.noiseModel.Isotropic.Sigma(2, sigma_rad),
-                gtsam.Unit3(up / np.linalg.norm(up)),
+                key_of(index), _ENU_UP, _attitude_noise(sigma_rad), gtsam.Unit3(up / np.linalg.norm(up))
             )
         )
 
@@ -162,10 +180,8 @@ class PoseGraph:
     def add_vector(self, key: int, t_s: float, value: np.ndarray, prior_sigma: np.ndarray) -> None:
         """A vector variable (any gtsam key) with timestamp ``t_s`` (marginalised like a node)."""
         v = np.asarray(value, dtype=float).copy()
-        stamp = self._stamp(t_s)
         self._values.insert(key, v)
-        self._stamps.insert((key, stamp))
-        self._vec_t[key] = stamp
+        self._vec_t[key] = self._stamped(key, t_s)
         self.vec_estimates[key] = v
         self.vec_sigmas[key] = np.asarray(prior_sigma, dtype=float)
         if self.all_values is not None:
@@ -187,10 +203,8 @@ class PoseGraph:
     def add_aux_point(self, key: int, t_s: float, value: np.ndarray) -> None:
         """An auxiliary Point3 variable (marginalised like a node at ``t_s``; dropped on a rebuild)."""
         v = np.asarray(value, dtype=float).reshape(3).copy()
-        stamp = self._stamp(t_s)
         self._values.insertPoint3(key, v)
-        self._stamps.insert((key, stamp))
-        self._aux_t[key] = stamp
+        self._aux_t[key] = self._stamped(key, t_s)
         if self.all_values is not None:
             self.all_values.insertPoint3(key, v)
             self.aux_values[key] = v
@@ -241,11 +255,16 @@ class PoseGraph:
         if self._factors.size() == 0 and self._values.size() == 0:
             return 0.0
         self.latest_t_s = max(self.latest_t_s, t_now_s)
-        # the smoother's rule on the stamps it was given: newest stamp - lag
+        # the smoother's rule on the stamps it was given: newest stamp - lag; while it stays the
+        # same nothing leaves (every variable added since has a stamp at or after it)
         cutoff = self._stamp(self.latest_t_s) - self.lag_s
-        leaving = [i for i, t in self._t_s.items() if t < cutoff]
-        leaving_vec = [k for k, t in self._vec_t.items() if t < cutoff]
-        leaving_aux = [k for k, t in self._aux_t.items() if t < cutoff]
+        if cutoff != self._cutoff_s:
+            leaving = [i for i, t in self._t_s.items() if t < cutoff]
+            leaving_vec = [k for k, t in self._vec_t.items() if t < cutoff]
+            leaving_aux = [k for k, t in self._aux_t.items() if t < cutoff]
+        else:
+            leaving, leaving_vec, leaving_aux = [], [], []
+        self._cutoff_s = cutoff
         for k in leaving_vec:
             self.vector_estimate(k)
         # keep the final estimate of nodes about to be marginalised: read, in one pass every
@@ -255,7 +274,7 @@ class PoseGraph:
             soon = [i for i, t in self._t_s.items() if t < cutoff + self.READ_AHEAD_S]
             if soon:
                 try:
-                    est = self._smoother.calculateEstimate()
+                    est = self._smoother.getISAM2().calculateBestEstimate()
                     for i in soon:
                         k = key_of(i)
                         if est.exists(k):
@@ -320,9 +339,16 @@ class PoseGraph:
         return T
 
     def refresh_window(self) -> None:
-        """Read every node still in the window (for the smoothed trajectory)."""
-        for i in list(self._t_s):
-            self.refresh(i)
+        """Read every node still in the window (for the smoothed trajectory), with a full
+        back-substitution (``wildfire_threshold`` leaves the deep cliques' last changes out)."""
+        try:
+            est = self._smoother.getISAM2().calculateBestEstimate()
+        except (RuntimeError, IndexError):
+            return
+        for i in self._t_s:
+            k = key_of(i)
+            if est.exists(k):
+                self.estimates[i] = est.atPose3(k).matrix()
 
     def marginal_covariance(self, index: int) -> np.ndarray | None:
         """6x6 marginal covariance of a node in the window (Pose3 tangent: rot, trans; body)."""

@@ -20,7 +20,14 @@ import gtsam
 import numpy as np
 
 from gvio.estimator.config import GlobalFusionConfig
-from gvio.estimator.geometry import interpolate_T, is_pd, relative_T, ros_to_tangent_cov, rotation_angle_rad, twist_T
+from gvio.estimator.geometry import (
+    interpolate_T,
+    is_pd,
+    relative_T,
+    ros_to_tangent_cov,
+    rotation_angle_between_rad,
+    twist_T,
+)
 from gvio.estimator.global_fusion.records import AlignPair, CheckedFix, ScalePair
 from gvio.estimator.types import OdometrySample, seconds
 
@@ -231,13 +238,14 @@ class OdometryTrack:
         """Whether ``o`` is far enough (time, distance, rotation) from the piece's newest keyframe."""
         assert self.piece is not None, "keyframe_due needs a current piece"
         last = self.kfs[self.piece.kfs[-1]]
-        rel = relative_T(last.T_odom_body, o.T_odom_body)
         c = self.config
-        return bool(
-            seconds(o.t_ns - last.t_ns) >= c.keyframe_interval_s
-            or np.linalg.norm(rel[:3, 3]) >= c.keyframe_distance_m
-            or math.degrees(rotation_angle_rad(rel[:3, :3])) >= c.keyframe_rotation_deg
-        )
+        if seconds(o.t_ns - last.t_ns) >= c.keyframe_interval_s:
+            return True
+        Ta, Tb = last.T_odom_body, o.T_odom_body
+        d = Tb[:3, 3] - Ta[:3, 3]  # the distance is the same in either frame
+        if math.sqrt(float(d @ d)) >= c.keyframe_distance_m:
+            return True
+        return math.degrees(rotation_angle_between_rad(Ta[:3, :3], Tb[:3, :3])) >= c.keyframe_rotation_deg
 
     def add_keyframe(self, p: OdomPiece, kf: Keyframe) -> int:
         """Append ``kf`` to piece ``p``; returns its index."""

@@ -25,6 +25,8 @@ from gvio.estimator.global_fusion.records import AntennaPrediction, CalibratedTi
 from gvio.estimator.global_fusion.strategy import FusionStrategy
 from gvio.estimator.types import seconds
 
+_I3 = np.eye(3)
+
 
 class GraphWriter:
     """The pose graph, the calibration states, the queue of GNSS factors and the readout."""
@@ -49,6 +51,7 @@ class GraphWriter:
             factorization=config.factorization,
             marginalize_every_s=config.marginalize_every_s,
             relinearize_translation_m=config.relinearize_translation_m,
+            wildfire_threshold=config.wildfire_threshold,
         )
         cc = config.calibration
         # online GNSS time offset / lever arm / odometry scale: in the adaptive and batch
@@ -70,6 +73,7 @@ class GraphWriter:
         self.last_cov: np.ndarray | None = None  # newest keyframe's marginal covariance (Pose3 tangent)
         self._kf_since_cov = 0
         self._kf_unsolved = 0  # keyframes added to the graph since the last solve
+        self._antenna_cov_body: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # antenna_cov's M
         self._batch_cache: dict[int, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ calibration states
@@ -260,11 +264,19 @@ class GraphWriter:
             self.solve(t_ns)
 
     def antenna_cov(self, R_enu_body: np.ndarray, lever_body_m: np.ndarray) -> np.ndarray | None:
-        """The newest keyframe's marginal covariance moved to the antenna (ENU, m^2); None before the first."""
-        if self.last_cov is None:
+        """The newest keyframe's marginal covariance moved to the antenna (ENU, m^2); None before the first.
+
+        ``J P J^T`` with ``J = R [-[l]x, I]`` (``antenna_jacobian``) is ``R M R^T``, where the body-frame
+        ``M`` depends on the covariance and the lever arm only: it is kept until either changes
+        (every fix between two solves asks with the same ones)."""
+        P = self.last_cov
+        if P is None:
             return None
-        J = antenna_jacobian(R_enu_body, lever_body_m)
-        return J @ self.last_cov @ J.T
+        c = self._antenna_cov_body
+        if c is None or c[0] is not P or not np.array_equal(c[1], lever_body_m):
+            A = antenna_jacobian(_I3, lever_body_m)
+            c = self._antenna_cov_body = (P, np.array(lever_body_m, dtype=float), A @ P @ A.T)
+        return R_enu_body @ c[2] @ R_enu_body.T
 
     def estimate_in_window(self, k: int) -> np.ndarray | None:
         """The current estimate of keyframe ``k`` while it can still take factors (else None)."""
