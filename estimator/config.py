@@ -184,7 +184,7 @@ class GlobalFusionConfig(_Section):
         # YAML (config files, --set) reads a bare yes / no as a boolean
         return ("yes" if v else "no") if isinstance(v, bool) else v
 
-    covariance_every_n_keyframes: int = Field(1, ge=1)
+    covariance_every_n_keyframes: int = Field(2, ge=1)  # the newest keyframe's marginal (gate, output) this often
     solve_every_n_keyframes: int = Field(1, ge=1)
     """One smoother update (and readout of the alignment) per this many keyframes; the GNSS
     factors and keyframes in between wait for it. Anchoring a piece always solves at once."""

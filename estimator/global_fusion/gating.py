@@ -88,10 +88,33 @@ def sanitize_covariance(fix: GnssFix, default_sigma_m: float) -> CheckedCovarian
 
 
 def mahalanobis_sq(r: np.ndarray, S: np.ndarray) -> float:
-    """``r^T S^-1 r`` by Cholesky."""
-    L = np.linalg.cholesky(S)
-    y = np.linalg.solve(L, r)
-    return float(y @ y)
+    """``r^T S^-1 r`` by Cholesky (``np.linalg.LinAlgError`` when S is not positive definite).
+
+    3x3 (every GNSS innovation) in closed form: numpy's factorisation and solve cost ~20 us of
+    call overhead each, per fix."""
+    if S.shape != (3, 3):
+        L = np.linalg.cholesky(S)
+        y = np.linalg.solve(L, r)
+        return float(y @ y)
+    a, b, c = float(S[0, 0]), float(S[1, 0]), float(S[2, 0])
+    d, e, f = float(S[1, 1]), float(S[2, 1]), float(S[2, 2])
+    if not a > 0.0:
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+    l11 = math.sqrt(a)
+    l21, l31 = b / l11, c / l11
+    q = d - l21 * l21
+    if not q > 0.0:
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+    l22 = math.sqrt(q)
+    l32 = (e - l31 * l21) / l22
+    q = f - l31 * l31 - l32 * l32
+    if not q > 0.0:
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+    l33 = math.sqrt(q)
+    y1 = float(r[0]) / l11
+    y2 = (float(r[1]) - l21 * y1) / l22
+    y3 = (float(r[2]) - l31 * y1 - l32 * y2) / l33
+    return y1 * y1 + y2 * y2 + y3 * y3
 
 
 class GnssGate:
