@@ -131,7 +131,7 @@ class GlobalFusionConfig(_Section):
     relinearize_threshold: float = Field(0.05, gt=0)
     relinearize_translation_m: float | None = Field(0.5, gt=0)
     """ISAM2 relinearisation threshold of the translations (keyframe positions, the GNSS factors'
-    effective lever arms), m; None: ``relinearize_threshold`` for every variable."""
+    effective lever arms), m; None: ``relinearize_threshold`` for every variable. Not in ``always``."""
     wildfire_threshold: float = Field(0.01, gt=0)
     """ISAM2's partial back-substitution: a clique's solution is updated only when its parent's
     changed by more than this (gtsam's default: 0.001). The newest pose and the calibration keys,
@@ -142,7 +142,8 @@ class GlobalFusionConfig(_Section):
     """Keyframes (and the calibration keys) older than ``smoother_lag_s`` leave the smoother in
     chunks, once this often (0: at every update). Each marginalisation re-eliminates the whole
     window; the updates in between only the top of the Bayes tree. The window then holds
-    ``smoother_lag_s`` to ``smoother_lag_s + marginalize_every_s`` of keyframes."""
+    ``smoother_lag_s`` to ``smoother_lag_s + marginalize_every_s`` of keyframes. Not in ``always``
+    (``writer.GraphWriter``: its graph chains odometry jumps)."""
     # ISAM2 linear solver: QR, as Cholesky throws IndeterminantLinearSystem at standstills
     factorization: Literal["CHOLESKY", "QR"] = "QR"
     align_min_distance_m: float = Field(20.0, gt=0)  # travel before the first yaw estimate

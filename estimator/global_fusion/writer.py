@@ -43,14 +43,20 @@ class GraphWriter:
         self.lever_configured_m = lever_m
         self._odom = odom
         self._skipped = skipped
+        # Chunked marginalisation and the looser translation threshold assume a consistent graph.
+        # Without failure handling ('always') odometry resets and jumps are chained as if
+        # continuous, the relative translations sit metres off their measurements, and the
+        # between factors' rotation Jacobians move with them: there (urban_canyon seed 1) the
+        # settings took the causal RMSE from 12.6 to 18.3 m, so that baseline keeps gtsam's.
+        consistent = strategy.detects_failures
         self.graph = PoseGraph(
             config.smoother_lag_s,
             config.relinearize_threshold,
             keep_all=strategy.batch,
             relinearize_skip=config.relinearize_skip,
             factorization=config.factorization,
-            marginalize_every_s=config.marginalize_every_s,
-            relinearize_translation_m=config.relinearize_translation_m,
+            marginalize_every_s=config.marginalize_every_s if consistent else 0.0,
+            relinearize_translation_m=config.relinearize_translation_m if consistent else None,
             wildfire_threshold=config.wildfire_threshold,
         )
         cc = config.calibration
