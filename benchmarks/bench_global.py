@@ -7,7 +7,8 @@ Simulates each log once (``gvio simulate --no-images``, cached in ``--cache``), 
 re-fuses it from the cached odometry and fixes with every fusion mode (``estimator.run.refusion``)
 and scores the trajectories against the ground truth with evo (no alignment: all in ENU).
 Fault intervals and magnitudes come from the log's ``gvio`` metadata (what the simulator corrupted).
-Prints per-seed rows, the means, and the targets with PASS/FAIL.
+Prints per-seed rows, the means, and the targets with PASS/FAIL. The re-fusion time target
+alone, as a median over repeats and in reference-workload units: ``benchmarks/bench_refusion.py``.
 """
 
 from __future__ import annotations

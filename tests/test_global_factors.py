@@ -108,3 +108,35 @@ def test_interpolation_is_constant_twist():
     assert math.atan2(Tm[1, 0], Tm[0, 0]) == pytest.approx(math.pi / 4)
     assert np.allclose(interpolate_T(Ta, Tb, 1.0), Tb)
     assert np.allclose(interpolate_T(Ta, Tb, 0.0), Ta)
+
+
+@pytest.mark.parametrize("every_s", [0.0, 1.0])
+def test_keyframes_leave_the_window_in_chunks_as_the_smoother_marginalises_them(every_s):
+    # a straight drive at 1 m/s, a node every 0.25 s, GNSS on every node, a 2 s window
+    g = PoseGraph(lag_s=2.0, relinearize_threshold=0.05, marginalize_every_s=every_s, relinearize_translation_m=0.5)
+    cov_odom = np.diag([1e-6] * 3 + [1e-4] * 3)
+    n_left = []
+    for i in range(40):
+        t = 0.25 * i
+        T = T_of(np.eye(3), [t, 0.0, 0.0])
+        g.add_node(i, t, T)
+        if i == 0:
+            g.add_prior(i, T, np.diag([1e-4] * 3 + [1.0] * 3))
+        else:
+            g.add_between(i - 1, i, T_of(np.eye(3), [0.25, 0.0, 0.0]), cov_odom)
+        g.add_gnss(i, T[:3, 3] + [0.0, 0.0, 1.0], np.array([0.0, 0.0, 1.0]), np.eye(3) * 0.01, 1.345)
+        g.update(t)
+        window = [k for k in range(i + 1) if g.in_window(k)]
+        n_left.append(i + 1 - len(window))
+        # what the graph says is in the window is what the smoother holds
+        assert all(g.marginal_covariance(k) is not None for k in window)
+        assert all(g.marginal_covariance(k) is None for k in range(i + 1) if not g.in_window(k))
+        span_s = 0.25 * (window[-1] - window[0])
+        assert 2.0 - 0.25 <= span_s <= 2.0 + every_s or t < 2.0
+    steps = sum(1 for a, b in zip(n_left, n_left[1:]) if b > a)  # updates at which nodes left
+    if every_s > 0:
+        assert steps == pytest.approx((40 * 0.25 - 2.0) / every_s, abs=1)  # once per chunk
+    else:
+        assert steps >= 30  # one node at every update
+    g.refresh_window()
+    assert np.linalg.norm(g.estimates[39][:3, 3] - [9.75, 0.0, 0.0]) < 0.05
