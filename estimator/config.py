@@ -136,7 +136,7 @@ class GlobalFusionConfig(_Section):
     """ISAM2's partial back-substitution: a clique's solution is updated only when its parent's
     changed by more than this (gtsam's default: 0.001). The newest pose and the calibration keys,
     read after every update, sit at the root; the nodes about to leave the window and the smoothed
-    trajectory are read with a full back-substitution."""
+    trajectory are read with a full back-substitution. Not in ``always``."""
     relinearize_skip: int = Field(1, ge=1)  # ISAM2 relinearisation check every n updates
     marginalize_every_s: float = Field(2.0, ge=0)
     """Keyframes (and the calibration keys) older than ``smoother_lag_s`` leave the smoother in

@@ -62,7 +62,7 @@ class PoseGraph:
         factorization: str = "CHOLESKY",
         marginalize_every_s: float = 0.0,
         relinearize_translation_m: float | None = None,
-        wildfire_threshold: float = 0.001,
+        wildfire_threshold: float | None = None,
     ) -> None:
         self._factorization = factorization
         self.lag_s = lag_s
@@ -122,9 +122,10 @@ class PoseGraph:
         p.relinearizeSkip = self._relin_skip
         p.setFactorization(self._factorization)
         p.findUnusedFactorSlots = True  # reuse the slots of marginalised factors: bounded memory and cost
-        # back-substitution stops where the change falls below this (read: the newest pose and the
-        # calibration keys at the root; the nodes about to leave are read with a full one)
-        p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(self._wildfire))
+        if self._wildfire is not None:  # (None: gtsam's default, 0.001)
+            # back-substitution stops where the change falls below this (read: the newest pose and
+            # the calibration keys at the root; the nodes about to leave are read with a full one)
+            p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(self._wildfire))
         return gtsam.IncrementalFixedLagSmoother(self.lag_s, p)
 
     def _stamped(self, key: int, t_s: float) -> float:

@@ -43,11 +43,12 @@ class GraphWriter:
         self.lever_configured_m = lever_m
         self._odom = odom
         self._skipped = skipped
-        # Chunked marginalisation and the looser translation threshold assume a consistent graph.
-        # Without failure handling ('always') odometry resets and jumps are chained as if
-        # continuous, the relative translations sit metres off their measurements, and the
-        # between factors' rotation Jacobians move with them: there (urban_canyon seed 1) the
-        # settings took the causal RMSE from 12.6 to 18.3 m, so that baseline keeps gtsam's.
+        # Chunked marginalisation, the looser translation threshold and the partial
+        # back-substitution assume a consistent graph. Without failure handling ('always')
+        # odometry resets and jumps are chained as if continuous, the relative translations sit
+        # metres off their measurements, and the between factors' rotation Jacobians move with
+        # them: there (urban_canyon seed 1) the first two took the causal RMSE from 12.6 to
+        # 18.3 m, the third moved seed 2's from 14.1 to 13.2 m, so that baseline keeps gtsam's.
         consistent = strategy.detects_failures
         self.graph = PoseGraph(
             config.smoother_lag_s,
@@ -57,7 +58,7 @@ class GraphWriter:
             factorization=config.factorization,
             marginalize_every_s=config.marginalize_every_s if consistent else 0.0,
             relinearize_translation_m=config.relinearize_translation_m if consistent else None,
-            wildfire_threshold=config.wildfire_threshold,
+            wildfire_threshold=config.wildfire_threshold if consistent else None,
         )
         cc = config.calibration
         # online GNSS time offset / lever arm / odometry scale: in the adaptive and batch
