@@ -39,7 +39,7 @@ import numpy as np
 
 from gvio.estimator.config import GnssCalibrationConfig
 from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate, native_gnss_calib_factors, scaled_between_factor
-from gvio.estimator.global_fusion.graph import PoseGraph, gaussian, key_of
+from gvio.estimator.global_fusion.graph import PoseGraph, gaussian, huber, key_of
 
 
 def offset_key(epoch: int) -> int:
@@ -206,9 +206,9 @@ class OnlineCalibration:
         a per-fix effective-lever-arm Point3 (stamped ``t_s``, marginalised with its keyframe),
         ``GPSFactorArmCalib`` with the fix covariance and Huber kernel, and the linear equality to
         the current epoch's offset / lever-arm keys."""
-        model: gtsam.noiseModel.Base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
+        model = gaussian(cov)
         if huber_k is not None:
-            model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), model)
+            model = huber(huber_k, model)
         self._aux += 1
         e_key = gtsam.symbol("e", self._aux)
         factors, e0 = native_gnss_calib_factors(

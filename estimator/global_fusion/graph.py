@@ -40,8 +40,13 @@ def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
 
 
+@lru_cache(maxsize=8)
+def _huber_estimator(k: float) -> gtsam.noiseModel.mEstimator.Base:
+    return gtsam.noiseModel.mEstimator.Huber.Create(k)
+
+
 def huber(k: float, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
-    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
+    return gtsam.noiseModel.Robust.Create(_huber_estimator(k), base)
 
 
 class PoseGraph:

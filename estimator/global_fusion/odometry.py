@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
+import functools
 import math
 from collections import Counter
 from dataclasses import dataclass, field
@@ -22,6 +23,7 @@ import numpy as np
 from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.geometry import (
     interpolate_T,
+    inv_T,
     is_pd,
     relative_T,
     ros_to_tangent_cov,
@@ -133,6 +135,11 @@ class Keyframe:
     cov_ros: np.ndarray | None  # the source's covariance of this sample
     cov_sum_ros: np.ndarray | None = None  # sum of the per-sample covariances since the previous keyframe
     fixed_T_enu: np.ndarray | None = None  # for keyframes that never entered the graph
+
+    @functools.cached_property
+    def T_body_odom(self) -> np.ndarray:
+        """``inv_T(T_odom_body)`` (every fix tied to the keyframe and every solve ask for it)."""
+        return inv_T(self.T_odom_body)
 
 
 class OdometryTrack:
@@ -349,7 +356,7 @@ def between_cov(
     per-metre term is left out of the source's covariance: it stood for that scale error, and
     counted twice it lets the track bend to the fixes.
     """
-    rel = relative_T(a.T_odom_body, b.T_odom_body)
+    rel = a.T_body_odom @ b.T_odom_body  # relative_T(a.T_odom_body, b.T_odom_body)
     c = config
     dist = float(np.linalg.norm(rel[:3, 3]))
     st_m = c.odom_sigma_translation_per_m * dist

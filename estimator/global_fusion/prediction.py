@@ -117,7 +117,7 @@ class AntennaPredictor:
         P = np.eye(3) * 25.0 if P is None else P
         R = T[:3, :3]
         if w.lever_arm_sigma_m is not None:
-            P = P + R @ np.diag(w.lever_arm_sigma_m**2) @ R.T
+            P = P + (R * w.lever_arm_sigma_m**2) @ R.T  # R diag(sigma^2) R^T
         if w.time_offset_sigma_s is not None:
             v_b, w_b = self._odom.body_rates(p, t_true, T_local)
             j = R @ (v_b + cross3(w_b, L))

@@ -15,7 +15,7 @@ from collections import Counter
 import numpy as np
 
 from gvio.estimator.config import GlobalFusionConfig
-from gvio.estimator.geometry import antenna_jacobian, cross3, inv_T, relative_T, yaw_of
+from gvio.estimator.geometry import antenna_jacobian, cross3, yaw_of
 from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
 from gvio.estimator.global_fusion.calibration import OnlineCalibration
 from gvio.estimator.global_fusion.graph import PoseGraph
@@ -135,7 +135,7 @@ class GraphWriter:
         a, b = self._odom.kfs[i], self._odom.kfs[j]
         n = self.odom_noise
         cov = between_cov(a, b, self.config, self.scale_in_graph, n.scale if n.enabled else 1.0, self.covariance_forms)
-        T_i_j = relative_T(a.T_odom_body, b.T_odom_body)
+        T_i_j = a.T_body_odom @ b.T_odom_body  # relative_T(a.T_odom_body, b.T_odom_body)
         if self.scale_in_graph:  # with the piece's odometry scale error (calibration.estimate_odom_scale)
             assert self._calib is not None  # the scale is a state of the calibration
             self._calib.add_between(i, j, a.piece, seconds(b.t_ns), T_i_j, cov)
@@ -160,7 +160,7 @@ class GraphWriter:
         while j > 0 and kfs[tail[j]].t_ns > t_true:
             j -= 1
         k = tail[j]
-        return FixTie(k, relative_T(kfs[k].T_odom_body, T_fix), T_fix, t_true, t0)
+        return FixTie(k, kfs[k].T_body_odom @ T_fix, T_fix, t_true, t0)
 
     def attach(self, t_ns: int, p_enu: np.ndarray, cov: np.ndarray, note_motion: bool = True) -> bool:
         """Queue a GNSS factor on the nearest earlier keyframe with the lever arm moved to it."""
@@ -257,7 +257,7 @@ class GraphWriter:
         p = self._odom.current
         newest = p.kfs[-1]
         T = self.graph.refresh(newest)
-        p.T_enu_odom = T @ inv_T(kfs[newest].T_odom_body)
+        p.T_enu_odom = T @ kfs[newest].T_body_odom
         self._kf_since_cov += 1
         if self.last_cov is None or self._kf_since_cov >= self.config.covariance_every_n_keyframes:
             cov = self.graph.marginal_covariance(newest)
