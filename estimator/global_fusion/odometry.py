@@ -63,7 +63,7 @@ class OdomPiece:
     _twists: dict[tuple[int, bool], np.ndarray] = field(default_factory=dict, repr=False)
 
     def add_cov(self, cov: np.ndarray | None) -> None:
-        if cov is None or not np.all(np.isfinite(cov)):
+        if cov is None or not np.isfinite(cov).all():
             self.cov_ok = False
             return
         self.cov_acc = np.array(cov, dtype=float) if self.cov_acc is None else self.cov_acc + cov
@@ -75,7 +75,8 @@ class OdomPiece:
 
     def add_sample(self, t_ns: int, T: np.ndarray, keep_s: float, T_raw: np.ndarray | None = None) -> None:
         if self.samples_T:
-            self.path_m += float(np.linalg.norm(T[:3, 3] - self.samples_T[-1][:3, 3]))
+            d = T[:3, 3] - self.samples_T[-1][:3, 3]
+            self.path_m += math.sqrt(float(d @ d))  # np.linalg.norm(d), without its overhead
         self.samples_t.append(t_ns)
         self.samples_T.append(T)
         self.samples_raw.append(T if T_raw is None else T_raw)
@@ -175,7 +176,8 @@ class OdometryTrack:
             self._skipped["odometry: non-finite or malformed pose"] += 1
             return False
         R = T[:3, :3]
-        if float(np.abs(R.T @ R - _I3).max()) > 1e-3:
+        E = R.T @ R - _I3
+        if E.max() > 1e-3 or E.min() < -1e-3:
             self._skipped["odometry: rotation not orthonormal"] += 1
             return False
         if self.last is not None and o.t_ns <= self.last.t_ns:
