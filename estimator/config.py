@@ -129,7 +129,21 @@ class GlobalFusionConfig(_Section):
     keyframe_rotation_deg: float = Field(10.0, gt=0)
     smoother_lag_s: float = Field(20.0, gt=0)  # fixed-lag window; older keyframes are marginalised
     relinearize_threshold: float = Field(0.05, gt=0)
+    relinearize_translation_m: float | None = Field(0.5, gt=0)
+    """ISAM2 relinearisation threshold of the translations (keyframe positions, the GNSS factors'
+    effective lever arms), m; None: ``relinearize_threshold`` for every variable. Not in ``always``."""
+    wildfire_threshold: float = Field(0.01, gt=0)
+    """ISAM2's partial back-substitution: a clique's solution is updated only when its parent's
+    changed by more than this (gtsam's default: 0.001). The newest pose and the calibration keys,
+    read after every update, sit at the root; the nodes about to leave the window and the smoothed
+    trajectory are read with a full back-substitution. Not in ``always``."""
     relinearize_skip: int = Field(1, ge=1)  # ISAM2 relinearisation check every n updates
+    marginalize_every_s: float = Field(2.0, ge=0)
+    """Keyframes (and the calibration keys) older than ``smoother_lag_s`` leave the smoother in
+    chunks, once this often (0: at every update). Each marginalisation re-eliminates the whole
+    window; the updates in between only the top of the Bayes tree. The window then holds
+    ``smoother_lag_s`` to ``smoother_lag_s + marginalize_every_s`` of keyframes. Not in ``always``
+    (``writer.GraphWriter``: its graph chains odometry jumps)."""
     # ISAM2 linear solver: QR, as Cholesky throws IndeterminantLinearSystem at standstills
     factorization: Literal["CHOLESKY", "QR"] = "QR"
     align_min_distance_m: float = Field(20.0, gt=0)  # travel before the first yaw estimate
@@ -171,7 +185,10 @@ class GlobalFusionConfig(_Section):
         # YAML (config files, --set) reads a bare yes / no as a boolean
         return ("yes" if v else "no") if isinstance(v, bool) else v
 
-    covariance_every_n_keyframes: int = Field(1, ge=1)
+    covariance_every_n_keyframes: int = Field(2, ge=1)  # the newest keyframe's marginal (gate, output) this often
+    solve_every_n_keyframes: int = Field(1, ge=1)
+    """One smoother update (and readout of the alignment) per this many keyframes; the GNSS
+    factors and keyframes in between wait for it. Anchoring a piece always solves at once."""
     # --- GNSS-only poses (before the odometry is aligned, and whenever it is lost) ---
     gnss_only_start: bool = True
     """Publish GNSS-only poses from the first accepted fix until the odometry is aligned (mode

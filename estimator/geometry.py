@@ -44,15 +44,28 @@ def relative_T(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
     return inv_T(T_a) @ T_b
 
 
-def interpolate_T(T_a: np.ndarray, T_b: np.ndarray, s: float) -> np.ndarray:
-    """Constant-twist interpolation (s in [0, 1]) or extrapolation (s > 1) from a towards b."""
-    xi = gtsam.Pose3.Logmap(pose3(relative_T(T_a, T_b)))
+def twist_T(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """The twist ``Log(T_a^-1 T_b)`` (Pose3 tangent: rot, trans) that carries a to b."""
+    return gtsam.Pose3.Logmap(pose3(relative_T(T_a, T_b)))
+
+
+def interpolate_T(T_a: np.ndarray, T_b: np.ndarray, s: float, xi_a_b: np.ndarray | None = None) -> np.ndarray:
+    """Constant-twist interpolation (s in [0, 1]) or extrapolation (s > 1) from a towards b.
+
+    ``xi_a_b``: ``twist_T(T_a, T_b)`` when the caller has it (the same pair asked again)."""
+    xi = twist_T(T_a, T_b) if xi_a_b is None else xi_a_b
     return T_a @ gtsam.Pose3.Expmap(s * xi).matrix()
 
 
 def rotation_angle_rad(R: np.ndarray) -> float:
     """Angle of a rotation matrix (0..pi)."""
     c = (np.trace(R) - 1.0) / 2.0
+    return float(math.acos(max(-1.0, min(1.0, c))))
+
+
+def rotation_angle_between_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle of ``R_a^T R_b`` (0..pi), from its trace ``sum(R_a * R_b)`` without the product."""
+    c = 0.5 * (float(np.vdot(R_a, R_b)) - 1.0)
     return float(math.acos(max(-1.0, min(1.0, c))))
 
 
@@ -114,6 +127,8 @@ def is_pd(P: np.ndarray) -> bool:
     d = np.diag(P)
     if not np.count_nonzero(P - np.diag(d)):
         return bool(d.min() > 1e-12)
+    if d.min() <= 0.0:  # a positive definite matrix has a positive diagonal (no factorisation needed)
+        return False
     try:
         np.linalg.cholesky(P)
     except np.linalg.LinAlgError:

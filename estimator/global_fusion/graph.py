@@ -11,7 +11,9 @@ trajectory.
 from __future__ import annotations
 
 import logging
+import math
 import time
+from functools import lru_cache
 
 import gtsam
 import numpy as np
@@ -26,12 +28,25 @@ def key_of(index: int) -> int:
     return gtsam.symbol("x", index)
 
 
+_ENU_UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
+
+
+@lru_cache(maxsize=8)
+def _attitude_noise(sigma_rad: float) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Isotropic.Sigma(2, sigma_rad)
+
+
 def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
 
 
+@lru_cache(maxsize=8)
+def _huber_estimator(k: float) -> gtsam.noiseModel.mEstimator.Base:
+    return gtsam.noiseModel.mEstimator.Huber.Create(k)
+
+
 def huber(k: float, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
-    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
+    return gtsam.noiseModel.Robust.Create(_huber_estimator(k), base)
 
 
 class PoseGraph:
@@ -50,16 +65,22 @@ class PoseGraph:
         keep_all: bool = False,
         relinearize_skip: int = 1,
         factorization: str = "CHOLESKY",
+        marginalize_every_s: float = 0.0,
+        relinearize_translation_m: float | None = None,
+        wildfire_threshold: float | None = None,
     ) -> None:
         self._factorization = factorization
         self.lag_s = lag_s
+        self._quantum_s = marginalize_every_s
         self._relin = relinearize_threshold
         self._relin_skip = relinearize_skip
+        self._relin_translation_m = relinearize_translation_m
+        self._wildfire = wildfire_threshold
         self._smoother = self._make()
         self._factors = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._stamps = gtsam.FixedLagSmootherKeyTimestampMap()
-        self._t_s: dict[int, float] = {}  # index -> time (s) of nodes in the window (oldest first)
+        self._t_s: dict[int, float] = {}  # index -> smoother stamp (s, ``_stamp``) of nodes in the window
         self.estimates: dict[int, np.ndarray] = {}  # index -> T_enu_body (kept after marginalisation)
         self.latest_t_s = -np.inf
         self.keep_all = keep_all
@@ -68,8 +89,9 @@ class PoseGraph:
         self.update_times_s: list[float] = []  # wall time of every update
         self.update_stamps_s: list[float] = []  # log time of every update
         self._next_read_s = -np.inf
+        self._cutoff_s = -np.inf  # the smoother's marginalisation cutoff at the last update
         self.failures = 0
-        # vector variables besides the poses (GNSS time offset, lever arm): key -> time (s) while
+        # vector variables besides the poses (GNSS time offset, lever arm): key -> stamp (s) while
         # in the window, their latest estimate, and the std used to re-anchor them on a rebuild
         self._vec_t: dict[int, float] = {}
         self.vec_estimates: dict[int, np.ndarray] = {}
@@ -78,13 +100,54 @@ class PoseGraph:
         self._aux_t: dict[int, float] = {}  # auxiliary Point3 variables (per-fix effective lever arms)
         self.aux_values: dict[int, np.ndarray] = {}  # their initial values (batch solve only)
 
+    def _relinearize_thresholds(self) -> float | gtsam.ISAM2ThresholdMap:
+        """ISAM2's relinearisation thresholds: one for every variable, or with
+        ``relinearize_translation_m`` a map by key letter (every letter of this graph's keys
+        must be in it) in which the translations (of the poses and of the per-fix effective
+        lever arms) have their own.
+
+        The factors are nearly linear in translation (the between, GNSS and calibration
+        factors are linear in the positions given the rotations; the rotation Jacobian of a
+        GNSS factor moves with the lever arm by its size over the lever's), so a relinearisation
+        for a few centimetres buys no accuracy, but each one re-eliminates the Bayes tree from
+        that variable's clique to the root."""
+        r, t = self._relin, self._relin_translation_m
+        if t is None:
+            return r
+        m = gtsam.ISAM2ThresholdMap()
+        m.insert(("x", np.array([r, r, r, t, t, t])))  # Pose3 tangent: rotation, translation
+        m.insert(("e", np.full(3, t)))  # per-fix effective lever arms (Point3, m)
+        for c, dim in (("d", 1), ("l", 3), ("s", 1)):  # time offset, lever arm, odometry scale
+            m.insert((c, np.full(dim, r)))
+        return m
+
     def _make(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(self._relin)
+        p.setRelinearizeThreshold(self._relinearize_thresholds())
         p.relinearizeSkip = self._relin_skip
         p.setFactorization(self._factorization)
         p.findUnusedFactorSlots = True  # reuse the slots of marginalised factors: bounded memory and cost
+        if self._wildfire is not None:  # (None: gtsam's default, 0.001)
+            # back-substitution stops where the change falls below this (read: the newest pose and
+            # the calibration keys at the root; the nodes about to leave are read with a full one)
+            p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(self._wildfire))
         return gtsam.IncrementalFixedLagSmoother(self.lag_s, p)
+
+    def _stamped(self, key: int, t_s: float) -> float:
+        """Give ``key`` its smoother timestamp; returns it."""
+        stamp = self._stamp(t_s)
+        self._stamps.insert((key, stamp))
+        if stamp < self._cutoff_s:  # older than the last cutoff: the next update looks again
+            self._cutoff_s = -np.inf
+        return stamp
+
+    def _stamp(self, t_s: float) -> float:
+        """The smoother's timestamp for a variable of time ``t_s``: rounded up to the next multiple
+        of ``marginalize_every_s`` (when set), so that variables leave the window in chunks, once
+        per ``marginalize_every_s``, and the updates in between re-eliminate only the top of the
+        Bayes tree instead of the whole window."""
+        q = self._quantum_s
+        return math.ceil(t_s / q - 1e-9) * q if q > 0 else t_s
 
     # ------------------------------------------------------------------ building
     def in_window(self, index: int) -> bool:
@@ -94,8 +157,7 @@ class PoseGraph:
     def add_node(self, index: int, t_s: float, T_enu_body: np.ndarray) -> None:
         k = key_of(index)
         self._values.insert(k, pose3(T_enu_body))
-        self._stamps.insert((k, t_s))
-        self._t_s[index] = t_s
+        self._t_s[index] = self._stamped(k, t_s)
         self.estimates[index] = T_enu_body
         if self.all_values is not None:
             self.all_values.insert(k, pose3(T_enu_body))
@@ -114,10 +176,7 @@ class PoseGraph:
         up = np.asarray(up_body, dtype=float)
         self._add(
             gtsam.AttitudeFactorPose3(
-                key_of(index),
-                gtsam.Unit3(np.array([0.0, 0.0, 1.0])),
-                gtsam.noiseModel.Isotropic.Sigma(2, sigma_rad),
-                gtsam.Unit3(up / np.linalg.norm(up)),
+                key_of(index), _ENU_UP, _attitude_noise(sigma_rad), gtsam.Unit3(up / np.linalg.norm(up))
             )
         )
 
@@ -128,8 +187,7 @@ class PoseGraph:
         """A vector variable (any gtsam key) with timestamp ``t_s`` (marginalised like a node)."""
         v = np.asarray(value, dtype=float).copy()
         self._values.insert(key, v)
-        self._stamps.insert((key, t_s))
-        self._vec_t[key] = t_s
+        self._vec_t[key] = self._stamped(key, t_s)
         self.vec_estimates[key] = v
         self.vec_sigmas[key] = np.asarray(prior_sigma, dtype=float)
         if self.all_values is not None:
@@ -143,16 +201,16 @@ class PoseGraph:
         creation instead, they left while their fixes' poses were still in the window, and the
         fixed-lag smoother re-linearised every factor of the affected cliques on every update.
         """
-        if key in self._vec_t and t_s > self._vec_t[key]:
-            self._stamps.insert((key, t_s))
-            self._vec_t[key] = t_s
+        stamp = self._stamp(t_s)
+        if key in self._vec_t and stamp > self._vec_t[key]:
+            self._stamps.insert((key, stamp))
+            self._vec_t[key] = stamp
 
     def add_aux_point(self, key: int, t_s: float, value: np.ndarray) -> None:
         """An auxiliary Point3 variable (marginalised like a node at ``t_s``; dropped on a rebuild)."""
         v = np.asarray(value, dtype=float).reshape(3).copy()
         self._values.insertPoint3(key, v)
-        self._stamps.insert((key, t_s))
-        self._aux_t[key] = t_s
+        self._aux_t[key] = self._stamped(key, t_s)
         if self.all_values is not None:
             self.all_values.insertPoint3(key, v)
             self.aux_values[key] = v
@@ -203,10 +261,16 @@ class PoseGraph:
         if self._factors.size() == 0 and self._values.size() == 0:
             return 0.0
         self.latest_t_s = max(self.latest_t_s, t_now_s)
-        cutoff = self.latest_t_s - self.lag_s
-        leaving = [i for i, t in self._t_s.items() if t < cutoff]
-        leaving_vec = [k for k, t in self._vec_t.items() if t < cutoff]
-        leaving_aux = [k for k, t in self._aux_t.items() if t < cutoff]
+        # the smoother's rule on the stamps it was given: newest stamp - lag; while it stays the
+        # same nothing leaves (every variable added since has a stamp at or after it)
+        cutoff = self._stamp(self.latest_t_s) - self.lag_s
+        if cutoff != self._cutoff_s:
+            leaving = [i for i, t in self._t_s.items() if t < cutoff]
+            leaving_vec = [k for k, t in self._vec_t.items() if t < cutoff]
+            leaving_aux = [k for k, t in self._aux_t.items() if t < cutoff]
+        else:
+            leaving, leaving_vec, leaving_aux = [], [], []
+        self._cutoff_s = cutoff
         for k in leaving_vec:
             self.vector_estimate(k)
         # keep the final estimate of nodes about to be marginalised: read, in one pass every
@@ -216,7 +280,7 @@ class PoseGraph:
             soon = [i for i, t in self._t_s.items() if t < cutoff + self.READ_AHEAD_S]
             if soon:
                 try:
-                    est = self._smoother.calculateEstimate()
+                    est = self._smoother.getISAM2().calculateBestEstimate()
                     for i in soon:
                         k = key_of(i)
                         if est.exists(k):
@@ -251,7 +315,7 @@ class PoseGraph:
         self._aux_t = {}  # per-fix auxiliaries: their factors are gone with the old smoother
         if not self._t_s:
             return
-        newest = max(self._t_s, key=lambda i: self._t_s[i])
+        newest = max(self._t_s)  # keyframe indices grow with time
         T = self.estimates[newest]
         self._t_s = {newest: self._t_s[newest]}
         f = gtsam.NonlinearFactorGraph()
@@ -281,9 +345,16 @@ class PoseGraph:
         return T
 
     def refresh_window(self) -> None:
-        """Read every node still in the window (for the smoothed trajectory)."""
-        for i in list(self._t_s):
-            self.refresh(i)
+        """Read every node still in the window (for the smoothed trajectory), with a full
+        back-substitution (``wildfire_threshold`` leaves the deep cliques' last changes out)."""
+        try:
+            est = self._smoother.getISAM2().calculateBestEstimate()
+        except (RuntimeError, IndexError):
+            return
+        for i in self._t_s:
+            k = key_of(i)
+            if est.exists(k):
+                self.estimates[i] = est.atPose3(k).matrix()
 
     def marginal_covariance(self, index: int) -> np.ndarray | None:
         """6x6 marginal covariance of a node in the window (Pose3 tangent: rot, trans; body)."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
+import functools
 import math
 from collections import Counter
 from dataclasses import dataclass, field
@@ -20,7 +21,15 @@ import gtsam
 import numpy as np
 
 from gvio.estimator.config import GlobalFusionConfig
-from gvio.estimator.geometry import interpolate_T, is_pd, relative_T, ros_to_tangent_cov, rotation_angle_rad
+from gvio.estimator.geometry import (
+    interpolate_T,
+    inv_T,
+    is_pd,
+    relative_T,
+    ros_to_tangent_cov,
+    rotation_angle_between_rad,
+    twist_T,
+)
 from gvio.estimator.global_fusion.records import AlignPair, CheckedFix, ScalePair
 from gvio.estimator.types import OdometrySample, seconds
 
@@ -50,9 +59,12 @@ class OdomPiece:
     scale_count: int = 0
     awaiting_alignment: bool = False  # started after a long gap: aligned to GNSS afresh
     align_pairs: list[AlignPair] = field(default_factory=list)  # while awaiting that alignment
+    # twists between neighbouring samples, by (stamp of the older, raw): a fix's gate, attachment
+    # and body rates interpolate within the same few pairs
+    _twists: dict[tuple[int, bool], np.ndarray] = field(default_factory=dict, repr=False)
 
     def add_cov(self, cov: np.ndarray | None) -> None:
-        if cov is None or not np.all(np.isfinite(cov)):
+        if cov is None or not np.isfinite(cov).all():
             self.cov_ok = False
             return
         self.cov_acc = np.array(cov, dtype=float) if self.cov_acc is None else self.cov_acc + cov
@@ -64,7 +76,8 @@ class OdomPiece:
 
     def add_sample(self, t_ns: int, T: np.ndarray, keep_s: float, T_raw: np.ndarray | None = None) -> None:
         if self.samples_T:
-            self.path_m += float(np.linalg.norm(T[:3, 3] - self.samples_T[-1][:3, 3]))
+            d = T[:3, 3] - self.samples_T[-1][:3, 3]
+            self.path_m += math.sqrt(float(d @ d))  # np.linalg.norm(d), without its overhead
         self.samples_t.append(t_ns)
         self.samples_T.append(T)
         self.samples_raw.append(T if T_raw is None else T_raw)
@@ -98,11 +111,22 @@ class OdomPiece:
             span = ts[-1] - ts[-2]
             if seconds(span) > max_gap_s:
                 return None
-            return interpolate_T(Ts[-2], Ts[-1], (t_ns - ts[-2]) / span)
+            return interpolate_T(Ts[-2], Ts[-1], (t_ns - ts[-2]) / span, self._twist(len(ts) - 1, raw))
         span = ts[i] - ts[i - 1]
         if seconds(span) > max_gap_s:
             return None
-        return interpolate_T(Ts[i - 1], Ts[i], (t_ns - ts[i - 1]) / span)
+        return interpolate_T(Ts[i - 1], Ts[i], (t_ns - ts[i - 1]) / span, self._twist(i, raw))
+
+    def _twist(self, i: int, raw: bool) -> np.ndarray:
+        """``twist_T`` from sample ``i - 1`` to sample ``i`` (kept for the pairs asked recently)."""
+        key = (self.samples_t[i - 1], raw)
+        xi = self._twists.get(key)
+        if xi is None:
+            if len(self._twists) >= 64:
+                self._twists.clear()
+            Ts = self.samples_raw if raw else self.samples_T
+            xi = self._twists[key] = twist_T(Ts[i - 1], Ts[i])
+        return xi
 
 
 @dataclass
@@ -113,6 +137,11 @@ class Keyframe:
     cov_ros: np.ndarray | None  # the source's covariance of this sample
     cov_sum_ros: np.ndarray | None = None  # sum of the per-sample covariances since the previous keyframe
     fixed_T_enu: np.ndarray | None = None  # for keyframes that never entered the graph
+
+    @functools.cached_property
+    def T_body_odom(self) -> np.ndarray:
+        """``inv_T(T_odom_body)`` (every fix tied to the keyframe and every solve ask for it)."""
+        return inv_T(self.T_odom_body)
 
 
 class OdometryTrack:
@@ -127,6 +156,7 @@ class OdometryTrack:
         self.last: OdometrySample | None = None  # newest valid sample (scaled when in a piece)
         self._rates_cache: tuple | None = None
         self._had_cov = False  # a sample with a usable covariance was seen
+        self._pose_cache: tuple | None = None
 
     @property
     def current(self) -> OdomPiece:
@@ -148,7 +178,8 @@ class OdometryTrack:
             self._skipped["odometry: non-finite or malformed pose"] += 1
             return False
         R = T[:3, :3]
-        if float(np.abs(R.T @ R - _I3).max()) > 1e-3:
+        E = R.T @ R - _I3
+        if E.max() > 1e-3 or E.min() < -1e-3:
             self._skipped["odometry: rotation not orthonormal"] += 1
             return False
         if self.last is not None and o.t_ns <= self.last.t_ns:
@@ -229,22 +260,30 @@ class OdometryTrack:
         return dataclasses.replace(o, T_odom_body=p.samples_T[-1] @ inc)
 
     def local_pose_at(self, p: OdomPiece, t_ns: int, raw: bool = False) -> np.ndarray | None:
-        """Pose of piece ``p`` at ``t_ns`` within the configured gap and extrapolation limits."""
+        """Pose of piece ``p`` at ``t_ns`` within the configured gap and extrapolation limits
+        (the gate and the attachment of a fix ask for the same one: the last answer is kept
+        while the piece has no new sample)."""
+        key = (p.id, t_ns, raw, p.samples_t[-1] if p.samples_t else 0)
+        if self._pose_cache is not None and self._pose_cache[0] == key:
+            return self._pose_cache[1]
         c = self.config
-        return p.local_pose_at(t_ns, c.gating.max_fix_to_odom_gap_s, c.max_extrapolation_s, raw=raw)
+        T = p.local_pose_at(t_ns, c.gating.max_fix_to_odom_gap_s, c.max_extrapolation_s, raw=raw)
+        self._pose_cache = (key, T)
+        return T
 
     # ------------------------------------------------------------------ keyframes
     def keyframe_due(self, o: OdometrySample) -> bool:
         """Whether ``o`` is far enough (time, distance, rotation) from the piece's newest keyframe."""
         assert self.piece is not None, "keyframe_due needs a current piece"
         last = self.kfs[self.piece.kfs[-1]]
-        rel = relative_T(last.T_odom_body, o.T_odom_body)
         c = self.config
-        return bool(
-            seconds(o.t_ns - last.t_ns) >= c.keyframe_interval_s
-            or np.linalg.norm(rel[:3, 3]) >= c.keyframe_distance_m
-            or math.degrees(rotation_angle_rad(rel[:3, :3])) >= c.keyframe_rotation_deg
-        )
+        if seconds(o.t_ns - last.t_ns) >= c.keyframe_interval_s:
+            return True
+        Ta, Tb = last.T_odom_body, o.T_odom_body
+        d = Tb[:3, 3] - Ta[:3, 3]  # the distance is the same in either frame
+        if math.sqrt(float(d @ d)) >= c.keyframe_distance_m:
+            return True
+        return math.degrees(rotation_angle_between_rad(Ta[:3, :3], Tb[:3, :3])) >= c.keyframe_rotation_deg
 
     def add_keyframe(self, p: OdomPiece, kf: Keyframe) -> int:
         """Append ``kf`` to piece ``p``; returns its index."""
@@ -348,7 +387,7 @@ def between_cov(
     per-metre term is left out of the source's covariance: it stood for that scale error, and
     counted twice it lets the track bend to the fixes.
     """
-    rel = relative_T(a.T_odom_body, b.T_odom_body)
+    rel = a.T_body_odom @ b.T_odom_body  # relative_T(a.T_odom_body, b.T_odom_body)
     c = config
     dist = float(np.linalg.norm(rel[:3, 3]))
     st_m = c.odom_sigma_translation_per_m * dist

@@ -15,7 +15,7 @@ from collections import Counter
 import numpy as np
 
 from gvio.estimator.config import GlobalFusionConfig
-from gvio.estimator.geometry import antenna_jacobian, cross3, inv_T, relative_T, yaw_of
+from gvio.estimator.geometry import antenna_jacobian, cross3, yaw_of
 from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
 from gvio.estimator.global_fusion.calibration import OnlineCalibration
 from gvio.estimator.global_fusion.graph import PoseGraph
@@ -24,6 +24,8 @@ from gvio.estimator.global_fusion.odometry import OdometryTrack, OdomPiece, betw
 from gvio.estimator.global_fusion.records import AntennaPrediction, CalibratedTie, CheckedFix, FixTie, PendingGnss
 from gvio.estimator.global_fusion.strategy import FusionStrategy
 from gvio.estimator.types import seconds
+
+_I3 = np.eye(3)
 
 
 class GraphWriter:
@@ -41,12 +43,22 @@ class GraphWriter:
         self.lever_configured_m = lever_m
         self._odom = odom
         self._skipped = skipped
+        # Chunked marginalisation, the looser translation threshold and the partial
+        # back-substitution assume a consistent graph. Without failure handling ('always')
+        # odometry resets and jumps are chained as if continuous, the relative translations sit
+        # metres off their measurements, and the between factors' rotation Jacobians move with
+        # them: there (urban_canyon seed 1) the first two took the causal RMSE from 12.6 to
+        # 18.3 m, the third moved seed 2's from 14.1 to 13.2 m, so that baseline keeps gtsam's.
+        consistent = strategy.detects_failures
         self.graph = PoseGraph(
             config.smoother_lag_s,
             config.relinearize_threshold,
             keep_all=strategy.batch,
             relinearize_skip=config.relinearize_skip,
             factorization=config.factorization,
+            marginalize_every_s=config.marginalize_every_s if consistent else 0.0,
+            relinearize_translation_m=config.relinearize_translation_m if consistent else None,
+            wildfire_threshold=config.wildfire_threshold if consistent else None,
         )
         cc = config.calibration
         # online GNSS time offset / lever arm / odometry scale: in the adaptive and batch
@@ -67,6 +79,8 @@ class GraphWriter:
         self._pending: list[PendingGnss] = []
         self.last_cov: np.ndarray | None = None  # newest keyframe's marginal covariance (Pose3 tangent)
         self._kf_since_cov = 0
+        self._kf_unsolved = 0  # keyframes added to the graph since the last solve
+        self._antenna_cov_body: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # antenna_cov's M
         self._batch_cache: dict[int, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ calibration states
@@ -121,7 +135,7 @@ class GraphWriter:
         a, b = self._odom.kfs[i], self._odom.kfs[j]
         n = self.odom_noise
         cov = between_cov(a, b, self.config, self.scale_in_graph, n.scale if n.enabled else 1.0, self.covariance_forms)
-        T_i_j = relative_T(a.T_odom_body, b.T_odom_body)
+        T_i_j = a.T_body_odom @ b.T_odom_body  # relative_T(a.T_odom_body, b.T_odom_body)
         if self.scale_in_graph:  # with the piece's odometry scale error (calibration.estimate_odom_scale)
             assert self._calib is not None  # the scale is a state of the calibration
             self._calib.add_between(i, j, a.piece, seconds(b.t_ns), T_i_j, cov)
@@ -146,7 +160,7 @@ class GraphWriter:
         while j > 0 and kfs[tail[j]].t_ns > t_true:
             j -= 1
         k = tail[j]
-        return FixTie(k, relative_T(kfs[k].T_odom_body, T_fix), T_fix, t_true, t0)
+        return FixTie(k, kfs[k].T_body_odom @ T_fix, T_fix, t_true, t0)
 
     def attach(self, t_ns: int, p_enu: np.ndarray, cov: np.ndarray, note_motion: bool = True) -> bool:
         """Queue a GNSS factor on the nearest earlier keyframe with the lever arm moved to it."""
@@ -200,6 +214,13 @@ class GraphWriter:
         self._pending.clear()
 
     # ------------------------------------------------------------------ solving and readout
+    def keyframe_added(self, t_ns: int) -> None:
+        """A keyframe joined the graph with its odometry factor: solve once every
+        ``solve_every_n_keyframes`` of them (the others wait in the graph's next update)."""
+        self._kf_unsolved += 1
+        if self._kf_unsolved >= self.config.solve_every_n_keyframes:
+            self.solve(t_ns)
+
     def solve(self, t_ns: int) -> None:
         """Add the queued GNSS factors, update the smoother, and read back the current piece's
         alignment and (every ``covariance_every_n_keyframes``) its newest keyframe's covariance."""
@@ -228,6 +249,7 @@ class GraphWriter:
             else:
                 self.graph.add_gnss(g.keyframe, g.p_enu_m, g.lever_kf_m, g.cov_enu_m2, self.config.huber_k)
         self._pending.clear()
+        self._kf_unsolved = 0
         self.graph.update(seconds(t_ns))
         if self._calib is not None:
             self._calib.after_update(t_ns)
@@ -235,7 +257,7 @@ class GraphWriter:
         p = self._odom.current
         newest = p.kfs[-1]
         T = self.graph.refresh(newest)
-        p.T_enu_odom = T @ inv_T(kfs[newest].T_odom_body)
+        p.T_enu_odom = T @ kfs[newest].T_body_odom
         self._kf_since_cov += 1
         if self.last_cov is None or self._kf_since_cov >= self.config.covariance_every_n_keyframes:
             cov = self.graph.marginal_covariance(newest)
@@ -244,16 +266,24 @@ class GraphWriter:
             self._kf_since_cov = 0
 
     def solve_if_pending(self, p: OdomPiece | None, t_ns: int) -> None:
-        """Solve when GNSS factors wait and the current piece is in the graph (end of a log)."""
-        if self._pending and p is not None and p.in_graph:
+        """Solve when GNSS factors or keyframes wait and the current piece is in the graph (end of a log)."""
+        if (self._pending or self._kf_unsolved) and p is not None and p.in_graph:
             self.solve(t_ns)
 
     def antenna_cov(self, R_enu_body: np.ndarray, lever_body_m: np.ndarray) -> np.ndarray | None:
-        """The newest keyframe's marginal covariance moved to the antenna (ENU, m^2); None before the first."""
-        if self.last_cov is None:
+        """The newest keyframe's marginal covariance moved to the antenna (ENU, m^2); None before the first.
+
+        ``J P J^T`` with ``J = R [-[l]x, I]`` (``antenna_jacobian``) is ``R M R^T``, where the body-frame
+        ``M`` depends on the covariance and the lever arm only: it is kept until either changes
+        (every fix between two solves asks with the same ones)."""
+        P = self.last_cov
+        if P is None:
             return None
-        J = antenna_jacobian(R_enu_body, lever_body_m)
-        return J @ self.last_cov @ J.T
+        c = self._antenna_cov_body
+        if c is None or c[0] is not P or not np.array_equal(c[1], lever_body_m):
+            A = antenna_jacobian(_I3, lever_body_m)
+            c = self._antenna_cov_body = (P, np.array(lever_body_m, dtype=float), A @ P @ A.T)
+        return R_enu_body @ c[2] @ R_enu_body.T
 
     def estimate_in_window(self, k: int) -> np.ndarray | None:
         """The current estimate of keyframe ``k`` while it can still take factors (else None)."""
