@@ -46,7 +46,7 @@ import tempfile
 import time
 from collections import Counter
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -147,6 +147,7 @@ class OdomCache:
         self.dir = self.root / "odometry"
         self.limit_bytes = max_bytes() if limit_bytes is None else int(limit_bytes)
         self._warned = False
+        self.warning: str | None = None  # the line ``warn_once`` logged, for a viewer to show
 
     def entry_path(self, key: str) -> Path:
         return self.dir / f"{key}.mcap"
@@ -157,7 +158,8 @@ class OdomCache:
             return
         self._warned = True
         reason = f" ({e.strerror or e})" if e is not None else ""
-        log.warning("odometry cache %s: %s%s; the result is computed but not cached", self.dir, what, reason)
+        self.warning = f"odometry cache {self.dir}: {what}{reason}; the result is computed but not cached"
+        log.warning("%s", self.warning)
 
     def entries(self) -> list[EntryInfo]:
         if not self.dir.is_dir():
@@ -1022,12 +1024,100 @@ def session_for_run(args, cfg, reader, pipe, worker_session=None) -> Recording |
 
 
 # ---------------------------------------------------------------------------------- the viewer
-_viewer_settings: dict[str, Any] = {"no_cache": False, "cache_dir": None}
+_viewer_settings: dict[str, Any] = {"no_cache": False, "cache_dir": None, "vio_worker": True}
 
 
-def configure_viewer(no_cache: bool, cache_dir: str | None) -> None:
-    """``gvio serve``'s ``--no-cache`` / ``--cache-dir`` for the replays it starts."""
-    _viewer_settings.update(no_cache=bool(no_cache), cache_dir=cache_dir)
+def configure_viewer(no_cache: bool, cache_dir: str | None, vio_worker: bool = True) -> None:
+    """``gvio serve``'s ``--no-cache`` / ``--cache-dir`` / ``--no-vio-worker`` for its replays."""
+    _viewer_settings.update(no_cache=bool(no_cache), cache_dir=cache_dir, vio_worker=bool(vio_worker))
+
+
+def viewer_uses_worker() -> bool:
+    return bool(_viewer_settings["vio_worker"])
+
+
+@dataclass
+class ViewerLookup:
+    """What the viewer's look-up found for a log: an entry's arrays (a hit), or on a miss the key
+    and metadata its VIO worker writes the entry under (``key`` None: not cached), and a note
+    for the user (why it missed, when that can be told)."""
+
+    path: Path | None = None
+    arrays: dict[str, np.ndarray] | None = None
+    cache_dir: str | None = None
+    key: str | None = None
+    meta: dict[str, str] = field(default_factory=dict)
+    note: str = ""
+
+
+def _memoised_hash(cache: OdomCache, files: list[Path]) -> str | None:
+    """The content hash last memoised for this path, whatever its file's stat is now."""
+    files = [Path(f) for f in files]
+    name = str(files[0].resolve()) if len(files) == 1 else str(files[0].resolve().parent)
+    try:
+        hit = json.loads((cache.root / "content-hashes.json").read_text()).get(name)
+    except (OSError, ValueError, AttributeError):
+        return None
+    return hit.get("hash") if isinstance(hit, dict) else None
+
+
+def _stale_entries(cache: OdomCache, source: str, content: str, before: str | None) -> list[Path]:
+    """Entries for the file at ``source`` when it had other content (the log changed since): made
+    from that path, or from the content this path had when it was last hashed."""
+    out = []
+    for e in cache.entries():
+        m = e.meta or {}
+        had = m.get("source_content_blake2b")
+        if had in (None, content):
+            continue
+        if m.get("source") == source or (before is not None and had == before):
+            out.append(e.path)
+    return out
+
+
+def lookup_for_viewer(cfg, reader) -> ViewerLookup:
+    """The viewer's look-up of a log in the cache: never raises on a cache problem."""
+    if _viewer_settings["no_cache"]:
+        return ViewerLookup(note="odometry cache off (--no-cache)")
+    cache = OdomCache(_viewer_settings["cache_dir"])
+    before = _memoised_hash(cache, list(reader.files))
+    try:
+        content = content_hash(list(reader.files), cache)
+    except OSError as e:
+        return ViewerLookup(note=f"cannot read {reader.path} to hash it ({e.strerror or e}): not cached")
+    key = entry_key(content, cfg, code_version())
+    path = cache.entry_path(key)
+    source = str(Path(reader.path).resolve())
+    meta = {
+        "format": str(FORMAT),
+        "key": key,
+        "source": source,
+        "source_content_blake2b": content,
+        "code_version": code_version(),
+        "vio_config": json.dumps(vio_config_section(cfg), sort_keys=True),
+    }
+    miss = ViewerLookup(cache_dir=str(cache.root), key=key, meta=meta)
+    if path.exists():
+        try:
+            _, arrays = load_entry(path, key)
+        except CacheEntryInvalid as e:
+            log.warning("odometry cache: %s is unusable (%s): recomputing", path.name, e)
+            _unlink_quietly(path)
+            miss.note = f"entry {path.name} was unusable ({e}): recomputed"
+            return miss
+        except OSError as e:
+            miss.note = f"entry {path.name} cannot be read ({e.strerror or e}): recomputed"
+            return miss
+        cache.touch(path)
+        log.info("odometry cache: the viewer replays %s", path)
+        return ViewerLookup(path=path, arrays=arrays, cache_dir=str(cache.root), key=key, meta=meta)
+    stale = _stale_entries(cache, source, content, before)
+    if stale:
+        miss.note = (
+            f"{Path(reader.path).name} changed since it was cached (entry {stale[0].name} is for its old content)"
+        )
+        log.warning("odometry cache: %s: running the VIO again", miss.note)
+    return miss
 
 
 class LiveReplay:
@@ -1037,7 +1127,7 @@ class LiveReplay:
     hit = True
 
     def __init__(self, path: Path, arrays: dict[str, np.ndarray], reader, pipe) -> None:
-        self.path, self.reader = path, reader
+        self.path, self.reader, self.arrays = path, reader, arrays
         pipe.vio = _ReplayVio(_outputs_from_arrays(arrays), arrays["t_ns"])
 
     def measurements(self, kinds: Iterable[str]) -> Iterator:
@@ -1048,25 +1138,10 @@ class LiveReplay:
 
 
 def session_for_viewer(cfg, reader, pipe) -> LiveReplay | None:
-    """A replay of the cached VIO outputs for the viewer, or None (no entry: the VIO runs live).
-
-    The viewer does not write entries (its measurement stream has no ground truth, so the
-    positions ``gvio run`` replays cannot be recorded exactly); ``gvio run`` on the log does.
-    """
-    if _viewer_settings["no_cache"] or getattr(pipe, "vio", None) is None:
+    """A replay of the cached VIO outputs for the viewer, or None (no entry)."""
+    if getattr(pipe, "vio", None) is None:
         return None
-    cache = OdomCache(_viewer_settings["cache_dir"])
-    try:
-        key = entry_key(content_hash(list(reader.files), cache), cfg, code_version())
-        path = cache.entry_path(key)
-        if not path.exists():
-            return None
-        _, arrays = load_entry(path, key)
-    except OSError:
+    found = lookup_for_viewer(cfg, reader)
+    if found.arrays is None:
         return None
-    except CacheEntryInvalid as e:
-        log.warning("odometry cache: %s is unusable (%s): the VIO runs live", path.name, e)
-        return None
-    cache.touch(path)
-    log.info("odometry cache: the viewer replays %s", path)
-    return LiveReplay(path, arrays, reader, pipe)
+    return LiveReplay(found.path, found.arrays, reader, pipe)

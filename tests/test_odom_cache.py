@@ -318,7 +318,7 @@ def test_viewer_replays_the_entry(drive, warm_cache, caplog):
     log, _ = drive
     cfg = load_config(None, [])
     try:
-        odom_cache.configure_viewer(True, None)
+        odom_cache.configure_viewer(True, None, vio_worker=False)  # the VIO in this process
         t_live, p_live, s_live = _viewer_replay(log, cfg)
         odom_cache.configure_viewer(False, str(warm_cache))
         with caplog.at_level(logging.INFO, logger="gvio.app.odom_cache"):

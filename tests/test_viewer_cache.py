@@ -1,4 +1,5 @@
-"""The viewer with the odometry cache: the whole run at open, seeks over the entry, lazy images.
+"""The viewer with the odometry cache and the VIO worker: the whole run at open, seeks within
+the computed run, live changes, a worker that dies, bad cache folders and changed logs.
 
 One short simulated drive with images (12 s of ``urban_loop``), run once by ``gvio run`` to make
 its cache entry.
@@ -6,6 +7,9 @@ its cache entry.
 
 from __future__ import annotations
 
+import os
+import shutil
+import signal
 import time
 from pathlib import Path
 
@@ -102,7 +106,7 @@ def test_image_cursor_decodes_the_frame_asked_for(viewer_cache):
 
 def test_cold_viewer_reports_the_live_vio(cached_drive):
     log, _ = cached_drive
-    odom_cache.configure_viewer(True, None)
+    odom_cache.configure_viewer(True, None, vio_worker=False)
     try:
         sess = ReplaySession(log, load_config(None, []), odom_source="vio")
         try:
@@ -115,3 +119,188 @@ def test_cold_viewer_reports_the_live_vio(cached_drive):
     assert "VIO running live" in odometry_html({**o, "rate_x": 0.42})
     assert "0.42x real time" in odometry_html({**o, "rate_x": 0.42})
     assert odometry_html({"source": "log"}) == ""
+
+
+def _wait(cond, timeout_s: float = 300.0, what: str = "") -> None:
+    t0 = time.monotonic()
+    while not cond():
+        assert time.monotonic() - t0 < timeout_s, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def _computed(sess: ReplaySession) -> bool:
+    return sess.engine.computed.finished
+
+
+@pytest.fixture(scope="module")
+def straight(cached_drive):
+    """The global poses of a straight warm replay to the end (the reference of the tests below)."""
+    log, cache = cached_drive
+    odom_cache.configure_viewer(False, str(cache))
+    try:
+        sess = ReplaySession(log, load_config(None, []), odom_source="vio")
+        try:
+            sess.seek(sess.data.info.duration_s)
+            return _global(sess)
+        finally:
+            sess.close()
+    finally:
+        odom_cache.configure_viewer(False, None)
+
+
+def test_seek_within_the_computed_run_reruns_nothing(viewer_cache, straight):
+    sess = ReplaySession(viewer_cache, load_config(None, []), odom_source="vio")
+    try:
+        _wait(lambda: _computed(sess), what="the whole run")
+        runs = sess.engine.generation
+        end = sess.data.info.duration_s
+        walls = []
+        for t_s in (0.8 * end, 0.2 * end, end, 0.9 * end):
+            t0 = time.perf_counter()
+            sess.seek(t_s)
+            walls.append(time.perf_counter() - t0)
+            t, p = _global(sess)
+            sel = straight[0] <= sess.data.info.start_ns + round(t_s * 1e9)
+            assert np.array_equal(t, straight[0][sel]) and np.array_equal(p, straight[1][sel])
+        assert sess.engine.generation == runs  # the engine did not run again
+        assert max(walls) < 1.0, walls
+    finally:
+        sess.close()
+
+
+def test_live_change_keeps_what_is_shown_and_a_rerun_reproduces_it(viewer_cache, straight):
+    cfg = load_config(None, [])
+    sess = ReplaySession(viewer_cache, cfg, odom_source="vio")
+    try:
+        _wait(lambda: _computed(sess), what="the whole run")
+        end = sess.data.info.duration_s
+        sess.seek(0.8 * end)
+        gen, runs = sess.status()["generation"], sess.engine.generation
+        t_before, p_before = _global(sess)
+        sess.update_params(huber_k=0.3)
+        sess.cut_gnss()
+        _wait(lambda: sess.engine.generation > runs and sess._hold is None, 60, "the re-run")
+        assert sess.status()["generation"] == gen  # the same results up to the playhead: not redrawn
+        assert np.array_equal(_global(sess)[0], t_before) and np.array_equal(_global(sess)[1], p_before)
+        sess.seek(end)
+        t_changed, p_changed = _global(sess)
+        schedule = list(sess.state.param_schedule)
+        outages = [(o.start_ns, o.end_ns) for o in sess.state.outages]
+        assert sess.status()["figures"]["fixes_cut"] > 0
+    finally:
+        sess.close()
+    # the same schedule in a fresh session (a straight run) gives the same poses
+    again = ReplaySession(viewer_cache, cfg, odom_source="vio")
+    try:
+        again.state.param_schedule = schedule
+        again.state.params = schedule[-1][1]
+        for a, b in outages:
+            again.state.add_outage(a, b, source="live")
+        again.seek(end)
+        t_again, p_again = _global(again)
+    finally:
+        again.close()
+    assert np.array_equal(t_changed, t_again) and np.array_equal(p_changed, p_again)
+    n = len(t_before)
+    assert np.array_equal(t_changed[:n], straight[0][:n])
+    assert not (len(t_changed) == len(straight[0]) and np.array_equal(p_changed, straight[1]))
+
+
+def _cold_session(log: Path, cache: Path | None) -> ReplaySession:
+    odom_cache.configure_viewer(cache is None, None if cache is None else str(cache))
+    try:
+        return ReplaySession(log, load_config(None, []), odom_source="vio")
+    finally:
+        odom_cache.configure_viewer(False, None)
+
+
+def test_dead_vio_worker_is_reported_and_restarted(cached_drive, straight, tmp_path):
+    """Kill the VIO worker mid-log: the status and the page say so, a new worker takes over,
+    the replay ends with the poses of a straight run and the entry is written (next open warm)."""
+    log, _ = cached_drive
+    cache = tmp_path / "cache"
+    sess = _cold_session(log, cache)
+    try:
+        o = sess.status()["odometry"]
+        assert o["source"] == "vio-worker" and o["worker"]["state"] in ("starting", "running")
+        sess.play()  # playing meanwhile: the page must keep going through the death
+        feed = sess.engine.feed
+        _wait(lambda: len(feed.frames) >= 60, what="60 frames from the worker")
+        os.kill(feed.pid, signal.SIGKILL)
+        _wait(lambda: sess.status()["odometry"]["worker"]["restarts"] == 1, 30, "the restart")
+        o = sess.status()["odometry"]
+        assert "died (exit code -9)" in o["worker"]["message"] and "restarted" in o["worker"]["message"]
+        html = odometry_html(o)
+        assert 'id="gvio-worker-alarm"' in html and "died" in html
+        _wait(lambda: _computed(sess), what="the whole run after the restart")
+        _wait(lambda: not feed.alive, 120, "the worker writing the entry")
+        sess.seek(sess.data.info.duration_s)
+        t, p = _global(sess)
+        o = sess.status()["odometry"]
+    finally:
+        sess.close()
+    assert np.array_equal(t, straight[0]) and np.array_equal(p, straight[1])
+    assert o["worker"]["state"] == "done" and "entry written" in o["worker"]["cache"]
+    warm = _cold_session(log, cache)
+    try:
+        assert warm.status()["odometry"]["source"] == "cache"
+        warm.seek(warm.data.info.duration_s)
+        assert np.array_equal(_global(warm)[1], straight[1])
+    finally:
+        warm.close()
+
+
+def test_two_viewers_writing_the_same_entry(cached_drive, straight, tmp_path):
+    log, _ = cached_drive
+    cache = tmp_path / "cache"
+    sessions = [_cold_session(log, cache) for _ in range(2)]
+    try:
+        for s in sessions:
+            _wait(lambda s=s: _computed(s) and not s.engine.feed.alive, what="both viewers")
+            s.seek(s.data.info.duration_s)
+            assert np.array_equal(_global(s)[1], straight[1])
+            assert "entry written" in s.status()["odometry"]["worker"]["cache"]
+    finally:
+        for s in sessions:
+            s.close()
+    entries = list((cache / "odometry").glob("*.mcap"))
+    assert len(entries) == 1 and not list((cache / "odometry").glob(".*.tmp"))
+    odom_cache.load_entry(entries[0], entries[0].stem)  # whole and valid
+
+
+def test_unwritable_cache_folder_and_changed_log(cached_drive, straight, tmp_path):
+    """A cache folder that cannot be created: the replay is right and the page says it is not
+    cached. A log rewritten after it was cached: the old entry is not served, and the page says why."""
+    log, cache = cached_drive
+    blocker = tmp_path / "not_a_dir"
+    blocker.write_text("")
+    sess = _cold_session(log, blocker / "cache")
+    try:
+        _wait(lambda: _computed(sess) and not sess.engine.feed.alive, what="the cold run")
+        sess.seek(sess.data.info.duration_s)
+        assert np.array_equal(_global(sess)[1], straight[1])
+        note = sess.status()["odometry"]["worker"]["cache"]
+    finally:
+        sess.close()
+    assert "cannot be written" in note and "not cached" in note
+
+    moved = tmp_path / "elsewhere" / log.name  # (the file name is part of the content hash)
+    moved.parent.mkdir()
+    shutil.copy(log, moved)
+    mine = tmp_path / "cache2"
+    shutil.copytree(cache, mine)
+    first = _cold_session(moved, mine)  # the same content elsewhere: a hit
+    try:
+        assert first.status()["odometry"]["source"] == "cache"
+    finally:
+        first.close()
+    from gvio.app.cli import main as cli
+
+    args = ["simulate", "--scenario", "urban_loop", "--seed", "2", "--duration", "12", "--no-progress"]
+    assert cli([*args, "--out", str(moved)]) == 0
+    changed = _cold_session(moved, mine)
+    try:
+        o = changed.status()["odometry"]
+    finally:
+        changed.close()
+    assert o["source"] == "vio-worker" and "changed since it was cached" in o["note"]

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import bisect
 import collections
 import itertools
 import logging
@@ -37,16 +38,17 @@ from gvio.app.viewer.state import (
     GatingParams,
     GnssRecord,
     LogInfo,
+    R_from_wxyz,
     RefuseReport,
     RunResults,
     ViewerState,
     mode_code,
     wxyz_from_R,
 )
+from gvio.app.vio_worker import WAIT, ViewerFeed
 from gvio.estimator.geometry import enu_rotation, reexpress_enu, reexpress_enu_points
 from gvio.estimator.pipeline import Pipeline, StepOutput
 from gvio.estimator.run import Recorder, Run, Streams, refusion
-from gvio.estimator.run import run as run_loop
 from gvio.estimator.types import (
     NS_PER_S,
     CameraFrame,
@@ -301,15 +303,107 @@ def default_pipeline_factory(config: GvioConfig, calibration, odom_source: str) 
     return Pipeline(config, calibration, odom_source=odom_source)
 
 
+class ComputedRun:
+    """One run of the global fusion as far as the engine has computed it, ahead of what the
+    viewer shows, and the state of every result after each measurement fed (``mark``), so the
+    results at any log time the run has reached are a prefix of it (``prefix``): a seek within
+    the computed part costs a few array copies, not a re-run. Written under the state lock."""
+
+    def __init__(self) -> None:
+        self.results = RunResults(generation=0)
+        self.t_ns: list[int] = []  # stamp of each measurement fed
+        self._marks: list[tuple] = []  # the results' counters and scalars after it
+        self.finished = False  # the engine fed the last measurement of the log
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def mark(self, t_ns: int) -> None:
+        r = self.results
+        self.t_ns.append(int(t_ns))
+        self._marks.append(
+            (
+                r.global_poses.n,
+                r.local_poses.n,
+                len(r.gnss),
+                len(r.mode_changes),
+                len(r.err_t_ns),
+                r.sq_err_sum,
+                r.sq_err_n,
+                r.fixes_received,
+                r.fixes_accepted,
+                r.fixes_cut,
+                r.vio_collapses,
+                r.mode,
+                r.last_reason,
+                r.image_gray,
+                r.image_t_ns,
+                r.tracks_px,
+                r.vio_status,
+                r.gnss_calibration,
+                r.seg_T_enu_odom,
+            )
+        )
+
+    def count_until(self, t_ns: float) -> int:
+        """How many measurements have stamps <= ``t_ns`` (of those computed)."""
+        if not math.isfinite(t_ns):
+            return len(self.t_ns) if t_ns > 0 else 0
+        return bisect.bisect_right(self.t_ns, int(t_ns))
+
+    def global_count(self, k: int) -> int:
+        """Global poses after the first ``k`` measurements."""
+        return self._marks[k - 1][0] if k > 0 else 0
+
+    def prefix(self, k: int, generation: int, start_ns: int) -> RunResults:
+        """The results after the first ``k`` measurements, as a new ``RunResults``."""
+        r = self.results
+        out = RunResults(generation=generation)
+        out.processed_t_ns = self.t_ns[k - 1] if k > 0 else start_ns
+        out.finished = self.finished and k >= len(self.t_ns)
+        if k <= 0:
+            return out
+        (
+            n_g,
+            n_l,
+            n_gnss,
+            n_modes,
+            n_err,
+            out.sq_err_sum,
+            out.sq_err_n,
+            out.fixes_received,
+            out.fixes_accepted,
+            out.fixes_cut,
+            out.vio_collapses,
+            out.mode,
+            out.last_reason,
+            out.image_gray,
+            out.image_t_ns,
+            out.tracks_px,
+            out.vio_status,
+            out.gnss_calibration,
+            out.seg_T_enu_odom,
+        ) = self._marks[k - 1]
+        out.global_poses = r.global_poses.prefix(n_g)
+        out.local_poses = r.local_poses.prefix(n_l)
+        out.gnss = r.gnss[:n_gnss]
+        out.mode_changes = r.mode_changes[:n_modes]
+        out.err_t_ns = r.err_t_ns[:n_err]
+        out.err_global_m = r.err_global_m[:n_err]
+        out.err_dist_m = r.err_dist_m[:n_err]
+        return out
+
+
 class ViewerRecorder(Recorder):
     """The run loop's recorder for the viewer: besides what ``Recorder`` keeps (the odometry the
     pipeline fused, for a re-fuse), it draws every step into ``state.results``, in the log's ENU
     frame (the estimator puts its own ENU origin at its first valid fix)."""
 
-    def __init__(self, state: ViewerState, data: LogData, pipeline: Pipeline) -> None:
+    def __init__(self, state: ViewerState, data: LogData, pipeline: Pipeline, computed: ComputedRun) -> None:
         super().__init__()
         self.state = state
         self.data = data
+        self.computed = computed
         self.global_estimator = pipeline.global_estimator
         self.est_origin: tuple[float, float, float] | None = None  # the estimator's ENU origin, once known
         self._R_log_est: np.ndarray | None = None  # None: the two ENU frames are the same
@@ -338,26 +432,27 @@ class ViewerRecorder(Recorder):
     def cut(self, fix: GnssFix) -> None:
         """A fix dropped by a GNSS outage of the viewer (not fed to the pipeline)."""
         with self.state.lock:
-            res = self.state.results
+            res = self.computed.results
             res.gnss.append(
                 GnssRecord(fix.t_ns, self.data.fix_enu(fix), fix.cov_enu_m2, False, True, reason="GNSS outage (cut)")
             )
             res.fixes_cut += 1
             res.processed_t_ns = fix.t_ns
+            self.computed.mark(fix.t_ns)
 
     def add(self, m, step: StepOutput | None) -> None:
         super().add(m, step)
         self._note_origin()
         with self.state.lock:
-            res = self.state.results
+            res = self.computed.results
             res.processed_t_ns = m.t_ns
             if isinstance(m, CameraFrame):
-                # an empty image: a frame replayed from the odometry cache, decoded when it is shown
+                # an empty image: a frame whose VIO output was computed elsewhere, decoded when shown
                 res.image_gray = m.image_gray if m.image_gray.size else None
                 res.image_t_ns = m.t_ns
-            if step is None:
-                return
-            self._draw(m, step, res)
+            if step is not None:
+                self._draw(m, step, res)
+            self.computed.mark(m.t_ns)
 
     def _draw(self, m, step: StepOutput, res: RunResults) -> None:
         if step.tracks is not None:
@@ -423,7 +518,8 @@ class ViewerRecorder(Recorder):
             and not odom.failed
             and FusionMode(gp.mode) in (FusionMode.FUSED, FusionMode.VIO_ONLY)
         ):
-            res.seg_T_enu_odom[odom.segment_id] = T_gp @ np.linalg.inv(odom.T_odom_body)
+            # a new dict each time: the shown prefix of the run keeps the one of its moment
+            res.seg_T_enu_odom = {**res.seg_T_enu_odom, odom.segment_id: T_gp @ np.linalg.inv(odom.T_odom_body)}
         if not step.mode_changes and res.mode != gp.mode and not res.mode_changes:
             res.mode = FusionMode(gp.mode)
         gt = self.data.ground_truth
@@ -437,7 +533,14 @@ class ViewerRecorder(Recorder):
 
 
 class ReplayEngine:
-    """Feeds one log through a fresh pipeline and records every output in ``state.results``."""
+    """Computes one log's run of the pipeline into a ``ComputedRun`` (``computed``), ahead of what
+    the viewer shows; ``restart`` begins a new run from the first measurement.
+
+    Its measurements and VIO outputs come from, in this order: the odometry cache entry (the
+    recorded outputs stand in for the VIO, nothing is decoded), the VIO in a worker process
+    (``ViewerFeed``: it runs ahead on its own core and writes the entry; a re-run reuses what it
+    sent), or the log itself (log odometry, or the VIO in this process with ``--no-vio-worker``).
+    """
 
     def __init__(
         self,
@@ -453,88 +556,111 @@ class ReplayEngine:
         self.pipeline_lock = threading.Lock()  # feed() vs smoothed_trajectory() from API threads
         self.pipeline = None
         self._it: Iterator | None = None
-        self._next = None
+        self._next: Any = _UNSET
         self._applied: GatingParams | None = None
         self._schedule_rev = -1
         self.run: Run | None = None
         self.recorder: ViewerRecorder | None = None
+        self.computed = ComputedRun()
         self.generation = 0
-        self.cache_entry: Path | None = None  # the odometry cache entry this run replays (None: live VIO)
+        self.cache_entry: Path | None = None  # the odometry cache entry this run replays (None: none)
+        self.cache_note = ""  # why there is no entry, when that can be told (the log changed...)
         self._entry_arrays: dict[str, np.ndarray] | None = None  # its recorded measurements and VIO outputs
-        self.images: _ImageCursor | None = None  # the camera images, decoded only when shown (warm)
+        self._looked_up = False
+        self.feed: ViewerFeed | None = None  # the VIO in a worker process (cold cache)
+        self.images: _ImageCursor | None = None  # the camera images, decoded only when shown
 
     # ---- run control ---------------------------------------------------------------------
     def restart(self) -> None:
-        """Start again from the first measurement (new results generation)."""
+        """Start a new run from the first measurement (the computed run so far is dropped)."""
         from gvio.app.logio import ReaderSettings, open_log
 
         st = self.state
         p0 = st.params_at(self.data.info.start_ns)
+        cfg0 = self._config_at(p0)
         with self.pipeline_lock:
             try:
-                self.pipeline = self.pipeline_factory(self._config_at(p0), self.data.calibration, self.data.odom_source)
+                self.pipeline = self.pipeline_factory(cfg0, self.data.calibration, self.data.odom_source)
             except Exception as e:
                 raise UserError(
                     f"{self.data.path}: cannot start the estimator with odometry source "
                     f"{self.data.odom_source!r}: {type(e).__name__}: {e}"
                 ) from e
-            self.recorder = ViewerRecorder(st, self.data, self.pipeline)
+            computed = ComputedRun()
+            self.recorder = ViewerRecorder(st, self.data, self.pipeline, computed)
             self.run = Run(self.pipeline, self.recorder)
         self._applied = p0
-        reader = open_log(self.data.path, self.config.topics, ReaderSettings.from_config(self.config))
-        # odometry cache: with an entry for this log the recorded VIO outputs stand in for the VIO
-        # and the entry's recorded measurements for the log's (nothing decoded: a seek, which
-        # replays from the start, runs at the global estimator's speed); the camera panel decodes
-        # only the images it shows.
-        if self._entry_arrays is None:
-            cache = odom_cache.session_for_viewer(self._config_at(p0), reader, self.pipeline)
-            if cache is not None:
-                try:
-                    _, self._entry_arrays = odom_cache.load_entry(cache.path, cache.path.stem)
-                    self.cache_entry = cache.path
-                except odom_cache.CacheEntryInvalid as e:
-                    log.warning("odometry cache: %s is unusable (%s): the VIO runs live", cache.path.name, e)
-                    self.pipeline = self.pipeline_factory(
-                        self._config_at(p0), self.data.calibration, self.data.odom_source
-                    )
-                    self.recorder = ViewerRecorder(st, self.data, self.pipeline)
-                    self.run = Run(self.pipeline, self.recorder)
-        if self._entry_arrays is not None:
+        self._schedule_rev = -1
+        has_vio = getattr(self.pipeline, "vio", None) is not None
+        if has_vio and not self._looked_up:
+            self._looked_up = True
+            reader = open_log(self.data.path, self.config.topics, ReaderSettings.from_config(self.config))
+            found = odom_cache.lookup_for_viewer(cfg0, reader)
+            self.cache_note = found.note
+            if found.arrays is not None:
+                self._entry_arrays, self.cache_entry = found.arrays, found.path
+            elif odom_cache.viewer_uses_worker():
+                self.feed = ViewerFeed(self.data.path, cfg0, reader, found.cache_dir, found.key, found.meta)
+        if has_vio and self._entry_arrays is not None:
             a = self._entry_arrays
             self.pipeline.vio = odom_cache._ReplayVio(odom_cache._outputs_from_arrays(a), a["t_ns"])
             self._it = _entry_stream(a)
-            self.images = _ImageCursor(self.data.path, self.config) if self.data.info.has_images else None
+        elif has_vio and self.feed is not None:
+            self._it, self.pipeline.vio = self.feed.stream()
         else:
+            reader = open_log(self.data.path, self.config.topics, ReaderSettings.from_config(self.config))
             self._it = reader.measurements(kinds=self.data.kinds)
-        self._next = next(self._it, None)
+        if (self._entry_arrays is not None or self.feed is not None) and self.data.info.has_images:
+            self.images = self.images or _ImageCursor(self.data.path, self.config)
+        self._next = _UNSET
         self.generation += 1
         with st.lock:
-            st.results = RunResults(generation=self.generation)
-            st.results.processed_t_ns = self.data.info.start_ns
-            st.revision += 1
+            self.computed = computed
             st.changed.notify_all()
+
+    def close(self) -> None:
+        if self.feed is not None:
+            self.feed.close()
 
     def _config_at(self, params: GatingParams) -> GvioConfig:
         """The effective config with the gating thresholds ``params``."""
         cfg = self.config.model_copy(update={"global_fusion": self.state.config_for(params)}, deep=True)
         return self.data.config_for(cfg)
 
+    def _peek(self) -> Any:
+        """The next measurement, ``WAIT`` (the VIO worker has not got there yet) or None (the end)."""
+        if self._next is _UNSET or self._next is WAIT:
+            self._next = next(self._it, None)
+            if self._next is None:
+                with self.state.lock:
+                    self.computed.finished = True
+        return self._next
+
+    def ready(self) -> bool:
+        """A measurement can be fed now."""
+        m = self._peek()
+        return m is not None and m is not WAIT
+
+    @property
+    def waiting(self) -> bool:
+        return self._peek() is WAIT
+
     def next_t_ns(self) -> int | None:
-        return None if self._next is None else self._next.t_ns
+        m = self._peek()
+        return None if m is None or m is WAIT else m.t_ns
 
     @property
     def results(self) -> RunResults:
-        return self.state.results
+        """The computed run's results (ahead of what is shown)."""
+        return self.computed.results
 
     def feed_next(self) -> bool:
-        """Feed one measurement; False when the log is exhausted."""
-        m = self._next
-        if m is None:
+        """Feed one measurement; False when none can be fed now (the end, or waiting)."""
+        if not self.ready():
             return False
-        self._next = next(self._it, None)
-        st = self.state
+        m, self._next = self._next, _UNSET
         self._apply_params(m.t_ns)
-        if isinstance(m, GnssFix) and st.gnss_cut_at(m.t_ns):
+        if isinstance(m, GnssFix) and self.state.gnss_cut_at(m.t_ns):
             self.recorder.cut(m)
             return True
         with self.pipeline_lock:
@@ -556,7 +682,7 @@ class ReplayEngine:
             log.info("gating parameters applied at t=%.2f s", (t_ns - self.data.info.start_ns) / NS_PER_S)
 
     def update_local_metrics(self) -> None:
-        """RMSE of the local trajectory against ground truth after per-segment SE(3) alignment."""
+        """RMSE of the shown local trajectory against ground truth after per-segment SE(3) alignment."""
         st = self.state
         gt = self.data.ground_truth
         if len(gt) < 2:
@@ -584,6 +710,7 @@ class ReplayEngine:
 
     # ---- exports needing the pipeline ---------------------------------------------------
     def smoothed_trajectory(self) -> list[tuple[int, np.ndarray]]:
+        """The global estimator's smoothed trajectory, as far as the run is computed."""
         with self.pipeline_lock:
             if self.pipeline is None:
                 return []
@@ -594,8 +721,11 @@ class ReplayEngine:
         return reexpress_enu(traj, rec.est_origin, self.data.enu_origin_lla)
 
     def odometry_for_refuse(self) -> list[OdometrySample]:
-        """The log's odometry, or the VIO's as far as the replay has run."""
+        """The log's odometry, or the VIO's as far as the run is computed."""
         return self.data.odometry if self.data.odom_source == "log" else list(self.recorder.local)
+
+
+_UNSET = object()
 
 
 class _ImageCursor:
@@ -655,28 +785,6 @@ def _entry_stream(arrays: dict[str, np.ndarray]) -> Iterator:
         j += 1
 
 
-def preview_trajectory(
-    data: LogData, config: GvioConfig, entry: Path, pipeline_factory: Callable[..., Any] = default_pipeline_factory
-) -> list[tuple[int, np.ndarray]]:
-    """The whole run's causal global trajectory, in the log's ENU frame, from a cached entry.
-
-    The same run loop as the replay, over the entry's recorded measurements with the recorded
-    VIO outputs standing in for the VIO (no image is decoded, no VIO runs): with the thresholds
-    and outages of the open, the replay draws these same poses. Raises on an unusable entry.
-    """
-    key = entry.stem
-    _, arrays = odom_cache.load_entry(entry, key)
-    pipe = pipeline_factory(config, data.calibration, data.odom_source)
-    if getattr(pipe, "vio", None) is None:
-        raise UserError("the estimator has no VIO to stand the cached outputs in for")
-    pipe.vio = odom_cache._ReplayVio(odom_cache._outputs_from_arrays(arrays), arrays["t_ns"])
-    result = run_loop(pipe, _entry_stream(arrays))
-    poses = result.causal
-    if result.enu_origin_lla is not None and data.enu_origin_lla is not None:
-        poses = reexpress_enu(poses, result.enu_origin_lla, data.enu_origin_lla)
-    return poses
-
-
 def _tracks_px(tracks: dict) -> np.ndarray:
     """(N, 2) pixel positions of the tracked features (``StepOutput.tracks``)."""
     uv = tracks.get("uv_px")
@@ -696,7 +804,15 @@ class _Command:
 
 
 class ReplaySession:
-    """One replay that every browser tab and API client shares."""
+    """One replay that every browser tab and API client shares.
+
+    The engine computes the run ahead of the playhead (as fast as it can, paused or not); what
+    the viewer shows (``state.results``) is the computed run's prefix at the playhead. A seek
+    within the computed part is a prefix (a few copies of arrays), a seek beyond it waits for
+    the engine. A threshold or outage change re-runs the engine from the start only when the
+    run has already passed the time it changes; until the new run reaches the playhead the
+    shown results stay (they are the same up to there).
+    """
 
     def __init__(
         self,
@@ -713,21 +829,24 @@ class ReplaySession:
         self.pipeline_factory = pipeline_factory
         data = load_log(log_path, self.config, odom_source=odom_source)
         self.clock = ReplayClock(data.info.start_ns, self.state.speed)
-        self.engine = ReplayEngine(self.state, data, self.config, pipeline_factory)
-        with self.state.lock:
-            self.state.log = data.info
-        self.engine.restart()
         self._commands: collections.deque[_Command] = collections.deque()
         self._stop = threading.Event()
         self._rtf_window: collections.deque[tuple[float, int]] = collections.deque(maxlen=200)
         self._last_local_metrics = 0.0
         self._refuse_lock = threading.Lock()
         self.refused_trajectory: list[tuple[int, np.ndarray]] = []
-        self.preview: dict = {"state": "none"}  # the whole run's trajectory from the odometry cache
+        self.preview: dict = {"state": "none"}  # the whole run's trajectory, once computed
         self.preview_trajectory: list[tuple[int, np.ndarray]] = []
+        self.shown = 0  # measurements of the computed run shown (the playhead)
+        self._display_gen = 0
+        self._hold: tuple[int, bool] | None = None  # (playhead t_ns, same results) while a re-run catches up
+        self.reruns = 0
+        self.engine = ReplayEngine(self.state, data, self.config, pipeline_factory)
+        with self.state.lock:
+            self.state.log = data.info
+        self._open_engine()
         self._thread = threading.Thread(target=self._run, name="gvio-replay", daemon=True)
         self._thread.start()
-        self._start_preview()
         if autoplay:
             self.play()
 
@@ -737,6 +856,7 @@ class ReplaySession:
         return self.engine.data
 
     def now_ns(self) -> int:
+        """The playhead: the log time of the last measurement shown."""
         with self.state.lock:
             t = self.state.results.processed_t_ns
         return int(t if t is not None else self.data.info.start_ns)
@@ -771,7 +891,7 @@ class ReplaySession:
         self._submit(_Command("step"), wait=True, timeout=timeout)
 
     def seek(self, t_s: float, wait: bool = True, timeout: float = 120.0) -> None:
-        """Go to ``t_s`` seconds after the start; backwards re-runs from the start."""
+        """Go to ``t_s`` seconds after the start (within what is computed: at once)."""
         info = self.data.info
         if not math.isfinite(t_s) or t_s < 0 or t_s > info.duration_s + 1e-9:
             raise UserError(f"seek to {t_s} s: outside the log (0 .. {info.duration_s:.3f} s)")
@@ -780,9 +900,14 @@ class ReplaySession:
     def restart(self, wait: bool = True) -> None:
         self._submit(_Command("seek", self.data.info.start_ns), wait=wait)
 
+    def _change_ns(self) -> int:
+        """Where a live change takes effect: just after the measurement shown last, so what is
+        shown stays what a re-run gives."""
+        return self.now_ns() + 1
+
     def set_params(self, params: GatingParams) -> GatingParams:
         """Apply new gating thresholds from the current log time on."""
-        self.state.schedule_params(self.now_ns(), params)
+        self.state.schedule_params(self._change_ns(), params)
         return params
 
     def update_params(self, **changes) -> GatingParams:
@@ -790,21 +915,22 @@ class ReplaySession:
             merged = self.state.params.model_dump()
             merged.update(changes)
             p = GatingParams.model_validate(merged)
-            self.state.schedule_params(self.now_ns(), p)
+            self.state.schedule_params(self._change_ns(), p)
             return p
 
     def cut_gnss(self):
         """Cut GNSS from now on (an open-ended outage), until ``restore_gnss``."""
         with self.state.lock:
             o = self.state.live_cut()
-            return o if o is not None else self.state.add_outage(self.now_ns(), None, source="live")
+            return o if o is not None else self.state.add_outage(self._change_ns(), None, source="live")
 
     def restore_gnss(self):
         with self.state.lock:
             o = self.state.live_cut()
             if o is None:
                 return None
-            o.end_ns = max(self.now_ns(), o.start_ns + 1)
+            o.end_ns = max(self._change_ns(), o.start_ns + 1)
+            self.state.inputs_changed(o.end_ns)
             self.state.revision += 1
             self.state.changed.notify_all()
             return o
@@ -835,6 +961,7 @@ class ReplaySession:
         with self.state.lock:
             self.state.changed.notify_all()
         self._thread.join(timeout=5)
+        self.engine.close()
 
     def status(self) -> dict:
         """Time, mode and live figures as plain values (the API, the badge and the figures)."""
@@ -846,11 +973,14 @@ class ReplaySession:
             live = st.live_cut()
             n_err = len(res.err_global_m)
             rate = res.fixes_accepted / res.fixes_received if res.fixes_received else math.nan
+            comp = self.engine.computed
+            computed_ns = comp.t_ns[-1] if comp.t_ns else info.start_ns
             return {
                 "log": info.name,
                 "t_s": (t_ns - info.start_ns) / NS_PER_S,
                 "t_ns": int(t_ns),
                 "duration_s": info.duration_s,
+                "computed_s": (computed_ns - info.start_ns) / NS_PER_S,
                 "playing": st.playing,
                 "speed": st.speed,
                 "finished": res.finished,
@@ -861,6 +991,7 @@ class ReplaySession:
                 "gnss_cut": live is not None or any(o.contains(t_ns) for o in st.outages),
                 "vio_status": res.vio_status,
                 "odometry": self._odometry_status(),
+                "refuse": {"running": st.refuse_running, "progress": st.refuse_progress},
                 "figures": {
                     "global_error_now_m": res.err_global_m[-1] if n_err else math.nan,
                     "global_rmse_m": res.global_rmse_m,
@@ -885,17 +1016,33 @@ class ReplaySession:
 
     def _odometry_status(self) -> dict:
         """Where the odometry comes from, for the user: the cache (and the whole-run trajectory),
-        the VIO running live (and its rate against real time), or the log. Under the state lock."""
-        data = self.data
+        the VIO in its worker process (how far ahead it is, a death and its restart), the VIO
+        running in this process (its rate against real time), or the log. Under the state lock."""
+        data, eng = self.data, self.engine
         if data.odom_source != "vio":
             return {"source": data.odom_source}
-        if self.engine.cache_entry is not None:
-            return {"source": "cache", "entry": self.engine.cache_entry.name, "preview": dict(self.preview)}
+        if eng.cache_entry is not None:
+            return {"source": "cache", "entry": eng.cache_entry.name, "preview": dict(self.preview)}
         st = self.state
+        start = data.info.start_ns
+        playhead_s = ((st.results.processed_t_ns or start) - start) / NS_PER_S
+        if eng.feed is not None:
+            w = eng.feed.status()
+            last_ns = w.pop("ahead_to_ns")
+            ahead_to_s = (last_ns - start) / NS_PER_S if last_ns is not None else 0.0
+            return {
+                "source": "vio-worker",
+                "worker": w,
+                "vio_s": ahead_to_s,
+                "ahead_s": max(ahead_to_s - playhead_s, 0.0),
+                "processed_s": playhead_s,
+                "note": eng.cache_note,
+            }
         return {
             "source": "vio-live",
             "rate_x": st.real_time_factor if st.playing and math.isfinite(st.real_time_factor) else None,
-            "processed_s": ((st.results.processed_t_ns or data.info.start_ns) - data.info.start_ns) / NS_PER_S,
+            "processed_s": playhead_s,
+            "note": eng.cache_note,
         }
 
     def mode_timeline(self) -> list[dict]:
@@ -913,51 +1060,117 @@ class ReplaySession:
                 for m in st.results.mode_changes
             ]
 
-    # ---- the whole run at open ------------------------------------------------------------
-    def _start_preview(self) -> None:
-        """With the odometry cached, compute the whole run's global trajectory on a background
-        thread (the page opens at once; the scene draws it faintly when it is ready)."""
-        eng = self.engine
+    # ---- what is shown: a prefix of the computed run ---------------------------------------
+    def _open_engine(self) -> None:
+        """Start the engine's first run of the log shown at its start, paused."""
+        self.engine.restart()
+        self._opened_wall = time.perf_counter()
         with self.state.lock:
+            self._hold = None
             self.preview_trajectory = []
-            self.state.revision += 1
-            if eng.cache_entry is None:
-                self.preview = {"state": "none"}
-                return
-            self.preview = {"state": "running", "serial": eng.data.serial}
-        cfg = eng._config_at(GatingParams.from_config(self.state.base_config))
-        threading.Thread(
-            target=self._preview_run, args=(eng.data, cfg, eng.cache_entry), name="gvio-preview", daemon=True
-        ).start()
+            eng = self.engine
+            whole = eng.cache_entry is not None or eng.feed is not None
+            self.preview = {"state": "running", "serial": eng.data.serial} if whole else {"state": "none"}
+            self._reveal(0, new_generation=True)
 
-    def _preview_run(self, data: LogData, cfg: GvioConfig, entry: Path) -> None:
-        t0 = time.perf_counter()
-        try:
-            poses = preview_trajectory(data, cfg, entry, self.pipeline_factory)
-        except Exception as e:  # noqa: BLE001 - the replay itself does not depend on it
-            log.warning("viewer: the whole-run trajectory from %s failed: %s: %s", entry.name, type(e).__name__, e)
-            with self.state.lock:
-                if self.data is data:
-                    self.preview = {"state": "failed", "serial": data.serial, "error": f"{type(e).__name__}: {e}"}
+    def _reveal(self, k: int, new_generation: bool = False) -> None:
+        """Show the computed run's first ``k`` measurements (a new generation: drawn afresh)."""
+        st = self.state
+        with st.lock:
+            comp = self.engine.computed
+            k = max(0, min(k, len(comp)))
+            old = st.results
+            if new_generation:
+                self._display_gen += 1
+            res = comp.prefix(k, self._display_gen, self.data.info.start_ns)
+            if not new_generation and old.generation == res.generation:
+                res.local_rmse_m, res.local_err_now_m = old.local_rmse_m, old.local_err_now_m
+            st.results = res
+            self.shown = k
+            if res.finished and st.playing:
+                st.playing = False
+                self.clock.pause(res.processed_t_ns)
+            if new_generation:
+                st.revision += 1
+            st.changed.notify_all()
+
+    def _compute(self, wall_budget_s: float) -> bool:
+        """Feed the engine for up to ``wall_budget_s``; False when it can feed nothing more now
+        (the end of the log, or the VIO worker has not got further)."""
+        eng = self.engine
+        t_end = time.perf_counter() + wall_budget_s
+        fed = False
+        while eng.feed_next():
+            fed = True
+            if time.perf_counter() > t_end:
+                break
+        if eng.computed.finished:
+            self._note_whole_run()
+        if self._hold is not None:
+            self._release_hold()
+        return fed and not eng.computed.finished and not eng.waiting
+
+    def _release_hold(self) -> None:
+        """After a re-run: show it once it has passed the playhead."""
+        t_ns, same = self._hold
+        comp = self.engine.computed
+        if not comp.finished and (not comp.t_ns or comp.t_ns[-1] <= t_ns):
             return
-        wall = time.perf_counter() - t0
-        log.info("viewer: whole-run trajectory from the odometry cache: %d poses in %.2f s", len(poses), wall)
+        self._hold = None
+        self._reveal(comp.count_until(t_ns), new_generation=not same)
+
+    def _check_inputs(self) -> None:
+        """A threshold or outage change: re-run when the computed run already passed its time."""
+        st = self.state
+        t_inv = st.take_inputs_change()
+        if t_inv is None:
+            return
+        comp = self.engine.computed
+        if not comp.t_ns or comp.t_ns[-1] < t_inv:
+            return  # the run applies it when it gets there
+        playhead = self.now_ns() if self._hold is None else self._hold[0]
+        same = t_inv > playhead and (self._hold is None or self._hold[1])
+        self.reruns += 1
+        log.info(
+            "viewer: thresholds or outages changed from t=%.2f s: the run is computed again",
+            (t_inv - self.data.info.start_ns) / NS_PER_S,
+        )
+        self.engine.restart()
+        self._hold = (playhead, same)
+        if playhead <= self.data.info.start_ns:
+            self._hold = None
+            self._reveal(0, new_generation=not same)
+
+    def _note_whole_run(self) -> None:
+        """The first whole run of a log: its global trajectory is drawn faintly under the replay."""
+        if self.preview.get("state") == "ready":
+            return
+        comp = self.engine.computed
         with self.state.lock:
-            if self.data is not data:  # another log was opened meanwhile
-                return
+            gp = comp.results.global_poses
+            poses = []
+            for i in range(gp.n):
+                T = np.eye(4)
+                T[:3, :3] = R_from_wxyz(gp.wxyz[i])
+                T[:3, 3] = gp.p[i]
+                poses.append((int(gp.t_ns[i]), T))
             self.preview_trajectory = poses
-            self.preview = {"state": "ready", "serial": data.serial, "poses": len(poses), "wall_s": wall}
+            wall = time.perf_counter() - self._opened_wall
+            self.preview = {"state": "ready", "serial": self.data.serial, "poses": len(poses), "wall_s": wall}
             self.state.revision += 1
+        log.info("viewer: whole run computed: %d global poses, %.2f s after the open", len(poses), wall)
 
     # ---- re-fuse -------------------------------------------------------------------------
     def refuse(self) -> RefuseReport:
         """Re-run the global fusion over the whole log from cached odometry and fixes, with the
-        current thresholds and outages; report the new RMSE beside the previous one."""
+        current thresholds and outages; report the new RMSE beside the previous one. Runs on the
+        caller's thread (the replay goes on); ``state.refuse_progress`` says how far it is."""
         if not self._refuse_lock.acquire(blocking=False):
             raise UserError("a re-fuse is already running")
         try:
             with self.state.lock:
                 self.state.refuse_running = True
+                self.state.refuse_progress = {"phase": "starting", "done": 0, "total": 0}
                 params = self.state.params
                 outages = self.state.outage_intervals()
                 previous = self.state.refuse
@@ -966,12 +1179,13 @@ class ReplaySession:
             if not odometry:
                 raise UserError("nothing to re-fuse yet: no odometry (play the replay first)")
             fixes = [f for f in data.fixes if not any(a <= f.t_ns and (b is None or f.t_ns < b) for a, b in outages)]
-            new = self._run_refuse(params, odometry, fixes)
+            runs = 1 if previous is not None else 2
+            new = self._run_refuse(params, odometry, fixes, "new thresholds", runs)
             if previous is not None:
                 old = (previous.new_rmse_m, previous.new_smoothed_rmse_m, previous.params)
             else:
                 p0 = GatingParams.from_config(self.state.base_config)
-                base = self._run_refuse(p0, odometry, fixes)
+                base = self._run_refuse(p0, odometry, fixes, "starting thresholds", runs)
                 old = (base["rmse"], base["smoothed_rmse"], p0.model_dump())
             start = data.info.start_ns
             rep = RefuseReport(
@@ -996,12 +1210,29 @@ class ReplaySession:
         finally:
             with self.state.lock:
                 self.state.refuse_running = False
+                self.state.refuse_progress = None
             self._refuse_lock.release()
 
-    def _run_refuse(self, params: GatingParams, odometry, fixes) -> dict:
+    def _run_refuse(self, params: GatingParams, odometry, fixes, phase: str, runs: int) -> dict:
         cfg = self.engine._config_at(params)
+        st = self.state
+        total = len(odometry) + len(fixes)
+        with st.lock:
+            prog = st.refuse_progress or {}
+            run_i = prog.get("run", 0) + 1
+            st.refuse_progress = {"phase": phase, "run": run_i, "runs": runs, "done": 0, "total": total}
+        count = [0]
+
+        def on_step(m, step) -> None:
+            count[0] += 1
+            if count[0] % 200 == 0:
+                with st.lock:
+                    st.refuse_progress = {"phase": phase, "run": run_i, "runs": runs, "done": count[0], "total": total}
+
         t0 = time.perf_counter()
-        result = refusion(cfg, odometry, fixes, self.data.calibration, odom_source=self.data.odom_source)
+        result = refusion(
+            cfg, odometry, fixes, self.data.calibration, odom_source=self.data.odom_source, on_step=on_step
+        )
         wall = time.perf_counter() - t0
         gt = self.data.ground_truth
         origin, log_origin = result.enu_origin_lla, self.data.enu_origin_lla
@@ -1030,11 +1261,23 @@ class ReplaySession:
             if cmd.error:
                 raise UserError(cmd.error)
 
+    def _idle(self) -> bool:
+        """Nothing to do: no command, not playing, nothing left to compute or to re-run. Under the lock."""
+        st = self.state
+        return (
+            not self._commands
+            and not (st.playing and not st.results.finished)
+            and self.engine.computed.finished
+            and not (self.engine.feed is not None and self.engine.feed.alive)
+            and st._inputs_changed_from_ns is None
+            and self._hold is None
+        )
+
     def _run(self) -> None:
         st = self.state
         while not self._stop.is_set():
             with st.lock:
-                while not self._stop.is_set() and not self._commands and not (st.playing and not st.results.finished):
+                while not self._stop.is_set() and self._idle():
                     st.changed.wait(0.25)
                 cmds = list(self._commands)
                 self._commands.clear()
@@ -1046,15 +1289,30 @@ class ReplaySession:
                     cmd.error = f"{cmd.kind} failed: {type(e).__name__}: {e}"
                 finally:
                     cmd.done.set()
-            if st.playing and not st.results.finished and not self._commands:
-                try:
+            if self._commands or self._stop.is_set():
+                continue
+            try:
+                self._check_inputs()
+                if st.playing and not st.results.finished:
                     self._play_slice()
-                except Exception as e:
-                    log.exception("replay stopped by an estimator error")
-                    with st.lock:
-                        st.playing = False
-                        st.results.finished = True
-                        st.results.last_reason = f"replay stopped: {type(e).__name__}: {e}"
+                elif not self._compute(SLICE_WALL_S):
+                    self._wait_for_worker()  # (also takes the worker's last word on the cache entry)
+            except Exception as e:
+                log.exception("replay stopped by an estimator error")
+                with st.lock:
+                    st.playing = False
+                    st.results.finished = True
+                    st.results.last_reason = f"replay stopped: {type(e).__name__}: {e}"
+                    self.engine.computed.finished = True
+
+    def _wait_for_worker(self) -> None:
+        """The engine waits for the VIO worker: look again shortly (or at once on a control)."""
+        feed = self.engine.feed
+        if feed is not None:
+            feed.poll()
+        with self.state.lock:
+            if not self._commands:
+                self.state.changed.wait(0.02 if feed is not None and not feed.done else 0.1)
 
     def _handle(self, cmd: _Command) -> None:
         if cmd.kind == "seek":
@@ -1063,62 +1321,68 @@ class ReplaySession:
             self._step()
         elif cmd.kind == "open":
             data: LogData = cmd.arg
+            old = self.engine
             with self.state.lock:
                 self.state.playing = False
                 self.clock.pause(data.info.start_ns)
                 self.state.outages = []
                 self.state.param_schedule = []
                 self.state.params = GatingParams.from_config(self.state.base_config)
+                self.state.take_inputs_change()
                 self.state.refuse = None
                 self.refused_trajectory = []
                 self.engine = ReplayEngine(self.state, data, self.config, self.pipeline_factory)
                 self.state.log = data.info
-            self.engine.restart()
-            self._start_preview()
-
-    def _feed_until(self, t_ns: float, wall_budget_s: float | None) -> bool:
-        """Feed measurements with t <= t_ns; stop early after the wall budget. True if all fed."""
-        eng = self.engine
-        t_end = time.perf_counter() + wall_budget_s if wall_budget_s is not None else math.inf
-        while True:
-            nt = eng.next_t_ns()
-            if nt is None:
-                with self.state.lock:
-                    self.state.results.finished = True
-                    self.state.playing = False
-                    self.clock.pause(self.now_ns())
-                eng.update_local_metrics()
-                return True
-            if nt > t_ns:
-                return True
-            eng.feed_next()
-            if time.perf_counter() > t_end:
-                return False
+            old.close()
+            self._open_engine()
 
     def _seek(self, t_ns: int) -> None:
-        if t_ns < self.now_ns() or (self.state.results.finished and t_ns <= self.data.info.start_ns):
-            self.engine.restart()
-        while not self._stop.is_set():
-            if self._feed_until(t_ns, SLICE_WALL_S):
+        """Show the run at ``t_ns``: a prefix of the computed run, computing up to it first when
+        the engine has not got there (shown as it goes; a newer control abandons it)."""
+        self._check_inputs()
+        comp = self.engine.computed
+        start = self.data.info.start_ns
+        t_ns = start if t_ns <= start else t_ns
+        last_show = time.perf_counter()
+        while self._hold is not None or (not comp.finished and (not comp.t_ns or comp.t_ns[-1] <= t_ns)):
+            if self._stop.is_set() or self._commands:
                 break
-            if self._commands:  # a newer control wins; this seek is abandoned where it is
-                break
+            if not self._compute(SLICE_WALL_S) and not comp.finished:
+                self._wait_for_worker()
+            comp = self.engine.computed
+            if self._hold is None and time.perf_counter() - last_show > 0.5:  # a long way to go: show progress
+                last_show = time.perf_counter()
+                k = comp.count_until(t_ns)
+                if k > self.shown:
+                    self._reveal(k)
+        if self._hold is not None:
+            return
+        k = comp.count_until(t_ns)
+        self._reveal(k, new_generation=k < self.shown)
         self.engine.update_local_metrics()
         with self.state.lock:
             self.clock.seek(self.now_ns())
 
     def _step(self) -> None:
-        eng = self.engine
-        with self.state.lock:
-            n0 = self.state.results.global_poses.n
-        while eng.next_t_ns() is not None:
-            eng.feed_next()
-            with self.state.lock:
-                if self.state.results.global_poses.n > n0:
+        """Show the run up to its next global pose."""
+        t_end = time.perf_counter() + 10.0
+        while self._hold is not None and time.perf_counter() < t_end and not self._stop.is_set():
+            if not self._compute(SLICE_WALL_S):
+                self._wait_for_worker()
+        comp = self.engine.computed
+        n0 = comp.global_count(self.shown)
+        k = self.shown
+        while time.perf_counter() < t_end and not self._stop.is_set():
+            if k < len(comp):
+                k += 1
+                if comp.global_count(k) > n0:
                     break
-        if eng.next_t_ns() is None:
-            with self.state.lock:
-                self.state.results.finished = True
+                continue
+            if comp.finished:
+                break
+            if not self._compute(SLICE_WALL_S) and not comp.finished:
+                self._wait_for_worker()
+        self._reveal(k)
         with self.state.lock:
             self.clock.seek(self.now_ns())
 
@@ -1127,7 +1391,18 @@ class ReplaySession:
         with st.lock:
             target = self.clock.target_ns()
             speed = self.clock.speed
-        self._feed_until(target, SLICE_WALL_S)
+        comp = self.engine.computed
+        t_end = time.perf_counter() + SLICE_WALL_S
+        if self._hold is None:
+            while not comp.finished and (not comp.t_ns or comp.t_ns[-1] <= target) and time.perf_counter() < t_end:
+                if not self._compute(t_end - time.perf_counter()):
+                    break
+            if self._hold is None:  # (a re-run may have started meanwhile)
+                k = comp.count_until(target)
+                if k != self.shown:
+                    self._reveal(k)
+        else:
+            self._compute(SLICE_WALL_S)
         now = time.monotonic()
         proc = self.now_ns()
         self._rtf_window.append((now, proc))
@@ -1141,17 +1416,24 @@ class ReplaySession:
         if now - self._last_local_metrics > LOCAL_METRICS_PERIOD_S:
             self._last_local_metrics = now
             self.engine.update_local_metrics()
-        if math.isinf(speed):
+        comp = self.engine.computed
+        at_frontier = self._hold is not None or self.shown >= len(comp)
+        if at_frontier and not comp.finished:
+            with st.lock:
+                target = self.clock.target_ns()
+                if math.isfinite(target) and target - proc > 0.5 * NS_PER_S * max(speed, 1.0):
+                    # the run cannot keep up: the clock follows it instead of piling up lag
+                    self.clock.seek(proc)
+            if self.engine.waiting:
+                self._wait_for_worker()
             return
-        nt = self.engine.next_t_ns()
+        if math.isinf(speed) or self.shown >= len(comp):
+            return
+        nt = comp.t_ns[self.shown]
         with st.lock:
             target = self.clock.target_ns()
-            if nt is not None and target - proc > 0.5 * NS_PER_S * max(speed, 1.0) and nt <= target:
-                # The estimator cannot keep up: let the clock follow it instead of piling up lag.
-                self.clock.seek(proc)
-            elif nt is not None and nt > target:
-                wait_s = min((nt - target) / NS_PER_S / speed, 0.02)
-                st.changed.wait(wait_s)
+            if nt > target:
+                st.changed.wait(min((nt - target) / NS_PER_S / speed, 0.02))
 
 
 # ----------------------------------------------------------------------------------------------

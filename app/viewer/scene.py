@@ -595,10 +595,12 @@ def status_html(s: dict) -> str:
 
 
 def odometry_html(o: dict | None) -> str:
-    """One line on where the odometry comes from: the cache, or the VIO running live and how it
-    keeps up with real time."""
-    if not o or o.get("source") not in ("cache", "vio-live"):
+    """Where the odometry comes from: the cache, or the VIO (in its worker process: how far it is
+    ahead of the playhead, a death and its restart in red; in this process: its rate)."""
+    if not o or o.get("source") not in ("cache", "vio-live", "vio-worker"):
         return ""
+    note = o.get("note") or ""
+    extra = f'<br><span style="color:#777">{html.escape(note)}</span>' if note else ""
     if o["source"] == "cache":
         pv = o.get("preview", {})
         what = {
@@ -607,11 +609,43 @@ def odometry_html(o: dict | None) -> str:
             "failed": "whole run unavailable",
         }.get(pv.get("state"), "")
         return f'<br><span id="gvio-odometry">odometry cached &middot; {html.escape(what)}</span>'
+    if o["source"] == "vio-worker":
+        w = o.get("worker", {})
+        state = w.get("state", "")
+        if state == "done":
+            line = f"VIO done ({o.get('vio_s', 0.0):.1f} s of log)"
+        elif state in ("starting", "restarting") and not w.get("frames"):
+            line = "VIO worker starting..."
+        else:
+            line = f"VIO {o.get('ahead_s', 0.0):.1f} s ahead (at {o.get('vio_s', 0.0):.1f} s)"
+        msg = w.get("message") or ""
+        alarm = ""
+        if msg:
+            colour = "#c0392b" if state in ("restarting", "failed") else "#a05a00"
+            alarm = f'<br><span id="gvio-worker-alarm" style="color:{colour};font-weight:600">{html.escape(msg)}</span>'
+        cache = w.get("cache") or ""
+        cache_line = f'<br><span style="color:#777">{html.escape(cache)}</span>' if cache else ""
+        return f'<br><span id="gvio-odometry">{html.escape(line)}</span>{alarm}{cache_line}{extra}'
     rate = o.get("rate_x")
     pace = f"{rate:.2f}x real time" if rate is not None and math.isfinite(rate) else "paused"
     return (
         f'<br><span id="gvio-odometry">VIO running live: {pace} &middot; '
-        f"{o.get('processed_s', 0.0):.1f} s processed</span>"
+        f"{o.get('processed_s', 0.0):.1f} s processed</span>{extra}"
+    )
+
+
+def refuse_progress_html(p: dict | None) -> str:
+    """The running re-fuse's progress line."""
+    if not p:
+        return '<div id="gvio-refuse" style="font-size:12.5px">re-fusing&hellip;</div>'
+    total = p.get("total") or 0
+    pct = 100.0 * p.get("done", 0) / total if total else 0.0
+    run = f" (run {p['run']} of {p['runs']})" if p.get("runs", 1) > 1 else ""
+    return (
+        f'<div id="gvio-refuse" style="font-size:12.5px">re-fusing with the {html.escape(str(p.get("phase", "")))}'
+        f"{run}: <b>{pct:.0f} %</b>"
+        f'<div style="height:4px;background:#ddd"><div style="height:4px;width:{pct:.0f}%;background:#2b6fd6">'
+        "</div></div></div>"
     )
 
 
@@ -816,7 +850,7 @@ class ViewerScene:
 
     def _on_refuse(self, event) -> None:
         def run():
-            self.refuse_out.content = '<div id="gvio-refuse" style="font-size:12.5px">re-fusing&hellip;</div>'
+            self.refuse_out.content = refuse_progress_html(None)
             rep = self.session.refuse()
             self.refuse_out.content = (
                 f'<div id="gvio-refuse" style="font-size:12.5px">RMSE new <b>{_fmt(rep.new_rmse_m, " m")}</b> '
@@ -1190,6 +1224,9 @@ class ViewerScene:
             self._last_figures = now
             self._set(self.status, "content", status_html(status))
             self._set(self.figures, "content", figures_html(status))
+            rf = status.get("refuse") or {}
+            if rf.get("running"):
+                self._set(self.refuse_out, "content", refuse_progress_html(rf.get("progress")))
             self._set(self.time_slider, "value", round(min(status["t_s"], self.time_slider.max), 1))
             with st.lock:
                 changes = [(m.t_ns, FusionMode(m.mode)) for m in st.results.mode_changes[-400:]]

@@ -41,6 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--play", action="store_true", help="start playing immediately")
     odom_cache.add_arguments(parser, worker=False)  # --no-cache, --cache-dir
+    parser.add_argument(
+        "--no-vio-worker",
+        action="store_true",
+        help="with no cached odometry, run the VIO in this process instead of a worker process "
+        "(the worker runs ahead of the replay on its own core and writes the cache entry)",
+    )
 
 
 def parse_speed(text: str) -> float:
@@ -72,7 +78,7 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"--port {args.port}: must be 1..65535")
     config = load_config(args.config, list(args.set) + (NO_CALIBRATION if args.no_gnss_calibration else []))
     speed = parse_speed(args.speed)
-    odom_cache.configure_viewer(args.no_cache, args.cache_dir)
+    odom_cache.configure_viewer(args.no_cache, args.cache_dir, vio_worker=not args.no_vio_worker)
     _check_port_free(args.host, args.port)
     print(f"gvio serve: reading {log_path} ...", file=sys.stderr, flush=True)
     viewer = ViewerApp(

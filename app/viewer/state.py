@@ -170,6 +170,14 @@ class PoseBuffer:
         s = slice(start, stop)
         return self.t_ns[s].copy(), self.p[s].copy(), self.wxyz[s].copy(), self.tag[s].copy()
 
+    def prefix(self, n: int) -> PoseBuffer:
+        """A copy of the first ``n`` rows (the part of a computed run the viewer shows)."""
+        b = PoseBuffer(max(n, 1))
+        b.n = min(n, self.n)
+        for name in ("t_ns", "p", "wxyz", "tag"):
+            getattr(b, name)[: b.n] = getattr(self, name)[: b.n]
+        return b
+
     def last_T(self) -> np.ndarray | None:
         if self.n == 0:
             return None
@@ -302,7 +310,12 @@ class ViewerState:
         self.refuse: RefuseReport | None = None
         self.refuse_serial = 0
         self.refuse_running = False
+        #: progress of the running re-fuse: {"phase", "done", "total"} (measurements fed)
+        self.refuse_progress: dict | None = None
         self.real_time_factor = math.nan
+        #: earliest log time from which a schedule or outage change alters the results since
+        #: the replay last looked (``take_inputs_change``); None: nothing changed
+        self._inputs_changed_from_ns: int | None = None
         self.revision = 0  # bumped on every change the GUI should mirror (params, outages...)
 
     # ---- outages -------------------------------------------------------------------------
@@ -312,19 +325,35 @@ class ViewerState:
             self._next_outage_id += 1
             self.outages.append(o)
             self.outages.sort(key=lambda x: x.start_ns)
+            self.inputs_changed(o.start_ns)
             self.revision += 1
             self.changed.notify_all()
             return o
 
     def remove_outage(self, outage_id: int) -> bool:
         with self.lock:
-            before = len(self.outages)
+            gone = [o for o in self.outages if o.id == outage_id]
             self.outages = [o for o in self.outages if o.id != outage_id]
-            removed = len(self.outages) != before
+            removed = bool(gone)
             if removed:
+                self.inputs_changed(gone[0].start_ns)
                 self.revision += 1
                 self.changed.notify_all()
             return removed
+
+    def inputs_changed(self, from_ns: int) -> None:
+        """A schedule or outage change that alters the results from log time ``from_ns`` on."""
+        with self.lock:
+            t = int(from_ns)
+            old = self._inputs_changed_from_ns
+            self._inputs_changed_from_ns = t if old is None else min(old, t)
+            self.changed.notify_all()
+
+    def take_inputs_change(self) -> int | None:
+        """The earliest time changed since the last call (None: no change), and forget it."""
+        with self.lock:
+            t, self._inputs_changed_from_ns = self._inputs_changed_from_ns, None
+            return t
 
     def live_cut(self) -> Outage | None:
         """The open-ended outage started by "cut GNSS now", if any."""
@@ -356,6 +385,7 @@ class ViewerState:
             self.param_schedule = [(t, q) for t, q in self.param_schedule if t < t_ns]
             self.param_schedule.append((int(t_ns), params))
             self.params = params
+            self.inputs_changed(t_ns)
             self.revision += 1
             self.changed.notify_all()
 
