@@ -12,10 +12,11 @@ C. Long log: one hour of global poses (10 Hz), local poses and GNSS fixes (5 Hz)
    through the real scene at 60x while the same client measures bytes per frame in the first
    and last five minutes of log time (frozen chunks: the ratio should stay ~1).
 E. The odometry cache (a log with images): warm (an entry exists: make one with ``gvio run LOG``)
-   and cold (``--no-cache``): time for the page's session to open, for the whole-run trajectory
-   (warm) to be ready, a forward and a backward seek, then warm a 16x replay (vehicle pose
-   updates/s through the websocket, target >= 10) and cold a replay at max speed (its real-time
-   factor against that of ``gvio run --no-cache`` alone on the same log, target >= 0.9x; give
+   and cold (``--no-cache``: the VIO in its worker process): time for the page's session to
+   open, a forward and a backward seek right after it, warm the time until the whole run is
+   computed and seeks after that, then a 16x replay (vehicle pose updates/s through the
+   websocket, target >= 10); cold the whole log at max speed (its real-time factor from the
+   open against that of ``gvio run --no-cache`` alone on the same log, target >= 0.9x; give
    ``--run-rtf`` to reuse a figure measured in the same session instead of running it).
 D. Export of a 300 s drive (simulated, no images, replayed through the real estimator): wall
    time of GET /api/trajectories/{name}?format=... for every trajectory and format (target < 1 s).
@@ -200,6 +201,10 @@ def _timed_seek(sess, t_s: float) -> float:
 
 
 def bench_cache(log: Path, warm: bool, seconds: float) -> dict:
+    """Warm: seeks right after the open (the engine computing the run meanwhile) and once the
+    whole run is computed, then 16x from 20 %. Cold (no entry: the VIO in its worker process):
+    a seek to 80 % right after the open (it waits for the VIO), back to 20 %, then play at max to
+    the end; the replay's real-time factor is the log's duration over the wall time from the open."""
     from gvio.app import odom_cache
 
     odom_cache.configure_viewer(no_cache=not warm, cache_dir=None)
@@ -210,12 +215,17 @@ def bench_cache(log: Path, warm: bool, seconds: float) -> dict:
         sess = s.viewer.session
         dur = sess.data.info.duration_s
         out["odometry"] = sess.status()["odometry"]["source"]
-        if warm:
-            out["preview_s"] = out["open_s"] + _wait(lambda: sess.preview.get("state") != "running", 300.0)
-            out["preview"] = dict(sess.preview)
         out["seek_forward_s"] = _timed_seek(sess, 0.8 * dur)
         out["seek_back_s"] = _timed_seek(sess, 0.2 * dur)
-        if warm:  # from 20 % (past the initialisation), measured while it plays (a short log ends soon at 16x)
+        if warm:
+            _wait(lambda: sess.preview.get("state") == "ready", 300.0)
+            out["preview_s"] = time.perf_counter() - t0
+            out["preview"] = dict(sess.preview)
+            seeks = []
+            for f in (0.8, 0.2, 0.95, 0.5):
+                seeks.append(_timed_seek(sess, f * dur))
+            out["seeks_computed_s"] = seeks
+            sess.seek(0.2 * dur)
             window = min(seconds, 0.75 * dur / 16.0 - 0.5)
             out["window_s"] = window
             sess.play()
@@ -225,14 +235,13 @@ def bench_cache(log: Path, warm: bool, seconds: float) -> dict:
             frames = [f for f in frames if f[0] - frames[0][0] >= 0.5]  # skip the initial scene replay
             span = frames[-1][0] - frames[0][0] if len(frames) > 1 else float("nan")
             out["vehicle_updates_per_s"] = sum(f[2] for f in frames) / span
-        else:  # from 20 %, where the VIO tracks (its stationary start is cheaper than the drive)
+        else:
             sess.set_speed(float("inf"))
-            t_log0 = sess.status()["t_s"]
-            w0 = time.perf_counter()
             sess.play()
-            time.sleep(seconds)
-            out["rtf"] = (sess.status()["t_s"] - t_log0) / (time.perf_counter() - w0)
-            sess.pause()
+            _wait(lambda: sess.status()["finished"], 3600.0)
+            out["wall_s"] = time.perf_counter() - t0
+            out["rtf"] = dur / out["wall_s"]
+            out["worker"] = sess.status()["odometry"].get("worker")
     finally:
         s.close()
         odom_cache.configure_viewer(no_cache=False, cache_dir=None)
@@ -412,20 +421,22 @@ def main() -> int:
     if "E" in sec:
         log_e = args.cache_log or args.log
         w = bench_cache(log_e, warm=True, seconds=args.seconds)
+        seeks = ", ".join(f"{x:.3f}" for x in w["seeks_computed_s"])
         print(
-            f"E warm ({log_e.name}, odometry {w['odometry']}): open {w['open_s']:.2f} s, whole run ready "
-            f"{w.get('preview_s', float('nan')):.2f} s ({w.get('preview', {}).get('state')}), seek to 80% "
-            f"{w['seek_forward_s']:.2f} s, back to 20% {w['seek_back_s']:.2f} s (target < 1 s), 16x: vehicle "
-            f"updates {w['vehicle_updates_per_s']:.1f}/s over {w['window_s']:.1f} s (target >= 10), real-time factor "
-            f"{w['rtf']:.2f}"
+            f"E warm ({log_e.name}, odometry {w['odometry']}): open {w['open_s']:.2f} s; right after the open: "
+            f"seek to 80% {w['seek_forward_s']:.2f} s, back to 20% {w['seek_back_s']:.3f} s (target < 1 s); "
+            f"whole run computed {w.get('preview_s', float('nan')):.2f} s after the start; then seeks to "
+            f"80/20/95/50% {seeks} s; 16x: vehicle updates {w['vehicle_updates_per_s']:.1f}/s over "
+            f"{w['window_s']:.1f} s (target >= 10), real-time factor {w['rtf']:.2f}"
         )
     if "E" in sec and not args.warm_only:
         c = bench_cache(log_e, warm=False, seconds=args.seconds)
         ref = args.run_rtf if args.run_rtf is not None else run_rtf(log_e)
         print(
-            f"E cold (odometry {c['odometry']}): open {c['open_s']:.2f} s, seek to 80% {c['seek_forward_s']:.2f} s, "
-            f"back to 20% {c['seek_back_s']:.2f} s; replay at max {c['rtf']:.2f}x real time vs gvio run "
-            f"{ref:.2f}x: ratio {c['rtf'] / ref:.2f} (target >= 0.9)"
+            f"E cold (odometry {c['odometry']}): open {c['open_s']:.2f} s, seek to 80% {c['seek_forward_s']:.2f} s "
+            f"(waits for the VIO), back to 20% {c['seek_back_s']:.3f} s; the whole log at max in {c['wall_s']:.1f} s "
+            f"from the start: {c['rtf']:.2f}x real time vs gvio run {ref:.2f}x: ratio {c['rtf'] / ref:.2f} "
+            f"(target >= 0.9); worker {c['worker']}"
         )
     if "D" not in sec:
         return 0

@@ -1,0 +1,98 @@
+"""The VIO worker's death as the user sees it: Debian chromium (Playwright) on ``gvio serve``'s app
+with a cold cache, the worker killed mid-log. The page must say so (``#gvio-worker-alarm``), keep
+answering, and the replay must go on with the new worker. Screenshot in ``$GVIO_TEST_ARTIFACTS``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import tempfile
+import threading
+import time
+
+import httpx
+import pytest
+from test_viewer_browser import CHROMIUM, FLAGS, _artifacts, _wait
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(
+        not CHROMIUM.exists(), reason="needs Debian chromium at /usr/bin/chromium (apt-get install chromium)"
+    ),
+]
+
+
+@pytest.fixture(scope="module")
+def served_cold(tmp_path_factory):
+    import uvicorn
+
+    from gvio.app import odom_cache
+    from gvio.app.cli import main as cli
+    from gvio.app.viewer.server import ViewerApp, free_port
+
+    d = tmp_path_factory.mktemp("viewer_worker")
+    log = d / "ul10.mcap"
+    args = ["simulate", "--scenario", "urban_loop", "--seed", "1", "--duration", "10", "--no-progress"]
+    assert cli([*args, "--out", str(log)]) == 0
+    odom_cache.configure_viewer(False, str(d / "cache"))
+    try:
+        viewer = ViewerApp(log, speed=1.0, odom_source="vio")
+    finally:
+        odom_cache.configure_viewer(False, None)
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(viewer.app, host="127.0.0.1", port=port, log_level="warning"))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    t0 = time.monotonic()
+    while not server.started:
+        assert time.monotonic() - t0 < 20, "uvicorn did not start"
+        time.sleep(0.05)
+    yield viewer, f"http://127.0.0.1:{port}"
+    server.should_exit = True
+    th.join(10)
+    viewer.close()
+
+
+def _alarm(page) -> str:
+    return page.evaluate(
+        "() => { const a = document.querySelector('#gvio-worker-alarm'); return a ? a.innerText : '' }"
+    )
+
+
+def test_dead_worker_is_shown_and_the_replay_recovers(served_cold):
+    from playwright.sync_api import sync_playwright
+
+    viewer, base = served_cold
+    api = httpx.Client(base_url=base, timeout=30)
+    assert api.get("/api/status").json()["odometry"]["source"] == "vio-worker"
+    with sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(
+            tempfile.mkdtemp(prefix="gvio-chromium-"),
+            executable_path=str(CHROMIUM),
+            headless=True,
+            args=FLAGS,
+            viewport={"width": 1600, "height": 1000},
+        )
+        try:
+            page = ctx.new_page()
+            page.goto(base + "/")
+            page.wait_for_selector("#gvio-mode-badge", timeout=30000)
+            page.get_by_role("button", name="Play", exact=True).click()
+            _wait(lambda: api.get("/api/status").json()["odometry"]["worker"]["frames"] >= 30, 120, "30 frames")
+            pid = api.get("/api/status").json()["odometry"]["worker"]["pid"]
+            os.kill(pid, signal.SIGKILL)
+            _wait(lambda: "died" in _alarm(page), 30, "the page to show the dead worker")
+            assert "restarted" in _alarm(page)
+            page.screenshot(path=str(_artifacts() / "viewer_worker_died.png"))
+            w = api.get("/api/status").json()["odometry"]["worker"]
+            assert w["restarts"] == 1 and w["pid"] != pid
+            # the replay goes on with the new worker, to the end of the log
+            api.post("/api/playback", json={"action": "speed", "speed": "max"})
+            _wait(lambda: api.get("/api/status").json()["finished"], 300, "the replay to reach the end")
+            s = api.get("/api/status").json()
+            assert s["figures"]["global_poses"] > 10 and s["t_s"] == pytest.approx(s["duration_s"], abs=0.1)
+            _wait(lambda: "entry written" in (_alarm(page) + page.inner_text("#gvio-status")), 60, "the cache line")
+            page.screenshot(path=str(_artifacts() / "viewer_worker_recovered.png"))
+        finally:
+            ctx.close()
