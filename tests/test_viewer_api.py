@@ -420,6 +420,51 @@ def test_refuse_reports_new_beside_old(client):
     assert b["params"]["huber_k"] == 0.5
 
 
+def test_refuse_shows_progress_while_the_replay_answers(client, viewer, monkeypatch):
+    """A re-fuse runs on its own thread: the status answers and shows its progress meanwhile,
+    and the replay can be sought while it runs."""
+    import threading
+
+    from gvio.app.viewer import replay as replay_mod
+
+    real = replay_mod.refusion
+
+    def slow_refusion(*args, on_step=None, **kw):  # the same re-fusion, slowed down to be watched
+        def step(m, out):
+            time.sleep(0.001)
+            on_step(m, out)
+
+        return real(*args, on_step=step, **kw)
+
+    monkeypatch.setattr(replay_mod, "refusion", slow_refusion)
+    _reset(client)
+    _run_to_end(client)
+    dur = _status(client)["duration_s"]
+    done = {}
+    # (the session's own call on the thread: one TestClient is not for two threads at once)
+    th = threading.Thread(target=lambda: done.update(r=viewer.session.refuse()))
+    th.start()
+    seen, walls = [], []
+    while th.is_alive():
+        t0 = time.perf_counter()
+        s = _status(client)
+        walls.append(time.perf_counter() - t0)
+        if s["refuse"]["running"] and s["refuse"]["progress"]:
+            seen.append(dict(s["refuse"]["progress"]))
+        time.sleep(0.05)
+    th.join()
+    assert done["r"].n_poses > 0
+    assert len(seen) >= 3 and max(walls) < 1.0
+    p = seen[-1]
+    assert 0 < p["done"] <= p["total"] and p["phase"] and p["runs"] in (1, 2)
+    assert [q["done"] for q in seen if q["run"] == p["run"]] == sorted(q["done"] for q in seen if q["run"] == p["run"])
+    assert not _status(client)["refuse"]["running"]
+    from gvio.app.viewer.scene import refuse_progress_html
+
+    assert "%" in refuse_progress_html(p)
+    _seek(client, 0.5 * dur)  # (and the replay is not blocked after it)
+
+
 def test_websocket_proxy_and_disconnect_keeps_replay(client, viewer):
     """A browser-like websocket client through the proxy (real uvicorn), then it disconnects."""
     import asyncio

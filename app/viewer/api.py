@@ -49,6 +49,9 @@ class Status(BaseModel):
     t_s: float = Field(description="log time, seconds since the start of the log")
     t_ns: int
     duration_s: float
+    computed_s: float | None = Field(
+        None, description="how far the run is computed (log seconds since the start), ahead of t_s"
+    )
     playing: bool
     speed: float | None = Field(description="replay speed; null = as fast as possible")
     finished: bool
@@ -61,8 +64,15 @@ class Status(BaseModel):
     odometry: dict | None = Field(
         None,
         description="where the odometry comes from: source 'cache' (entry, and 'preview': the whole "
-        "run's trajectory being computed / ready), 'vio-live' (rate_x: the VIO's rate against real "
-        "time while playing; processed_s), or the log's",
+        "run's trajectory being computed / ready), 'vio-worker' (the VIO in its worker process: vio_s, "
+        "how far it got; ahead_s, how far ahead of the playhead; worker: state starting / running / "
+        "restarting / done / failed, pid, frames, restarts, message (a death and its restart), cache "
+        "(what became of the cache entry)), 'vio-live' (the VIO in this process; rate_x: its rate "
+        "against real time while playing; processed_s), or the log's; note: why there was no cache entry",
+    )
+    refuse: dict | None = Field(
+        None,
+        description="the re-fuse: running, and progress {phase, run, runs, done, total} (measurements fed)",
     )
     figures: Figures
     gnss_calibration: dict | None = Field(

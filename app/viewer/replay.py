@@ -1225,7 +1225,7 @@ class ReplaySession:
 
         def on_step(m, step) -> None:
             count[0] += 1
-            if count[0] % 200 == 0:
+            if count[0] % 25 == 0:
                 with st.lock:
                     st.refuse_progress = {"phase": phase, "run": run_i, "runs": runs, "done": count[0], "total": total}
 
