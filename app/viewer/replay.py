@@ -4,12 +4,15 @@
 * ``LogData`` is what is read once per log: info, calibration, ground truth, and the cached
   odometry and GNSS fixes that "re-fuse from start" needs.
 * ``ReplayEngine`` feeds the log's measurements, in log-time order, through the run loop of
-  ``estimator.run`` (``Run``: the real ``Pipeline``) and its ``ViewerRecorder`` records the
-  outputs in the shared ``ViewerState``, as ``gvio run``'s recorder collects them.
-  Same log + same parameter schedule + same outages = same results: a backwards seek simply
-  restarts it from the first measurement.
+  ``estimator.run`` (``Run``: the real ``Pipeline``); its ``ViewerRecorder`` records the outputs
+  in a ``ComputedRun``, with the state of every result after each measurement. With a cold
+  odometry cache the VIO runs in a worker process (``app.vio_worker.ViewerFeed``).
 * ``ReplaySession`` is the controller the GUI and the API share: every control is a method;
-  the work happens on one worker thread, so a browser that disconnects changes nothing.
+  the work happens on one worker thread, so a browser that disconnects changes nothing. The
+  engine computes ahead of the playhead; what is shown is the computed run's prefix at the
+  playhead, so a seek within the computed part is immediate and a backwards seek re-runs
+  nothing. Same log + same parameter schedule + same outages = same results: a change of
+  either re-runs the engine from the start when it had already passed the change.
 """
 
 from __future__ import annotations
@@ -148,16 +151,23 @@ class GroundTruthTrack:
     def covers(self, t_ns: int) -> bool:
         return len(self.t_ns) > 1 and self.t_ns[0] <= t_ns <= self.t_ns[-1]
 
+    @property
+    def _xp_s(self) -> np.ndarray:
+        """Stamps as float nanoseconds since the first (the interpolation's abscissa), computed once."""
+        xp = self.__dict__.get("_xp")
+        if xp is None or len(xp) != len(self.t_ns):
+            xp = self.__dict__["_xp"] = (self.t_ns - self.t_ns[0]).astype(float)
+        return xp
+
     def position_at(self, t_ns) -> np.ndarray:
         """Linearly interpolated ENU position(s) at ``t_ns`` (scalar or array)."""
         x = (np.asarray(t_ns, dtype=np.int64) - self.t_ns[0]).astype(float)
-        xp = (self.t_ns - self.t_ns[0]).astype(float)
+        xp = self._xp_s
         return np.stack([np.interp(x, xp, self.p_enu_m[:, k]) for k in range(3)], axis=-1)
 
     def distance_at(self, t_ns) -> np.ndarray:
         x = (np.asarray(t_ns, dtype=np.int64) - self.t_ns[0]).astype(float)
-        xp = (self.t_ns - self.t_ns[0]).astype(float)
-        return np.interp(x, xp, self.dist_m)
+        return np.interp(x, self._xp_s, self.dist_m)
 
 
 @dataclass
@@ -186,8 +196,22 @@ class LogData:
         return cfg
 
     def fix_enu(self, fix: GnssFix) -> np.ndarray:
+        """The fix in the log's ENU frame (the log's fixes converted once, together)."""
         if self.enu_origin_lla is None:
             return np.full(3, np.nan)
+        table = self.__dict__.get("_fix_enu")
+        if table is None:
+            lat0, lon0, h0 = self.enu_origin_lla
+            lat = np.array([f.lat_deg for f in self.fixes], float)
+            lon = np.array([f.lon_deg for f in self.fixes], float)
+            alt = np.array([f.alt_m for f in self.fixes], float)
+            e, n, u = pymap3d.geodetic2enu(lat, lon, alt, lat0, lon0, h0)
+            table = self.__dict__["_fix_enu"] = {
+                (f.t_ns, f.lat_deg, f.lon_deg, f.alt_m): np.array([e[i], n[i], u[i]]) for i, f in enumerate(self.fixes)
+            }
+        hit = table.get((fix.t_ns, fix.lat_deg, fix.lon_deg, fix.alt_m))
+        if hit is not None:
+            return hit.copy()
         lat0, lon0, h0 = self.enu_origin_lla
         return np.array(pymap3d.geodetic2enu(fix.lat_deg, fix.lon_deg, fix.alt_m, lat0, lon0, h0))
 
