@@ -39,6 +39,7 @@ def cached_drive(tmp_path_factory):
 @pytest.fixture
 def viewer_cache(cached_drive):
     log, cache = cached_drive
+    shutil.rmtree(cache / "viewer-runs", ignore_errors=True)  # computed here, not a stored run
     odom_cache.configure_viewer(False, str(cache))
     yield log
     odom_cache.configure_viewer(False, None)
@@ -136,6 +137,7 @@ def _computed(sess: ReplaySession) -> bool:
 def straight(cached_drive):
     """The global poses of a straight warm replay to the end (the reference of the tests below)."""
     log, cache = cached_drive
+    shutil.rmtree(cache / "viewer-runs", ignore_errors=True)
     odom_cache.configure_viewer(False, str(cache))
     try:
         sess = ReplaySession(log, load_config(None, []), odom_source="vio")
@@ -225,9 +227,10 @@ def test_dead_vio_worker_is_reported_and_restarted(cached_drive, straight, tmp_p
         assert o["source"] == "vio-worker" and o["worker"]["state"] in ("starting", "running")
         sess.play()  # playing meanwhile: the page must keep going through the death
         feed = sess.engine.feed
-        _wait(lambda: len(feed.frames) >= 60, what="60 frames from the worker")
+        _wait(lambda: len(feed.frames) >= 20, what="20 frames from the worker")
+        assert not feed.done  # (240 frames: it is still streaming)
         os.kill(feed.pid, signal.SIGKILL)
-        _wait(lambda: sess.status()["odometry"]["worker"]["restarts"] == 1, 30, "the restart")
+        _wait(lambda: sess.status()["odometry"]["worker"]["restarts"] == 1, 60, "the restart")
         o = sess.status()["odometry"]
         assert "died (exit code -9)" in o["worker"]["message"] and "restarted" in o["worker"]["message"]
         html = odometry_html(o)
@@ -304,3 +307,94 @@ def test_unwritable_cache_folder_and_changed_log(cached_drive, straight, tmp_pat
     finally:
         changed.close()
     assert o["source"] == "vio-worker" and "changed since it was cached" in o["note"]
+
+
+def _same_results(a, b) -> None:
+    """Two RunResults hold the same values."""
+    for name in ("global_poses", "local_poses"):
+        for x, y in zip(getattr(a, name).view(), getattr(b, name).view()):
+            assert np.array_equal(x, y), name
+    assert len(a.gnss) == len(b.gnss)
+    for x, y in zip(a.gnss, b.gnss):
+        assert (x.t_ns, x.accepted, x.cut, x.reason, x.revises_t_ns) == (
+            y.t_ns,
+            y.accepted,
+            y.cut,
+            y.reason,
+            y.revises_t_ns,
+        )
+        assert np.array_equal(x.p_enu_m, y.p_enu_m, equal_nan=True) and np.array_equal(x.cov_enu_m2, y.cov_enu_m2)
+        assert np.array_equal(
+            [x.sigma_rms_m, x.chi2_stat, x.chi2_threshold],
+            [y.sigma_rms_m, y.chi2_stat, y.chi2_threshold],
+            equal_nan=True,
+        )
+    assert [(m.t_ns, m.mode, m.phi, m.psi, m.reason) for m in a.mode_changes] == [
+        (m.t_ns, m.mode, m.phi, m.psi, m.reason) for m in b.mode_changes
+    ]
+    assert (a.err_t_ns, a.err_global_m, a.err_dist_m) == (b.err_t_ns, b.err_global_m, b.err_dist_m)
+    for name in (
+        "sq_err_sum",
+        "sq_err_n",
+        "fixes_received",
+        "fixes_accepted",
+        "fixes_cut",
+        "vio_collapses",
+        "mode",
+        "last_reason",
+        "image_t_ns",
+        "vio_status",
+        "processed_t_ns",
+        "finished",
+        "gnss_calibration",
+    ):
+        assert getattr(a, name) == getattr(b, name), name
+    assert (a.tracks_px is None) == (b.tracks_px is None)
+    if a.tracks_px is not None:
+        assert np.array_equal(a.tracks_px, b.tracks_px)
+    assert a.seg_T_enu_odom.keys() == b.seg_T_enu_odom.keys()
+    assert all(np.array_equal(a.seg_T_enu_odom[k], b.seg_T_enu_odom[k]) for k in a.seg_T_enu_odom)
+
+
+def test_stored_whole_run_is_the_computed_one_and_seeks_at_once(cached_drive, straight, tmp_path):
+    """The first whole run of the open's thresholds is stored next to the cache; the next open
+    shows it at once (a seek anywhere right after the open is a prefix) and holds the same values
+    at every measurement; a live change then re-runs the estimator as usual."""
+    log, cache = cached_drive
+    mine = tmp_path / "cache"
+    shutil.copytree(cache, mine)
+    first = _cold_session(log, mine)
+    try:
+        _wait(lambda: _computed(first), what="the whole run")
+        runs = mine / "viewer-runs"
+        _wait(lambda: len(list(runs.glob("*.npz"))) == 1, 60, "the stored run")
+        comp_a = first.engine.computed
+        smoothed_a = first.engine.smoothed_trajectory()
+    finally:
+        first.close()
+    second = _cold_session(log, mine)
+    try:
+        assert second.engine.stored is not None and second.engine.computed.finished
+        assert second.preview["state"] == "ready"
+        comp_b = second.engine.computed
+        assert comp_a.t_ns == comp_b.t_ns
+        n = len(comp_a)
+        for k in sorted({0, 1, n // 7, n // 3, n // 2, (3 * n) // 4, n - 1, n}):
+            _same_results(comp_a.prefix(k, 5, 0), comp_b.prefix(k, 5, 0))
+        assert [t for t, _ in second.engine.smoothed_trajectory()] == [t for t, _ in smoothed_a]
+        assert all(np.array_equal(x[1], y[1]) for x, y in zip(second.engine.smoothed_trajectory(), smoothed_a))
+        end = second.data.info.duration_s
+        t0 = time.perf_counter()
+        second.seek(0.8 * end)
+        assert time.perf_counter() - t0 < 1.0
+        sel = straight[0] <= second.data.info.start_ns + round(0.8 * end * 1e9)
+        assert np.array_equal(_global(second)[1], straight[1][sel])
+        # a live change: the estimator runs again (from the cache entry), the shown part stays
+        gen = second.status()["generation"]
+        second.cut_gnss()
+        _wait(lambda: second.engine.stored is None and second._hold is None, 60, "the re-run")
+        assert second.status()["generation"] == gen and second.status()["odometry"]["source"] == "cache"
+        second.seek(end)
+        assert second.status()["figures"]["fixes_cut"] > 0
+    finally:
+        second.close()

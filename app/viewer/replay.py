@@ -36,6 +36,7 @@ from gvio.app import metrics, odom_cache
 from gvio.app.config import GvioConfig
 from gvio.app.errors import LogError, UserError
 from gvio.app.odometry_sources import effective_config, resolve_odom_source
+from gvio.app.viewer import runstore
 from gvio.app.viewer.state import (
     MODE_STYLE,
     GatingParams,
@@ -593,6 +594,9 @@ class ReplayEngine:
         self._looked_up = False
         self.feed: ViewerFeed | None = None  # the VIO in a worker process (cold cache)
         self.images: _ImageCursor | None = None  # the camera images, decoded only when shown
+        self.stored: Path | None = None  # the stored whole run ``computed`` was loaded from (runstore)
+        self._stored_local: list[OdometrySample] = []
+        self._stored_smoothed: list[tuple[int, np.ndarray]] = []
 
     # ---- run control ---------------------------------------------------------------------
     def restart(self) -> None:
@@ -640,7 +644,31 @@ class ReplayEngine:
         self.generation += 1
         with st.lock:
             self.computed = computed
+            self.stored = None
             st.changed.notify_all()
+
+    def use_stored(self, path: Path) -> bool:
+        """Show the stored whole run at ``path`` instead of computing it (the VIO worker, if one
+        was started, is stopped: a re-run starts what it needs). False: unusable (deleted)."""
+        comp = ComputedRun()
+        try:
+            local, smoothed = runstore.load(path, comp)
+        except (OSError, ValueError, KeyError, IndexError, TypeError) as e:
+            log.warning("viewer: stored run %s is unusable (%s: %s): computing the run", path.name, type(e).__name__, e)
+            odom_cache._unlink_quietly(path)
+            return False
+        if self.feed is not None:
+            self.feed.close()
+            self.feed, self._looked_up = None, False
+        if self.data.info.has_images:
+            self.images = self.images or _ImageCursor(self.data.path, self.config)
+        with self.state.lock:
+            self.computed = comp
+            self._next = None
+            self.stored = path
+            self._stored_local, self._stored_smoothed = local, smoothed
+        odom_cache.OdomCache(odom_cache._viewer_settings["cache_dir"]).touch(path)
+        return True
 
     def close(self) -> None:
         if self.feed is not None:
@@ -735,6 +763,8 @@ class ReplayEngine:
     # ---- exports needing the pipeline ---------------------------------------------------
     def smoothed_trajectory(self) -> list[tuple[int, np.ndarray]]:
         """The global estimator's smoothed trajectory, as far as the run is computed."""
+        if self.stored is not None:
+            return list(self._stored_smoothed)
         with self.pipeline_lock:
             if self.pipeline is None:
                 return []
@@ -746,7 +776,13 @@ class ReplayEngine:
 
     def odometry_for_refuse(self) -> list[OdometrySample]:
         """The log's odometry, or the VIO's as far as the run is computed."""
-        return self.data.odometry if self.data.odom_source == "log" else list(self.recorder.local)
+        if self.data.odom_source == "log":
+            return self.data.odometry
+        return list(self._stored_local) if self.stored is not None else list(self.recorder.local)
+
+    def stored_local(self) -> list[OdometrySample]:
+        """The odometry the computed run fused (kept with a stored run)."""
+        return list(self._stored_local) if self.stored is not None else list(self.recorder.local)
 
 
 _UNSET = object()
@@ -1086,16 +1122,47 @@ class ReplaySession:
 
     # ---- what is shown: a prefix of the computed run ---------------------------------------
     def _open_engine(self) -> None:
-        """Start the engine's first run of the log shown at its start, paused."""
-        self.engine.restart()
+        """Start the engine's first run of the log shown at its start, paused; with a stored run
+        of this log and configuration (``runstore``) that run is shown instead of computed."""
         self._opened_wall = time.perf_counter()
+        self.reruns = 0
+        self.engine.restart()
+        eng = self.engine
+        self._run_path = self._stored_run_path()
+        if self._run_path is not None and self._run_path.exists() and eng.use_stored(self._run_path):
+            log.info("viewer: the whole run is stored: %s", self._run_path)
         with self.state.lock:
             self._hold = None
             self.preview_trajectory = []
-            eng = self.engine
             whole = eng.cache_entry is not None or eng.feed is not None
             self.preview = {"state": "running", "serial": eng.data.serial} if whole else {"state": "none"}
             self._reveal(0, new_generation=True)
+        if eng.stored is not None:
+            self._note_whole_run()
+
+    def _stored_run_path(self) -> Path | None:
+        """Where the whole run of the open's thresholds is (or would be) stored."""
+        from gvio.app.logio import ReaderSettings, open_log
+
+        folder = runstore.runs_dir()
+        if folder is None:
+            return None
+        try:
+            reader = open_log(self.data.path, self.config.topics, ReaderSettings.from_config(self.config))
+            p0 = GatingParams.from_config(self.state.base_config)
+            key = runstore.run_key(list(reader.files), self.engine._config_at(p0).model_dump_json())
+        except Exception as e:  # noqa: BLE001 - the stored run is an optimisation
+            log.info("viewer: no stored run for %s (%s)", self.data.path, e)
+            return None
+        return None if key is None else folder / f"{key}.npz"
+
+    def _store_run(self, comp: ComputedRun, local: list, smoothed: list, path: Path) -> None:
+        try:
+            runstore.save(path, comp, local, smoothed)
+        except Exception as e:  # noqa: BLE001 - a folder that cannot take it costs nothing but the speed-up
+            log.warning("viewer: the whole run is not stored in %s (%s: %s)", path.parent, type(e).__name__, e)
+            return
+        log.info("viewer: whole run stored: %s", path)
 
     def _reveal(self, k: int, new_generation: bool = False) -> None:
         """Show the computed run's first ``k`` measurements (a new generation: drawn afresh)."""
@@ -1183,6 +1250,16 @@ class ReplaySession:
             self.preview = {"state": "ready", "serial": self.data.serial, "poses": len(poses), "wall_s": wall}
             self.state.revision += 1
         log.info("viewer: whole run computed: %d global poses, %.2f s after the open", len(poses), wall)
+        st = self.state
+        with st.lock:
+            pristine = self.reruns == 0 and not st.param_schedule and not st.outages
+        eng = self.engine
+        path = getattr(self, "_run_path", None)
+        if eng.stored is None and pristine and path is not None and not path.exists():
+            local, smoothed = eng.stored_local(), eng.smoothed_trajectory()
+            threading.Thread(
+                target=self._store_run, args=(comp, local, smoothed, path), name="gvio-store-run", daemon=True
+            ).start()
 
     # ---- re-fuse -------------------------------------------------------------------------
     def refuse(self) -> RefuseReport:

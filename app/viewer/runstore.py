@@ -1,0 +1,294 @@
+"""Whole runs the viewer computed, kept next to the odometry cache so the next open of the same log
+with the same configuration shows any time at once (a seek is a prefix of the stored run).
+
+A stored run is a ``ComputedRun`` (every result and its state after each measurement), the local
+odometry (for a re-fuse) and the smoothed trajectory (for its export), in an ``.npz`` file without
+pickled objects (numbers as arrays, text as JSON), written to a temporary file and renamed.
+The key is ``BLAKE2b(log content, effective configuration, code)``: the log's content hash (the
+odometry cache's memoised one), the whole effective configuration (global fusion included) and
+the sources the results depend on. Only a run with the open's thresholds and no outage is stored;
+a change re-runs the estimator as usual. The folder keeps the ``MAX_RUNS`` most recently used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from gvio.app import odom_cache
+from gvio.app.viewer.state import GnssRecord, PoseBuffer, RunResults
+from gvio.estimator.types import FusionMode, ModeChange, OdometrySample
+
+if TYPE_CHECKING:
+    from gvio.app.viewer.replay import ComputedRun
+
+log = logging.getLogger(__name__)
+
+FORMAT = 1
+MAX_RUNS = 20
+_MODES = list(FusionMode)
+
+
+def runs_dir() -> Path | None:
+    """The folder of stored runs (None with ``--no-cache``)."""
+    if odom_cache._viewer_settings["no_cache"]:
+        return None
+    return odom_cache.cache_root(odom_cache._viewer_settings["cache_dir"]) / "viewer-runs"
+
+
+def code_version() -> str:
+    """The sources a viewer run depends on (the estimator, the log reader, the replay) and the VIO's."""
+    import gvio
+
+    root = Path(gvio.__file__).resolve().parent
+    h = hashlib.blake2b(digest_size=16)
+    h.update(odom_cache.code_version().encode())
+    files = sorted((root / "estimator").rglob("*.py")) + sorted((root / "logio").glob("*.py"))
+    files += [root / "viewer" / n for n in ("replay.py", "state.py", "runstore.py")]
+    files += [root / n for n in ("odom_cache.py", "vio_worker.py", "config.py", "odometry_sources.py")]
+    for f in files:
+        if f.exists():
+            h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes())
+    h.update(str(FORMAT).encode())
+    return h.hexdigest()
+
+
+def run_key(files: list[Path], config_json: str) -> str | None:
+    """The stored run's key for a log and an effective configuration (None: the log cannot be hashed)."""
+    cache = odom_cache.OdomCache(odom_cache._viewer_settings["cache_dir"])
+    try:
+        content = odom_cache.content_hash(list(files), cache)
+    except OSError:
+        return None
+    h = hashlib.blake2b(digest_size=16)
+    for part in (content, config_json, code_version()):
+        h.update(part.encode() + b"\0")
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------- save
+def _poses(prefix: str, b: PoseBuffer, out: dict) -> None:
+    out[f"{prefix}_t_ns"], out[f"{prefix}_p"], out[f"{prefix}_wxyz"], out[f"{prefix}_tag"] = b.view()
+
+
+def _ragged(arrays: list[np.ndarray], width: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    offsets = np.cumsum([0] + [len(a) for a in arrays]).astype(np.int64)
+    flat = np.concatenate(arrays) if arrays else np.zeros((0, *width))
+    return np.asarray(flat, float).reshape(-1, *width), offsets
+
+
+def save(path: Path, comp: ComputedRun, local: list[OdometrySample], smoothed: list) -> None:
+    """Write ``comp`` (finished), the local odometry and the smoothed trajectory to ``path``."""
+    r = comp.results
+    a: dict[str, np.ndarray] = {}
+    _poses("global", r.global_poses, a)
+    _poses("local", r.local_poses, a)
+    g = r.gnss
+    a["gnss_t_ns"] = np.array([x.t_ns for x in g], np.int64)
+    a["gnss_p"] = np.array([x.p_enu_m for x in g], float).reshape(-1, 3)
+    a["gnss_cov"] = np.array([x.cov_enu_m2 for x in g], float).reshape(-1, 3, 3)
+    a["gnss_flags"] = np.array([[x.accepted, x.cut, x.revises_t_ns is not None] for x in g], bool).reshape(-1, 3)
+    a["gnss_stats"] = np.array([[x.sigma_rms_m, x.chi2_stat, x.chi2_threshold] for x in g], float).reshape(-1, 3)
+    a["gnss_revises"] = np.array([x.revises_t_ns or 0 for x in g], np.int64)
+    a["modes"] = np.array([[m.t_ns, _MODES.index(FusionMode(m.mode)), m.phi, m.psi] for m in r.mode_changes], np.int64)
+    a["err_t_ns"] = np.array(r.err_t_ns, np.int64)
+    a["err_global_m"] = np.array(r.err_global_m, float)
+    a["err_dist_m"] = np.array(r.err_dist_m, float)
+    a["t_ns"] = np.array(comp.t_ns, np.int64)
+    strings: dict[str, int] = {}
+    tracks: dict[int, int] = {}
+    track_arrays: list[np.ndarray] = []
+    cals: dict[int, int] = {}
+    cal_list: list[dict] = []
+    segs: dict[int, int] = {}
+    seg_ids: list[np.ndarray] = []
+    seg_T: list[np.ndarray] = []
+
+    def s_idx(s: str | None) -> int:
+        return -1 if s is None else strings.setdefault(s, len(strings))
+
+    ints, floats = [], []
+    for m in comp._marks:
+        (n_g, n_l, n_gn, n_mo, n_er, sq, sq_n, rec, acc, cut, col, mode, reason, _img, img_t, tr, vs, cal, seg) = m
+        if tr is None:
+            ti = -1
+        else:
+            ti = tracks.get(id(tr))
+            if ti is None:
+                ti = tracks[id(tr)] = len(track_arrays)
+                track_arrays.append(np.asarray(tr, float).reshape(-1, 2))
+        if cal is None:
+            ci = -1
+        else:
+            ci = cals.get(id(cal))
+            if ci is None:
+                ci = cals[id(cal)] = len(cal_list)
+                cal_list.append(cal)
+        si = segs.get(id(seg))
+        if si is None:
+            si = segs[id(seg)] = len(seg_ids)
+            seg_ids.append(np.array(list(seg.keys()), np.int64))
+            seg_T.append(np.array(list(seg.values()), float).reshape(-1, 4, 4))
+        ints.append((n_g, n_l, n_gn, n_mo, n_er, sq_n, rec, acc, cut, col, _MODES.index(FusionMode(mode))))
+        ints[-1] += (s_idx(reason), img_t, ti, s_idx(vs), ci, si)
+        floats.append(sq)
+    a["mark_ints"] = np.array(ints, np.int64).reshape(-1, 17)
+    a["mark_sq"] = np.array(floats, float)
+    a["tracks"], a["tracks_off"] = _ragged(track_arrays, (2,))
+    a["seg_T"], a["seg_off"] = _ragged(seg_T, (4, 4))
+    a["seg_ids"] = np.concatenate(seg_ids) if seg_ids else np.zeros(0, np.int64)
+    a["local_t_ns"] = np.array([o.t_ns for o in local], np.int64)
+    a["local_T"] = np.array([o.T_odom_body for o in local], float).reshape(-1, 4, 4)
+    a["local_fortran"] = np.array([odom_cache._fortran(np.asarray(o.T_odom_body)) for o in local], bool)
+    a["local_seg"] = np.array([o.segment_id for o in local], np.int64)
+    a["local_failed"] = np.array([o.failed for o in local], bool)
+    has_cov = [o.cov_pose is not None for o in local]
+    a["local_cov_fortran"] = np.array([odom_cache._fortran(o.cov_pose) for o in local], bool)
+    a["local_cov"] = np.array([o.cov_pose if o.cov_pose is not None else np.zeros((6, 6)) for o in local], float)
+    a["local_cov"] = a["local_cov"].reshape(-1, 6, 6)
+    a["local_has_cov"] = np.array(has_cov, bool)
+    has_v = [o.v_odom_mps is not None for o in local]
+    a["local_v"] = np.array([o.v_odom_mps if o.v_odom_mps is not None else np.zeros(3) for o in local], float)
+    a["local_v"] = a["local_v"].reshape(-1, 3)
+    a["local_has_v"] = np.array(has_v, bool)
+    a["smoothed_t_ns"] = np.array([t for t, _ in smoothed], np.int64)
+    a["smoothed_T"] = np.array([T for _, T in smoothed], float).reshape(-1, 4, 4)
+    text = {
+        "format": FORMAT,
+        "strings": list(strings),
+        "gnss_reasons": [x.reason for x in g],
+        "mode_reasons": [m.reason for m in r.mode_changes],
+        "calibrations": cal_list,
+    }
+    plain = json.dumps(text, default=lambda o: o.item() if hasattr(o, "item") else str(o))
+    a["text"] = np.frombuffer(plain.encode(), np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **a)
+        os.replace(tmp, path)
+    except BaseException:
+        odom_cache._unlink_quietly(tmp)
+        raise
+    _evict(path.parent, keep=path)
+
+
+def _evict(folder: Path, keep: Path) -> None:
+    runs = sorted(folder.glob("*.npz"), key=lambda p: p.stat().st_mtime, reverse=True)
+    for p in runs[MAX_RUNS:]:
+        if p != keep:
+            odom_cache._unlink_quietly(p)
+
+
+# ---------------------------------------------------------------------------------------------- load
+def _buffer(a, prefix: str) -> PoseBuffer:
+    t = a[f"{prefix}_t_ns"]
+    b = PoseBuffer(max(len(t), 1))
+    b.n = len(t)
+    b.t_ns[: b.n], b.p[: b.n], b.wxyz[: b.n], b.tag[: b.n] = (
+        t,
+        a[f"{prefix}_p"],
+        a[f"{prefix}_wxyz"],
+        a[f"{prefix}_tag"],
+    )
+    return b
+
+
+def load(path: Path, comp: ComputedRun) -> tuple[list[OdometrySample], list]:
+    """Fill the empty ``comp`` from ``path``; returns (local odometry, smoothed trajectory).
+    Raises ``ValueError`` / ``OSError`` / ``KeyError`` on a file that is not a whole stored run."""
+    with np.load(path, allow_pickle=False) as z:
+        a = {k: z[k] for k in z.files}
+    text = json.loads(a["text"].tobytes().decode())
+    if text.get("format") != FORMAT:
+        raise ValueError(f"format {text.get('format')} (expected {FORMAT})")
+    r = RunResults(generation=0)
+    r.global_poses, r.local_poses = _buffer(a, "global"), _buffer(a, "local")
+    flags, stats = a["gnss_flags"], a["gnss_stats"]
+    r.gnss = [
+        GnssRecord(
+            int(a["gnss_t_ns"][i]),
+            a["gnss_p"][i].copy(),
+            a["gnss_cov"][i].copy(),
+            bool(flags[i, 0]),
+            bool(flags[i, 1]),
+            float(stats[i, 0]),
+            float(stats[i, 1]),
+            float(stats[i, 2]),
+            text["gnss_reasons"][i],
+            revises_t_ns=int(a["gnss_revises"][i]) if flags[i, 2] else None,
+        )
+        for i in range(len(a["gnss_t_ns"]))
+    ]
+    r.mode_changes = [
+        ModeChange(int(t), _MODES[int(m)], int(phi), int(psi), text["mode_reasons"][i])
+        for i, (t, m, phi, psi) in enumerate(a["modes"])
+    ]
+    r.err_t_ns = [int(x) for x in a["err_t_ns"]]
+    r.err_global_m = [float(x) for x in a["err_global_m"]]
+    r.err_dist_m = [float(x) for x in a["err_dist_m"]]
+    strings = text["strings"]
+    toff, tracks = a["tracks_off"], a["tracks"]
+    track_objs = [tracks[toff[i] : toff[i + 1]].copy() for i in range(len(toff) - 1)]
+    soff, seg_T, seg_ids = a["seg_off"], a["seg_T"], a["seg_ids"]
+    seg_objs = [{int(seg_ids[j]): seg_T[j].copy() for j in range(soff[i], soff[i + 1])} for i in range(len(soff) - 1)]
+    cals = text["calibrations"]
+    comp.t_ns = [int(t) for t in a["t_ns"]]
+    marks = []
+    for row, sq in zip(a["mark_ints"].tolist(), a["mark_sq"].tolist()):
+        n_g, n_l, n_gn, n_mo, n_er, sq_n, rec, acc, cut, col, mode, reason, img_t, ti, vs, ci, si = row
+        marks.append(
+            (
+                n_g,
+                n_l,
+                n_gn,
+                n_mo,
+                n_er,
+                sq,
+                sq_n,
+                rec,
+                acc,
+                cut,
+                col,
+                _MODES[mode],
+                strings[reason] if reason >= 0 else None,
+                None,
+                img_t,
+                track_objs[ti] if ti >= 0 else None,
+                strings[vs] if vs >= 0 else None,
+                cals[ci] if ci >= 0 else None,
+                seg_objs[si],
+            )
+        )
+    if len(marks) != len(comp.t_ns):
+        raise ValueError("marks and stamps differ in number")
+    comp._marks = marks
+    comp.results = r
+    comp.finished = True
+    if marks:  # the results' own scalars: those after the last measurement
+        last = comp.prefix(len(marks), 0, comp.t_ns[0])
+        for name in ("sq_err_sum", "sq_err_n", "fixes_received", "fixes_accepted", "fixes_cut", "vio_collapses"):
+            setattr(r, name, getattr(last, name))
+        r.mode, r.last_reason, r.processed_t_ns = last.mode, last.last_reason, last.processed_t_ns
+        r.seg_T_enu_odom, r.gnss_calibration, r.vio_status = last.seg_T_enu_odom, last.gnss_calibration, last.vio_status
+    local = [
+        OdometrySample(
+            int(a["local_t_ns"][i]),
+            odom_cache._layout(a["local_T"][i].copy(), bool(a["local_fortran"][i])),
+            int(a["local_seg"][i]),
+            odom_cache._layout(a["local_cov"][i], bool(a["local_cov_fortran"][i])) if a["local_has_cov"][i] else None,
+            a["local_v"][i].copy() if a["local_has_v"][i] else None,
+            bool(a["local_failed"][i]),
+        )
+        for i in range(len(a["local_t_ns"]))
+    ]
+    smoothed = [(int(t), T.copy()) for t, T in zip(a["smoothed_t_ns"], a["smoothed_T"])]
+    return local, smoothed
