@@ -178,12 +178,12 @@ class OdomCache:
         return out
 
     def clear(self) -> tuple[int, int]:
-        """Delete every entry and leftover temporary file: (files removed, bytes freed)."""
+        """Delete every entry, the viewer's stored runs and leftover temporary files:
+        (files removed, bytes freed)."""
         n = freed = 0
-        if not self.dir.is_dir():
-            return 0, 0
-        for p in list(self.dir.iterdir()):
-            if p.suffix in (".mcap", ".tmp") or p.name.startswith("."):
+        files = [p for d in (self.dir, self.root / "viewer-runs") if d.is_dir() for p in d.iterdir()]
+        for p in files:
+            if p.suffix in (".mcap", ".tmp", ".npz") or p.name.startswith("."):
                 try:
                     size = p.stat().st_size
                     p.unlink()

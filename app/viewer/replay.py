@@ -1022,6 +1022,9 @@ class ReplaySession:
             self.state.changed.notify_all()
         self._thread.join(timeout=5)
         self.engine.close()
+        storing = getattr(self, "_storing", None)
+        if storing is not None:  # a whole run being stored: let it finish
+            storing.join(timeout=60)
 
     def status(self) -> dict:
         """Time, mode and live figures as plain values (the API, the badge and the figures)."""
@@ -1157,12 +1160,13 @@ class ReplaySession:
         return None if key is None else folder / f"{key}.npz"
 
     def _store_run(self, comp: ComputedRun, local: list, smoothed: list, path: Path) -> None:
+        t0 = time.perf_counter()
         try:
             runstore.save(path, comp, local, smoothed)
         except Exception as e:  # noqa: BLE001 - a folder that cannot take it costs nothing but the speed-up
             log.warning("viewer: the whole run is not stored in %s (%s: %s)", path.parent, type(e).__name__, e)
             return
-        log.info("viewer: whole run stored: %s", path)
+        log.info("viewer: whole run stored: %s (%.2f s)", path, time.perf_counter() - t0)
 
     def _reveal(self, k: int, new_generation: bool = False) -> None:
         """Show the computed run's first ``k`` measurements (a new generation: drawn afresh)."""
@@ -1257,9 +1261,10 @@ class ReplaySession:
         path = getattr(self, "_run_path", None)
         if eng.stored is None and pristine and path is not None and not path.exists():
             local, smoothed = eng.stored_local(), eng.smoothed_trajectory()
-            threading.Thread(
+            self._storing = threading.Thread(
                 target=self._store_run, args=(comp, local, smoothed, path), name="gvio-store-run", daemon=True
-            ).start()
+            )
+            self._storing.start()
 
     # ---- re-fuse -------------------------------------------------------------------------
     def refuse(self) -> RefuseReport:

@@ -174,6 +174,7 @@ def save(path: Path, comp: ComputedRun, local: list[OdometrySample], smoothed: l
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **a)
+        os.chmod(tmp, 0o644)  # mkstemp makes it 0600
         os.replace(tmp, path)
     except BaseException:
         odom_cache._unlink_quietly(tmp)
