@@ -314,6 +314,8 @@ class ViewerFeed:
     def close(self) -> None:
         """Stop the worker (a replay switched to another log, or the server stops)."""
         p, self._proc = self._proc, None
+        if p is not None and self.done:  # it streamed everything and is writing the cache entry
+            p.join(30)
         if p is not None and p.is_alive():
             p.terminate()
             p.join(5)

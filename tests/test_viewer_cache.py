@@ -398,3 +398,27 @@ def test_stored_whole_run_is_the_computed_one_and_seeks_at_once(cached_drive, st
         assert second.status()["figures"]["fixes_cut"] > 0
     finally:
         second.close()
+
+
+def test_unusable_stored_run_is_recomputed(cached_drive, straight, tmp_path, caplog):
+    """A stored run cut short or overwritten: a warning, deleted, the run computed as without it."""
+    import logging
+
+    log, cache = cached_drive
+    mine = tmp_path / "cache"
+    shutil.copytree(cache, mine)
+    first = _cold_session(log, mine)
+    try:
+        _wait(lambda: _computed(first), what="the whole run")
+    finally:
+        first.close()
+    (stored,) = list((mine / "viewer-runs").glob("*.npz"))
+    stored.write_bytes(stored.read_bytes()[: stored.stat().st_size // 2])
+    with caplog.at_level(logging.WARNING, logger="gvio.app.viewer.replay"):
+        sess = _cold_session(log, mine)
+    try:
+        assert sess.engine.stored is None and "is unusable" in caplog.text
+        sess.seek(sess.data.info.duration_s)
+        assert np.array_equal(_global(sess)[1], straight[1])
+    finally:
+        sess.close()
