@@ -653,7 +653,7 @@ class ReplayEngine:
         comp = ComputedRun()
         try:
             local, smoothed = runstore.load(path, comp)
-        except (OSError, ValueError, KeyError, IndexError, TypeError) as e:
+        except Exception as e:  # noqa: BLE001 - not a whole stored run (cut short, another format): compute
             log.warning("viewer: stored run %s is unusable (%s: %s): computing the run", path.name, type(e).__name__, e)
             odom_cache._unlink_quietly(path)
             return False
