@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import queue
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -68,9 +69,23 @@ class _Vio:
         self.vio = vio
 
 
+def _put(q, item, parent_pid: int) -> None:
+    """``q.put`` that gives up when the process that reads the queue is gone (never an orphan
+    blocked on a full queue, nor one running the VIO for nobody)."""
+    while True:
+        try:
+            q.put(item, timeout=POLL_S)
+            return
+        except queue.Full:
+            pass
+        if os.getppid() != parent_pid:
+            raise SystemExit(0)
+
+
 def _work(log_path: str, cfg_json: str, cache_dir: str | None, key: str | None, meta: dict, q, skip: int = 0) -> None:
     """The worker's body: ``skip`` frames already delivered by a worker before it are computed
-    again (the VIO cannot start mid-log) but not sent."""
+    again (the VIO cannot start mid-log) but not sent. It stops when its parent is gone."""
+    parent = os.getppid()
     from gvio.app.config import GvioConfig
     from gvio.app.logio.reader import ReaderSettings, open_log
     from gvio.estimator.pipeline import _make_vio
@@ -87,11 +102,13 @@ def _work(log_path: str, cfg_json: str, cache_dir: str | None, key: str | None, 
         if isinstance(m, CameraFrame):
             out = _as_replayed(vio.feed_camera(m))
             n_frames += 1
+            if os.getppid() != parent:
+                return
             if n_frames <= skip:
                 continue
             batch.append((pos, m.t_ns, out))
             if len(batch) >= BATCH_FRAMES:
-                q.put(batch)
+                _put(q, batch, parent)
                 batch = []
             continue
         if isinstance(m, ImuSample):
@@ -99,11 +116,11 @@ def _work(log_path: str, cfg_json: str, cache_dir: str | None, key: str | None, 
         pos += 1
     image_topics = {cfg.topics.image_compressed, cfg.topics.image_raw}
     problems = [[t, r, int(n)] for (t, r), n in reader.problems.items() if t in image_topics]
-    q.put(batch)
-    q.put(("done", problems))
+    _put(q, batch, parent)
+    _put(q, ("done", problems), parent)
     if rec is not None:
         path = rec.close()
-        q.put(("cache", None if path is None else str(path), cache.warning))
+        _put(q, ("cache", None if path is None else str(path), cache.warning), parent)
 
 
 class WorkerSession:
