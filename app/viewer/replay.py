@@ -17,7 +17,6 @@
 
 from __future__ import annotations
 
-import bisect
 import collections
 import itertools
 import logging
@@ -39,6 +38,7 @@ from gvio.app.odometry_sources import effective_config, resolve_odom_source
 from gvio.app.viewer import runstore
 from gvio.app.viewer.state import (
     MODE_STYLE,
+    ComputedRun,
     GatingParams,
     GnssRecord,
     LogInfo,
@@ -326,97 +326,6 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
 def default_pipeline_factory(config: GvioConfig, calibration, odom_source: str) -> Pipeline:
     """The real estimator pipeline."""
     return Pipeline(config, calibration, odom_source=odom_source)
-
-
-class ComputedRun:
-    """One run of the global fusion as far as the engine has computed it, ahead of what the
-    viewer shows, and the state of every result after each measurement fed (``mark``), so the
-    results at any log time the run has reached are a prefix of it (``prefix``): a seek within
-    the computed part costs a few array copies, not a re-run. Written under the state lock."""
-
-    def __init__(self) -> None:
-        self.results = RunResults(generation=0)
-        self.t_ns: list[int] = []  # stamp of each measurement fed
-        self._marks: list[tuple] = []  # the results' counters and scalars after it
-        self.finished = False  # the engine fed the last measurement of the log
-
-    def __len__(self) -> int:
-        return len(self.t_ns)
-
-    def mark(self, t_ns: int) -> None:
-        r = self.results
-        self.t_ns.append(int(t_ns))
-        self._marks.append(
-            (
-                r.global_poses.n,
-                r.local_poses.n,
-                len(r.gnss),
-                len(r.mode_changes),
-                len(r.err_t_ns),
-                r.sq_err_sum,
-                r.sq_err_n,
-                r.fixes_received,
-                r.fixes_accepted,
-                r.fixes_cut,
-                r.vio_collapses,
-                r.mode,
-                r.last_reason,
-                r.image_gray,
-                r.image_t_ns,
-                r.tracks_px,
-                r.vio_status,
-                r.gnss_calibration,
-                r.seg_T_enu_odom,
-            )
-        )
-
-    def count_until(self, t_ns: float) -> int:
-        """How many measurements have stamps <= ``t_ns`` (of those computed)."""
-        if not math.isfinite(t_ns):
-            return len(self.t_ns) if t_ns > 0 else 0
-        return bisect.bisect_right(self.t_ns, int(t_ns))
-
-    def global_count(self, k: int) -> int:
-        """Global poses after the first ``k`` measurements."""
-        return self._marks[k - 1][0] if k > 0 else 0
-
-    def prefix(self, k: int, generation: int, start_ns: int) -> RunResults:
-        """The results after the first ``k`` measurements, as a new ``RunResults``."""
-        r = self.results
-        out = RunResults(generation=generation)
-        out.processed_t_ns = self.t_ns[k - 1] if k > 0 else start_ns
-        out.finished = self.finished and k >= len(self.t_ns)
-        if k <= 0:
-            return out
-        (
-            n_g,
-            n_l,
-            n_gnss,
-            n_modes,
-            n_err,
-            out.sq_err_sum,
-            out.sq_err_n,
-            out.fixes_received,
-            out.fixes_accepted,
-            out.fixes_cut,
-            out.vio_collapses,
-            out.mode,
-            out.last_reason,
-            out.image_gray,
-            out.image_t_ns,
-            out.tracks_px,
-            out.vio_status,
-            out.gnss_calibration,
-            out.seg_T_enu_odom,
-        ) = self._marks[k - 1]
-        out.global_poses = r.global_poses.prefix(n_g)
-        out.local_poses = r.local_poses.prefix(n_l)
-        out.gnss = r.gnss[:n_gnss]
-        out.mode_changes = r.mode_changes[:n_modes]
-        out.err_t_ns = r.err_t_ns[:n_err]
-        out.err_global_m = r.err_global_m[:n_err]
-        out.err_dist_m = r.err_dist_m[:n_err]
-        return out
 
 
 class ViewerRecorder(Recorder):
@@ -1398,6 +1307,8 @@ class ReplaySession:
             if self._commands or self._stop.is_set():
                 continue
             try:
+                if self.engine.feed is not None:  # the worker's news (frames, a death) at once
+                    self.engine.feed.poll()
                 self._check_inputs()
                 if st.playing and not st.results.finished:
                     self._play_slice()
@@ -1538,8 +1449,12 @@ class ReplaySession:
         nt = comp.t_ns[self.shown]
         with st.lock:
             target = self.clock.target_ns()
-            if nt > target:
-                st.changed.wait(min((nt - target) / NS_PER_S / speed, 0.02))
+        if nt <= target:
+            return
+        wait_s = min((nt - target) / NS_PER_S / speed, 0.02)
+        if comp.finished or not self._compute(wait_s):  # the time to the next measurement computes ahead
+            with st.lock:
+                st.changed.wait(wait_s)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -18,16 +18,12 @@ import logging
 import os
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from gvio.app import odom_cache
-from gvio.app.viewer.state import GnssRecord, PoseBuffer, RunResults
+from gvio.app.viewer.state import ComputedRun, GnssRecord, PoseBuffer, RunResults
 from gvio.estimator.types import FusionMode, ModeChange, OdometrySample
-
-if TYPE_CHECKING:
-    from gvio.app.viewer.replay import ComputedRun
 
 log = logging.getLogger(__name__)
 

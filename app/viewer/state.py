@@ -11,6 +11,7 @@ of the log (``t_s``).
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import threading
@@ -253,6 +254,97 @@ class RunResults:
     @property
     def global_rmse_m(self) -> float:
         return math.sqrt(self.sq_err_sum / self.sq_err_n) if self.sq_err_n else math.nan
+
+
+class ComputedRun:
+    """One run of the global fusion as far as the engine has computed it, ahead of what the
+    viewer shows, and the state of every result after each measurement fed (``mark``), so the
+    results at any log time the run has reached are a prefix of it (``prefix``): a seek within
+    the computed part costs a few array copies, not a re-run. Written under the state lock."""
+
+    def __init__(self) -> None:
+        self.results = RunResults(generation=0)
+        self.t_ns: list[int] = []  # stamp of each measurement fed
+        self._marks: list[tuple] = []  # the results' counters and scalars after it
+        self.finished = False  # the engine fed the last measurement of the log
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def mark(self, t_ns: int) -> None:
+        r = self.results
+        self.t_ns.append(int(t_ns))
+        self._marks.append(
+            (
+                r.global_poses.n,
+                r.local_poses.n,
+                len(r.gnss),
+                len(r.mode_changes),
+                len(r.err_t_ns),
+                r.sq_err_sum,
+                r.sq_err_n,
+                r.fixes_received,
+                r.fixes_accepted,
+                r.fixes_cut,
+                r.vio_collapses,
+                r.mode,
+                r.last_reason,
+                r.image_gray,
+                r.image_t_ns,
+                r.tracks_px,
+                r.vio_status,
+                r.gnss_calibration,
+                r.seg_T_enu_odom,
+            )
+        )
+
+    def count_until(self, t_ns: float) -> int:
+        """How many measurements have stamps <= ``t_ns`` (of those computed)."""
+        if not math.isfinite(t_ns):
+            return len(self.t_ns) if t_ns > 0 else 0
+        return bisect.bisect_right(self.t_ns, int(t_ns))
+
+    def global_count(self, k: int) -> int:
+        """Global poses after the first ``k`` measurements."""
+        return self._marks[k - 1][0] if k > 0 else 0
+
+    def prefix(self, k: int, generation: int, start_ns: int) -> RunResults:
+        """The results after the first ``k`` measurements, as a new ``RunResults``."""
+        r = self.results
+        out = RunResults(generation=generation)
+        out.processed_t_ns = self.t_ns[k - 1] if k > 0 else start_ns
+        out.finished = self.finished and k >= len(self.t_ns)
+        if k <= 0:
+            return out
+        (
+            n_g,
+            n_l,
+            n_gnss,
+            n_modes,
+            n_err,
+            out.sq_err_sum,
+            out.sq_err_n,
+            out.fixes_received,
+            out.fixes_accepted,
+            out.fixes_cut,
+            out.vio_collapses,
+            out.mode,
+            out.last_reason,
+            out.image_gray,
+            out.image_t_ns,
+            out.tracks_px,
+            out.vio_status,
+            out.gnss_calibration,
+            out.seg_T_enu_odom,
+        ) = self._marks[k - 1]
+        out.global_poses = r.global_poses.prefix(n_g)
+        out.local_poses = r.local_poses.prefix(n_l)
+        out.gnss = r.gnss[:n_gnss]
+        out.mode_changes = r.mode_changes[:n_modes]
+        out.err_t_ns = r.err_t_ns[:n_err]
+        out.err_global_m = r.err_global_m[:n_err]
+        out.err_dist_m = r.err_dist_m[:n_err]
+        return out
 
 
 @dataclass
