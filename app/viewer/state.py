@@ -11,6 +11,7 @@ of the log (``t_s``).
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import threading
@@ -170,6 +171,14 @@ class PoseBuffer:
         s = slice(start, stop)
         return self.t_ns[s].copy(), self.p[s].copy(), self.wxyz[s].copy(), self.tag[s].copy()
 
+    def prefix(self, n: int) -> PoseBuffer:
+        """A copy of the first ``n`` rows (the part of a computed run the viewer shows)."""
+        b = PoseBuffer(max(n, 1))
+        b.n = min(n, self.n)
+        for name in ("t_ns", "p", "wxyz", "tag"):
+            getattr(b, name)[: b.n] = getattr(self, name)[: b.n]
+        return b
+
     def last_T(self) -> np.ndarray | None:
         if self.n == 0:
             return None
@@ -247,6 +256,97 @@ class RunResults:
         return math.sqrt(self.sq_err_sum / self.sq_err_n) if self.sq_err_n else math.nan
 
 
+class ComputedRun:
+    """One run of the global fusion as far as the engine has computed it, ahead of what the
+    viewer shows, and the state of every result after each measurement fed (``mark``), so the
+    results at any log time the run has reached are a prefix of it (``prefix``): a seek within
+    the computed part costs a few array copies, not a re-run. Written under the state lock."""
+
+    def __init__(self) -> None:
+        self.results = RunResults(generation=0)
+        self.t_ns: list[int] = []  # stamp of each measurement fed
+        self._marks: list[tuple] = []  # the results' counters and scalars after it
+        self.finished = False  # the engine fed the last measurement of the log
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def mark(self, t_ns: int) -> None:
+        r = self.results
+        self.t_ns.append(int(t_ns))
+        self._marks.append(
+            (
+                r.global_poses.n,
+                r.local_poses.n,
+                len(r.gnss),
+                len(r.mode_changes),
+                len(r.err_t_ns),
+                r.sq_err_sum,
+                r.sq_err_n,
+                r.fixes_received,
+                r.fixes_accepted,
+                r.fixes_cut,
+                r.vio_collapses,
+                r.mode,
+                r.last_reason,
+                r.image_gray,
+                r.image_t_ns,
+                r.tracks_px,
+                r.vio_status,
+                r.gnss_calibration,
+                r.seg_T_enu_odom,
+            )
+        )
+
+    def count_until(self, t_ns: float) -> int:
+        """How many measurements have stamps <= ``t_ns`` (of those computed)."""
+        if not math.isfinite(t_ns):
+            return len(self.t_ns) if t_ns > 0 else 0
+        return bisect.bisect_right(self.t_ns, int(t_ns))
+
+    def global_count(self, k: int) -> int:
+        """Global poses after the first ``k`` measurements."""
+        return self._marks[k - 1][0] if k > 0 else 0
+
+    def prefix(self, k: int, generation: int, start_ns: int) -> RunResults:
+        """The results after the first ``k`` measurements, as a new ``RunResults``."""
+        r = self.results
+        out = RunResults(generation=generation)
+        out.processed_t_ns = self.t_ns[k - 1] if k > 0 else start_ns
+        out.finished = self.finished and k >= len(self.t_ns)
+        if k <= 0:
+            return out
+        (
+            n_g,
+            n_l,
+            n_gnss,
+            n_modes,
+            n_err,
+            out.sq_err_sum,
+            out.sq_err_n,
+            out.fixes_received,
+            out.fixes_accepted,
+            out.fixes_cut,
+            out.vio_collapses,
+            out.mode,
+            out.last_reason,
+            out.image_gray,
+            out.image_t_ns,
+            out.tracks_px,
+            out.vio_status,
+            out.gnss_calibration,
+            out.seg_T_enu_odom,
+        ) = self._marks[k - 1]
+        out.global_poses = r.global_poses.prefix(n_g)
+        out.local_poses = r.local_poses.prefix(n_l)
+        out.gnss = r.gnss[:n_gnss]
+        out.mode_changes = r.mode_changes[:n_modes]
+        out.err_t_ns = r.err_t_ns[:n_err]
+        out.err_global_m = r.err_global_m[:n_err]
+        out.err_dist_m = r.err_dist_m[:n_err]
+        return out
+
+
 @dataclass
 class LogInfo:
     """What the viewer knows about the open log."""
@@ -302,7 +402,12 @@ class ViewerState:
         self.refuse: RefuseReport | None = None
         self.refuse_serial = 0
         self.refuse_running = False
+        #: progress of the running re-fuse: {"phase", "done", "total"} (measurements fed)
+        self.refuse_progress: dict | None = None
         self.real_time_factor = math.nan
+        #: earliest log time from which a schedule or outage change alters the results since
+        #: the replay last looked (``take_inputs_change``); None: nothing changed
+        self._inputs_changed_from_ns: int | None = None
         self.revision = 0  # bumped on every change the GUI should mirror (params, outages...)
 
     # ---- outages -------------------------------------------------------------------------
@@ -312,19 +417,35 @@ class ViewerState:
             self._next_outage_id += 1
             self.outages.append(o)
             self.outages.sort(key=lambda x: x.start_ns)
+            self.inputs_changed(o.start_ns)
             self.revision += 1
             self.changed.notify_all()
             return o
 
     def remove_outage(self, outage_id: int) -> bool:
         with self.lock:
-            before = len(self.outages)
+            gone = [o for o in self.outages if o.id == outage_id]
             self.outages = [o for o in self.outages if o.id != outage_id]
-            removed = len(self.outages) != before
+            removed = bool(gone)
             if removed:
+                self.inputs_changed(gone[0].start_ns)
                 self.revision += 1
                 self.changed.notify_all()
             return removed
+
+    def inputs_changed(self, from_ns: int) -> None:
+        """A schedule or outage change that alters the results from log time ``from_ns`` on."""
+        with self.lock:
+            t = int(from_ns)
+            old = self._inputs_changed_from_ns
+            self._inputs_changed_from_ns = t if old is None else min(old, t)
+            self.changed.notify_all()
+
+    def take_inputs_change(self) -> int | None:
+        """The earliest time changed since the last call (None: no change), and forget it."""
+        with self.lock:
+            t, self._inputs_changed_from_ns = self._inputs_changed_from_ns, None
+            return t
 
     def live_cut(self) -> Outage | None:
         """The open-ended outage started by "cut GNSS now", if any."""
@@ -356,6 +477,7 @@ class ViewerState:
             self.param_schedule = [(t, q) for t, q in self.param_schedule if t < t_ns]
             self.param_schedule.append((int(t_ns), params))
             self.params = params
+            self.inputs_changed(t_ns)
             self.revision += 1
             self.changed.notify_all()
 
