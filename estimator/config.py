@@ -196,16 +196,20 @@ class GlobalFusionConfig(_Section):
 class VioFrontendConfig(_Section):
     """Feature tracking and image checks (estimator/vio/frontend.py; docs/vio-frontend.md)."""
 
+    # Track one image in this many; the others get the IMU-propagated pose (cost: docs/vio-frontend.md)
+    image_stride: int = Field(1, ge=1)
+    opencv_threads: int = Field(1, ge=0)  # cv2.setNumThreads at start (0: leave OpenCV's choice)
     max_features: int = Field(150, ge=10)
     min_feature_distance_px: float = Field(30.0, gt=0)
     feature_quality_level: float = Field(0.01, gt=0, lt=1)  # goodFeaturesToTrack qualityLevel
     detect_max_width_px: int = Field(640, ge=64)  # corners detected on a pyrDown image this wide
+    detect_min_missing: int = Field(8, ge=1)  # detect new corners when this many are missing
     klt_window_px: int = Field(21, ge=5)
     klt_pyramid_levels: int = Field(3, ge=0, le=6)
     klt_max_iterations: int = Field(30, ge=1)
     klt_epsilon: float = Field(0.01, gt=0)
     fb_max_error_px: float = Field(0.5, gt=0)  # forward-backward KLT round-trip error
-    fb_pyramid_levels: int = Field(1, ge=0, le=6)  # backward pass starts at the true answer
+    fb_pyramid_levels: int = Field(0, ge=0, le=6)  # backward pass starts at the true answer
     ransac_threshold_px: float = Field(1.0, gt=0)
     ransac_confidence: float = Field(0.99, gt=0, lt=1)
     virtual_focal_px: float = Field(460.0, gt=0)  # VINS-Mono virtual pinhole for RANSAC/parallax
@@ -293,14 +297,14 @@ class VioWindowConfig(_Section):
     keyframes: int = Field(10, ge=4)  # keyframes kept in the window
     max_keyframe_interval_s: float = Field(0.5, gt=0)  # force a keyframe after this long
     keyframe_min_common_tracks: int = Field(20, ge=0)  # fewer tracks shared with the last keyframe
-    keyframe_min_interval_s: float = Field(0.15, ge=0)  # back-end keyframes at most this often
+    keyframe_min_interval_s: float = Field(0.25, ge=0)  # back-end keyframes at most this often
     pixel_sigma_px: float = Field(1.0, gt=0)  # reprojection noise of the projection factors
     huber_k: float = Field(1.345, gt=0)  # Huber threshold on whitened reprojection residuals
     smoother_type: Literal["incremental", "batch"] = "incremental"  # gtsam fixed-lag smoother
     batch_smoother_iterations: int = Field(5, ge=1)
     smoother_relinearize_threshold: float = Field(0.01, gt=0)
     smoother_factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
-    smoother_extra_iterations: int = Field(1, ge=0)  # extra ISAM2 iterations per keyframe
+    smoother_extra_iterations: int = Field(0, ge=0)  # extra ISAM2 iterations per keyframe
     covariance_every_n_keyframes: int = Field(10, ge=1)  # marginal covariance refresh (cost)
     # Weak prior on a landmark added while tracking, sigma max(floor, fraction x depth), in a
     # segment initialised with stage-1 gravity. Marginalised, these priors leave absolute
@@ -314,7 +318,7 @@ class VioWindowConfig(_Section):
     min_landmark_observations: int = Field(3, ge=2)
     # New landmarks only while a keyframe sees fewer (cost): in a segment initialised with
     # stage-1 gravity, and in one re-initialised in motion (docs/vio-backend.md)
-    max_keyframe_landmarks: int = Field(100, ge=10)
+    max_keyframe_landmarks: int = Field(60, ge=10)
     reinit_max_keyframe_landmarks: int = Field(70, ge=10)
     min_triangulation_angle_deg: float = Field(1.0, gt=0)
     min_landmark_depth_m: float = Field(0.5, gt=0)

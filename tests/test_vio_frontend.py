@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from gvio.estimator.config import VioConfig
 from gvio.estimator.types import CameraFrame, CameraIntrinsics
-from gvio.estimator.vio.frontend import FeatureTracker, TrackedFrame, undistort_points
+from gvio.estimator.vio.frontend import FeatureTracker, TrackedFrame, spaced_tracks, undistort_points
 
 W, H, F = 800, 600, 400.0  # the paper's CARLA camera: 800x600, 90 deg FOV
 INTR = CameraIntrinsics(W, H, F, F, W / 2.0, H / 2.0)
@@ -371,3 +371,21 @@ def test_clahe_option_on_a_dim_low_contrast_sequence(plane):
     truth, valid = plane.truth(0, 1, f0.uv_px[ia])
     err = np.linalg.norm(f1.uv_px[ib] - truth, axis=1)[valid]
     assert np.median(err) < 0.15
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_spaced_tracks_is_the_greedy_pass(seed):
+    """The vectorised spacing keeps exactly what the greedy loop over the tracks in order keeps."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 200))
+    uv = rng.uniform(0, [800, 600], size=(n, 2))
+    order = rng.permutation(n)
+    r = 24.0
+    expected = np.zeros(n, bool)
+    kept_pts: list[np.ndarray] = []
+    for i in order:
+        p = np.round(uv[i])
+        if all(np.sum((p - q) ** 2) > r * r for q in kept_pts):
+            expected[i] = True
+            kept_pts.append(p)
+    assert np.array_equal(spaced_tracks(uv, order, r), expected)

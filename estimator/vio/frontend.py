@@ -33,7 +33,10 @@ from gvio.estimator.types import CameraFrame, CameraIntrinsics
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FeatureTracker", "TrackedFrame", "check_image", "undistort_points"]
+__all__ = ["NOT_TRACKED", "FeatureTracker", "TrackedFrame", "check_image", "undistort_points"]
+
+#: status of an image the front-end was not asked to track (``frontend.image_stride``)
+NOT_TRACKED = "not_tracked"
 
 #: statuses meaning the image itself was unusable (tracks are ended)
 BAD_IMAGE_STATUSES = (
@@ -161,6 +164,41 @@ def check_image(
     return img, "ok"
 
 
+def spaced_tracks(uv_px: np.ndarray, order: np.ndarray, radius_px: float) -> np.ndarray:
+    """Which tracks to keep so that none lies within ``radius_px`` of a kept one earlier in
+    ``order`` (a greedy pass in that order, on pixel centres rounded to integers); a bool mask."""
+    n = uv_px.shape[0]
+    p = np.round(uv_px[order]).astype(np.float64)
+    d2 = np.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=2)
+    close = np.triu(d2 <= radius_px * radius_px, k=1)  # close[i, j]: j after i in order, within the radius
+    # Decided in rounds, each vectorised: a track with a kept one earlier nearby is dropped; one
+    # whose earlier neighbours are all dropped is kept (the first undecided one always is).
+    kept = ~close.any(axis=0)
+    dropped = np.zeros(n, bool)
+    while not np.all(kept | dropped):
+        dropped |= ~kept & (close & kept[:, None]).any(axis=0)
+        kept |= ~dropped & ~(close & ~dropped[:, None]).any(axis=0)
+    keep_sorted = kept
+    keep = np.zeros(n, bool)
+    keep[order[keep_sorted]] = True
+    return keep
+
+
+def detection_mask(uv_px: np.ndarray, shape: tuple[int, int], radius_px: float) -> np.ndarray:
+    """uint8 mask for new corners: 0 within ``radius_px`` of a track and on a 2-pixel border."""
+    h, w = shape
+    mask = np.full((h, w), 255, np.uint8)
+    border = 2
+    mask[:border, :] = 0
+    mask[-border:, :] = 0
+    mask[:, :border] = 0
+    mask[:, -border:] = 0
+    r = max(1, round(radius_px))
+    for x, y in np.round(uv_px).astype(np.int64):
+        cv2.circle(mask, (int(x), int(y)), r, 0, -1)
+    return mask
+
+
 class FeatureTracker:
     """KLT feature tracker for one monocular camera; call :meth:`track` on each image in order."""
 
@@ -177,6 +215,8 @@ class FeatureTracker:
         )
         self._clahe = cv2.createCLAHE(clipLimit=c.clahe_clip_limit, tileGridSize=(c.clahe_tile_grid,) * 2)
         self._virtual_c = np.array([intrinsics.width_px / 2.0, intrinsics.height_px / 2.0])
+        if c.opencv_threads > 0:
+            cv2.setNumThreads(c.opencv_threads)
         self._next_id = 0
         self._frame_index = 0
         self._reset_tracks()
@@ -202,6 +242,12 @@ class FeatureTracker:
     def _virtual(self, xy: np.ndarray) -> np.ndarray:
         return xy * self.config.frontend.virtual_focal_px + self._virtual_c
 
+    def untracked(self, t_ns: int) -> TrackedFrame:
+        """The frame of an image left out (``frontend.image_stride``): no features, status
+        :data:`NOT_TRACKED`; the tracks carry on to the next tracked image."""
+        self._frame_index += 1
+        return self._empty(t_ns, NOT_TRACKED)
+
     def _empty(self, t_ns: int, status: str) -> TrackedFrame:
         return TrackedFrame(
             t_ns=int(t_ns),
@@ -218,15 +264,17 @@ class FeatureTracker:
             frame_index=self._frame_index,
         )
 
-    def _detect(self, img: np.ndarray, mask: np.ndarray, want: int) -> np.ndarray:
-        """Shi-Tomasi corners outside ``mask`` (0 = taken); on a pyrDown image when wide."""
+    def _detect(self, img: np.ndarray, tracks_uv_px: np.ndarray, want: int) -> np.ndarray:
+        """Shi-Tomasi corners at least ``frontend.min_feature_distance_px`` from every track and
+        off a 2-pixel border; on a pyrDown image when wide."""
         c = self.config.frontend
         scale = 1
-        small, small_mask = img, mask
+        small = img
         while small.shape[1] > c.detect_max_width_px and min(small.shape) >= 2 * c.min_image_size_px:
             small = cv2.pyrDown(small)
-            small_mask = cv2.resize(small_mask, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
             scale *= 2
+        r_px = float(round(c.min_feature_distance_px))
+        small_mask = detection_mask((tracks_uv_px + 0.5) / scale - 0.5, small.shape, r_px / scale)
         corners = cv2.goodFeaturesToTrack(
             small, want, c.feature_quality_level, c.min_feature_distance_px / scale, mask=small_mask
         )
@@ -245,10 +293,14 @@ class FeatureTracker:
                 (-1, -1),
                 (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.03),
             ).reshape(-1, 2)
-            # Keep only corners that stayed out of the mask after refinement.
-            xi = np.clip(np.round(pts[:, 0]).astype(int), 0, img.shape[1] - 1)
-            yi = np.clip(np.round(pts[:, 1]).astype(int), 0, img.shape[0] - 1)
-            pts = pts[mask[yi, xi] > 0]
+            # Keep only corners that stayed clear of the tracks and the border after refinement.
+            h, w = img.shape
+            q = np.round(pts)
+            ok = (q[:, 0] >= 2) & (q[:, 0] <= w - 3) & (q[:, 1] >= 2) & (q[:, 1] <= h - 3)
+            if tracks_uv_px.shape[0]:
+                d2 = np.sum((q[:, None, :] - np.round(tracks_uv_px)[None, :, :]) ** 2, axis=2)
+                ok &= d2.min(axis=1) > r_px * r_px
+            pts = pts[ok]
         return pts.astype(np.float32)
 
     # ----------------------------------------------------------------------------------------
@@ -328,35 +380,19 @@ class FeatureTracker:
                         uv, xy, ids, ages = uv[inl], xy[inl], ids[inl], ages[inl]
         n_tracked = int(ids.shape[0])
 
-        # Minimum-distance mask: older tracks first (ties: lower id), VINS-Mono's setMask.
-        mask_img = np.full((h, w), 255, np.uint8)
-        border = 2
-        mask_img[:border, :] = 0
-        mask_img[-border:, :] = 0
-        mask_img[:, :border] = 0
-        mask_img[:, -border:] = 0
-        r = round(c.min_feature_distance_px)
+        # Minimum distance between tracks: older tracks first (ties: lower id), VINS-Mono's setMask.
+        # A track is dropped when it comes within 0.8 * min distance of an older one (the slack
+        # keeps corners that sub-pixel refinement moved by a pixel or two).
+        min_distance_px = c.min_feature_distance_px
         if n_tracked:
-            # A track is dropped when it comes within 0.8 * min distance of an older one (the
-            # slack keeps corners that sub-pixel refinement moved by a pixel or two).
-            r_keep = max(1, round(0.8 * c.min_feature_distance_px))
-            keep_img = np.full((h, w), 255, np.uint8)
-            order = np.lexsort((ids, -ages))
-            keep = np.zeros(n_tracked, bool)
-            pts = np.round(uv).astype(np.int64)
-            for i in order:
-                x, y = int(pts[i, 0]), int(pts[i, 1])
-                if keep_img[min(max(y, 0), h - 1), min(max(x, 0), w - 1)] == 255:
-                    keep[i] = True
-                    cv2.circle(keep_img, (x, y), r_keep, 0, -1)
-                    cv2.circle(mask_img, (x, y), r, 0, -1)
+            keep = spaced_tracks(uv, np.lexsort((ids, -ages)), max(1.0, round(0.8 * min_distance_px)))
             uv, xy, ids, ages = uv[keep], xy[keep], ids[keep], ages[keep]
             n_tracked = int(ids.shape[0])
 
         n_new = 0
         want = c.max_features - n_tracked
-        if want > 0:
-            corners = self._detect(img, mask_img, want)
+        if want >= max(1, c.detect_min_missing):
+            corners = self._detect(img, uv, want)
             if corners.shape[0]:
                 n_new = int(corners.shape[0])
                 new_ids = np.arange(self._next_id, self._next_id + n_new, dtype=np.int64)
