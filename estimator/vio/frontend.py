@@ -169,8 +169,10 @@ def spaced_tracks(uv_px: np.ndarray, order: np.ndarray, radius_px: float) -> np.
     ``order`` (a greedy pass in that order, on pixel centres rounded to integers); a bool mask."""
     n = uv_px.shape[0]
     p = np.round(uv_px[order]).astype(np.float64)
-    d2 = np.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=2)
-    close = np.triu(d2 <= radius_px * radius_px, k=1)  # close[i, j]: j after i in order, within the radius
+    dx = p[:, 0, None] - p[None, :, 0]
+    dy = p[:, 1, None] - p[None, :, 1]
+    rank = np.arange(n)
+    close = (dx * dx + dy * dy <= radius_px * radius_px) & (rank[:, None] < rank[None, :])  # [i, j]: j later, near
     # Decided in rounds, each vectorised: a track with a kept one earlier nearby is dropped; one
     # whose earlier neighbours are all dropped is kept (the first undecided one always is).
     kept = ~close.any(axis=0)

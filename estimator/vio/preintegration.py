@@ -233,6 +233,7 @@ def preintegrate(
     params: gtsam.PreintegrationCombinedParams,
     bias: gtsam.imuBias.ConstantBias | None = None,
     max_gap_s: float = 0.05,
+    checked: bool = False,
 ) -> PreintegratedImu:
     """Preintegrate ``samples`` over ``[t_start_ns, t_end_ns]``.
 
@@ -241,16 +242,19 @@ def preintegrate(
     here, and invalid samples (non-finite, wrong shape) and duplicate stamps are dropped. The
     measurement at each interval end is interpolated linearly; every sub-interval holds the
     specific force of its start and the mean rate of its ends. Never raises on bad data: problems
-    are reported in ``status`` and ``gaps``.
+    are reported in ``status`` and ``gaps``. ``checked``: the samples are already valid, sorted
+    and without duplicate stamps (an :class:`ImuBuffer`'s), so these steps are skipped.
     """
     bias = gtsam.imuBias.ConstantBias() if bias is None else bias
     t0, t1 = int(t_start_ns), int(t_end_ns)
-    good = sorted((s for s in samples if _valid(s)), key=lambda s: s.t_ns)
     dedup: list[ImuSample] = []
-    for s in good:
-        if dedup and s.t_ns == dedup[-1].t_ns:
-            continue
-        dedup.append(s)
+    if checked:
+        dedup = list(samples)
+    else:
+        for s in sorted((s for s in samples if _valid(s)), key=lambda s: s.t_ns):
+            if dedup and s.t_ns == dedup[-1].t_ns:
+                continue
+            dedup.append(s)
     empty = np.zeros((0,)), np.zeros((0, 3)), np.zeros((0, 3))
 
     def result(status: str, n: int, gaps: tuple[ImuGap, ...], dt, acc, gyr) -> PreintegratedImu:
@@ -381,4 +385,5 @@ class ImuBuffer:
         max_gap_s: float = 0.05,
     ) -> PreintegratedImu:
         """:func:`preintegrate` over the buffered samples."""
-        return preintegrate(self.samples_between(t_start_ns, t_end_ns), t_start_ns, t_end_ns, params, bias, max_gap_s)
+        samples = self.samples_between(t_start_ns, t_end_ns)
+        return preintegrate(samples, t_start_ns, t_end_ns, params, bias, max_gap_s, checked=True)
