@@ -298,6 +298,7 @@ class VioWindowConfig(_Section):
     max_keyframe_interval_s: float = Field(0.5, gt=0)  # force a keyframe after this long
     keyframe_min_common_tracks: int = Field(20, ge=0)  # fewer tracks shared with the last keyframe
     keyframe_min_interval_s: float = Field(0.25, ge=0)  # back-end keyframes at most this often
+    reinit_keyframe_min_interval_s: float = Field(0.15, ge=0)  # the same, segments re-initialised in motion
     pixel_sigma_px: float = Field(1.0, gt=0)  # reprojection noise of the projection factors
     huber_k: float = Field(1.345, gt=0)  # Huber threshold on whitened reprojection residuals
     smoother_type: Literal["incremental", "batch"] = "incremental"  # gtsam fixed-lag smoother
@@ -305,6 +306,7 @@ class VioWindowConfig(_Section):
     smoother_relinearize_threshold: float = Field(0.01, gt=0)
     smoother_factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
     smoother_extra_iterations: int = Field(0, ge=0)  # extra ISAM2 iterations per keyframe
+    reinit_smoother_extra_iterations: int = Field(1, ge=0)  # the same, segments re-initialised in motion
     covariance_every_n_keyframes: int = Field(10, ge=1)  # marginal covariance refresh (cost)
     # Weak prior on a landmark added while tracking, sigma max(floor, fraction x depth), in a
     # segment initialised with stage-1 gravity. Marginalised, these priors leave absolute

@@ -257,25 +257,34 @@ class DynamicInitializer:
         var = float(np.max(np.diag(est.gyro_bias_cov))) + rw * rw * self.since_standstill_s(t_ns)
         return max(math.sqrt(var), self.config.initialisation.gyro_bias_sigma_floor_radps)
 
-    def landmark_policy(self, strict_scale: bool) -> tuple[LandmarkPrior, int]:
-        """(landmark prior, landmark cap) of a new segment.
+    def landmark_policy(self, strict_scale: bool) -> tuple[LandmarkPrior, int, int, float]:
+        """(landmark prior, landmark cap, extra smoother iterations per keyframe, least keyframe
+        interval s) of a new segment.
 
         A segment whose scale passed the tight test after a standstill
         (``initialisation.max_scale_sigma_rel_static``) gets ``window.landmark_prior_*`` and
-        ``window.max_keyframe_landmarks``; any other (re-initialisation in motion, or long after the
-        standstill: scale known to ``initialisation.max_scale_sigma_rel``) gets
-        ``window.reinit_landmark_prior_*`` and ``window.reinit_max_keyframe_landmarks``: weak priors and many
-        landmarks there hold a wrong initial scale in place instead of letting the IMU fix it.
+        ``window.max_keyframe_landmarks``, ``window.smoother_extra_iterations``,
+        ``window.keyframe_min_interval_s``; any other (re-initialisation in motion, or long after the
+        standstill: scale known to ``initialisation.max_scale_sigma_rel``) gets the ``window.reinit_*``
+        ones: weak priors and many landmarks there hold a wrong initial scale in place instead of
+        letting the IMU fix it, and sparser keyframes let it drift further before the IMU does.
         """
         cfg = self.config
         if strict_scale:
-            return LandmarkPrior(
-                cfg.window.landmark_prior_sigma_m,
-                cfg.window.landmark_prior_depth_fraction,
-            ), cfg.window.max_keyframe_landmarks
+            return (
+                LandmarkPrior(
+                    cfg.window.landmark_prior_sigma_m,
+                    cfg.window.landmark_prior_depth_fraction,
+                ),
+                cfg.window.max_keyframe_landmarks,
+                cfg.window.smoother_extra_iterations,
+                cfg.window.keyframe_min_interval_s,
+            )
         return (
             LandmarkPrior(cfg.window.reinit_landmark_prior_sigma_m, cfg.window.reinit_landmark_prior_depth_fraction),
             cfg.window.reinit_max_keyframe_landmarks,
+            cfg.window.reinit_smoother_extra_iterations,
+            cfg.window.reinit_keyframe_min_interval_s,
         )
 
     def since_standstill_s(self, t_ns: int) -> float:

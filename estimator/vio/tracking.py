@@ -132,6 +132,13 @@ class KeyframeTracker:
             bias_accel_mps2=latest.bias_accel_mps2,
             bias_gyro_radps=latest.bias_gyro_radps,
         )
-        win = SlidingWindow(self.calibration, self.config, old.landmark_prior, old.max_keyframe_landmarks)
+        win = SlidingWindow(
+            self.calibration,
+            self.config,
+            old.landmark_prior,
+            old.max_keyframe_landmarks,
+            old.extra_iterations,
+            old.keyframe_min_interval_s,
+        )
         win.restart(tracked, state, dict(old.landmark_points), self.last.cov_tangent, old.last_bias_marginal)
         return win

@@ -217,7 +217,7 @@ class VioEstimator:
             return self._fail(tracked, imu_failure, frontend_ms, 0.0)
         since_kf_s = (t_ns - latest.t_ns) / NS_PER_S
         kf = tracked.status != NOT_TRACKED and is_keyframe(
-            cfg, tracked, self.keyframes.last.keyframe, cfg.window.keyframe_min_interval_s
+            cfg, tracked, self.keyframes.last.keyframe, win.keyframe_min_interval_s
         )
         pre = self.imu.preintegrate(latest.t_ns, t_ns, self.params, latest.bias, self.gap_s)
         if not pre.ok:

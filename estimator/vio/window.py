@@ -72,11 +72,15 @@ class SlidingWindow:
         config: VioConfig,
         landmark_prior: LandmarkPrior | None = None,
         max_keyframe_landmarks: int | None = None,
+        extra_iterations: int | None = None,
+        keyframe_min_interval_s: float | None = None,
     ) -> None:
         """``landmark_prior`` = (sigma floor m, fraction of the depth) of the prior on a new
         landmark, default ``(landmark_prior_sigma_m, landmark_prior_depth_fraction)``; new
         landmarks are added while a keyframe sees fewer than ``window.max_keyframe_landmarks``
-        (default: the config's)."""
+        (default: the config's); ``extra_iterations`` ISAM2 iterations follow each keyframe's
+        update (default ``window.smoother_extra_iterations``); keyframes come at most every
+        ``keyframe_min_interval_s`` (default ``window.keyframe_min_interval_s``; the caller decides)."""
         cam = calibration.camera
         if cam is None:
             raise ValueError("calibration has no camera intrinsics")
@@ -86,6 +90,12 @@ class SlidingWindow:
             config.window.landmark_prior_depth_fraction,
         )
         self.max_keyframe_landmarks = int(max_keyframe_landmarks or config.window.max_keyframe_landmarks)
+        self.extra_iterations = int(
+            config.window.smoother_extra_iterations if extra_iterations is None else extra_iterations
+        )
+        self.keyframe_min_interval_s = float(
+            config.window.keyframe_min_interval_s if keyframe_min_interval_s is None else keyframe_min_interval_s
+        )
         self.factors = FactorBuilder(calibration, config, self.landmark_prior)
         self.T_body_camera = self.factors.T_body_camera
         fxy = (float(cam.fx_px), float(cam.fy_px), float(cam.cx_px), float(cam.cy_px))
@@ -292,9 +302,9 @@ class SlidingWindow:
         # Landmarks seen now: refresh their estimate, reject those reprojecting badly.
         n_out = self.lms.check_outliers(frame, pix, est, self.latest)
         if cfg.window.smoother_type != "batch":
-            for _ in range(cfg.window.smoother_extra_iterations):
+            for _ in range(self.extra_iterations):
                 self.smoother.update()
-            if cfg.window.smoother_extra_iterations:
+            if self.extra_iterations:
                 est = self.smoother.calculateEstimate()
                 read_states(est, [kk for kk in self.states if kk >= oldest], self.kf_t_ns, self.states)
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
