@@ -188,7 +188,8 @@ def main() -> int:
             sides[name]["runs"].append(r)
             print(
                 f"  run {i + 1} {name:9s}: {r['run_cpu_s']:6.1f} s CPU ({r['cpu_per_log_s']:.3f} per s of log), "
-                f"process {r['process_cpu_s']:6.1f} s CPU, wall {r['run_wall_s']:6.1f} s (x{r['real_time_factor']:.2f}); "
+                f"process {r['process_cpu_s']:6.1f} s CPU, wall {r['run_wall_s']:6.1f} s "
+                f"(x{r['real_time_factor']:.2f}); "
                 f"back-end per keyframe median {r['backend_kf_median_ms']:.1f} / p99 {r['backend_kf_p99_ms']:.1f} ms "
                 f"({r['n_keyframes']} keyframes); APE causal {r['ape_causal_m']:.3f} / smoothed "
                 f"{r['ape_smoothed_m']:.3f} m; load {r['load_average']:.1f}",
