@@ -196,8 +196,6 @@ class GlobalFusionConfig(_Section):
 class VioFrontendConfig(_Section):
     """Feature tracking and image checks (estimator/vio/frontend.py; docs/vio-frontend.md)."""
 
-    # Track one image in this many; the others get the IMU-propagated pose (cost: docs/vio-frontend.md)
-    image_stride: int = Field(1, ge=1)
     opencv_threads: int = Field(1, ge=0)  # cv2.setNumThreads at start (0: leave OpenCV's choice)
     max_features: int = Field(150, ge=10)
     min_feature_distance_px: float = Field(30.0, gt=0)

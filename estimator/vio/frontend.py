@@ -33,10 +33,7 @@ from gvio.estimator.types import CameraFrame, CameraIntrinsics
 
 log = logging.getLogger(__name__)
 
-__all__ = ["NOT_TRACKED", "FeatureTracker", "TrackedFrame", "check_image", "undistort_points"]
-
-#: status of an image the front-end was not asked to track (``frontend.image_stride``)
-NOT_TRACKED = "not_tracked"
+__all__ = ["FeatureTracker", "TrackedFrame", "check_image", "undistort_points"]
 
 #: statuses meaning the image itself was unusable (tracks are ended)
 BAD_IMAGE_STATUSES = (
@@ -243,12 +240,6 @@ class FeatureTracker:
 
     def _virtual(self, xy: np.ndarray) -> np.ndarray:
         return xy * self.config.frontend.virtual_focal_px + self._virtual_c
-
-    def untracked(self, t_ns: int) -> TrackedFrame:
-        """The frame of an image left out (``frontend.image_stride``): no features, status
-        :data:`NOT_TRACKED`; the tracks carry on to the next tracked image."""
-        self._frame_index += 1
-        return self._empty(t_ns, NOT_TRACKED)
 
     def _empty(self, t_ns: int, status: str) -> TrackedFrame:
         return TrackedFrame(

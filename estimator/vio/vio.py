@@ -37,7 +37,7 @@ from gvio.estimator.config import VioConfig
 from gvio.estimator.types import NS_PER_S, Calibration, CameraFrame, ImuSample, OdometrySample
 from gvio.estimator.vio.dynamic_init import DynamicInitializer
 from gvio.estimator.vio.failure import FailureChecks, ImuGapWatch
-from gvio.estimator.vio.frontend import NOT_TRACKED, FeatureTracker, TrackedFrame
+from gvio.estimator.vio.frontend import FeatureTracker, TrackedFrame
 from gvio.estimator.vio.keyframes import is_keyframe, parallax_px
 from gvio.estimator.vio.preintegration import ImuBuffer, gap_threshold_s, make_preintegration_params
 from gvio.estimator.vio.records import (
@@ -99,7 +99,6 @@ class VioEstimator:
         self.failure_reasons: list[tuple[int, str]] = []
         self.init_reports: list[InitReport] = []
         self.last_output: VioOutput | None = None
-        self.n_images = 0
 
     # ----------------------------------------------------------------------------------------
     def to_odometry_sample(self) -> OdometrySample | None:
@@ -126,9 +125,6 @@ class VioEstimator:
     def feed_camera(self, frame: CameraFrame) -> VioOutput:
         """Process one image (front-end, then :meth:`feed_tracked`); returns its VIO output."""
         t_start = time.perf_counter()
-        self.n_images += 1
-        if (self.n_images - 1) % self.config.frontend.image_stride:
-            return self._untracked(self.tracker.untracked(frame.t_ns))
         tracked = self.tracker.track(frame)
         return self.feed_tracked(tracked, frontend_ms=(time.perf_counter() - t_start) * 1e3)
 
@@ -140,16 +136,6 @@ class VioEstimator:
         if self.window is None:
             return self._initialising(tracked, frontend_ms)
         return self._tracking(tracked, frontend_ms)
-
-    def _untracked(self, tracked: TrackedFrame) -> VioOutput:
-        """An image the front-end left out: the IMU-propagated pose while tracking; while
-        initialising, the stage it is in (the image is not evidence either way)."""
-        if self.imu_gaps.last_t_ns is None:
-            return self._output(tracked, WAITING_FOR_IMU, "no IMU sample yet")
-        if self.window is None:
-            stage = INIT_STATIC if self.static.is_stationary else INIT_DYNAMIC
-            return self._output(tracked, stage, "image not tracked")
-        return self._tracking(tracked, 0.0)
 
     # ----------------------------------------------------------------------------------------
     def _initialising(self, tracked: TrackedFrame, frontend_ms: float) -> VioOutput:
@@ -216,9 +202,7 @@ class VioEstimator:
         if imu_failure is not None:
             return self._fail(tracked, imu_failure, frontend_ms, 0.0)
         since_kf_s = (t_ns - latest.t_ns) / NS_PER_S
-        kf = tracked.status != NOT_TRACKED and is_keyframe(
-            cfg, tracked, self.keyframes.last.keyframe, win.keyframe_min_interval_s
-        )
+        kf = is_keyframe(cfg, tracked, self.keyframes.last.keyframe, win.keyframe_min_interval_s)
         pre = self.imu.preintegrate(latest.t_ns, t_ns, self.params, latest.bias, self.gap_s)
         if not pre.ok:
             return self._fail(tracked, f"IMU {pre.status}", frontend_ms, 0.0)
