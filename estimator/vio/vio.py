@@ -202,7 +202,7 @@ class VioEstimator:
         if imu_failure is not None:
             return self._fail(tracked, imu_failure, frontend_ms, 0.0)
         since_kf_s = (t_ns - latest.t_ns) / NS_PER_S
-        kf = is_keyframe(cfg, tracked, self.keyframes.last.keyframe, cfg.window.keyframe_min_interval_s)
+        kf = is_keyframe(cfg, tracked, self.keyframes.last.keyframe, win.keyframe_min_interval_s)
         pre = self.imu.preintegrate(latest.t_ns, t_ns, self.params, latest.bias, self.gap_s)
         if not pre.ok:
             return self._fail(tracked, f"IMU {pre.status}", frontend_ms, 0.0)
