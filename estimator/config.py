@@ -143,6 +143,9 @@ class GlobalFusionConfig(_Section):
     min_course_speed_mps: float = Field(1.5, ge=0)  # GNSS course used for heading above this
     coast_after_s: float = Field(0.3, gt=0)  # GNSS_ONLY and no odometry-driven output this long: a pose per fix
     reanchor_after_s: float = Field(12.0, gt=0)  # consistent chi2 rejections this long: we are wrong, re-anchor
+    # ... except after a step of the fixes against healthy odometry (a receiver's bias): then only
+    # once the estimate's measured drift explains the offset, or after this long
+    reanchor_max_s: float = Field(60.0, gt=0)
     reanchor_sigma_m: float = Field(3.0, gt=0)  # prior on the first keyframe of a new segment
     realign_after_gap_s: float = Field(
         5.0, gt=0

@@ -30,6 +30,7 @@ import numpy as np
 from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.global_fusion.anchoring import EnuAnchoring
 from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
+from gvio.estimator.global_fusion.consistency import DriftConsistency
 from gvio.estimator.global_fusion.decisions import PROVISIONAL, DecisionLog
 from gvio.estimator.global_fusion.failure import OdomEvent
 from gvio.estimator.global_fusion.intake import GnssIntake, refusal
@@ -37,7 +38,14 @@ from gvio.estimator.global_fusion.modes import ModeLogic
 from gvio.estimator.global_fusion.odometry import Keyframe, OdometryTrack
 from gvio.estimator.global_fusion.output import OutputTrajectory
 from gvio.estimator.global_fusion.prediction import AntennaPredictor, GnssTrack
-from gvio.estimator.global_fusion.records import CheckedFix, RefusedFix, RejectedFix, TrackedFix
+from gvio.estimator.global_fusion.records import (
+    AntennaPrediction,
+    CheckedFix,
+    PassedFix,
+    RefusedFix,
+    RejectedFix,
+    TrackedFix,
+)
 from gvio.estimator.global_fusion.recovery import RefusedFixes
 from gvio.estimator.global_fusion.strategy import FusionStrategy
 from gvio.estimator.global_fusion.writer import GraphWriter
@@ -93,8 +101,9 @@ class GlobalEstimator:
             self._modes,
             self._decisions,
         )
-        self._refusals = RefusedFixes(config, self._writer)
-        self._out = OutputTrajectory(config, s, self._odom, self._writer, self._track, self._anchor)
+        self._drift = DriftConsistency()
+        self._refusals = RefusedFixes(config, self._writer, self._drift)
+        self._out = OutputTrajectory(config, s, self._odom, self._writer, self._track, self._anchor, self._drift)
 
     # ================================================================== public state
     @property
@@ -289,12 +298,16 @@ class GlobalEstimator:
         if pred is not None:
             E, thr, ok = self._intake.chi2_test(checked, pred)
             if not ok and self.strategy.refuses_on_chi2:
-                self._chi2_refused(checked, checked.p_enu_m - pred.p_enu_m)
+                self._chi2_refused(checked, pred)
                 return self._refused(
                     refusal(checked.t_ns, f"chi2 {E:.1f} > {thr:.1f}", checked.p_enu_m, checked.sigma_rms_m, E, thr)
                 )
             stat = E
+            why = self._episode_refusal(checked, pred)
+            if why is not None:
+                return self._refused(refusal(checked.t_ns, why, checked.p_enu_m, checked.sigma_rms_m, E, thr))
             self._writer.observe_innovation(checked, pred)
+            self._passed_test(checked, pred)
         self._refusals.passed()
         if not self.strategy.fuses_gnss_once_aligned and self._anchor.aligned:
             return self._refused(
@@ -304,13 +317,40 @@ class GlobalEstimator:
             )
         return self._accept(checked, stat, thr)
 
-    def _chi2_refused(self, fix: CheckedFix, innovation_m: np.ndarray) -> None:
+    def _episode_refusal(self, fix: CheckedFix, pred: AntennaPrediction) -> str | None:
+        """A fix that passed the test but belongs to a receiver's offset episode (``recovery``):
+        refused, and the run of refusals goes on (re-anchoring stays possible)."""
+        if pred.T_odom_body is None or not self.strategy.refuses_on_chi2:
+            return None
+        piece = self._odom.piece
+        r = fix.p_enu_m - pred.p_enu_m
+        why = self._refusals.episode_refusal(fix.t_ns, r, fix.cov_enu_m2 + pred.cov_enu_m2, piece)
+        if why is not None:
+            rejected = RejectedFix(fix.t_ns, r, fix.p_enu_m, fix.cov_enu_m2, pred.cov_enu_m2)
+            self._refusals.refused(rejected, None)
+            if self._refusals.stuck(self._modes.phi.phi, piece):
+                self._anchor.reanchor_from_gnss(fix.t_ns, self._refusals.recent())
+                self._refusals.passed()
+        return why
+
+    def _passed_test(self, fix: CheckedFix, pred: AntennaPrediction) -> None:
+        """A fix passed the chi-square test: the measured drift and the re-anchoring test see it."""
+        piece = self._odom.piece
+        if pred.T_odom_body is None or piece is None or not piece.in_graph:
+            return
+        r = fix.p_enu_m - pred.p_enu_m
+        self._drift.accepted(fix.t_ns, piece.id, r, fix.cov_enu_m2, pred.cov_enu_m2)
+        self._refusals.passed_test(PassedFix(fix.t_ns, piece.id, r, fix.cov_enu_m2, pred.cov_enu_m2))
+
+    def _chi2_refused(self, fix: CheckedFix, pred: AntennaPrediction) -> None:
         """Remember a chi-square refusal; re-anchor when GNSS has been consistently right."""
         piece, phi = self._odom.piece, self._modes.phi.phi
         keep = None
         if self.config.gating.hindsight_regate and phi and piece is not None and piece.in_graph:
             keep = RefusedFix(len(self._decisions), fix.t_ns, fix.p_enu_m, fix.cov_enu_m2, piece.id)
-        self._refusals.refused(RejectedFix(fix.t_ns, innovation_m, fix.p_enu_m, fix.cov_enu_m2), keep)
+        cov_pred = pred.cov_enu_m2 if pred.T_odom_body is not None else None
+        rejected = RejectedFix(fix.t_ns, fix.p_enu_m - pred.p_enu_m, fix.p_enu_m, fix.cov_enu_m2, cov_pred)
+        self._refusals.refused(rejected, keep)
         if self._refusals.stuck(phi, piece):
             self._anchor.reanchor_from_gnss(fix.t_ns, self._refusals.recent())
             self._refusals.passed()
@@ -338,6 +378,7 @@ class GlobalEstimator:
                         refusal(t, "no odometry keyframe near the fix time", fix.p_enu_m, fix.sigma_rms_m, stat, thr)
                     )
                 )
+            self._out.fix_fused(t, piece.id)
             if self._refusals.fused():
                 for r in self._refusals.regate(piece):
                     self._decisions.accepted_in_hindsight(r.fix.decision, t, r.chi2_stat, r.chi2_threshold)

@@ -16,6 +16,7 @@ import numpy as np
 from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.geometry import inv_T, level_with_yaw
 from gvio.estimator.global_fusion.anchoring import EnuAnchoring
+from gvio.estimator.global_fusion.consistency import DriftConsistency
 from gvio.estimator.global_fusion.odometry import OdometryTrack
 from gvio.estimator.global_fusion.prediction import GnssTrack
 from gvio.estimator.global_fusion.records import LastFused
@@ -40,8 +41,10 @@ class OutputTrajectory:
         writer: GraphWriter,
         track: GnssTrack,
         anchoring: EnuAnchoring,
+        drift: DriftConsistency,
     ) -> None:
         self.config = config
+        self._drift = drift
         self._strategy = strategy
         self._odom = odom
         self._writer = writer
@@ -55,6 +58,32 @@ class OutputTrajectory:
         self._last_odom_out_ns: int | None = None  # stamp of the last output made with an odometry sample
         self._t_first_ns: int | None = None
         self.time_to_first_pose_ns: int | None = None
+        # the pose's covariance when the last fix was fused: (piece id, T_enu_body, 6x6), the
+        # reference of the growth the reported covariance scales (``_honest_cov``)
+        self._fused_ref: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._fix_fused_piece: int | None = None
+
+    def fix_fused(self, t_ns: int, piece_id: int) -> None:
+        """A fix was fused on ``piece_id``: the next pose's covariance is the new reference."""
+        self._fix_fused_piece = piece_id
+
+    def _honest_cov(self, piece_id: int, T_enu_body: np.ndarray, cov: np.ndarray | None) -> np.ndarray | None:
+        """The graph's marginal with its growth since the last fused fix scaled by the drift
+        measured after gaps (``consistency.DriftConsistency``): ``(1 - k) C_ref + k C``, ``C_ref``
+        the covariance when the last fix was fused, moved into the current body frame."""
+        if cov is None:
+            return None
+        if self._fix_fused_piece is not None:
+            self._fused_ref = (self._fix_fused_piece, T_enu_body, cov)
+            self._fix_fused_piece = None
+            return cov
+        ref = self._fused_ref
+        if ref is None or ref[0] != piece_id:
+            return cov
+        R_rel = T_enu_body[:3, :3].T @ ref[1][:3, :3]  # reference body -> current body
+        A = np.zeros((6, 6))
+        A[:3, :3] = A[3:, 3:] = R_rel
+        return self._drift.honest(A @ ref[2] @ A.T, cov)
 
     def note_first(self, t_ns: int) -> None:
         """Stamp of the first valid input (for ``time_to_first_pose_ns``)."""
@@ -76,7 +105,7 @@ class OutputTrajectory:
         if mode in (FusionMode.FUSED, FusionMode.VIO_ONLY) and p is not None and p.T_enu_odom is not None and p.kfs:
             T = p.T_enu_odom @ o.T_odom_body
             self._record(o.t_ns, p.kfs[-1], o.T_odom_body)
-            out = GlobalPose(o.t_ns, T, mode, p.id, self._writer.last_cov, False)
+            out = GlobalPose(o.t_ns, T, mode, p.id, self._honest_cov(p.id, T, self._writer.last_cov), False)
             last = self._anchoring.last_fused
             if last is not None and o.t_ns > last.t_ns:
                 v = (T[:3, 3] - last.T_enu_body[:3, 3]) / seconds(o.t_ns - last.t_ns)

@@ -105,6 +105,18 @@ class RejectedFix:
     innovation_m: np.ndarray
     p_enu_m: np.ndarray
     cov_enu_m2: np.ndarray
+    cov_pred_m2: np.ndarray | None = None  # the prediction's covariance (ENU, m^2)
+
+
+@dataclass(frozen=True, slots=True)
+class PassedFix:
+    """A fix that passed the chi-square test: its innovation against the odometry's prediction."""
+
+    t_ns: int
+    piece_id: int
+    innovation_m: np.ndarray
+    cov_enu_m2: np.ndarray
+    cov_pred_m2: np.ndarray
 
 
 @dataclass(frozen=True, slots=True)

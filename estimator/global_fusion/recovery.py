@@ -5,7 +5,14 @@ Two ways out of a run of refused fixes:
 * *Re-anchoring* (``stuck``): GNSS has disagreed with the estimate for ``reanchor_after_s``,
   consistently (the recent innovations agree with each other within twice their sigma): the
   estimate is wrong, not the fixes. The current piece is restarted under a loose prior shifted
-  onto them (``EnuAnchoring.reanchor_from_gnss``).
+  onto them (``EnuAnchoring.reanchor_from_gnss``). Not when the run began with a *step of the
+  fixes*: the innovations of its first ``ONSET_S`` jumped from those of the fixes accepted just
+  before it (beyond their noise and the prediction's growth in between) to an offset the
+  prediction's covariance at that moment does not explain. The odometry, healthy, cannot have
+  moved the estimate that far between two fixes: the receiver did (a biased stretch reported
+  with its nominal sigma). Such a run re-anchors only once the estimate's own uncertainty, its
+  growth since the run began scaled by the drift measured after earlier gaps
+  (``consistency.DriftConsistency``), explains the offset, or after ``reanchor_max_s``.
 * *Hindsight* (``regate``): after an outlier burst (multipath) the prediction can be off by
   more than the gate allows, so clean fixes after it are refused too until the window
   statistic recovers. Once ``hindsight_after_fixes`` fixes have been accepted since the last
@@ -22,30 +29,69 @@ Two ways out of a run of refused fixes:
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
 from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.global_fusion.consistency import DriftConsistency
 from gvio.estimator.global_fusion.gating import chi2_threshold, mahalanobis_sq
 from gvio.estimator.global_fusion.odometry import OdomPiece
-from gvio.estimator.global_fusion.records import HindsightPass, RefusedFix, RejectedFix
+from gvio.estimator.global_fusion.records import HindsightPass, PassedFix, RefusedFix, RejectedFix
 from gvio.estimator.global_fusion.writer import GraphWriter
 from gvio.estimator.types import seconds
+
+ONSET_S = 2.0  # the first refusals of a run, tested for a step of the fixes
+BEFORE_S = 3.0  # the fixes that passed the test this long before a run
+
+
+def _mean_offset(fixes) -> tuple[np.ndarray, np.ndarray]:
+    """Mean innovation of ``fixes`` and its covariance from their own noise (R / n)."""
+    n = len(fixes)
+    m = np.mean([f.innovation_m for f in fixes], axis=0)
+    R = np.mean([f.cov_enu_m2 for f in fixes], axis=0)
+    return m, R / n
+
+
+@dataclass(frozen=True, slots=True)
+class BiasEpisode:
+    """A run that began with a step of the fixes: the receiver's offset against the odometry."""
+
+    t0_ns: int  # the run's first refusal
+    piece_id: int
+    offset_m: np.ndarray  # mean innovation over the onset (ENU)
+    offset_cov_m2: np.ndarray  # its covariance from the fixes' noise
 
 
 class RefusedFixes:
     """The current run of chi-square refusals and the refusals kept for the hindsight test."""
 
-    def __init__(self, config: GlobalFusionConfig, writer: GraphWriter) -> None:
+    def __init__(self, config: GlobalFusionConfig, writer: GraphWriter, drift: DriftConsistency) -> None:
         self.config = config
         self._writer = writer
+        self._drift = drift
         self.run: list[RejectedFix] = []  # chi-square refusals in a row
+        self._before: deque[PassedFix] = deque()  # fixes that passed the test, the last BEFORE_S
+        self._run_before: list[PassedFix] = []  # those just before the current run
+        self._step: bool | None = None  # the current run began with a step of the fixes (None: not judged yet)
+        self.held = 0  # runs that began with a step of the fixes
+        self.episode: BiasEpisode | None = None
+        self.episode_refused = 0  # fixes that passed the test but were refused as the episode's
         self._hindsight: deque[RefusedFix] = deque()
         self._accepted_run = 0  # fixes accepted since the last chi-square refusal
         self.hindsight_accepted = 0
 
+    def passed_test(self, fix: PassedFix) -> None:
+        """A fix passed the chi-square test against the odometry's prediction."""
+        self._before.append(fix)
+        while self._before and seconds(fix.t_ns - self._before[0].t_ns) > BEFORE_S:
+            self._before.popleft()
+
     def refused(self, fix: RejectedFix, keep: RefusedFix | None) -> None:
         """A chi-square refusal; ``keep``: also keep it for the hindsight test."""
+        if not self.run:
+            self._run_before = [b for b in self._before if seconds(fix.t_ns - b.t_ns) <= BEFORE_S]
+            self._step = None
         self.run.append(fix)
         self._accepted_run = 0
         if keep is not None:
@@ -64,17 +110,85 @@ class RefusedFixes:
         return bool(self._hindsight) and self._accepted_run % self.config.gating.hindsight_after_fixes == 0
 
     def stuck(self, phi: int, piece: OdomPiece | None) -> bool:
-        """GNSS has disagreed with the estimate for ``reanchor_after_s``, consistently: we are wrong."""
+        """GNSS has disagreed with the estimate for ``reanchor_after_s``, consistently: we are
+        wrong, unless the run began with a step of the fixes that the estimate's drift does not
+        explain yet (module docstring)."""
         run = self.run
         c = self.config
-        if not run or seconds(run[-1].t_ns - run[0].t_ns) < c.reanchor_after_s or len(run) < 10:
+        if run and self._step is None and seconds(run[-1].t_ns - run[0].t_ns) >= ONSET_S:
+            self._step = self._began_with_step(piece)
+            self.held += int(self._step)
+            if self._step and piece is not None:
+                m, S = _mean_offset([r for r in run if seconds(r.t_ns - run[0].t_ns) <= ONSET_S])
+                self.episode = BiasEpisode(run[0].t_ns, piece.id, m, S)
+        duration_s = seconds(run[-1].t_ns - run[0].t_ns) if run else 0.0
+        if not run or duration_s < c.reanchor_after_s or len(run) < 10:
             return False
         if not (phi and piece is not None and piece.in_graph):
             return False
         recent = np.array([r.innovation_m for r in run if seconds(run[-1].t_ns - r.t_ns) <= 3.0])
         spread = float(np.sqrt(np.mean(np.sum((recent - recent.mean(axis=0)) ** 2, axis=1))))
         sigma = float(np.sqrt(np.mean([np.trace(r.cov_enu_m2) for r in run[-len(recent) :]])))
-        return spread <= 2.0 * sigma
+        if spread > 2.0 * sigma:
+            return False
+        if not self._step or duration_s >= c.reanchor_max_s or self._drift_explains(self.recent()):
+            self.episode = None
+            return True
+        return False
+
+    def episode_refusal(
+        self, t_ns: int, innovation_m: np.ndarray, cov_innovation_m2: np.ndarray, piece: OdomPiece | None
+    ) -> str | None:
+        """While a run that began with a step of the fixes lasts (``reanchor_max_s`` at most, on
+        its piece), a fix that passed the chi-square test is still the receiver's when its
+        innovation is nearer the episode's offset than zero (Mahalanobis, with the gate's
+        covariance; the estimate may have drifted towards the biased fixes): the reason to refuse
+        it, else None (and the episode is over)."""
+        ep = self.episode
+        if ep is None:
+            return None
+        if piece is None or piece.id != ep.piece_id or seconds(t_ns - ep.t0_ns) > self.config.reanchor_max_s:
+            self.episode = None
+            return None
+        d_bias = mahalanobis_sq(innovation_m - ep.offset_m, cov_innovation_m2 + ep.offset_cov_m2)
+        d_clean = mahalanobis_sq(innovation_m, cov_innovation_m2)
+        if d_bias >= d_clean:
+            self.episode = None
+            return None
+        self.episode_refused += 1
+        return (
+            f"receiver offset {float(np.linalg.norm(ep.offset_m)):.1f} m for {seconds(t_ns - ep.t0_ns):.1f} s "
+            f"against healthy odometry (chi2 {d_bias:.1f} to it; {d_clean:.1f} to the prediction)"
+        )
+
+    def _threshold(self) -> float:
+        return chi2_threshold(self.config.gating.chi2_confidence, 3)
+
+    def _began_with_step(self, piece: OdomPiece | None) -> bool:
+        """Whether the run's first ``ONSET_S`` of refusals jumped away from the fixes that passed
+        just before it on the same piece, to an offset the prediction's covariance then does not
+        explain."""
+        run = self.run
+        onset = [r for r in run if seconds(r.t_ns - run[0].t_ns) <= ONSET_S and r.cov_pred_m2 is not None]
+        before = [b for b in self._run_before if piece is not None and b.piece_id == piece.id]
+        if not onset or not before or run[0].cov_pred_m2 is None:
+            return False  # nothing to compare with (after an outage, a new piece): not a step
+        m_on, S_on = _mean_offset(onset)
+        m_be, S_be = _mean_offset(before)
+        growth = self._drift.growth(before[-1].cov_pred_m2, run[0].cov_pred_m2)
+        thr = self._threshold()
+        jumped = mahalanobis_sq(m_on - m_be, S_on + S_be + growth + 1e-9 * np.eye(3)) > thr
+        unexplained = mahalanobis_sq(m_on, S_on + run[0].cov_pred_m2) > thr
+        return bool(jumped and unexplained)
+
+    def _drift_explains(self, recent: list[RejectedFix]) -> bool:
+        """Whether the estimate's uncertainty now, its growth since the run began scaled by the
+        measured drift, explains the recent offset."""
+        P_start, P_now = self.run[0].cov_pred_m2, recent[-1].cov_pred_m2
+        if P_start is None or P_now is None:
+            return True
+        m, S = _mean_offset(recent)
+        return mahalanobis_sq(m, self._drift.honest(P_start, P_now) + S) <= self._threshold()
 
     def recent(self) -> list[RejectedFix]:
         """The refusals of the last 3 s of the run (what re-anchoring moves onto)."""
