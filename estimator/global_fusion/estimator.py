@@ -166,8 +166,15 @@ class GlobalEstimator:
         return self._writer.calibration_history
 
     def odometry_model(self) -> dict:
-        """What the odometry factors used (``GraphWriter.odometry_model``), for ``metrics.json``."""
-        return self._writer.odometry_model()
+        """What the odometry factors used (``GraphWriter.odometry_model``), the measured scale of
+        the prediction's growth between fixes and the receiver-offset episodes, for ``metrics.json``."""
+        return {
+            **self._writer.odometry_model(),
+            "drift_scale": round(self._drift.k, 4),
+            "drift_scale_gaps": self._drift.events,
+            "receiver_offset_episodes": self._refusals.held,
+            "receiver_offset_refused": self._refusals.episode_refused,
+        }
 
     @property
     def reanchors(self) -> int:

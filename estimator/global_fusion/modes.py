@@ -196,11 +196,16 @@ class ModeLogic:
         return self.phi.reason if not was and self.phi.phi else reason
 
     def update(self, t_ns: int, aligned: bool, reason: str) -> None:
-        """Apply Phi and Psi (as the strategy allows them) to the mode."""
-        if self.next_reason:
-            reason, self.next_reason = self.next_reason, ""
+        """Apply Phi and Psi (as the strategy allows them) to the mode.
+
+        ``next_reason`` (an alignment or a re-anchoring) is the reason of the next change into a
+        mode with odometry: a re-anchoring happens while GNSS is unavailable (VIO_ONLY), and the
+        change to FUSED it leads to comes a few accepted fixes later."""
         phi = self.phi.phi if self._strategy.uses_odometry else 0
         psi = self.psi.psi if self._strategy.fuses_gnss_once_aligned or not aligned else 0
+        new = mode_for(aligned, phi, psi, self.gnss_started)
+        if self.next_reason and new != self.modes.mode and new in (FusionMode.FUSED, FusionMode.VIO_ONLY):
+            reason, self.next_reason = self.next_reason, ""
         self.modes.update(t_ns, aligned, phi, psi, reason, self.gnss_started)
 
     def fix(self, t_ns: int, accepted: bool, reason: str, aligned: bool) -> None:
