@@ -12,7 +12,9 @@ Two ways out of a run of refused fixes:
   moved the estimate that far between two fixes: the receiver did (a biased stretch reported
   with its nominal sigma). Such a run re-anchors only once the estimate's own uncertainty, its
   growth since the run began scaled by the drift measured after earlier gaps
-  (``consistency.DriftConsistency``), explains the offset, or after ``reanchor_max_s``.
+  (``consistency.DriftConsistency``), explains the offset, or once the offset has moved from the
+  onset's by more than the prediction's growth allows (not a rigid offset: the odometry is not
+  as healthy as it looked), or after ``reanchor_max_s``.
 * *Hindsight* (``regate``): after an outlier burst (multipath) the prediction can be off by
   more than the gate allows, so clean fixes after it are refused too until the window
   statistic recovers. Once ``hindsight_after_fixes`` fixes have been accepted since the last
@@ -131,10 +133,29 @@ class RefusedFixes:
         sigma = float(np.sqrt(np.mean([np.trace(r.cov_enu_m2) for r in run[-len(recent) :]])))
         if spread > 2.0 * sigma:
             return False
-        if not self._step or duration_s >= c.reanchor_max_s or self._drift_explains(self.recent()):
+        recent_fixes = self.recent()
+        if (
+            not self._step
+            or duration_s >= c.reanchor_max_s
+            or not self._rigid(recent_fixes)
+            or self._drift_explains(recent_fixes)
+        ):
             self.episode = None
             return True
         return False
+
+    def _rigid(self, recent: list[RejectedFix]) -> bool:
+        """Whether the recent offset is still the onset's, within the fixes' noise and the
+        prediction's growth since (unscaled: the graph's own, the more permissive): a receiver's
+        offset against healthy odometry stays put; one that keeps growing says the odometry is
+        not as healthy as it looks (a skid-steer's heading in a turn), and we are wrong."""
+        ep = self.episode
+        P_start, P_now = self.run[0].cov_pred_m2, recent[-1].cov_pred_m2
+        if ep is None or P_start is None or P_now is None:
+            return True
+        m, S = _mean_offset(recent)
+        S = S + ep.offset_cov_m2 + self._drift.growth(P_start, P_now) + 1e-9 * np.eye(3)
+        return mahalanobis_sq(m - ep.offset_m, S) <= self._threshold()
 
     def episode_refusal(
         self, t_ns: int, innovation_m: np.ndarray, cov_innovation_m2: np.ndarray, piece: OdomPiece | None
