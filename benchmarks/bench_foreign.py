@@ -27,6 +27,7 @@ Per seed it simulates the drive (and the same drive with a 150 ms GNSS latency),
   RMSE ratio latency / no latency.
 
 usage: python benchmarks/bench_foreign.py [--seeds 1 2 3 4 5] [--work DIR] [--scenario foreign_loop]
+       [--set KEY=VALUE ...]  (passed to every ``gvio run``; use a fresh --work: runs are reused)
 """
 
 from __future__ import annotations
@@ -71,11 +72,13 @@ def simulate(scenario: str, seed: int, out: Path, sets: list[str]) -> None:
     sh(cmd + ["--out", str(out)])
 
 
-def run(log: Path, out: Path, fusion: str | None) -> dict:
+def run(log: Path, out: Path, fusion: str | None, sets: list[str] = ()) -> dict:
     if not (out / "metrics.json").exists():
         cmd = ["gvio", "run", str(log), "--out", str(out), "--no-progress"]
         if fusion:
             cmd += ["--fusion", fusion]
+        for s in sets:
+            cmd += ["--set", s]
         sh(cmd)
     return json.loads((out / "metrics.json").read_text())
 
@@ -192,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="foreign_loop")
     ap.add_argument("--latency-s", type=float, default=0.15)
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_foreign"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="passed to gvio run")
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -200,9 +204,9 @@ def main(argv: list[str] | None = None) -> int:
         log_td = args.work / f"{args.scenario}_td_s{seed}.mcap"
         simulate(args.scenario, seed, log, [])
         simulate(args.scenario, seed, log_td, [f"gnss.latency_s={args.latency_s}"])
-        m = run(log, args.work / f"run_s{seed}", None)
-        mb = run(log, args.work / f"batch_s{seed}", "batch")
-        mt = run(log_td, args.work / f"td_s{seed}", None)
+        m = run(log, args.work / f"run_s{seed}", None, args.set)
+        mb = run(log, args.work / f"batch_s{seed}", "batch", args.set)
+        mt = run(log_td, args.work / f"td_s{seed}", None, args.set)
         f = figures(log, args.work / f"run_s{seed}", m)
         f["seed"] = seed
         f["batch_rmse_m"] = (mb.get("ape_global_smoothed") or {}).get("rmse_m")
@@ -217,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(f)
         print(json.dumps(f), file=sys.stderr)
 
-    print(f"bench_foreign: scenario {args.scenario}, no images (log odometry), seeds {args.seeds}")
+    print(f"bench_foreign: scenario {args.scenario}, no images (log odometry), seeds {args.seeds}, sets {args.set}")
     hdr = (
         "seed  causal3D  batch  ratio  outage_vert_growth_%    avail%  NEES  in95%  "
         "bad_rej%(once)  clean_rej%(once)  modes/min  reanchor_m  t_d_ms(+-sd)  td_err/sd  lat_ratio"
