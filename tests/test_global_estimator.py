@@ -109,6 +109,44 @@ def test_30m_outlier_with_optimistic_covariance_is_rejected(drive):
     assert e_al.max() > 2.0 and e_ad.max() < 0.5 * e_al.max()
 
 
+def test_receiver_offset_stretch_is_refused_not_reanchored():
+    """A 25 s stretch of fixes 6 m off that report their nominal 1 m sigma, against healthy
+    odometry (a tenth of the other drives' yaw drift) whose drift an earlier 15 s outage has
+    measured: a step of the fixes, so no re-anchoring onto them after reanchor_after_s; they
+    stay refused and the fixes after it are fused. Held longer than reanchor_max_s, the offset
+    is taken (re-anchored onto)."""
+    drive = make_drive(duration_s=120.0, seed=2, odom_yaw_drift_radps=2e-4)
+    t0 = drive.fixes[0].t_ns
+
+    def fixes_with(offset_until_s: float) -> list:
+        out = []
+        for f in drive.fixes:
+            t = (f.t_ns - t0) * 1e-9
+            if 20.0 <= t < 35.0:
+                continue  # the outage
+            out.append(shift_fix(f, [0.0, 6.0, 0.0]) if 50.0 <= t < offset_until_s else f)
+        return out
+
+    def seconds_of(f) -> float:
+        return (f.t_ns - t0) * 1e-9
+
+    fixes = fixes_with(75.0)
+    r = refusion(GlobalFusionConfig(), drive.odometry, fixes, drive.calibration)
+    final = per_fix(r.decisions)
+    stretch = [d for f, d in zip(fixes, final) if 50.0 <= seconds_of(f) < 75.0]
+    assert sum(d.accepted for d in stretch) <= 0.05 * len(stretch)
+    assert not any("re-anchored" in m.reason for m in r.mode_changes)
+    after = [d for f, d in zip(fixes, final) if seconds_of(f) >= 80.0]
+    assert sum(d.accepted for d in after) >= 0.9 * len(after)
+    assert r.odometry_model["receiver_offset_episodes"] >= 1 and r.odometry_model["drift_scale_gaps"] >= 1
+    # the same offset for the rest of the drive: taken after reanchor_max_s
+    fixes = fixes_with(1e9)
+    r = refusion(GlobalFusionConfig(reanchor_max_s=20.0), drive.odometry, fixes, drive.calibration)
+    assert sum("re-anchored" in m.reason for m in r.mode_changes) == 1
+    late = [d for f, d in zip(fixes, per_fix(r.decisions)) if seconds_of(f) >= 75.0]
+    assert sum(d.accepted for d in late) >= 0.9 * len(late)
+
+
 def test_clean_fixes_refused_after_a_burst_are_fused_in_hindsight(drive):
     """The windowed chi2 still holds a burst's statistics for p-1 fixes after it: the clean fixes
     right after a burst are refused at the time, and accepted once the estimate has re-converged;
