@@ -78,6 +78,7 @@ class RefusedFixes:
         self._step: bool | None = None  # the current run began with a step of the fixes (None: not judged yet)
         self.held = 0  # runs that began with a step of the fixes
         self.episode: BiasEpisode | None = None
+        self._ended: tuple[int, BiasEpisode] | None = None  # (when, the episode) of the last one to end
         self.episode_refused = 0  # fixes that passed the test but were refused as the episode's
         self._hindsight: deque[RefusedFix] = deque()
         self._accepted_run = 0  # fixes accepted since the last chi-square refusal
@@ -140,9 +141,14 @@ class RefusedFixes:
             or not self._rigid(recent_fixes)
             or self._drift_explains(recent_fixes)
         ):
-            self.episode = None
+            self._end_episode(run[-1].t_ns)
             return True
         return False
+
+    def _end_episode(self, t_ns: int) -> None:
+        if self.episode is not None:
+            self._ended = (t_ns, self.episode)
+        self.episode = None
 
     def _rigid(self, recent: list[RejectedFix]) -> bool:
         """Whether the recent offset is still the onset's, within the fixes' noise and the
@@ -169,12 +175,12 @@ class RefusedFixes:
         if ep is None:
             return None
         if piece is None or piece.id != ep.piece_id or seconds(t_ns - ep.t0_ns) > self.config.reanchor_max_s:
-            self.episode = None
+            self._end_episode(t_ns)
             return None
         d_bias = mahalanobis_sq(innovation_m - ep.offset_m, cov_innovation_m2 + ep.offset_cov_m2)
         d_clean = mahalanobis_sq(innovation_m, cov_innovation_m2)
         if d_bias >= d_clean:
-            self.episode = None
+            self._end_episode(t_ns)
             return None
         self.episode_refused += 1
         return (
@@ -196,11 +202,25 @@ class RefusedFixes:
             return False  # nothing to compare with (after an outage, a new piece): not a step
         m_on, S_on = _mean_offset(onset)
         m_be, S_be = _mean_offset(before)
+        if self._returns_from_episode(m_on - m_be, run[0].t_ns, piece):
+            return False
         growth = self._drift.growth(before[-1].cov_pred_m2, run[0].cov_pred_m2)
         thr = self._threshold()
         jumped = mahalanobis_sq(m_on - m_be, S_on + S_be + growth + 1e-9 * np.eye(3)) > thr
         unexplained = mahalanobis_sq(m_on, S_on + run[0].cov_pred_m2) > thr
         return bool(jumped and unexplained)
+
+    def _returns_from_episode(self, step_m: np.ndarray, t_ns: int, piece: OdomPiece | None) -> bool:
+        """Whether a step goes back against the last episode's offset, on its piece and within
+        ``reanchor_max_s`` of its end: the receiver's offset ending, seen from an estimate that
+        drifted (or was pulled) towards it meanwhile. Not a new episode: the run re-anchors as
+        any other."""
+        if self._ended is None or piece is None:
+            return False
+        t_end, ep = self._ended
+        if ep.piece_id != piece.id or seconds(t_ns - t_end) > self.config.reanchor_max_s:
+            return False
+        return float(step_m @ ep.offset_m) < 0.0
 
     def _drift_explains(self, recent: list[RejectedFix]) -> bool:
         """Whether the estimate's uncertainty now, its growth since the run began scaled by the
