@@ -45,6 +45,8 @@ from gvio.estimator.types import seconds
 
 ONSET_S = 2.0  # the first refusals of a run, tested for a step of the fixes
 BEFORE_S = 3.0  # the fixes that passed the test this long before a run
+TRACK_MIN_FIXES = 5  # recent refusals needed to track an episode's offset as the estimate drifts
+END_FIXES = 3  # fixes in a row stepping back by the offset that end an episode
 
 
 def _mean_offset(fixes) -> tuple[np.ndarray, np.ndarray]:
@@ -78,6 +80,7 @@ class RefusedFixes:
         self._step: bool | None = None  # the current run began with a step of the fixes (None: not judged yet)
         self.held = 0  # runs that began with a step of the fixes
         self.episode: BiasEpisode | None = None
+        self._back: list[tuple[int, np.ndarray]] = []  # (t_ns, innovation) of the fixes in a row stepping back
         self._ended: tuple[int, BiasEpisode] | None = None  # (when, the episode) of the last one to end
         self.episode_refused = 0  # fixes that passed the test but were refused as the episode's
         self._hindsight: deque[RefusedFix] = deque()
@@ -92,6 +95,13 @@ class RefusedFixes:
 
     def refused(self, fix: RejectedFix, keep: RefusedFix | None) -> None:
         """A chi-square refusal; ``keep``: also keep it for the hindsight test."""
+        if self.episode is not None and self._back and fix.t_ns != self._back[-1][0]:
+            # a chi-square refusal while fixes step back: it votes too; once they have, the
+            # offset is gone and what follows is a new run (the estimate's own drift)
+            tracked = self._tracked_offset()
+            if tracked is not None and self._vote_back(fix.t_ns, fix.innovation_m, tracked)[2]:
+                self._end_episode(fix.t_ns)
+                self.run.clear()
         if not self.run:
             self._run_before = [b for b in self._before if seconds(fix.t_ns - b.t_ns) <= BEFORE_S]
             self._step = None
@@ -129,6 +139,8 @@ class RefusedFixes:
             return False
         if not (phi and piece is not None and piece.in_graph):
             return False
+        if self._back:
+            return False  # fixes are stepping back by the episode's offset: wait for their vote
         recent = np.array([r.innovation_m for r in run if seconds(run[-1].t_ns - r.t_ns) <= 3.0])
         spread = float(np.sqrt(np.mean(np.sum((recent - recent.mean(axis=0)) ** 2, axis=1))))
         sigma = float(np.sqrt(np.mean([np.trace(r.cov_enu_m2) for r in run[-len(recent) :]])))
@@ -146,6 +158,7 @@ class RefusedFixes:
         return False
 
     def _end_episode(self, t_ns: int) -> None:
+        self._back = []
         if self.episode is not None:
             self._ended = (t_ns, self.episode)
         self.episode = None
@@ -167,26 +180,78 @@ class RefusedFixes:
         self, t_ns: int, innovation_m: np.ndarray, cov_innovation_m2: np.ndarray, piece: OdomPiece | None
     ) -> str | None:
         """While a run that began with a step of the fixes lasts (``reanchor_max_s`` at most, on
-        its piece), a fix that passed the chi-square test is still the receiver's when its
-        innovation is nearer the episode's offset than zero (Mahalanobis, with the gate's
-        covariance; the estimate may have drifted towards the biased fixes): the reason to refuse
-        it, else None (and the episode is over)."""
+        its piece), a fix that passed the chi-square test is still the receiver's unless it steps
+        back by the episode's offset: nearer the recent refusals' mean innovation (the offset as
+        seen from the estimate now, which drifts on the odometry alone, possibly towards the
+        biased fixes) than that mean less the onset's offset (the receiver's offset gone), with
+        the fixes' own noise, ``END_FIXES`` in a row (their mean; the earlier ones are refused).
+        Without a rigid recent offset to compare with (fewer than
+        ``TRACK_MIN_FIXES`` refusals in the last 3 s, or spread beyond twice their sigma, as in
+        a multipath burst), nearer the onset's offset than zero with the gate's covariance.
+        Returns the reason to refuse it, else None (and the episode is over)."""
         ep = self.episode
         if ep is None:
             return None
         if piece is None or piece.id != ep.piece_id or seconds(t_ns - ep.t0_ns) > self.config.reanchor_max_s:
             self._end_episode(t_ns)
             return None
-        d_bias = mahalanobis_sq(innovation_m - ep.offset_m, cov_innovation_m2 + ep.offset_cov_m2)
-        d_clean = mahalanobis_sq(innovation_m, cov_innovation_m2)
-        if d_bias >= d_clean:
+        tracked = self._tracked_offset()
+        if tracked is None:
+            d_bias = mahalanobis_sq(innovation_m - ep.offset_m, cov_innovation_m2 + ep.offset_cov_m2)
+            d_clean = mahalanobis_sq(innovation_m, cov_innovation_m2)
+            if d_bias >= d_clean:
+                self._end_episode(t_ns)
+                return None
+            return self._episode_reason(t_ns, d_bias, d_clean, "to the prediction")
+        # both hypotheses against the same, recent, estimate: the fixes' own noise decides, over
+        # END_FIXES fixes in a row (one fix 1.5 sigma off would end it by chance)
+        d_bias, d_clean, ended = self._vote_back(t_ns, innovation_m, tracked)
+        if ended:
             self._end_episode(t_ns)
             return None
+        return self._episode_reason(t_ns, d_bias, d_clean, "without it")
+
+    def _vote_back(
+        self, t_ns: int, innovation_m: np.ndarray, tracked: tuple[np.ndarray, np.ndarray, np.ndarray]
+    ) -> tuple[float, float, bool]:
+        """Add a fix to the fixes in a row that step back by the episode's offset, or clear them
+        when it does not; returns both statistics of their mean and whether ``END_FIXES`` of
+        them do."""
+        ep = self.episode
+        m, S, R = tracked
+        back = self._back = [*self._back, (t_ns, innovation_m)]
+        n = len(back)
+        r = np.mean([b[1] for b in back], axis=0)
+        S = R / n + S + ep.offset_cov_m2
+        d_bias = mahalanobis_sq(r - m, S)
+        d_clean = mahalanobis_sq(r - (m - ep.offset_m), S)
+        if d_bias < d_clean:
+            self._back = []
+        return d_bias, d_clean, d_bias >= d_clean and n >= END_FIXES
+
+    def _episode_reason(self, t_ns: int, d_bias: float, d_clean: float, other: str) -> str:
+        ep = self.episode
         self.episode_refused += 1
         return (
             f"receiver offset {float(np.linalg.norm(ep.offset_m)):.1f} m for {seconds(t_ns - ep.t0_ns):.1f} s "
-            f"against healthy odometry (chi2 {d_bias:.1f} to it; {d_clean:.1f} to the prediction)"
+            f"against healthy odometry (chi2 {d_bias:.1f} to it; {d_clean:.1f} {other})"
         )
+
+    def _tracked_offset(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The mean innovation of the run's last 3 s, its covariance from the fixes' noise and
+        that noise (one fix's), when they are enough and agree with each other (a rigid
+        offset), else None."""
+        pending = {b[0] for b in self._back}  # the fixes stepping back are not the offset's
+        recent = [f for f in self.recent() if f.t_ns not in pending] if self.run else []
+        if len(recent) < TRACK_MIN_FIXES:
+            return None
+        r = np.array([f.innovation_m for f in recent])
+        spread = float(np.sqrt(np.mean(np.sum((r - r.mean(axis=0)) ** 2, axis=1))))
+        sigma = float(np.sqrt(np.mean([np.trace(f.cov_enu_m2) for f in recent])))
+        if spread > 2.0 * sigma:
+            return None
+        m, S = _mean_offset(recent)
+        return m, S, S * len(recent)
 
     def _threshold(self) -> float:
         return chi2_threshold(self.config.gating.chi2_confidence, 3)

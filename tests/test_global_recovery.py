@@ -1,0 +1,72 @@
+"""Receiver-offset episodes (``recovery.RefusedFixes``) on hand-made innovations."""
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.global_fusion.consistency import DriftConsistency
+from gvio.estimator.global_fusion.records import PassedFix, RejectedFix
+from gvio.estimator.global_fusion.recovery import RefusedFixes
+
+R = np.diag([1.5**2, 1.5**2, 3.0**2])  # one fix's covariance (ENU, m^2)
+OFFSET = np.array([5.0, 0.0, 0.0])  # the receiver's offset (ENU, m)
+DT_NS = 200_000_000  # 5 Hz
+
+
+def _episode(rng: np.random.Generator) -> tuple[RefusedFixes, SimpleNamespace, int, np.ndarray]:
+    """3 s of clean fixes, then 20 s of fixes 5 m east while the estimate, drifting on the
+    odometry alone, moves 3 m towards them; returns the refusals, the piece, the last time and
+    the prediction's covariance then."""
+    drift = DriftConsistency()  # an earlier 45 s outage measured the odometry 10x better than its sigmas
+    drift.accepted(-60 * 10**9, 0, np.zeros(3), R, 0.3 * np.eye(3))
+    drift.accepted(-15 * 10**9, 0, np.array([1.0, 0.5, 0.0]), R, 300.0 * np.eye(3))
+    assert drift.k < 0.05
+    refusals = RefusedFixes(GlobalFusionConfig(), writer=None, drift=drift)
+    piece = SimpleNamespace(id=0, in_graph=True)
+    t_ns = 0
+    P = 0.3 * np.eye(3)
+    for _ in range(15):
+        t_ns += DT_NS
+        r = rng.normal(0.0, 1.5, 3) * [1, 1, 2]
+        refusals.passed_test(PassedFix(t_ns, piece.id, r, R, P))
+        refusals.passed()
+    for i in range(100):
+        t_ns += DT_NS
+        P = P + 0.1 * np.eye(3)  # the graph's growth, 3.2 m after 20 s
+        moved = OFFSET * 0.5 * i / 99  # the estimate moved towards the biased fixes
+        r = OFFSET - moved + rng.normal(0.0, 1.5, 3) * [1, 1, 2]
+        refusals.refused(RejectedFix(t_ns, r, np.zeros(3), R, P), None)
+        assert not refusals.stuck(1, piece)
+    assert refusals.episode is not None
+    return refusals, piece, t_ns, P
+
+
+def test_offset_fixes_that_pass_the_gate_stay_refused_until_the_offset_steps_back():
+    """After drifting towards the biased fixes the estimate is nearer them than the onset's
+    offset, and the gate passes them (its covariance has grown): they are still the receiver's
+    (nearer the recent refusals than those less the offset). The first fix that steps back by
+    the offset, in a row, ends the episode."""
+    refusals, piece, t_ns, P = _episode(np.random.default_rng(3))
+    cov_gate = R + P + 4.0 * np.eye(3)  # the gate's covariance, grown
+    still = OFFSET * 0.35  # 1.75 m: nearer zero than the onset's 4-5 m
+    assert refusals.episode_refusal(t_ns + DT_NS, still, cov_gate, piece) is not None
+    assert refusals.episode is not None
+    back = still - OFFSET  # the receiver's offset gone: the estimate's own 2.5 m drift
+    for k in range(1, 3):  # the first ones stepping back are refused: one could be chance
+        assert refusals.episode_refusal(t_ns + (1 + k) * DT_NS, back, cov_gate, piece) is not None
+    assert refusals.episode_refusal(t_ns + 4 * DT_NS, back, cov_gate, piece) is None
+    assert refusals.episode is None
+
+
+def test_without_a_rigid_recent_offset_the_onset_offset_decides():
+    """Recent refusals that disagree with each other (a burst) give no offset to track: a fix
+    nearer zero than the onset's offset ends the episode."""
+    refusals, piece, t_ns, P = _episode(np.random.default_rng(4))
+    rng = np.random.default_rng(5)
+    for _ in range(15):
+        t_ns += DT_NS
+        r = OFFSET + rng.uniform(-20.0, 20.0, 3)
+        refusals.refused(RejectedFix(t_ns, r, np.zeros(3), R, P), None)
+    assert refusals.episode is not None
+    assert refusals.episode_refusal(t_ns + DT_NS, OFFSET * 0.4, R + P + 4.0 * np.eye(3), piece) is None
