@@ -5,7 +5,16 @@ Two ways out of a run of refused fixes:
 * *Re-anchoring* (``stuck``): GNSS has disagreed with the estimate for ``reanchor_after_s``,
   consistently (the recent innovations agree with each other within twice their sigma): the
   estimate is wrong, not the fixes. The current piece is restarted under a loose prior shifted
-  onto them (``EnuAnchoring.reanchor_from_gnss``).
+  onto them (``EnuAnchoring.reanchor_from_gnss``). Not when the run began with a *step of the
+  fixes*: the innovations of its first ``ONSET_S`` jumped from those of the fixes accepted just
+  before it (beyond their noise and the prediction's growth in between) to an offset the
+  prediction's covariance at that moment does not explain. The odometry, healthy, cannot have
+  moved the estimate that far between two fixes: the receiver did (a biased stretch reported
+  with its nominal sigma). Such a run re-anchors only once the estimate's own uncertainty, its
+  growth since the run began scaled by the drift measured after earlier gaps
+  (``consistency.DriftConsistency``), explains the offset, or once the offset has moved from the
+  onset's by more than the prediction's growth allows (not a rigid offset: the odometry is not
+  as healthy as it looked), or after ``reanchor_max_s``.
 * *Hindsight* (``regate``): after an outlier burst (multipath) the prediction can be off by
   more than the gate allows, so clean fixes after it are refused too until the window
   statistic recovers. Once ``hindsight_after_fixes`` fixes have been accepted since the last
@@ -22,30 +31,80 @@ Two ways out of a run of refused fixes:
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
 from gvio.estimator.config import GlobalFusionConfig
+from gvio.estimator.global_fusion.consistency import DriftConsistency
 from gvio.estimator.global_fusion.gating import chi2_threshold, mahalanobis_sq
 from gvio.estimator.global_fusion.odometry import OdomPiece
-from gvio.estimator.global_fusion.records import HindsightPass, RefusedFix, RejectedFix
+from gvio.estimator.global_fusion.records import HindsightPass, PassedFix, RefusedFix, RejectedFix
 from gvio.estimator.global_fusion.writer import GraphWriter
 from gvio.estimator.types import seconds
+
+ONSET_S = 2.0  # the first refusals of a run, tested for a step of the fixes
+BEFORE_S = 3.0  # the fixes that passed the test this long before a run
+TRACK_MIN_FIXES = 5  # recent refusals needed to track an episode's offset as the estimate drifts
+END_FIXES = 3  # fixes in a row stepping back by the offset that end an episode
+
+
+def _mean_offset(fixes) -> tuple[np.ndarray, np.ndarray]:
+    """Mean innovation of ``fixes`` and its covariance from their own noise (R / n)."""
+    n = len(fixes)
+    m = np.mean([f.innovation_m for f in fixes], axis=0)
+    R = np.mean([f.cov_enu_m2 for f in fixes], axis=0)
+    return m, R / n
+
+
+@dataclass(frozen=True, slots=True)
+class BiasEpisode:
+    """A run that began with a step of the fixes: the receiver's offset against the odometry."""
+
+    t0_ns: int  # the run's first refusal
+    piece_id: int
+    offset_m: np.ndarray  # mean innovation over the onset (ENU)
+    offset_cov_m2: np.ndarray  # its covariance from the fixes' noise
 
 
 class RefusedFixes:
     """The current run of chi-square refusals and the refusals kept for the hindsight test."""
 
-    def __init__(self, config: GlobalFusionConfig, writer: GraphWriter) -> None:
+    def __init__(self, config: GlobalFusionConfig, writer: GraphWriter, drift: DriftConsistency) -> None:
         self.config = config
         self._writer = writer
+        self._drift = drift
         self.run: list[RejectedFix] = []  # chi-square refusals in a row
+        self._before: deque[PassedFix] = deque()  # fixes that passed the test, the last BEFORE_S
+        self._run_before: list[PassedFix] = []  # those just before the current run
+        self._step: bool | None = None  # the current run began with a step of the fixes (None: not judged yet)
+        self.held = 0  # runs that began with a step of the fixes
+        self.episode: BiasEpisode | None = None
+        self._back: list[tuple[int, np.ndarray]] = []  # (t_ns, innovation) of the fixes in a row stepping back
+        self._ended: tuple[int, BiasEpisode] | None = None  # (when, the episode) of the last one to end
+        self.episode_refused = 0  # fixes that passed the test but were refused as the episode's
         self._hindsight: deque[RefusedFix] = deque()
         self._accepted_run = 0  # fixes accepted since the last chi-square refusal
         self.hindsight_accepted = 0
 
+    def passed_test(self, fix: PassedFix) -> None:
+        """A fix passed the chi-square test against the odometry's prediction."""
+        self._before.append(fix)
+        while self._before and seconds(fix.t_ns - self._before[0].t_ns) > BEFORE_S:
+            self._before.popleft()
+
     def refused(self, fix: RejectedFix, keep: RefusedFix | None) -> None:
         """A chi-square refusal; ``keep``: also keep it for the hindsight test."""
+        if self.episode is not None and self._back and fix.t_ns != self._back[-1][0]:
+            # a chi-square refusal while fixes step back: it votes too; once they have, the
+            # offset is gone and what follows is a new run (the estimate's own drift)
+            tracked = self._tracked_offset()
+            if tracked is not None and self._vote_back(fix.t_ns, fix.innovation_m, tracked)[2]:
+                self._end_episode(fix.t_ns)
+                self.run.clear()
+        if not self.run:
+            self._run_before = [b for b in self._before if seconds(fix.t_ns - b.t_ns) <= BEFORE_S]
+            self._step = None
         self.run.append(fix)
         self._accepted_run = 0
         if keep is not None:
@@ -64,17 +123,178 @@ class RefusedFixes:
         return bool(self._hindsight) and self._accepted_run % self.config.gating.hindsight_after_fixes == 0
 
     def stuck(self, phi: int, piece: OdomPiece | None) -> bool:
-        """GNSS has disagreed with the estimate for ``reanchor_after_s``, consistently: we are wrong."""
+        """GNSS has disagreed with the estimate for ``reanchor_after_s``, consistently: we are
+        wrong, unless the run began with a step of the fixes that the estimate's drift does not
+        explain yet (module docstring)."""
         run = self.run
         c = self.config
-        if not run or seconds(run[-1].t_ns - run[0].t_ns) < c.reanchor_after_s or len(run) < 10:
+        if run and self._step is None and seconds(run[-1].t_ns - run[0].t_ns) >= ONSET_S:
+            self._step = self._began_with_step(piece)
+            self.held += int(self._step)
+            if self._step and piece is not None:
+                m, S = _mean_offset([r for r in run if seconds(r.t_ns - run[0].t_ns) <= ONSET_S])
+                self.episode = BiasEpisode(run[0].t_ns, piece.id, m, S)
+        duration_s = seconds(run[-1].t_ns - run[0].t_ns) if run else 0.0
+        if not run or duration_s < c.reanchor_after_s or len(run) < 10:
             return False
         if not (phi and piece is not None and piece.in_graph):
             return False
+        if self._back:
+            return False  # fixes are stepping back by the episode's offset: wait for their vote
         recent = np.array([r.innovation_m for r in run if seconds(run[-1].t_ns - r.t_ns) <= 3.0])
         spread = float(np.sqrt(np.mean(np.sum((recent - recent.mean(axis=0)) ** 2, axis=1))))
         sigma = float(np.sqrt(np.mean([np.trace(r.cov_enu_m2) for r in run[-len(recent) :]])))
-        return spread <= 2.0 * sigma
+        if spread > 2.0 * sigma:
+            return False
+        recent_fixes = self.recent()
+        if (
+            not self._step
+            or duration_s >= c.reanchor_max_s
+            or not self._rigid(recent_fixes)
+            or self._drift_explains(recent_fixes)
+        ):
+            self._end_episode(run[-1].t_ns)
+            return True
+        return False
+
+    def _end_episode(self, t_ns: int) -> None:
+        self._back = []
+        if self.episode is not None:
+            self._ended = (t_ns, self.episode)
+        self.episode = None
+
+    def _rigid(self, recent: list[RejectedFix]) -> bool:
+        """Whether the recent offset is still the onset's, within the fixes' noise and the
+        prediction's growth since (unscaled: the graph's own, the more permissive): a receiver's
+        offset against healthy odometry stays put; one that keeps growing says the odometry is
+        not as healthy as it looks (a skid-steer's heading in a turn), and we are wrong."""
+        ep = self.episode
+        P_start, P_now = self.run[0].cov_pred_m2, recent[-1].cov_pred_m2
+        if ep is None or P_start is None or P_now is None:
+            return True
+        m, S = _mean_offset(recent)
+        S = S + ep.offset_cov_m2 + self._drift.growth(P_start, P_now) + 1e-9 * np.eye(3)
+        return mahalanobis_sq(m - ep.offset_m, S) <= self._threshold()
+
+    def episode_refusal(
+        self, t_ns: int, innovation_m: np.ndarray, cov_innovation_m2: np.ndarray, piece: OdomPiece | None
+    ) -> str | None:
+        """While a run that began with a step of the fixes lasts (``reanchor_max_s`` at most, on
+        its piece), a fix that passed the chi-square test is still the receiver's unless it steps
+        back by the episode's offset: nearer the recent refusals' mean innovation (the offset as
+        seen from the estimate now, which drifts on the odometry alone, possibly towards the
+        biased fixes) than that mean less the onset's offset (the receiver's offset gone), with
+        the fixes' own noise, ``END_FIXES`` in a row (their mean; the earlier ones are refused).
+        Without a rigid recent offset to compare with (fewer than
+        ``TRACK_MIN_FIXES`` refusals in the last 3 s, or spread beyond twice their sigma, as in
+        a multipath burst), nearer the onset's offset than zero with the gate's covariance.
+        Returns the reason to refuse it, else None (and the episode is over)."""
+        ep = self.episode
+        if ep is None:
+            return None
+        if piece is None or piece.id != ep.piece_id or seconds(t_ns - ep.t0_ns) > self.config.reanchor_max_s:
+            self._end_episode(t_ns)
+            return None
+        tracked = self._tracked_offset()
+        if tracked is None:
+            d_bias = mahalanobis_sq(innovation_m - ep.offset_m, cov_innovation_m2 + ep.offset_cov_m2)
+            d_clean = mahalanobis_sq(innovation_m, cov_innovation_m2)
+            if d_bias >= d_clean:
+                self._end_episode(t_ns)
+                return None
+            return self._episode_reason(t_ns, d_bias, d_clean, "to the prediction")
+        # both hypotheses against the same, recent, estimate: the fixes' own noise decides, over
+        # END_FIXES fixes in a row (one fix 1.5 sigma off would end it by chance)
+        d_bias, d_clean, ended = self._vote_back(t_ns, innovation_m, tracked)
+        if ended:
+            self._end_episode(t_ns)
+            return None
+        return self._episode_reason(t_ns, d_bias, d_clean, "without it")
+
+    def _vote_back(
+        self, t_ns: int, innovation_m: np.ndarray, tracked: tuple[np.ndarray, np.ndarray, np.ndarray]
+    ) -> tuple[float, float, bool]:
+        """Add a fix to the fixes in a row that step back by the episode's offset, or clear them
+        when it does not; returns both statistics of their mean and whether ``END_FIXES`` of
+        them do."""
+        ep = self.episode
+        m, S, R = tracked
+        back = self._back = [*self._back, (t_ns, innovation_m)]
+        n = len(back)
+        r = np.mean([b[1] for b in back], axis=0)
+        S = R / n + S + ep.offset_cov_m2
+        d_bias = mahalanobis_sq(r - m, S)
+        d_clean = mahalanobis_sq(r - (m - ep.offset_m), S)
+        if d_bias < d_clean:
+            self._back = []
+        return d_bias, d_clean, d_bias >= d_clean and n >= END_FIXES
+
+    def _episode_reason(self, t_ns: int, d_bias: float, d_clean: float, other: str) -> str:
+        ep = self.episode
+        self.episode_refused += 1
+        return (
+            f"receiver offset {float(np.linalg.norm(ep.offset_m)):.1f} m for {seconds(t_ns - ep.t0_ns):.1f} s "
+            f"against healthy odometry (chi2 {d_bias:.1f} to it; {d_clean:.1f} {other})"
+        )
+
+    def _tracked_offset(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The mean innovation of the run's last 3 s, its covariance from the fixes' noise and
+        that noise (one fix's), when they are enough and agree with each other (a rigid
+        offset), else None."""
+        pending = {b[0] for b in self._back}  # the fixes stepping back are not the offset's
+        recent = [f for f in self.recent() if f.t_ns not in pending] if self.run else []
+        if len(recent) < TRACK_MIN_FIXES:
+            return None
+        r = np.array([f.innovation_m for f in recent])
+        spread = float(np.sqrt(np.mean(np.sum((r - r.mean(axis=0)) ** 2, axis=1))))
+        sigma = float(np.sqrt(np.mean([np.trace(f.cov_enu_m2) for f in recent])))
+        if spread > 2.0 * sigma:
+            return None
+        m, S = _mean_offset(recent)
+        return m, S, S * len(recent)
+
+    def _threshold(self) -> float:
+        return chi2_threshold(self.config.gating.chi2_confidence, 3)
+
+    def _began_with_step(self, piece: OdomPiece | None) -> bool:
+        """Whether the run's first ``ONSET_S`` of refusals jumped away from the fixes that passed
+        just before it on the same piece, to an offset the prediction's covariance then does not
+        explain."""
+        run = self.run
+        onset = [r for r in run if seconds(r.t_ns - run[0].t_ns) <= ONSET_S and r.cov_pred_m2 is not None]
+        before = [b for b in self._run_before if piece is not None and b.piece_id == piece.id]
+        if not onset or not before or run[0].cov_pred_m2 is None:
+            return False  # nothing to compare with (after an outage, a new piece): not a step
+        m_on, S_on = _mean_offset(onset)
+        m_be, S_be = _mean_offset(before)
+        if self._returns_from_episode(m_on - m_be, run[0].t_ns, piece):
+            return False
+        growth = self._drift.growth(before[-1].cov_pred_m2, run[0].cov_pred_m2)
+        thr = self._threshold()
+        jumped = mahalanobis_sq(m_on - m_be, S_on + S_be + growth + 1e-9 * np.eye(3)) > thr
+        unexplained = mahalanobis_sq(m_on, S_on + run[0].cov_pred_m2) > thr
+        return bool(jumped and unexplained)
+
+    def _returns_from_episode(self, step_m: np.ndarray, t_ns: int, piece: OdomPiece | None) -> bool:
+        """Whether a step goes back against the last episode's offset, on its piece and within
+        ``reanchor_max_s`` of its end: the receiver's offset ending, seen from an estimate that
+        drifted (or was pulled) towards it meanwhile. Not a new episode: the run re-anchors as
+        any other."""
+        if self._ended is None or piece is None:
+            return False
+        t_end, ep = self._ended
+        if ep.piece_id != piece.id or seconds(t_ns - t_end) > self.config.reanchor_max_s:
+            return False
+        return float(step_m @ ep.offset_m) < 0.0
+
+    def _drift_explains(self, recent: list[RejectedFix]) -> bool:
+        """Whether the estimate's uncertainty now, its growth since the run began scaled by the
+        measured drift, explains the recent offset."""
+        P_start, P_now = self.run[0].cov_pred_m2, recent[-1].cov_pred_m2
+        if P_start is None or P_now is None:
+            return True
+        m, S = _mean_offset(recent)
+        return mahalanobis_sq(m, self._drift.honest(P_start, P_now) + S) <= self._threshold()
 
     def recent(self) -> list[RejectedFix]:
         """The refusals of the last 3 s of the run (what re-anchoring moves onto)."""
