@@ -218,6 +218,7 @@ class RefusedFixes:
         when it does not; returns both statistics of their mean and whether ``END_FIXES`` of
         them do."""
         ep = self.episode
+        assert ep is not None, "only called while an episode holds"
         m, S, R = tracked
         back = self._back = [*self._back, (t_ns, innovation_m)]
         n = len(back)
@@ -231,6 +232,7 @@ class RefusedFixes:
 
     def _episode_reason(self, t_ns: int, d_bias: float, d_clean: float, other: str) -> str:
         ep = self.episode
+        assert ep is not None, "only called while an episode holds"
         self.episode_refused += 1
         return (
             f"receiver offset {float(np.linalg.norm(ep.offset_m)):.1f} m for {seconds(t_ns - ep.t0_ns):.1f} s "
