@@ -129,6 +129,15 @@ class OdomPiece:
         return xi
 
 
+def _gershgorin_psd(C: np.ndarray, A: np.ndarray) -> bool:
+    """Whether the symmetric part of ``C`` (non-negative diagonal, ``A = |C|``) is positive
+    semi-definite by Gershgorin's discs: every diagonal entry at least the sum of its row's
+    off-diagonal magnitudes, bounded by the mean of ``A``'s row and column sums. Sufficient, not
+    necessary (False says nothing): the per-sample check's cheap path before the eigenvalues."""
+    d = C.diagonal()
+    return bool((2.0 * d - 0.5 * (A.sum(axis=0) + A.sum(axis=1))).min() >= 0.0)
+
+
 @dataclass
 class Keyframe:
     t_ns: int
@@ -198,15 +207,17 @@ class OdometryTrack:
                 self._skipped[f"odometry: covariance missing in part of the stream: {_SIGMAS}"] += 1
             return o
         C = np.asarray(cov, dtype=float)
-        if C.shape != (6, 6):
+        A = np.abs(C) if C.shape == (6, 6) else None
+        c_max = float(A.max()) if A is not None else 0.0  # NaN or inf where any entry is
+        if A is None:
             why = "malformed"
-        elif not np.all(np.isfinite(C)):
+        elif not math.isfinite(c_max):
             why = "NaN or infinite"
-        elif not np.any(C):
+        elif c_max == 0.0:
             return dataclasses.replace(o, cov_pose=None)
-        elif np.any(np.diag(C) < 0.0):
+        elif float(C.diagonal().min()) < 0.0:
             why = "with a negative variance"
-        elif np.linalg.eigvalsh(0.5 * (C + C.T))[0] < -1e-9 * max(1.0, float(np.abs(C).max())):
+        elif not _gershgorin_psd(C, A) and np.linalg.eigvalsh(0.5 * (C + C.T))[0] < -1e-9 * max(1.0, c_max):
             why = "not positive semi-definite"
         else:
             self._had_cov = True
