@@ -187,8 +187,7 @@ class OdometryTrack:
             self._skipped["odometry: non-finite or malformed pose"] += 1
             return False
         R = T[:3, :3]
-        E = R.T @ R - _I3
-        if E.max() > 1e-3 or E.min() < -1e-3:
+        if float(np.abs(R.T @ R - _I3).max()) > 1e-3:
             self._skipped["odometry: rotation not orthonormal"] += 1
             return False
         if self.last is not None and o.t_ns <= self.last.t_ns:
