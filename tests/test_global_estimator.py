@@ -390,3 +390,29 @@ def test_decisions_are_final_and_revisions_are_new_events(drive):
     latest = ge.latest_decisions()
     assert len(latest) == len(fixes) and latest == per_fix(ge.decisions)
     assert sum(d.accepted for d in ge.decisions) == sum(d.accepted for d in latest)
+
+
+def test_odometry_covariance_check_agrees_with_the_eigenvalues():
+    """The per-sample covariance check (Gershgorin's discs first, then the eigenvalues) keeps
+    every positive semi-definite covariance and drops the others, diagonally dominant or not."""
+    from collections import Counter
+
+    from gvio.estimator.global_fusion.odometry import OdometryTrack
+
+    rng = np.random.default_rng(3)
+    track = OdometryTrack(GlobalFusionConfig(), Counter())
+    kept = dropped = 0
+    for i in range(400):
+        B = rng.normal(size=(6, 6))
+        C = B @ B.T * 1e-4  # positive definite, rarely diagonally dominant
+        if i % 3 == 1:
+            C = np.diag(rng.uniform(0.0, 1e-3, 6))  # diagonal: the discs decide
+        if i % 3 == 2:
+            C = C - 1.2 * np.linalg.eigvalsh(C)[0] * np.eye(6) - 1e-6 * np.eye(6)  # one negative eigenvalue
+            C[np.diag_indices(6)] = np.abs(np.diag(C))
+        psd = np.linalg.eigvalsh(0.5 * (C + C.T))[0] >= -1e-9 * max(1.0, float(np.abs(C).max()))
+        out = track.checked_covariance(OdometrySample(i, np.eye(4), cov_pose=C))
+        assert (out.cov_pose is not None) == psd
+        kept += psd
+        dropped += not psd
+    assert kept > 200 and dropped > 50
