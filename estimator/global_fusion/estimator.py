@@ -47,7 +47,7 @@ from gvio.estimator.global_fusion.records import (
     RejectedFix,
     TrackedFix,
 )
-from gvio.estimator.global_fusion.recovery import RefusedFixes
+from gvio.estimator.global_fusion.recovery import OdomFix, RefusedFixes
 from gvio.estimator.global_fusion.strategy import FusionStrategy
 from gvio.estimator.global_fusion.writer import GraphWriter
 from gvio.estimator.types import (
@@ -175,6 +175,7 @@ class GlobalEstimator:
             "drift_scale_gaps": self._drift.events,
             "receiver_offset_episodes": self._refusals.held,
             "receiver_offset_refused": self._refusals.episode_refused,
+            "receiver_offset_steps_seen": self._refusals.steps_seen,
         }
 
     @property
@@ -314,6 +315,7 @@ class GlobalEstimator:
         pred = self._predictor.predict(checked.t_ns, self._anchor.aligned, self._modes.phi.phi)
         if pred is not None:
             E, thr, ok = self._intake.chi2_test(checked, pred)
+            self._observe(checked, pred)
             if not ok and self.strategy.refuses_on_chi2:
                 self._chi2_refused(checked, pred)
                 return self._refused(
@@ -333,6 +335,16 @@ class GlobalEstimator:
                 )
             )
         return self._accept(checked, stat, thr)
+
+    def _observe(self, fix: CheckedFix, pred: AntennaPrediction) -> None:
+        """Every fix tested against the odometry: the step detector of ``recovery`` sees it."""
+        piece = self._odom.piece
+        if pred.T_odom_body is None or piece is None or not piece.in_graph or piece.T_enu_odom is None:
+            return
+        R, t = piece.T_enu_odom[:3, :3], piece.T_enu_odom[:3, 3]
+        a_odom = R.T @ (pred.p_enu_m - t)
+        r = fix.p_enu_m - pred.p_enu_m
+        self._refusals.observe(OdomFix(fix.t_ns, piece.id, fix.p_enu_m, a_odom, r, fix.cov_enu_m2, pred.cov_enu_m2), R)
 
     def _episode_refusal(self, fix: CheckedFix, pred: AntennaPrediction) -> str | None:
         """A fix that passed the test but belongs to a receiver's offset episode (``recovery``):

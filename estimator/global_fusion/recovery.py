@@ -26,6 +26,24 @@ Two ways out of a run of refused fixes:
   to pass alone; a clean fix right after a burst has a run of clean ones after it. The others
   are kept for the next test until their keyframe leaves the window. The causal output already
   given is not changed; the smoothed trajectory and everything after are.
+
+A step of the fixes is also looked for on the sequence of *all* fixes tested against the
+odometry, those that passed the gate included (``observe``): a step that starts while the gate
+is wide (just after a burst the estimate absorbed) lets its first fixes pass, and their fusion
+pulls the estimate towards the offset, so no run of refusals lasts ``ONSET_S``. Each fix is
+compared with the odometry itself, not with the prediction its predecessors moved: ``d = p_fix -
+R_enu_odom a_odom`` (``a_odom`` the antenna in the odometry frame, ``R_enu_odom`` the piece's
+current rotation) is constant, up to the fixes' noise, while the fixes and a healthy odometry
+agree. When the mean ``d`` of the last ``ONSET_S`` (rigid: spread within twice the fixes'
+sigma, its two halves agreeing) differs from that of the ``BEFORE_S`` before it beyond their noise (at
+``STEP_CONFIDENCE``) and beyond what the prediction's covariance at the step explains (at the
+gate's confidence), an episode starts (``BiasEpisode.step_m`` the step). Its fixes, passed or
+not, are then judged against the odometry over a short baseline: a fix is the receiver's while
+``d`` stays at the level of the episode's recent fixes rather than stepping back by ``step_m``;
+``END_FIXES`` in a row stepping back end it. The step is measured again at each fix, the
+level's mean against the clean fixes before the step, for ``CLEAN_REF_S`` after them (the first
+test may see it while the onset still holds a few fixes from before it). The fixes of the step fused before it was seen
+stay fused (the graph keeps no way to remove a factor); the following ones are refused.
 """
 
 from __future__ import annotations
@@ -47,6 +65,29 @@ ONSET_S = 2.0  # the first refusals of a run, tested for a step of the fixes
 BEFORE_S = 3.0  # the fixes that passed the test this long before a run
 TRACK_MIN_FIXES = 5  # recent refusals needed to track an episode's offset as the estimate drifts
 END_FIXES = 3  # fixes in a row stepping back by the offset that end an episode
+STEP_CONFIDENCE = 0.999  # a step of the fixes against the odometry, tested at every fix
+STEP_MIN_FIXES = 5  # fixes needed on each side of a step
+CLEAN_REF_S = 10.0  # the clean fixes before a step measure it this long (the odometry's drift grows)
+
+
+@dataclass(frozen=True, slots=True)
+class OdomFix:
+    """A fix tested against the odometry: its innovation and the antenna in the odometry frame."""
+
+    t_ns: int
+    piece_id: int
+    p_enu_m: np.ndarray
+    a_odom_m: np.ndarray  # the predicted antenna in the piece's odometry frame
+    innovation_m: np.ndarray  # against the prediction
+    cov_enu_m2: np.ndarray  # the fix's
+    cov_pred_m2: np.ndarray  # the prediction's
+
+
+def _odom_levels(fixes, R_enu_odom: np.ndarray) -> np.ndarray:
+    """``p_fix - R_enu_odom a_odom`` of each fix, relative to the first one (ENU, m)."""
+    p = np.array([f.p_enu_m for f in fixes])
+    a = np.array([f.a_odom_m for f in fixes])
+    return (p - p[0]) - (a - a[0]) @ R_enu_odom.T
 
 
 def _mean_offset(fixes) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +106,7 @@ class BiasEpisode:
     piece_id: int
     offset_m: np.ndarray  # mean innovation over the onset (ENU)
     offset_cov_m2: np.ndarray  # its covariance from the fixes' noise
+    step_m: np.ndarray | None = None  # seen on all fixes against the odometry (``observe``): the step
 
 
 class RefusedFixes:
@@ -86,6 +128,95 @@ class RefusedFixes:
         self._hindsight: deque[RefusedFix] = deque()
         self._accepted_run = 0  # fixes accepted since the last chi-square refusal
         self.hindsight_accepted = 0
+        self._seq: deque[OdomFix] = deque()  # all fixes tested against the odometry, the last ONSET_S + BEFORE_S
+        self._level: deque[OdomFix] = deque()  # an episode's recent fixes judged the receiver's (its level)
+        self._level_back: list[OdomFix] = []  # fixes in a row stepping back from that level
+        self._clean: list[OdomFix] = []  # the clean fixes before the episode's step
+        self._step_now: np.ndarray | None = None  # the step, last measured against them
+        self._last: tuple[OdomFix, np.ndarray] | None = None  # the fix just observed and the rotation
+        self._last_judged: int | None = None  # the fix last judged against an episode's level
+        self.steps_seen = 0  # episodes started from all fixes (``observe``)
+
+    def observe(self, fix: OdomFix, R_enu_odom: np.ndarray) -> None:
+        """Every fix tested against the odometry's prediction, before its decision: looks for a
+        step of the fixes against the odometry (module docstring) and starts an episode."""
+        self._last = (fix, R_enu_odom)
+        if self._seq and self._seq[-1].piece_id != fix.piece_id:
+            self._seq.clear()
+        self._seq.append(fix)
+        while self._seq and seconds(fix.t_ns - self._seq[0].t_ns) > ONSET_S + BEFORE_S:
+            self._seq.popleft()
+        if self.episode is not None:
+            return
+        onset = [f for f in self._seq if seconds(fix.t_ns - f.t_ns) < ONSET_S]
+        before = [f for f in self._seq if seconds(fix.t_ns - f.t_ns) >= ONSET_S]
+        if len(onset) < STEP_MIN_FIXES or len(before) < STEP_MIN_FIXES:
+            return
+        if seconds(onset[-1].t_ns - onset[0].t_ns) < 0.8 * ONSET_S:
+            return
+        d = _odom_levels([*before, *onset], R_enu_odom)
+        d_be, d_on = d[: len(before)], d[len(before) :]
+        for part, fixes in ((d_be, before), (d_on, onset)):
+            spread = float(np.sqrt(np.mean(np.sum((part - part.mean(axis=0)) ** 2, axis=1))))
+            if spread > 2.0 * float(np.sqrt(np.mean([np.trace(f.cov_enu_m2) for f in fixes]))):
+                return  # not rigid on one side (a burst, a turn the odometry gets wrong)
+        half = len(onset) // 2  # the onset all after the step: its halves agree
+        S_h = np.mean([f.cov_enu_m2 for f in onset], axis=0) * (1.0 / half + 1.0 / (len(onset) - half))
+        if mahalanobis_sq(d_on[:half].mean(axis=0) - d_on[half:].mean(axis=0), S_h) > self._threshold():
+            return
+        step = d_on.mean(axis=0) - d_be.mean(axis=0)
+        S = np.mean([f.cov_enu_m2 for f in onset], axis=0) / len(onset)
+        S = S + np.mean([f.cov_enu_m2 for f in before], axis=0) / len(before) + 1e-9 * np.eye(3)
+        if mahalanobis_sq(step, S) <= chi2_threshold(STEP_CONFIDENCE, 3):
+            return
+        if mahalanobis_sq(step, S + onset[0].cov_pred_m2) <= self._threshold():
+            return  # the prediction's uncertainty at the step explains it
+        if self._returns_from_episode(step, onset[0].t_ns, fix.piece_id):
+            return
+        tail = [f for f in onset if seconds(fix.t_ns - f.t_ns) < 1.0]
+        m, S_m = _mean_offset(tail)  # the offset as the estimate sees it now (partly absorbed)
+        self.episode = BiasEpisode(onset[0].t_ns, fix.piece_id, m, S_m, step)
+        self._level = deque(onset)
+        self._clean = before
+        self._step_now = None
+        self._level_back = []
+        self._step = True
+        self.held += 1
+        self.steps_seen += 1
+
+    def _odom_episode_refusal(self, t_ns: int) -> tuple[float, float] | None:
+        """For an episode seen against the odometry: the statistics of the fix just observed
+        to the episode's level and to that level less its step (``END_FIXES`` in a row, their
+        mean), or None when it ended the episode (or is not the fix observed)."""
+        ep = self.episode
+        assert ep is not None and ep.step_m is not None, "only called while such an episode holds"
+        if self._last is None or self._last[0].t_ns != t_ns or not self._level:
+            return None
+        fix, R = self._last
+        back = [*self._level_back, fix]
+        clean = self._clean if self._clean and seconds(t_ns - self._clean[-1].t_ns) <= CLEAN_REF_S else []
+        d = _odom_levels([*clean, *self._level, *back], R)
+        nc, nl = len(clean), len(self._level)
+        level = d[nc : nc + nl].mean(axis=0)
+        r = d[nc + nl :].mean(axis=0)
+        if clean:
+            self._step_now = level - d[:nc].mean(axis=0)
+        step = ep.step_m if self._step_now is None else self._step_now
+        R_fix = np.mean([f.cov_enu_m2 for f in back], axis=0) / len(back)
+        S = R_fix + np.mean([f.cov_enu_m2 for f in self._level], axis=0) / len(self._level) + 1e-9 * np.eye(3)
+        d_bias = mahalanobis_sq(r - level, S)
+        d_clean = mahalanobis_sq(r - (level - step), S)
+        if d_bias < d_clean:
+            self._level_back = []
+            self._level.extend(back)
+            while self._level and seconds(t_ns - self._level[0].t_ns) > BEFORE_S:
+                self._level.popleft()
+            return d_bias, d_clean
+        self._level_back = back
+        if len(back) >= END_FIXES:
+            self._end_episode(t_ns)
+            return None
+        return d_bias, d_clean
 
     def passed_test(self, fix: PassedFix) -> None:
         """A fix passed the chi-square test against the odometry's prediction."""
@@ -95,7 +226,13 @@ class RefusedFixes:
 
     def refused(self, fix: RejectedFix, keep: RefusedFix | None) -> None:
         """A chi-square refusal; ``keep``: also keep it for the hindsight test."""
-        if self.episode is not None and self._back and fix.t_ns != self._back[-1][0]:
+        ep = self.episode
+        if ep is not None and ep.step_m is not None:
+            if self._last is not None and self._last[0].t_ns == fix.t_ns and self._last_judged != fix.t_ns:
+                self._last_judged = fix.t_ns
+                if self._odom_episode_refusal(fix.t_ns) is None and self.episode is None:
+                    self.run.clear()
+        elif self.episode is not None and self._back and fix.t_ns != self._back[-1][0]:
             # a chi-square refusal while fixes step back: it votes too; once they have, the
             # offset is gone and what follows is a new run (the estimate's own drift)
             tracked = self._tracked_offset()
@@ -147,11 +284,13 @@ class RefusedFixes:
         if spread > 2.0 * sigma:
             return False
         recent_fixes = self.recent()
+        # an episode seen against the odometry itself is judged there, fix by fix (``observe``):
+        # the estimate's drift since does not bear on it
+        seen_on_odometry = self.episode is not None and self.episode.step_m is not None
         if (
             not self._step
             or duration_s >= c.reanchor_max_s
-            or not self._rigid(recent_fixes)
-            or self._drift_explains(recent_fixes)
+            or (not seen_on_odometry and (not self._rigid(recent_fixes) or self._drift_explains(recent_fixes)))
         ):
             self._end_episode(run[-1].t_ns)
             return True
@@ -159,6 +298,7 @@ class RefusedFixes:
 
     def _end_episode(self, t_ns: int) -> None:
         self._back = []
+        self._level_back = []
         if self.episode is not None:
             self._ended = (t_ns, self.episode)
         self.episode = None
@@ -195,6 +335,12 @@ class RefusedFixes:
         if piece is None or piece.id != ep.piece_id or seconds(t_ns - ep.t0_ns) > self.config.reanchor_max_s:
             self._end_episode(t_ns)
             return None
+        if ep.step_m is not None:
+            self._last_judged = t_ns
+            stats = self._odom_episode_refusal(t_ns)
+            if stats is None:
+                return None  # the episode ended (or the fix was not observed against the odometry)
+            return self._episode_reason(t_ns, stats[0], stats[1], "stepping back against the odometry")
         tracked = self._tracked_offset()
         if tracked is None:
             d_bias = mahalanobis_sq(innovation_m - ep.offset_m, cov_innovation_m2 + ep.offset_cov_m2)
@@ -269,7 +415,7 @@ class RefusedFixes:
             return False  # nothing to compare with (after an outage, a new piece): not a step
         m_on, S_on = _mean_offset(onset)
         m_be, S_be = _mean_offset(before)
-        if self._returns_from_episode(m_on - m_be, run[0].t_ns, piece):
+        if self._returns_from_episode(m_on - m_be, run[0].t_ns, piece.id if piece is not None else None):
             return False
         growth = self._drift.growth(before[-1].cov_pred_m2, run[0].cov_pred_m2)
         thr = self._threshold()
@@ -277,17 +423,20 @@ class RefusedFixes:
         unexplained = mahalanobis_sq(m_on, S_on + run[0].cov_pred_m2) > thr
         return bool(jumped and unexplained)
 
-    def _returns_from_episode(self, step_m: np.ndarray, t_ns: int, piece: OdomPiece | None) -> bool:
+    def _returns_from_episode(self, step_m: np.ndarray, t_ns: int, piece_id: int | None) -> bool:
         """Whether a step goes back against the last episode's offset, on its piece and within
         ``reanchor_max_s`` of its end: the receiver's offset ending, seen from an estimate that
         drifted (or was pulled) towards it meanwhile. Not a new episode: the run re-anchors as
         any other."""
-        if self._ended is None or piece is None:
+        if self._ended is None or piece_id is None:
             return False
         t_end, ep = self._ended
-        if ep.piece_id != piece.id or seconds(t_ns - t_end) > self.config.reanchor_max_s:
+        if ep.piece_id != piece_id or seconds(t_ns - t_end) > self.config.reanchor_max_s:
             return False
-        return float(step_m @ ep.offset_m) < 0.0
+        if ep.step_m is None:
+            return float(step_m @ ep.offset_m) < 0.0
+        # in the fixes' metric: their vertical noise does not decide the direction
+        return float(step_m @ np.linalg.solve(ep.offset_cov_m2, ep.step_m)) < 0.0
 
     def _drift_explains(self, recent: list[RejectedFix]) -> bool:
         """Whether the estimate's uncertainty now, its growth since the run began scaled by the
