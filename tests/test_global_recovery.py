@@ -70,3 +70,46 @@ def test_without_a_rigid_recent_offset_the_onset_offset_decides():
         refusals.refused(RejectedFix(t_ns, r, np.zeros(3), R, P), None)
     assert refusals.episode is not None
     assert refusals.episode_refusal(t_ns + DT_NS, OFFSET * 0.4, R + P + 4.0 * np.eye(3), piece) is None
+
+
+def _drive(rng: np.random.Generator, offset_m: np.ndarray, t_on_s: float, t_off_s: float, T_s: float):
+    """Fixes at 5 Hz along a straight 10 m/s drive against healthy odometry (the antenna in the
+    odometry frame is the truth), 1.5 m / 3 m sigma, ``offset_m`` between ``t_on_s`` and ``t_off_s``."""
+    from gvio.estimator.global_fusion.recovery import OdomFix
+
+    cov = np.diag([2.25, 2.25, 9.0])
+    for i in range(int(T_s * 5)):
+        t_s = i * 0.2
+        p_true = np.array([10.0 * t_s, 0.0, 0.0])
+        biased = t_on_s <= t_s < t_off_s
+        p = p_true + rng.normal(0.0, [1.5, 1.5, 3.0]) + (offset_m if biased else 0.0)
+        # the fused fixes pull the estimate: the prediction's innovation is a part of the offset
+        innov = p - p_true - (0.5 * offset_m if biased else 0.0)
+        yield t_s, biased, OdomFix(int(t_s * 1e9), 0, p, p_true, innov, cov, 0.5 * np.eye(3))
+
+
+def test_a_step_seen_on_all_fixes_against_the_odometry_starts_an_episode_until_it_steps_back():
+    rng = np.random.default_rng(3)
+    refusals = RefusedFixes(GlobalFusionConfig(), writer=None, drift=DriftConsistency())
+    refused = {True: 0, False: 0}
+    n = {True: 0, False: 0}
+    started_s = None
+    for t_s, biased, fix in _drive(rng, np.array([5.0, 1.2, 0.0]), 20.0, 50.0, 70.0):
+        refusals.observe(fix, np.eye(3))
+        if refusals.episode is not None and started_s is None:
+            started_s = t_s
+        why = refusals.episode_refusal(fix.t_ns, fix.innovation_m, fix.cov_enu_m2 + fix.cov_pred_m2, SimpleNamespace(id=0))
+        n[biased] += 1
+        refused[biased] += int(why is not None)
+    assert started_s is not None and 20.0 < started_s <= 23.0
+    assert refusals.steps_seen == 1  # the step back at the end starts none
+    assert refused[True] / n[True] >= 0.85  # all but the step's first ~2 s
+    assert refused[False] / n[False] <= 0.03
+
+
+def test_clean_fixes_against_healthy_odometry_start_no_episode():
+    rng = np.random.default_rng(4)
+    refusals = RefusedFixes(GlobalFusionConfig(), writer=None, drift=DriftConsistency())
+    for _, _, fix in _drive(rng, np.zeros(3), 0.0, 0.0, 600.0):
+        refusals.observe(fix, np.eye(3))
+        assert refusals.episode is None

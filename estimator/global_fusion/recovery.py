@@ -65,7 +65,7 @@ ONSET_S = 2.0  # the first refusals of a run, tested for a step of the fixes
 BEFORE_S = 3.0  # the fixes that passed the test this long before a run
 TRACK_MIN_FIXES = 5  # recent refusals needed to track an episode's offset as the estimate drifts
 END_FIXES = 3  # fixes in a row stepping back by the offset that end an episode
-STEP_CONFIDENCE = 0.999  # a step of the fixes against the odometry, tested at every fix
+STEP_CONFIDENCE = 1.0 - 1e-6  # a step of the fixes against the odometry: tested at every fix, rarely by chance
 STEP_MIN_FIXES = 5  # fixes needed on each side of a step
 CLEAN_REF_S = 10.0  # the clean fixes before a step measure it this long (the odometry's drift grows)
 
