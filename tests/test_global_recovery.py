@@ -98,7 +98,9 @@ def test_a_step_seen_on_all_fixes_against_the_odometry_starts_an_episode_until_i
         refusals.observe(fix, np.eye(3))
         if refusals.episode is not None and started_s is None:
             started_s = t_s
-        why = refusals.episode_refusal(fix.t_ns, fix.innovation_m, fix.cov_enu_m2 + fix.cov_pred_m2, SimpleNamespace(id=0))
+        why = refusals.episode_refusal(
+            fix.t_ns, fix.innovation_m, fix.cov_enu_m2 + fix.cov_pred_m2, SimpleNamespace(id=0)
+        )
         n[biased] += 1
         refused[biased] += int(why is not None)
     assert started_s is not None and 20.0 < started_s <= 23.0

@@ -67,6 +67,7 @@ TRACK_MIN_FIXES = 5  # recent refusals needed to track an episode's offset as th
 END_FIXES = 3  # fixes in a row stepping back by the offset that end an episode
 STEP_CONFIDENCE = 1.0 - 1e-6  # a step of the fixes against the odometry: tested at every fix, rarely by chance
 STEP_MIN_FIXES = 5  # fixes needed on each side of a step
+END_ODOM_FIXES = 5  # fixes in a row stepping back against the odometry that end an episode seen there
 CLEAN_REF_S = 10.0  # the clean fixes before a step measure it this long (the odometry's drift grows)
 
 
@@ -133,6 +134,8 @@ class RefusedFixes:
         self._level_back: list[OdomFix] = []  # fixes in a row stepping back from that level
         self._clean: list[OdomFix] = []  # the clean fixes before the episode's step
         self._step_now: np.ndarray | None = None  # the step, last measured against them
+        # a step seen while a run of refusals was in progress, its onset test not yet made
+        self._pending: tuple[BiasEpisode, list[OdomFix], list[OdomFix]] | None = None
         self._last: tuple[OdomFix, np.ndarray] | None = None  # the fix just observed and the rotation
         self._last_judged: int | None = None  # the fix last judged against an episode's level
         self.steps_seen = 0  # episodes started from all fixes (``observe``)
@@ -148,6 +151,14 @@ class RefusedFixes:
             self._seq.popleft()
         if self.episode is not None:
             return
+        if self._pending is not None and not self.run:
+            # the run in progress when the step was seen ended before its onset test: start it
+            ep, level, clean = self._pending
+            self._pending = None
+            if seconds(fix.t_ns - level[-1].t_ns) <= BEFORE_S:
+                later = [f for f in self._seq if f.t_ns > level[-1].t_ns and f.t_ns != fix.t_ns]
+                self._start_seen_on_odometry(ep, [*level, *later], clean)
+                return
         onset = [f for f in self._seq if seconds(fix.t_ns - f.t_ns) < ONSET_S]
         before = [f for f in self._seq if seconds(fix.t_ns - f.t_ns) >= ONSET_S]
         if len(onset) < STEP_MIN_FIXES or len(before) < STEP_MIN_FIXES:
@@ -175,14 +186,42 @@ class RefusedFixes:
             return
         tail = [f for f in onset if seconds(fix.t_ns - f.t_ns) < 1.0]
         m, S_m = _mean_offset(tail)  # the offset as the estimate sees it now (partly absorbed)
-        self.episode = BiasEpisode(onset[0].t_ns, fix.piece_id, m, S_m, step)
-        self._level = deque(onset)
-        self._clean = before
+        ep = BiasEpisode(onset[0].t_ns, fix.piece_id, m, S_m, step)
+        level = onset[half:]  # the onset's first half may still hold fixes from before the step
+        if self.run and self._step is None:
+            self._pending = (ep, level, before)  # a run in progress: its own onset test first
+            return
+        self._start_seen_on_odometry(ep, level, before)
+
+    def _start_seen_on_odometry(self, ep: BiasEpisode, level: list[OdomFix], clean: list[OdomFix]) -> None:
+        self.episode = ep
+        self._level = deque(level)
+        self._clean = clean
         self._step_now = None
         self._level_back = []
         self._step = True
         self.held += 1
         self.steps_seen += 1
+
+    def _judge_seen_on_odometry(self, t_ns: int, innovation_m: np.ndarray) -> tuple[float, float] | None:
+        """A fix while an episode seen against the odometry holds: the step is measured again
+        against the odometry; with a rigid recent offset of refusals (the episode refuses all
+        its fixes, so it soon has one) the step-back vote is the one against the recent
+        estimate, by that step (the offset against the odometry: the step's fused fixes made
+        the innovations smaller, not the receiver's offset), else the vote against the
+        odometry. Returns both statistics, or None when the episode ended."""
+        odom = self._odom_episode_refusal(t_ns)
+        if self.episode is None:
+            return None
+        tracked = self._tracked_offset()
+        if tracked is None or self._step_now is None:
+            return odom
+        self._level_back = []  # the vote against the estimate decides
+        d_bias, d_clean, ended = self._vote_back(t_ns, innovation_m, tracked, self._step_now)
+        if ended and len(self._back) >= END_ODOM_FIXES:
+            self._end_episode(t_ns)
+            return None
+        return d_bias, d_clean
 
     def _odom_episode_refusal(self, t_ns: int) -> tuple[float, float] | None:
         """For an episode seen against the odometry: the statistics of the fix just observed
@@ -213,7 +252,7 @@ class RefusedFixes:
                 self._level.popleft()
             return d_bias, d_clean
         self._level_back = back
-        if len(back) >= END_FIXES:
+        if len(back) >= END_ODOM_FIXES:
             self._end_episode(t_ns)
             return None
         return d_bias, d_clean
@@ -230,7 +269,7 @@ class RefusedFixes:
         if ep is not None and ep.step_m is not None:
             if self._last is not None and self._last[0].t_ns == fix.t_ns and self._last_judged != fix.t_ns:
                 self._last_judged = fix.t_ns
-                if self._odom_episode_refusal(fix.t_ns) is None and self.episode is None:
+                if self._judge_seen_on_odometry(fix.t_ns, fix.innovation_m) is None and self.episode is None:
                     self.run.clear()
         elif self.episode is not None and self._back and fix.t_ns != self._back[-1][0]:
             # a chi-square refusal while fixes step back: it votes too; once they have, the
@@ -267,6 +306,7 @@ class RefusedFixes:
         c = self.config
         if run and self._step is None and seconds(run[-1].t_ns - run[0].t_ns) >= ONSET_S:
             self._step = self._began_with_step(piece)
+            self._pending = None  # the run's onset test decides
             self.held += int(self._step)
             if self._step and piece is not None:
                 m, S = _mean_offset([r for r in run if seconds(r.t_ns - run[0].t_ns) <= ONSET_S])
@@ -337,7 +377,7 @@ class RefusedFixes:
             return None
         if ep.step_m is not None:
             self._last_judged = t_ns
-            stats = self._odom_episode_refusal(t_ns)
+            stats = self._judge_seen_on_odometry(t_ns, innovation_m)
             if stats is None:
                 return None  # the episode ended (or the fix was not observed against the odometry)
             return self._episode_reason(t_ns, stats[0], stats[1], "stepping back against the odometry")
@@ -358,7 +398,11 @@ class RefusedFixes:
         return self._episode_reason(t_ns, d_bias, d_clean, "without it")
 
     def _vote_back(
-        self, t_ns: int, innovation_m: np.ndarray, tracked: tuple[np.ndarray, np.ndarray, np.ndarray]
+        self,
+        t_ns: int,
+        innovation_m: np.ndarray,
+        tracked: tuple[np.ndarray, np.ndarray, np.ndarray],
+        offset_m: np.ndarray | None = None,
     ) -> tuple[float, float, bool]:
         """Add a fix to the fixes in a row that step back by the episode's offset, or clear them
         when it does not; returns both statistics of their mean and whether ``END_FIXES`` of
@@ -371,7 +415,7 @@ class RefusedFixes:
         r = np.mean([b[1] for b in back], axis=0)
         S = R / n + S + ep.offset_cov_m2
         d_bias = mahalanobis_sq(r - m, S)
-        d_clean = mahalanobis_sq(r - (m - ep.offset_m), S)
+        d_clean = mahalanobis_sq(r - (m - (ep.offset_m if offset_m is None else offset_m)), S)
         if d_bias < d_clean:
             self._back = []
         return d_bias, d_clean, d_bias >= d_clean and n >= END_FIXES
