@@ -32,8 +32,9 @@ def served_cold(tmp_path_factory):
     from gvio.app.viewer.server import ViewerApp, free_port
 
     d = tmp_path_factory.mktemp("viewer_worker")
-    log = d / "ul10.mcap"
-    args = ["simulate", "--scenario", "urban_loop", "--seed", "1", "--duration", "10", "--no-progress"]
+    # 30 s (600 frames): the worker must still be streaming when the test kills it, on a fast machine too
+    log = d / "ul30.mcap"
+    args = ["simulate", "--scenario", "urban_loop", "--seed", "1", "--duration", "30", "--no-progress"]
     assert cli([*args, "--out", str(log)]) == 0
     odom_cache.configure_viewer(False, str(d / "cache"))
     try:
@@ -79,8 +80,16 @@ def test_dead_worker_is_shown_and_the_replay_recovers(served_cold):
             page.goto(base + "/")
             page.wait_for_selector("#gvio-mode-badge", timeout=30000)
             page.get_by_role("button", name="Play", exact=True).click()
-            _wait(lambda: api.get("/api/status").json()["odometry"]["worker"]["frames"] >= 30, 120, "30 frames")
-            pid = api.get("/api/status").json()["odometry"]["worker"]["pid"]
+            seen: dict = {}
+
+            def streaming() -> bool:  # frames and pid from one status, while the worker runs
+                w = api.get("/api/status").json()["odometry"]["worker"]
+                seen.update(w)
+                assert w["state"] != "done", f"the worker finished before the test could kill it: {w}"
+                return w["frames"] >= 30 and w["pid"] is not None
+
+            _wait(streaming, 120, "30 frames")
+            pid = seen["pid"]
             os.kill(pid, signal.SIGKILL)
             _wait(lambda: "died" in _alarm(page), 30, "the page to show the dead worker")
             assert "restarted" in _alarm(page)
