@@ -8,6 +8,7 @@ printed; ``GVIO_TEST_ARTIFACTS`` chooses the directory).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import threading
@@ -40,14 +41,24 @@ pytestmark = [
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
-    import uvicorn
-
     from gvio.app.sim.simulate import simulate
-    from gvio.app.viewer.server import ViewerApp, free_port
+    from gvio.app.viewer.server import ViewerApp
 
     d = tmp_path_factory.mktemp("viewer_browser")
     simulate("tiny", 1, d / "clean.mcap", images=False, with_faults=False, progress=False)
     viewer = ViewerApp(d / "clean.mcap", speed=2.0)
+    with serving(viewer) as base:
+        yield viewer, base
+
+
+@contextlib.contextmanager
+def serving(viewer):
+    """``viewer``'s app on a free local port (uvicorn on a thread) for the test's duration; its
+    base URL. The viewer is closed afterwards."""
+    import uvicorn
+
+    from gvio.app.viewer.server import free_port
+
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(viewer.app, host="127.0.0.1", port=port, log_level="warning"))
     th = threading.Thread(target=server.run, daemon=True)
@@ -56,10 +67,12 @@ def served(tmp_path_factory):
     while not server.started:
         assert time.monotonic() - t0 < 20, "uvicorn did not start"
         time.sleep(0.05)
-    yield viewer, f"http://127.0.0.1:{port}"
-    server.should_exit = True
-    th.join(10)
-    viewer.close()
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        th.join(10)
+        viewer.close()
 
 
 def _artifacts() -> Path:

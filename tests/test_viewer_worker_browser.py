@@ -8,28 +8,17 @@ from __future__ import annotations
 import os
 import signal
 import tempfile
-import threading
-import time
 
 import httpx
 import pytest
-from test_viewer_browser import CHROMIUM, FLAGS, _artifacts, _wait
-
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(
-        not CHROMIUM.exists(), reason="needs Debian chromium at /usr/bin/chromium (apt-get install chromium)"
-    ),
-]
+from test_viewer_browser import CHROMIUM, FLAGS, _artifacts, _wait, pytestmark, serving  # noqa: F401 (pytestmark: the same marks)
 
 
 @pytest.fixture(scope="module")
 def served_cold(tmp_path_factory):
-    import uvicorn
-
     from gvio.app import odom_cache
     from gvio.app.cli import main as cli
-    from gvio.app.viewer.server import ViewerApp, free_port
+    from gvio.app.viewer.server import ViewerApp
 
     d = tmp_path_factory.mktemp("viewer_worker")
     # 30 s (600 frames): the worker must still be streaming when the test kills it, on a fast machine too
@@ -41,18 +30,8 @@ def served_cold(tmp_path_factory):
         viewer = ViewerApp(log, speed=1.0, odom_source="vio")
     finally:
         odom_cache.configure_viewer(False, None)
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(viewer.app, host="127.0.0.1", port=port, log_level="warning"))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    t0 = time.monotonic()
-    while not server.started:
-        assert time.monotonic() - t0 < 20, "uvicorn did not start"
-        time.sleep(0.05)
-    yield viewer, f"http://127.0.0.1:{port}"
-    server.should_exit = True
-    th.join(10)
-    viewer.close()
+    with serving(viewer) as base:
+        yield viewer, base
 
 
 def _alarm(page) -> str:
