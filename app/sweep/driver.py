@@ -409,7 +409,6 @@ class _Driver:
 
     def _told_from_db(self) -> int:
         """On --resume: the trials of the file given back to the sampler; the unfinished ones re-queued."""
-        import optuna
 
         n = 0
         search_logs = [lg for lg in self.plan.logs if lg.role == "search"]
@@ -425,16 +424,22 @@ class _Driver:
             if setting.remaining:
                 setting.optuna_trial = "pending"  # told when its last log finishes
                 continue
-            value = self._objective_of(sid)
-            self.study.add_trial(
-                optuna.trial.create_trial(
-                    params=params,
-                    distributions=self.distributions,
-                    value=value,
-                    state=optuna.trial.TrialState.COMPLETE if value is not None else optuna.trial.TrialState.FAIL,
-                )
-            )
+            self._add_finished_trial(params, self._objective_of(sid))
         return n
+
+    def _add_finished_trial(self, params: dict, value: float | None) -> None:
+        """A trial whose result is known (a resumed sweep's) added to the study: complete, or failed
+        when it has no objective value."""
+        import optuna
+
+        self.study.add_trial(
+            optuna.trial.create_trial(
+                params=params,
+                distributions=self.distributions,
+                value=value,
+                state=optuna.trial.TrialState.COMPLETE if value is not None else optuna.trial.TrialState.FAIL,
+            )
+        )
 
     def _objective_of(self, sid: str) -> float | None:
         row = self.db.con.execute(
@@ -453,14 +458,7 @@ class _Driver:
         if s.optuna_trial == "pending":  # resumed: its trial object is gone, add it as a finished trial
             params = self._encode(s.overrides)
             if params is not None:
-                self.study.add_trial(
-                    optuna.trial.create_trial(
-                        params=params,
-                        distributions=self.distributions,
-                        value=value,
-                        state=optuna.trial.TrialState.COMPLETE if value is not None else optuna.trial.TrialState.FAIL,
-                    )
-                )
+                self._add_finished_trial(params, value)
         elif value is None:
             self.study.tell(s.optuna_trial, state=optuna.trial.TrialState.FAIL)
         else:
