@@ -91,6 +91,13 @@ def _odom_levels(fixes, R_enu_odom: np.ndarray) -> np.ndarray:
     return (p - p[0]) - (a - a[0]) @ R_enu_odom.T
 
 
+def _rigid_within_noise(values_m: np.ndarray, fixes) -> bool:
+    """Whether the rows of ``values_m`` (one 3-vector per fix, m) keep together: their RMS spread
+    about their mean at most twice the fixes' RMS sigma (from ``cov_enu_m2``)."""
+    spread = float(np.sqrt(np.mean(np.sum((values_m - values_m.mean(axis=0)) ** 2, axis=1))))
+    return not spread > 2.0 * float(np.sqrt(np.mean([np.trace(f.cov_enu_m2) for f in fixes])))
+
+
 def _mean_offset(fixes) -> tuple[np.ndarray, np.ndarray]:
     """Mean innovation of ``fixes`` and its covariance from their own noise (R / n)."""
     n = len(fixes)
@@ -167,16 +174,15 @@ class RefusedFixes:
             return
         d = _odom_levels([*before, *onset], R_enu_odom)
         d_be, d_on = d[: len(before)], d[len(before) :]
-        for part, fixes in ((d_be, before), (d_on, onset)):
-            spread = float(np.sqrt(np.mean(np.sum((part - part.mean(axis=0)) ** 2, axis=1))))
-            if spread > 2.0 * float(np.sqrt(np.mean([np.trace(f.cov_enu_m2) for f in fixes]))):
-                return  # not rigid on one side (a burst, a turn the odometry gets wrong)
+        if not (_rigid_within_noise(d_be, before) and _rigid_within_noise(d_on, onset)):
+            return  # not rigid on one side (a burst, a turn the odometry gets wrong)
         half = len(onset) // 2  # the onset all after the step: its halves agree
-        S_h = np.mean([f.cov_enu_m2 for f in onset], axis=0) * (1.0 / half + 1.0 / (len(onset) - half))
+        R_on = np.mean([f.cov_enu_m2 for f in onset], axis=0)
+        S_h = R_on * (1.0 / half + 1.0 / (len(onset) - half))
         if mahalanobis_sq(d_on[:half].mean(axis=0) - d_on[half:].mean(axis=0), S_h) > self._threshold():
             return
         step = d_on.mean(axis=0) - d_be.mean(axis=0)
-        S = np.mean([f.cov_enu_m2 for f in onset], axis=0) / len(onset)
+        S = R_on / len(onset)
         S = S + np.mean([f.cov_enu_m2 for f in before], axis=0) / len(before) + 1e-9 * np.eye(3)
         if mahalanobis_sq(step, S) <= chi2_threshold(STEP_CONFIDENCE, 3):
             return
@@ -437,10 +443,7 @@ class RefusedFixes:
         recent = [f for f in self.recent() if f.t_ns not in pending] if self.run else []
         if len(recent) < TRACK_MIN_FIXES:
             return None
-        r = np.array([f.innovation_m for f in recent])
-        spread = float(np.sqrt(np.mean(np.sum((r - r.mean(axis=0)) ** 2, axis=1))))
-        sigma = float(np.sqrt(np.mean([np.trace(f.cov_enu_m2) for f in recent])))
-        if spread > 2.0 * sigma:
+        if not _rigid_within_noise(np.array([f.innovation_m for f in recent]), recent):
             return None
         m, S = _mean_offset(recent)
         return m, S, S * len(recent)
