@@ -377,7 +377,7 @@ def test_stored_whole_run_is_the_computed_one_and_seeks_at_once(cached_drive, st
         assert second.engine.stored is not None and second.engine.computed.finished
         assert second.preview["state"] == "ready"
         comp_b = second.engine.computed
-        assert comp_a.t_ns == comp_b.t_ns
+        assert np.array_equal(comp_a.t_ns, comp_b.t_ns)
         n = len(comp_a)
         for k in sorted({0, 1, n // 7, n // 3, n // 2, (3 * n) // 4, n - 1, n}):
             _same_results(comp_a.prefix(k, 5, 0), comp_b.prefix(k, 5, 0))

@@ -202,15 +202,8 @@ class LogData:
             return np.full(3, np.nan)
         table = self.__dict__.get("_fix_enu")
         if table is None:
-            lat0, lon0, h0 = self.enu_origin_lla
-            lat = np.array([f.lat_deg for f in self.fixes], float)
-            lon = np.array([f.lon_deg for f in self.fixes], float)
-            alt = np.array([f.alt_m for f in self.fixes], float)
-            e, n, u = pymap3d.geodetic2enu(lat, lon, alt, lat0, lon0, h0)
-            table = self.__dict__["_fix_enu"] = {
-                (f.t_ns, f.lat_deg, f.lon_deg, f.alt_m): np.array([e[i], n[i], u[i]]) for i, f in enumerate(self.fixes)
-            }
-        hit = table.get((fix.t_ns, fix.lat_deg, fix.lon_deg, fix.alt_m))
+            table = self.__dict__["_fix_enu"] = fix_enu_table(self.fixes, self.enu_origin_lla)
+        hit = table.get(_fix_key(fix))
         if hit is not None:
             return hit.copy()
         lat0, lon0, h0 = self.enu_origin_lla
@@ -330,18 +323,35 @@ def default_pipeline_factory(config: GvioConfig, calibration, odom_source: str) 
 
 class ViewerRecorder(Recorder):
     """The run loop's recorder for the viewer: besides what ``Recorder`` keeps (the odometry the
-    pipeline fused, for a re-fuse), it draws every step into ``state.results``, in the log's ENU
-    frame (the estimator puts its own ENU origin at its first valid fix)."""
+    pipeline fused, for a re-fuse), it records every step into a ``ComputedRun``, in the log's ENU
+    frame (the estimator puts its own ENU origin at its first valid fix).
 
-    def __init__(self, state: ViewerState, data: LogData, pipeline: Pipeline, computed: ComputedRun) -> None:
+    ``log_origin`` is the log's ENU origin (None: the first fix's, taken when it is seen);
+    ``fix_enu`` gives a fix's position in it (None: the fixes' positions are filled together at
+    the end, ``fill_fix_positions``). A measurement that is not fed (ground truth) is not recorded:
+    the viewer's run holds the measurements the pipeline was fed."""
+
+    def __init__(
+        self,
+        lock,
+        pipeline: Pipeline,
+        computed: ComputedRun,
+        log_origin: tuple[float, float, float] | None,
+        fix_enu: Callable[[GnssFix], np.ndarray] | None = None,
+    ) -> None:
         super().__init__()
-        self.state = state
-        self.data = data
+        self.lock = lock
         self.computed = computed
         self.global_estimator = pipeline.global_estimator
+        self.log_origin = log_origin
+        self._origin_from_fix = log_origin is None and fix_enu is None
+        self.fix_enu = fix_enu
+        self._unplaced: list[tuple[GnssFix, np.ndarray]] = []  # records whose position is filled at the end
+        self._fixes_seen: list[GnssFix] = []  # every fix fed, when their positions are filled at the end
         self.est_origin: tuple[float, float, float] | None = None  # the estimator's ENU origin, once known
         self._R_log_est: np.ndarray | None = None  # None: the two ENU frames are the same
         self._p_log_est = np.zeros(3)
+        self._calibration = None
 
     def to_log_enu(self, T_enu_body: np.ndarray) -> np.ndarray:
         """A pose in the estimator's ENU frame -> the log's ENU frame."""
@@ -356,62 +366,78 @@ class ViewerRecorder(Recorder):
         if self.est_origin is not None or self.global_estimator.enu_origin_lla is None:
             return
         self.est_origin = tuple(self.global_estimator.enu_origin_lla)
-        log_origin = self.data.enu_origin_lla
+        log_origin = self.log_origin
         if log_origin is not None and tuple(log_origin) != self.est_origin:
             # ENU -> ECEF -> ENU is affine: one rotation and the estimator's origin in the log's
             # frame (within 1e-8 m of the geodetic round trip at 3 km, at a fraction of its cost)
             self._R_log_est = enu_rotation(self.est_origin, log_origin)
             self._p_log_est = reexpress_enu_points(np.zeros(3), self.est_origin, log_origin)[0]
 
+    def _fix_position(self, fix: GnssFix) -> np.ndarray:
+        if self.fix_enu is not None:
+            return self.fix_enu(fix)
+        p = np.full(3, np.nan)
+        self._unplaced.append((fix, p))
+        return p
+
+    def fill_fix_positions(self) -> None:
+        """The positions of the fixes recorded without one, in the log's ENU frame, converted
+        together as the viewer converts a log's fixes (``fix_enu_table``)."""
+        if not self._unplaced or self.log_origin is None:
+            return
+        table = fix_enu_table(self._fixes_seen, self.log_origin)
+        for fix, p in self._unplaced:
+            p[:] = table[_fix_key(fix)]
+        self._unplaced = []
+
     def cut(self, fix: GnssFix) -> None:
         """A fix dropped by a GNSS outage of the viewer (not fed to the pipeline)."""
-        with self.state.lock:
-            res = self.computed.results
-            res.gnss.append(
-                GnssRecord(fix.t_ns, self.data.fix_enu(fix), fix.cov_enu_m2, False, True, reason="GNSS outage (cut)")
-            )
-            res.fixes_cut += 1
-            res.processed_t_ns = fix.t_ns
-            self.computed.mark(fix.t_ns)
+        with self.lock:
+            comp = self.computed
+            comp.begin(fix.t_ns)
+            rec = GnssRecord(fix.t_ns, self._fix_position(fix), fix.cov_enu_m2, False, True, reason="GNSS outage (cut)")
+            comp.add_gnss(rec, 0, 0, 1)
 
     def add(self, m, step: StepOutput | None) -> None:
         super().add(m, step)
+        if step is None:
+            return
+        if self.fix_enu is None and isinstance(m, GnssFix):
+            self._fixes_seen.append(m)
+            if self._origin_from_fix and self.log_origin is None:
+                self.log_origin = (m.lat_deg, m.lon_deg, m.alt_m)
         self._note_origin()
-        with self.state.lock:
-            res = self.computed.results
-            res.processed_t_ns = m.t_ns
+        with self.lock:
+            comp = self.computed
+            comp.begin(m.t_ns)
             if isinstance(m, CameraFrame):
                 # an empty image: a frame whose VIO output was computed elsewhere, decoded when shown
-                res.image_gray = m.image_gray if m.image_gray.size else None
-                res.image_t_ns = m.t_ns
-            if step is not None:
-                self._draw(m, step, res)
-            self.computed.mark(m.t_ns)
+                comp.set("image", (m.t_ns, m.image_gray if m.image_gray.size else None))
+            self._draw(m, step, comp)
 
-    def _draw(self, m, step: StepOutput, res: RunResults) -> None:
+    def _draw(self, m, step: StepOutput, comp: ComputedRun) -> None:
+        res = comp.results
         if step.tracks is not None:
-            res.tracks_px = _tracks_px(step.tracks)
+            comp.set("tracks_px", _tracks_px(step.tracks))
         if step.vio_status is not None:
-            res.vio_status = str(step.vio_status)
+            comp.set("vio_status", str(step.vio_status))
         odom = step.odom
         if odom is not None:
-            res.local_poses.append(odom.t_ns, odom.T_odom_body, odom.segment_id)
+            comp.add_local(odom.t_ns, odom.T_odom_body, odom.segment_id)
         ge = self.global_estimator
-        res.vio_collapses = int(ge.collapses)
+        comp.set("vio_collapses", int(ge.collapses))
         cal = ge.calibration_estimate
-        if cal is not None and (res.gnss_calibration is None or res.gnss_calibration["t_s"] != cal.t_ns * 1e-9):
-            res.gnss_calibration = cal.as_dict()
+        if cal is not self._calibration:
+            self._calibration = cal
+            if cal is not None and (res.gnss_calibration is None or res.gnss_calibration["t_s"] != cal.t_ns * 1e-9):
+                comp.set("gnss_calibration", cal.as_dict())
         for mc in step.mode_changes:
-            res.mode_changes.append(mc)
-            res.mode = FusionMode(mc.mode)
-            res.last_reason = mc.reason
+            comp.add_mode_change(mc)
         d = step.gnss_decision
         if d is not None and isinstance(m, GnssFix):
-            res.fixes_received += 1
-            res.fixes_accepted += int(bool(d.accepted))
             rec = GnssRecord(
                 m.t_ns,
-                self.data.fix_enu(m),
+                self._fix_position(m),
                 m.cov_enu_m2,
                 bool(d.accepted),
                 False,
@@ -420,13 +446,12 @@ class ViewerRecorder(Recorder):
                 float(d.chi2_threshold),
                 d.reason,
             )
-            res.gnss.append(rec)
+            comp.add_gnss(rec, 1, int(bool(d.accepted)), 0)
             res.gnss_latest[m.t_ns] = rec
         for rv in step.gnss_revisions:  # a new event each, drawn over the fix it revises
             prev = res.gnss_latest.get(rv.revises_t_ns) if rv.revises_t_ns is not None else None
             if prev is None:
                 continue
-            res.fixes_accepted += int(bool(rv.accepted)) - int(prev.accepted)
             rec = GnssRecord(
                 rv.t_ns,
                 prev.p_enu_m,
@@ -439,13 +464,13 @@ class ViewerRecorder(Recorder):
                 rv.reason,
                 revises_t_ns=rv.revises_t_ns,
             )
-            res.gnss.append(rec)
+            comp.add_gnss(rec, 0, int(bool(rv.accepted)) - int(prev.accepted), 0)
             res.gnss_latest[rv.revises_t_ns] = rec
         gp = step.global_pose
         if gp is None:
             return
         T_gp = self.to_log_enu(gp.T_enu_body)
-        res.global_poses.append(gp.t_ns, T_gp, mode_code(gp.mode))
+        comp.add_global(gp.t_ns, T_gp, mode_code(gp.mode))
         if (
             odom is not None
             and odom.t_ns == gp.t_ns
@@ -453,17 +478,23 @@ class ViewerRecorder(Recorder):
             and FusionMode(gp.mode) in (FusionMode.FUSED, FusionMode.VIO_ONLY)
         ):
             # a new dict each time: the shown prefix of the run keeps the one of its moment
-            res.seg_T_enu_odom = {**res.seg_T_enu_odom, odom.segment_id: T_gp @ np.linalg.inv(odom.T_odom_body)}
+            comp.set("seg_T_enu_odom", {**res.seg_T_enu_odom, odom.segment_id: T_gp @ np.linalg.inv(odom.T_odom_body)})
         if not step.mode_changes and res.mode != gp.mode and not res.mode_changes:
-            res.mode = FusionMode(gp.mode)
-        gt = self.data.ground_truth
-        if gt.covers(gp.t_ns):
-            err = float(np.linalg.norm(T_gp[:3, 3] - gt.position_at(gp.t_ns)))
-            res.err_t_ns.append(gp.t_ns)
-            res.err_global_m.append(err)
-            res.err_dist_m.append(float(gt.distance_at(gp.t_ns)))
-            res.sq_err_sum += err * err
-            res.sq_err_n += 1
+            comp.set("mode", FusionMode(gp.mode))
+
+
+def _fix_key(fix: GnssFix) -> tuple:
+    return (fix.t_ns, fix.lat_deg, fix.lon_deg, fix.alt_m)
+
+
+def fix_enu_table(fixes: list[GnssFix], origin_lla: tuple[float, float, float]) -> dict[tuple, np.ndarray]:
+    """The fixes' positions in the ENU frame at ``origin_lla``, converted together, by fix."""
+    lat0, lon0, h0 = origin_lla
+    lat = np.array([f.lat_deg for f in fixes], float)
+    lon = np.array([f.lon_deg for f in fixes], float)
+    alt = np.array([f.alt_m for f in fixes], float)
+    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, lat0, lon0, h0)
+    return {_fix_key(f): np.array([e[i], n[i], u[i]]) for i, f in enumerate(fixes)}
 
 
 class ReplayEngine:
@@ -524,7 +555,9 @@ class ReplayEngine:
                     f"{self.data.odom_source!r}: {type(e).__name__}: {e}"
                 ) from e
             computed = ComputedRun()
-            self.recorder = ViewerRecorder(st, self.data, self.pipeline, computed)
+            self.recorder = ViewerRecorder(
+                st.lock, self.pipeline, computed, self.data.enu_origin_lla, self.data.fix_enu
+            )
             self.run = Run(self.pipeline, self.recorder)
         self._applied = p0
         self._schedule_rev = -1
@@ -592,7 +625,9 @@ class ReplayEngine:
         """The next measurement, ``WAIT`` (the VIO worker has not got there yet) or None (the end)."""
         if self._next is _UNSET or self._next is WAIT:
             self._next = next(self._it, None)
-            if self._next is None:
+            if self._next is None and not self.computed.finished:
+                with self.pipeline_lock:  # the end of the log: pending factors solved, as ``gvio run``
+                    self.pipeline.global_estimator.finish()
                 with self.state.lock:
                     self.computed.finished = True
         return self._next
@@ -627,6 +662,11 @@ class ReplayEngine:
         with self.pipeline_lock:
             self.run.step(m)
         return True
+
+    def settle(self) -> None:
+        """The global errors of the poses computed since the last call (``ComputedRun.settle_errors``)."""
+        with self.state.lock:
+            self.computed.settle_errors(self.data.ground_truth)
 
     def _apply_params(self, t_ns: int) -> None:
         st = self.state
@@ -946,7 +986,7 @@ class ReplaySession:
             n_err = len(res.err_global_m)
             rate = res.fixes_accepted / res.fixes_received if res.fixes_received else math.nan
             comp = self.engine.computed
-            computed_ns = comp.t_ns[-1] if comp.t_ns else info.start_ns
+            computed_ns = comp.last_t_ns() or info.start_ns
             return {
                 "log": info.name,
                 "t_s": (t_ns - info.start_ns) / NS_PER_S,
@@ -1108,6 +1148,8 @@ class ReplaySession:
             fed = True
             if time.perf_counter() > t_end:
                 break
+        if fed:
+            eng.settle()
         if eng.computed.finished:
             self._note_whole_run()
         if self._hold is not None:
@@ -1118,7 +1160,7 @@ class ReplaySession:
         """After a re-run: show it once it has passed the playhead."""
         t_ns, same = self._hold
         comp = self.engine.computed
-        if not comp.finished and (not comp.t_ns or comp.t_ns[-1] <= t_ns):
+        if not comp.finished and (not comp.n or comp.last_t_ns() <= t_ns):
             return
         self._hold = None
         self._reveal(comp.count_until(t_ns), new_generation=not same)
@@ -1130,7 +1172,7 @@ class ReplaySession:
         if t_inv is None:
             return
         comp = self.engine.computed
-        if not comp.t_ns or comp.t_ns[-1] < t_inv:
+        if not comp.n or comp.last_t_ns() < t_inv:
             return  # the run applies it when it gets there
         playhead = self.now_ns() if self._hold is None else self._hold[0]
         same = t_inv > playhead and (self._hold is None or self._hold[1])
@@ -1361,7 +1403,7 @@ class ReplaySession:
         start = self.data.info.start_ns
         t_ns = start if t_ns <= start else t_ns
         last_show = time.perf_counter()
-        while self._hold is not None or (not comp.finished and (not comp.t_ns or comp.t_ns[-1] <= t_ns)):
+        while self._hold is not None or (not comp.finished and (not comp.n or comp.last_t_ns() <= t_ns)):
             if self._stop.is_set() or self._commands:
                 break
             if not self._compute(SLICE_WALL_S) and not comp.finished:
@@ -1411,7 +1453,7 @@ class ReplaySession:
         comp = self.engine.computed
         t_end = time.perf_counter() + SLICE_WALL_S
         if self._hold is None:
-            while not comp.finished and (not comp.t_ns or comp.t_ns[-1] <= target) and time.perf_counter() < t_end:
+            while not comp.finished and (not comp.n or comp.last_t_ns() <= target) and time.perf_counter() < t_end:
                 if not self._compute(t_end - time.perf_counter()):
                     break
             if self._hold is None:  # (a re-run may have started meanwhile)
@@ -1446,7 +1488,7 @@ class ReplaySession:
             return
         if math.isinf(speed) or self.shown >= len(comp):
             return
-        nt = comp.t_ns[self.shown]
+        nt = int(comp.t_ns[self.shown])
         with st.lock:
             target = self.clock.target_ns()
         if nt <= target:

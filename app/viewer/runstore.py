@@ -1,7 +1,8 @@
 """Whole runs the viewer computed, kept next to the odometry cache so the next open of the same log
 with the same configuration shows any time at once (a seek is a prefix of the stored run).
 
-A stored run is a ``ComputedRun`` (every result and its state after each measurement), the local
+A stored run is a ``ComputedRun`` (every result with the measurement it came after, and the change
+logs of the results' values), the local
 odometry (for a re-fuse) and the smoothed trajectory (for its export), in an ``.npz`` file without
 pickled objects (numbers as arrays, text as JSON), written to a temporary file and renamed.
 The key is ``BLAKE2b(log content, effective configuration, code)``: the log's content hash (the
@@ -27,7 +28,7 @@ from gvio.estimator.types import FusionMode, ModeChange, OdometrySample
 
 log = logging.getLogger(__name__)
 
-FORMAT = 1
+FORMAT = 2
 MAX_RUNS = 20
 _MODES = list(FusionMode)
 
@@ -80,6 +81,52 @@ def _ragged(arrays: list[np.ndarray], width: tuple[int, ...]) -> tuple[np.ndarra
     return np.asarray(flat, float).reshape(-1, *width), offsets
 
 
+def _unragged(flat: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
+    return [flat[offsets[i] : offsets[i + 1]].copy() for i in range(len(offsets) - 1)]
+
+
+def _save_changes(comp: ComputedRun, a: dict, text: dict) -> None:
+    """The change logs of ``comp``: when each changed (``chk_<name>``) and the values as arrays or JSON."""
+    ch = comp.changes
+    for name, c in ch.items():
+        a[f"chk_{name}"] = np.array(c.k, np.int64)
+    a["ch_mode"] = np.array([_MODES.index(FusionMode(v)) for v in ch["mode"].values], np.int64)
+    a["ch_vio_collapses"] = np.array(ch["vio_collapses"].values, np.int64)
+    a["ch_image_t_ns"] = np.array([t for t, _ in ch["image"].values], np.int64)  # images are decoded when shown
+    text["ch_last_reason"] = list(ch["last_reason"].values)
+    text["ch_vio_status"] = list(ch["vio_status"].values)
+    text["ch_gnss_calibration"] = list(ch["gnss_calibration"].values)
+    a["ch_tracks"], a["ch_tracks_off"] = _ragged(
+        [np.asarray(v, float).reshape(-1, 2) for v in ch["tracks_px"].values], (2,)
+    )
+    segs = ch["seg_T_enu_odom"].values
+    a["ch_seg_ids"] = np.array([i for d in segs for i in d], np.int64)
+    a["ch_seg_T"], a["ch_seg_off"] = _ragged(
+        [np.array(list(d.values()), float).reshape(-1, 4, 4) for d in segs], (4, 4)
+    )
+
+
+def _load_changes(comp: ComputedRun, a: dict, text: dict) -> None:
+    values = {
+        "mode": [_MODES[int(m)] for m in a["ch_mode"]],
+        "vio_collapses": [int(x) for x in a["ch_vio_collapses"]],
+        "image": [(int(t), None) for t in a["ch_image_t_ns"]],
+        "last_reason": text["ch_last_reason"],
+        "vio_status": text["ch_vio_status"],
+        "gnss_calibration": text["ch_gnss_calibration"],
+        "tracks_px": _unragged(a["ch_tracks"], a["ch_tracks_off"]),
+        "seg_T_enu_odom": [
+            dict(zip((int(i) for i in ids), Ts))
+            for ids, Ts in zip(_unragged(a["ch_seg_ids"], a["ch_seg_off"]), _unragged(a["ch_seg_T"], a["ch_seg_off"]))
+        ],
+    }
+    for name, c in comp.changes.items():
+        c.k = [int(k) for k in a[f"chk_{name}"]]
+        c.values = values[name]
+        if len(c.k) != len(c.values):
+            raise ValueError(f"change log {name}: {len(c.k)} stamps, {len(c.values)} values")
+
+
 def save(path: Path, comp: ComputedRun, local: list[OdometrySample], smoothed: list) -> None:
     """Write ``comp`` (finished), the local odometry and the smoothed trajectory to ``path``."""
     r = comp.results
@@ -93,53 +140,21 @@ def save(path: Path, comp: ComputedRun, local: list[OdometrySample], smoothed: l
     a["gnss_flags"] = np.array([[x.accepted, x.cut, x.revises_t_ns is not None] for x in g], bool).reshape(-1, 3)
     a["gnss_stats"] = np.array([[x.sigma_rms_m, x.chi2_stat, x.chi2_threshold] for x in g], float).reshape(-1, 3)
     a["gnss_revises"] = np.array([x.revises_t_ns or 0 for x in g], np.int64)
+    a["gnss_counts"] = np.array(comp.gnss_counts, np.int64).reshape(-1, 3)
     a["modes"] = np.array([[m.t_ns, _MODES.index(FusionMode(m.mode)), m.phi, m.psi] for m in r.mode_changes], np.int64)
     a["err_t_ns"] = np.array(r.err_t_ns, np.int64)
     a["err_global_m"] = np.array(r.err_global_m, float)
     a["err_dist_m"] = np.array(r.err_dist_m, float)
-    a["t_ns"] = np.array(comp.t_ns, np.int64)
-    strings: dict[str, int] = {}
-    tracks: dict[int, int] = {}
-    track_arrays: list[np.ndarray] = []
-    cals: dict[int, int] = {}
-    cal_list: list[dict] = []
-    segs: dict[int, int] = {}
-    seg_ids: list[np.ndarray] = []
-    seg_T: list[np.ndarray] = []
-
-    def s_idx(s: str | None) -> int:
-        return -1 if s is None else strings.setdefault(s, len(strings))
-
-    ints, floats = [], []
-    for m in comp._marks:
-        (n_g, n_l, n_gn, n_mo, n_er, sq, sq_n, rec, acc, cut, col, mode, reason, _img, img_t, tr, vs, cal, seg) = m
-        if tr is None:
-            ti = -1
-        else:
-            ti = tracks.get(id(tr))
-            if ti is None:
-                ti = tracks[id(tr)] = len(track_arrays)
-                track_arrays.append(np.asarray(tr, float).reshape(-1, 2))
-        if cal is None:
-            ci = -1
-        else:
-            ci = cals.get(id(cal))
-            if ci is None:
-                ci = cals[id(cal)] = len(cal_list)
-                cal_list.append(cal)
-        si = segs.get(id(seg))
-        if si is None:
-            si = segs[id(seg)] = len(seg_ids)
-            seg_ids.append(np.array(list(seg.keys()), np.int64))
-            seg_T.append(np.array(list(seg.values()), float).reshape(-1, 4, 4))
-        ints.append((n_g, n_l, n_gn, n_mo, n_er, sq_n, rec, acc, cut, col, _MODES.index(FusionMode(mode))))
-        ints[-1] += (s_idx(reason), img_t, ti, s_idx(vs), ci, si)
-        floats.append(sq)
-    a["mark_ints"] = np.array(ints, np.int64).reshape(-1, 17)
-    a["mark_sq"] = np.array(floats, float)
-    a["tracks"], a["tracks_off"] = _ragged(track_arrays, (2,))
-    a["seg_T"], a["seg_off"] = _ragged(seg_T, (4, 4))
-    a["seg_ids"] = np.concatenate(seg_ids) if seg_ids else np.zeros(0, np.int64)
+    a["sq_err_cum"] = np.array(comp.sq_err_cum, float)
+    a["t_ns"] = comp.t_ns.copy()
+    for name in KS:
+        a[name] = np.array(getattr(comp, name), np.int64)
+    text: dict = {
+        "format": FORMAT,
+        "gnss_reasons": [x.reason for x in g],
+        "mode_reasons": [m.reason for m in r.mode_changes],
+    }
+    _save_changes(comp, a, text)
     a["local_t_ns"] = np.array([o.t_ns for o in local], np.int64)
     a["local_T"] = np.array([o.T_odom_body for o in local], float).reshape(-1, 4, 4)
     a["local_fortran"] = np.array([odom_cache._fortran(np.asarray(o.T_odom_body)) for o in local], bool)
@@ -156,13 +171,6 @@ def save(path: Path, comp: ComputedRun, local: list[OdometrySample], smoothed: l
     a["local_has_v"] = np.array(has_v, bool)
     a["smoothed_t_ns"] = np.array([t for t, _ in smoothed], np.int64)
     a["smoothed_T"] = np.array([T for _, T in smoothed], float).reshape(-1, 4, 4)
-    text = {
-        "format": FORMAT,
-        "strings": list(strings),
-        "gnss_reasons": [x.reason for x in g],
-        "mode_reasons": [m.reason for m in r.mode_changes],
-        "calibrations": cal_list,
-    }
     plain = json.dumps(text, default=lambda o: o.item() if hasattr(o, "item") else str(o))
     a["text"] = np.frombuffer(plain.encode(), np.uint8)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -176,6 +184,10 @@ def save(path: Path, comp: ComputedRun, local: list[OdometrySample], smoothed: l
         odom_cache._unlink_quietly(tmp)
         raise
     _evict(path.parent, keep=path)
+
+
+#: the per-result measurement counts of a ``ComputedRun``
+KS = ("k_global", "k_local", "k_gnss", "k_modes", "k_err")
 
 
 def _evict(folder: Path, keep: Path) -> None:
@@ -229,53 +241,33 @@ def load(path: Path, comp: ComputedRun) -> tuple[list[OdometrySample], list]:
         ModeChange(int(t), _MODES[int(m)], int(phi), int(psi), text["mode_reasons"][i])
         for i, (t, m, phi, psi) in enumerate(a["modes"])
     ]
-    r.err_t_ns = [int(x) for x in a["err_t_ns"]]
-    r.err_global_m = [float(x) for x in a["err_global_m"]]
-    r.err_dist_m = [float(x) for x in a["err_dist_m"]]
-    strings = text["strings"]
-    toff, tracks = a["tracks_off"], a["tracks"]
-    track_objs = [tracks[toff[i] : toff[i + 1]].copy() for i in range(len(toff) - 1)]
-    soff, seg_T, seg_ids = a["seg_off"], a["seg_T"], a["seg_ids"]
-    seg_objs = [{int(seg_ids[j]): seg_T[j].copy() for j in range(soff[i], soff[i + 1])} for i in range(len(soff) - 1)]
-    cals = text["calibrations"]
-    comp.t_ns = [int(t) for t in a["t_ns"]]
-    marks = []
-    for row, sq in zip(a["mark_ints"].tolist(), a["mark_sq"].tolist()):
-        n_g, n_l, n_gn, n_mo, n_er, sq_n, rec, acc, cut, col, mode, reason, img_t, ti, vs, ci, si = row
-        marks.append(
-            (
-                n_g,
-                n_l,
-                n_gn,
-                n_mo,
-                n_er,
-                sq,
-                sq_n,
-                rec,
-                acc,
-                cut,
-                col,
-                _MODES[mode],
-                strings[reason] if reason >= 0 else None,
-                None,
-                img_t,
-                track_objs[ti] if ti >= 0 else None,
-                strings[vs] if vs >= 0 else None,
-                cals[ci] if ci >= 0 else None,
-                seg_objs[si],
-            )
-        )
-    if len(marks) != len(comp.t_ns):
-        raise ValueError("marks and stamps differ in number")
-    comp._marks = marks
+    r.err_t_ns = a["err_t_ns"].tolist()
+    r.err_global_m = a["err_global_m"].tolist()
+    r.err_dist_m = a["err_dist_m"].tolist()
+    t = a["t_ns"]
+    comp._t, comp.n = t.copy(), len(t)
+    for name in KS:
+        setattr(comp, name, a[name].tolist())
+    comp.gnss_counts = [tuple(c) for c in a["gnss_counts"].tolist()]
+    comp.sq_err_cum = a["sq_err_cum"].tolist()
+    sizes = {"k_global": r.global_poses.n, "k_local": r.local_poses.n, "k_gnss": len(r.gnss)}
+    sizes.update(k_modes=len(r.mode_changes), k_err=len(r.err_t_ns))
+    for name, n in sizes.items():
+        if len(getattr(comp, name)) != n:
+            raise ValueError(f"{name}: {len(getattr(comp, name))} counts for {n} results")
+    if len(comp.gnss_counts) != len(r.gnss) or len(comp.sq_err_cum) != len(r.err_t_ns):
+        raise ValueError("counters and results differ in number")
+    _load_changes(comp, a, text)
     comp.results = r
+    comp.errors_done = r.global_poses.n
     comp.finished = True
-    if marks:  # the results' own scalars: those after the last measurement
-        last = comp.prefix(len(marks), 0, comp.t_ns[0])
+    if comp.n:  # the results' own values: those after the last measurement
+        last = comp.prefix(comp.n, 0, int(t[0]))
         for name in ("sq_err_sum", "sq_err_n", "fixes_received", "fixes_accepted", "fixes_cut", "vio_collapses"):
             setattr(r, name, getattr(last, name))
         r.mode, r.last_reason, r.processed_t_ns = last.mode, last.last_reason, last.processed_t_ns
         r.seg_T_enu_odom, r.gnss_calibration, r.vio_status = last.seg_T_enu_odom, last.gnss_calibration, last.vio_status
+        r.image_t_ns, r.tracks_px = last.image_t_ns, last.tracks_px
     local = [
         OdometrySample(
             int(a["local_t_ns"][i]),

@@ -17,6 +17,7 @@ import math
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -256,94 +257,187 @@ class RunResults:
         return math.sqrt(self.sq_err_sum / self.sq_err_n) if self.sq_err_n else math.nan
 
 
+class _Changes:
+    """A value of the results that changes at some measurements: the measurement count at each
+    change and the value from then on (``at(k)``: the value after the first ``k`` measurements)."""
+
+    __slots__ = ("k", "values", "initial")
+
+    def __init__(self, initial: Any) -> None:
+        self.k: list[int] = []
+        self.values: list[Any] = []
+        self.initial = initial
+
+    def set(self, k: int, value: Any) -> None:
+        last = self.values[-1] if self.values else self.initial
+        if last is value or (isinstance(value, (str, int)) and type(last) is type(value) and last == value):
+            return
+        if self.k and self.k[-1] == k:
+            self.values[-1] = value
+        else:
+            self.k.append(k)
+            self.values.append(value)
+
+    def at(self, k: int) -> Any:
+        i = bisect.bisect_right(self.k, k) - 1
+        return self.values[i] if i >= 0 else self.initial
+
+
+#: the results' values kept as change logs (``ComputedRun.set``) and their values before any change
+#: (``image`` is ``(image_t_ns, image_gray)``)
+CHANGING: dict[str, Any] = {
+    "mode": FusionMode.INITIALIZING,
+    "last_reason": "",
+    "vio_collapses": 0,
+    "image": (-1, None),
+    "tracks_px": None,
+    "vio_status": None,
+    "gnss_calibration": None,
+    "seg_T_enu_odom": {},
+}
+
+
 class ComputedRun:
     """One run of the global fusion as far as the engine has computed it, ahead of what the
-    viewer shows, and the state of every result after each measurement fed (``mark``), so the
-    results at any log time the run has reached are a prefix of it (``prefix``): a seek within
-    the computed part costs a few array copies, not a re-run. Written under the state lock."""
+    viewer shows, kept so that the results after any number of measurements are a prefix of it
+    (``prefix``): a seek within the computed part costs a few array copies, not a re-run.
+
+    Nothing is copied per measurement: its stamp goes into a preallocated array (``begin``); each
+    result (a pose, a GNSS record, a mode change, an error) is appended with the count of
+    measurements fed when it appeared (``k_*``), each changing value (mode, image, calibration...)
+    is a change log (``set``), and the counters are cumulative per record. A prefix is a bisection
+    per list. Written under the state lock."""
 
     def __init__(self) -> None:
         self.results = RunResults(generation=0)
-        self.t_ns: list[int] = []  # stamp of each measurement fed
-        self._marks: list[tuple] = []  # the results' counters and scalars after it
+        self._t = np.zeros(4096, dtype=np.int64)  # stamp of each measurement fed
+        self.n = 0
+        self.k_global: list[int] = []
+        self.k_local: list[int] = []
+        self.k_gnss: list[int] = []
+        self.k_modes: list[int] = []
+        self.k_err: list[int] = []
+        self.gnss_counts: list[tuple[int, int, int]] = []  # (received, accepted, cut) after each record
+        self.sq_err_cum: list[float] = []  # sum of squared errors after each error
+        self.changes = {name: _Changes(dict(v) if isinstance(v, dict) else v) for name, v in CHANGING.items()}
+        self.errors_done = 0  # global poses whose error against ground truth is computed
         self.finished = False  # the engine fed the last measurement of the log
 
     def __len__(self) -> int:
-        return len(self.t_ns)
+        return self.n
 
-    def mark(self, t_ns: int) -> None:
+    @property
+    def t_ns(self) -> np.ndarray:
+        """The stamps of the measurements fed (a view)."""
+        return self._t[: self.n]
+
+    def last_t_ns(self) -> int | None:
+        return int(self._t[self.n - 1]) if self.n else None
+
+    def begin(self, t_ns: int) -> None:
+        """A measurement is fed: what the recorder appends next belongs to it."""
+        if self.n == len(self._t):
+            grown = np.zeros(2 * len(self._t), dtype=np.int64)
+            grown[: self.n] = self._t[: self.n]
+            self._t = grown
+        self._t[self.n] = t_ns
+        self.n += 1
+        self.results.processed_t_ns = int(t_ns)
+
+    def set(self, name: str, value: Any) -> None:
+        """A changing value of the results, from the current measurement on."""
+        self.changes[name].set(self.n, value)
+        if name == "image":
+            self.results.image_t_ns, self.results.image_gray = value
+        else:
+            setattr(self.results, name, value)
+
+    def add_global(self, t_ns: int, T: np.ndarray, tag: int) -> None:
+        self.results.global_poses.append(t_ns, T, tag)
+        self.k_global.append(self.n)
+
+    def add_local(self, t_ns: int, T: np.ndarray, tag: int) -> None:
+        self.results.local_poses.append(t_ns, T, tag)
+        self.k_local.append(self.n)
+
+    def add_gnss(self, rec: GnssRecord, received: int, accepted: int, cut: int) -> None:
+        """A GNSS record and what it adds to the counters (a revision: accepted +-1)."""
         r = self.results
-        self.t_ns.append(int(t_ns))
-        self._marks.append(
-            (
-                r.global_poses.n,
-                r.local_poses.n,
-                len(r.gnss),
-                len(r.mode_changes),
-                len(r.err_t_ns),
-                r.sq_err_sum,
-                r.sq_err_n,
-                r.fixes_received,
-                r.fixes_accepted,
-                r.fixes_cut,
-                r.vio_collapses,
-                r.mode,
-                r.last_reason,
-                r.image_gray,
-                r.image_t_ns,
-                r.tracks_px,
-                r.vio_status,
-                r.gnss_calibration,
-                r.seg_T_enu_odom,
-            )
-        )
+        r.gnss.append(rec)
+        r.fixes_received += received
+        r.fixes_accepted += accepted
+        r.fixes_cut += cut
+        self.k_gnss.append(self.n)
+        self.gnss_counts.append((r.fixes_received, r.fixes_accepted, r.fixes_cut))
+
+    def add_mode_change(self, mc: ModeChange) -> None:
+        self.results.mode_changes.append(mc)
+        self.k_modes.append(self.n)
+        self.set("mode", FusionMode(mc.mode))
+        self.set("last_reason", mc.reason)
+
+    def settle_errors(self, gt) -> None:
+        """The global error against ground truth (``GroundTruthTrack``) of the poses appended since
+        the last call, together (the squared errors summed in order)."""
+        r, g = self.results, self.results.global_poses
+        i0, i1 = self.errors_done, g.n
+        if i1 <= i0:
+            return
+        self.errors_done = i1
+        if len(gt.t_ns) < 2:
+            return
+        t = g.t_ns[i0:i1]
+        sel = np.nonzero((t >= gt.t_ns[0]) & (t <= gt.t_ns[-1]))[0]
+        if not len(sel):
+            return
+        err = np.linalg.norm(g.p[i0:i1][sel] - gt.position_at(t[sel]), axis=1)
+        dist = gt.distance_at(t[sel])
+        cum = np.cumsum(np.concatenate([[r.sq_err_sum], err * err]))[1:]  # in order, from the sum so far
+        r.err_t_ns.extend(int(x) for x in t[sel])
+        r.err_global_m.extend(err.tolist())
+        r.err_dist_m.extend(dist.tolist())
+        self.sq_err_cum.extend(cum.tolist())
+        r.sq_err_sum, r.sq_err_n = float(cum[-1]), len(r.err_t_ns)
+        self.k_err.extend(self.k_global[i0 + j] for j in sel.tolist())
 
     def count_until(self, t_ns: float) -> int:
         """How many measurements have stamps <= ``t_ns`` (of those computed)."""
         if not math.isfinite(t_ns):
-            return len(self.t_ns) if t_ns > 0 else 0
-        return bisect.bisect_right(self.t_ns, int(t_ns))
+            return self.n if t_ns > 0 else 0
+        return int(np.searchsorted(self._t[: self.n], int(t_ns), side="right"))
 
     def global_count(self, k: int) -> int:
         """Global poses after the first ``k`` measurements."""
-        return self._marks[k - 1][0] if k > 0 else 0
+        return bisect.bisect_right(self.k_global, k)
 
     def prefix(self, k: int, generation: int, start_ns: int) -> RunResults:
         """The results after the first ``k`` measurements, as a new ``RunResults``."""
         r = self.results
         out = RunResults(generation=generation)
-        out.processed_t_ns = self.t_ns[k - 1] if k > 0 else start_ns
-        out.finished = self.finished and k >= len(self.t_ns)
+        k = max(0, min(k, self.n))
+        out.processed_t_ns = int(self._t[k - 1]) if k > 0 else start_ns
+        out.finished = self.finished and k >= self.n
         if k <= 0:
             return out
-        (
-            n_g,
-            n_l,
-            n_gnss,
-            n_modes,
-            n_err,
-            out.sq_err_sum,
-            out.sq_err_n,
-            out.fixes_received,
-            out.fixes_accepted,
-            out.fixes_cut,
-            out.vio_collapses,
-            out.mode,
-            out.last_reason,
-            out.image_gray,
-            out.image_t_ns,
-            out.tracks_px,
-            out.vio_status,
-            out.gnss_calibration,
-            out.seg_T_enu_odom,
-        ) = self._marks[k - 1]
-        out.global_poses = r.global_poses.prefix(n_g)
-        out.local_poses = r.local_poses.prefix(n_l)
+        n_gnss = bisect.bisect_right(self.k_gnss, k)
+        n_err = bisect.bisect_right(self.k_err, k)
+        out.global_poses = r.global_poses.prefix(bisect.bisect_right(self.k_global, k))
+        out.local_poses = r.local_poses.prefix(bisect.bisect_right(self.k_local, k))
         out.gnss = r.gnss[:n_gnss]
-        out.mode_changes = r.mode_changes[:n_modes]
+        out.mode_changes = r.mode_changes[: bisect.bisect_right(self.k_modes, k)]
         out.err_t_ns = r.err_t_ns[:n_err]
         out.err_global_m = r.err_global_m[:n_err]
         out.err_dist_m = r.err_dist_m[:n_err]
+        if n_gnss:
+            out.fixes_received, out.fixes_accepted, out.fixes_cut = self.gnss_counts[n_gnss - 1]
+        if n_err:
+            out.sq_err_sum, out.sq_err_n = self.sq_err_cum[n_err - 1], n_err
+        for name, ch in self.changes.items():
+            value = ch.at(k)
+            if name == "image":
+                out.image_t_ns, out.image_gray = value
+            else:
+                setattr(out, name, value)
         return out
 
 
