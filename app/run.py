@@ -69,9 +69,10 @@ def main(args: argparse.Namespace) -> int:
         cfg.global_fusion.fusion = args.fusion
     log_path = str(args.log) if args.log is not None else str(_sample_log())
     out_dir = Path(args.out) if args.out else Path("runs") / Path(log_path).stem
-    reader, odom_source, cfg = open_run_log(log_path, cfg, args.odom_source, fusion_given=bool(args.fusion))
-    cfg = effective_config(cfg, odom_source, reader.metadata)
+    reader, odom_source, run_cfg = open_run_log(log_path, cfg, args.odom_source, fusion_given=bool(args.fusion))
+    cfg = effective_config(run_cfg, odom_source, reader.metadata)
     pipeline = build_pipeline(cfg, reader.calibration, odom_source)
+    viewer_run = _viewer_run(args, run_cfg, cfg, reader, odom_source, pipeline)  # for `gvio serve` to open at once
     # odometry cache: the VIO's outputs replayed (hit) or recorded (miss; in a worker with --vio-worker)
     cache = odom_cache.session_for_run(args, cfg, reader, pipeline, worker_session=_worker_session_class(args))
     timer = StageTimer(vio=pipeline.vio is not None)
@@ -84,7 +85,8 @@ def main(args: argparse.Namespace) -> int:
         mininterval=0.5,
     ) as bar:
         measurements = cache.measurements(kinds) if cache else reader.measurements(kinds)
-        result = run(pipeline, timer.timed(measurements), on_step=timer.on_step(bar))
+        recorder = viewer_run.recorder if viewer_run else None
+        result = run(pipeline, timer.timed(measurements), recorder=recorder, on_step=timer.on_step(bar))
     timer.stop()
     metrics = run_metrics(
         result,
@@ -98,7 +100,16 @@ def main(args: argparse.Namespace) -> int:
     _print_summary(out_dir, metrics)
     if cache:
         cache.close()  # odometry cache: store the entry after a cold run
+    if viewer_run:
+        viewer_run.store(result)
     return 0
+
+
+def _viewer_run(args, run_cfg, cfg, reader, odom_source, pipeline):
+    """The viewer's recording of this run (``app.viewer.run_entry``), or None."""
+    from gvio.app.viewer.run_entry import ViewerRun
+
+    return ViewerRun.begin(args, run_cfg, cfg, reader, odom_source, pipeline)
 
 
 def _worker_session_class(args):

@@ -18,6 +18,9 @@ E. The odometry cache (a log with images): warm (an entry exists: make one with 
    websocket, target >= 10); cold the whole log at max speed (its real-time factor from the
    open against that of ``gvio run --no-cache`` alone on the same log, target >= 0.9x; give
    ``--run-rtf`` to reuse a figure measured in the same session instead of running it).
+F. First open with the odometry cached and no stored whole run (a ~300 s log): a seek to 80 %
+   right after the open, the time until the page shows it (target < 1 s); again after ``gvio run``
+   on the log (which stores the viewer's whole run).
 D. Export of a 300 s drive (simulated, no images, replayed through the real estimator): wall
    time of GET /api/trajectories/{name}?format=... for every trajectory and format (target < 1 s).
 """
@@ -248,6 +251,48 @@ def bench_cache(log: Path, warm: bool, seconds: float) -> dict:
     return out
 
 
+def bench_first_open(log: Path, cache_dir: Path, runs: int, after_run: bool) -> dict:
+    """A log's first open in the viewer with its odometry cached (log odometry, or a warm entry in
+    ``cache_dir``) and no stored whole run: right after the session opens, a seek to 80 %; the time
+    until the page's playhead is there (the seeked pose shown), the time the seek call took, and
+    when the whole run's trajectory is ready. ``after_run``: ``gvio run LOG`` first (it stores the
+    viewer's whole run), the time of that run apart."""
+    import shutil
+    import subprocess
+
+    from gvio.app import odom_cache
+
+    out: dict = {"shown_s": [], "call_s": [], "preview_s": [], "open_s": [], "run_s": [], "stored": []}
+    for _ in range(runs):
+        shutil.rmtree(cache_dir / "viewer-runs", ignore_errors=True)
+        if after_run:
+            with tempfile.TemporaryDirectory(prefix="gvio-bench-") as d:
+                t0 = time.perf_counter()
+                cmd = [sys.executable, "-m", "gvio", "run", str(log), "--cache-dir", str(cache_dir), "--out", d]
+                subprocess.run([*cmd, "--no-progress"], check=True, capture_output=True)
+                out["run_s"].append(time.perf_counter() - t0)
+        odom_cache.configure_viewer(no_cache=False, cache_dir=str(cache_dir))
+        t0 = time.perf_counter()
+        s = Served(log)
+        try:
+            sess = s.viewer.session
+            out["open_s"].append(time.perf_counter() - t0)
+            out["stored"].append(sess.engine.stored is not None)
+            target = 0.8 * sess.data.info.duration_s
+            t1 = time.perf_counter()
+            sess.seek(target, wait=False)
+            out["call_s"].append(time.perf_counter() - t1)
+            _wait(lambda sess=sess, target=target: sess.status()["t_s"] >= target - 0.5, 600.0)
+            out["shown_s"].append(time.perf_counter() - t1)
+            _wait(lambda sess=sess: sess.preview.get("state") != "running", 600.0)
+            ready = sess.preview.get("state") == "ready"
+            out["preview_s"].append(time.perf_counter() - t0 if ready else float("nan"))
+        finally:
+            s.close()
+            odom_cache.configure_viewer(no_cache=False, cache_dir=None)
+    return out
+
+
 def run_rtf(log: Path) -> float:
     """Real-time factor of ``gvio run --no-cache`` alone on ``log`` (log seconds / wall seconds)."""
     import subprocess
@@ -384,6 +429,10 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=8.0, help="wall seconds of replay measured in E")
     ap.add_argument("--run-rtf", type=float, default=None, help="E: gvio run's cold real-time factor, if measured")
     ap.add_argument("--warm-only", action="store_true", help="E: only the warm part")
+    ap.add_argument("--first-open-log", type=Path, default=None, help="F: a ~300 s log (default: --log)")
+    ap.add_argument("--cache-dir", type=Path, default=None, help="F: the cache folder (odometry entries kept)")
+    ap.add_argument("--runs", type=int, default=3, help="F: opens per case")
+    ap.add_argument("--first-open-cases", default="first,after-run", help="F: first (no stored run), after-run")
     args = ap.parse_args()
     import logging
 
@@ -438,6 +487,20 @@ def main() -> int:
             f"from the start: {c['rtf']:.2f}x real time vs gvio run {ref:.2f}x: ratio {c['rtf'] / ref:.2f} "
             f"(target >= 0.9); worker {c['worker']}"
         )
+    if "F" in sec:
+        log_f = args.first_open_log or args.log
+        cache_f = args.cache_dir or Path(tempfile.mkdtemp(prefix="gvio-bench-cache-"))
+        for after_run in [c == "after-run" for c in args.first_open_cases.split(",")]:
+            f = bench_first_open(log_f, cache_f, args.runs, after_run)
+            med = {k: statistics.median(v) for k, v in f.items() if v and k != "stored"}
+            print(
+                f"F first open of {log_f.name}{' after gvio run' if after_run else ''} (odometry cached, "
+                f"{args.runs} runs, stored run {f['stored']}): seek to 80% right after the open: shown after "
+                f"median {med['shown_s']:.2f} s (each {', '.join(f'{x:.2f}' for x in f['shown_s'])}; target < 1 s), "
+                f"the call returned in {med['call_s'] * 1e3:.0f} ms; whole run drawn {med['preview_s']:.2f} s after "
+                f"the open began (session open {med['open_s']:.2f} s)"
+                + (f"; gvio run {med['run_s']:.2f} s" if after_run else "")
+            )
     if "D" not in sec:
         return 0
 

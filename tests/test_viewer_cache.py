@@ -422,3 +422,70 @@ def test_unusable_stored_run_is_recomputed(cached_drive, straight, tmp_path, cap
         assert np.array_equal(_global(sess)[1], straight[1])
     finally:
         sess.close()
+
+
+def _tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    rows = np.loadtxt(path, ndmin=2)
+    return rows[:, 0], rows[:, 1:4]
+
+
+def _stored_and_computed(log: Path, cache: Path, odom_source: str) -> tuple[ReplaySession, ReplaySession]:
+    """A session opened on the run ``gvio run`` stored in ``cache``, and one computing it (no stored run)."""
+    odom_cache.configure_viewer(False, str(cache))
+    try:
+        stored = ReplaySession(log, load_config(None, []), odom_source=odom_source)
+        shutil.rmtree(cache / "viewer-runs")
+        computed = ReplaySession(log, load_config(None, []), odom_source=odom_source)
+    finally:
+        odom_cache.configure_viewer(False, None)
+    return stored, computed
+
+
+@pytest.mark.parametrize("odom_source", ["vio", "log"])
+def test_gvio_run_stores_the_viewers_whole_run(cached_drive, tmp_path, odom_source):
+    """``gvio run`` stores the viewer's whole run: the next ``gvio serve`` of the log opens with it
+    (a seek anywhere at once) and it holds what the viewer computes itself at every sampled
+    measurement, and the run's own global trajectories (global.tum, global_smoothed.tum)."""
+    from gvio.estimator.geometry import reexpress_enu
+
+    log, cache = cached_drive
+    mine = tmp_path / "cache"
+    shutil.copytree(cache / "odometry", mine / "odometry")  # the odometry entry, no stored run
+    if odom_source == "log":
+        log = tmp_path / "odom.mcap"
+        sim = ["simulate", "--scenario", "urban_loop", "--seed", "3", "--duration", "30", "--no-images"]
+        assert cli([*sim, "--no-progress", "--out", str(log)]) == 0
+    out = tmp_path / "run"
+    assert cli(["run", str(log), "--odom-source", odom_source, "--out", str(out), "--cache-dir", str(mine)]) == 0
+    assert len(list((mine / "viewer-runs").glob("*.npz"))) == 1
+    stored, computed = _stored_and_computed(log, mine, odom_source)
+    try:
+        assert stored.engine.stored is not None and stored.preview["state"] == "ready"
+        t0 = time.perf_counter()
+        stored.seek(0.8 * stored.data.info.duration_s)
+        assert time.perf_counter() - t0 < 1.0
+        assert computed.engine.stored is None
+        _wait(lambda: _computed(computed), what="the whole run")
+        a, b = stored.engine.computed, computed.engine.computed
+        assert np.array_equal(a.t_ns, b.t_ns)
+        n = len(a)
+        for k in sorted({0, 1, n // 7, n // 3, n // 2, (3 * n) // 4, n - 1, n}):
+            _same_results(a.prefix(k, 5, 0), b.prefix(k, 5, 0))
+        sm_a, sm_b = stored.engine.smoothed_trajectory(), computed.engine.smoothed_trajectory()
+        assert [t for t, _ in sm_a] == [t for t, _ in sm_b]
+        assert all(np.array_equal(x[1], y[1]) for x, y in zip(sm_a, sm_b))
+        metrics = __import__("json").loads((out / "metrics.json").read_text())
+        est, log_origin = tuple(metrics["enu_origin_lla"]), stored.data.enu_origin_lla
+        g = a.results.global_poses
+        for name, (t_v, p_v) in {
+            "global.tum": (g.t_ns[: g.n], g.p[: g.n]),
+            "global_smoothed.tum": (np.array([t for t, _ in sm_a]), np.array([T[:3, 3] for _, T in sm_a])),
+        }.items():
+            t_run, p_run = _tum(out / name)
+            assert len(t_run) == len(t_v) and np.abs(t_run - t_v * 1e-9).max() < 1e-6, name
+            poses = [(int(t), np.block([[np.eye(3), p[:, None]], [np.zeros((1, 3)), 1]])) for t, p in zip(t_v, p_run)]
+            p_log = np.array([T[:3, 3] for _, T in reexpress_enu(poses, est, log_origin)])
+            assert np.abs(p_log - p_v).max() < 1e-6, name
+    finally:
+        stored.close()
+        computed.close()

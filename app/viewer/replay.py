@@ -143,8 +143,16 @@ class GroundTruthTrack:
         t = np.array([g.t_ns for g in poses], dtype=np.int64)
         p = np.array([g.T_enu_body[:3, 3] for g in poses])
         q = np.array([wxyz_from_R(g.T_enu_body[:3, :3]) for g in poses])
-        d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-        return cls(t, p, q, d)
+        return cls(t, p, q, cls._distance(p))
+
+    @classmethod
+    def from_arrays(cls, t_ns: np.ndarray, p_enu_m: np.ndarray) -> GroundTruthTrack:
+        """Positions only (the orientations left zero): for the errors of a run."""
+        return cls(t_ns, p_enu_m, np.zeros((len(t_ns), 4)), cls._distance(p_enu_m))
+
+    @staticmethod
+    def _distance(p: np.ndarray) -> np.ndarray:
+        return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
 
     def __len__(self) -> int:
         return len(self.t_ns)

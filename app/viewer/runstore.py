@@ -33,11 +33,12 @@ MAX_RUNS = 20
 _MODES = list(FusionMode)
 
 
-def runs_dir() -> Path | None:
-    """The folder of stored runs (None with ``--no-cache``)."""
-    if odom_cache._viewer_settings["no_cache"]:
+def runs_dir(cache_dir: str | Path | None = None, no_cache: bool | None = None) -> Path | None:
+    """The folder of stored runs (None with ``--no-cache``); by default ``gvio serve``'s settings."""
+    settings = odom_cache._viewer_settings
+    if settings["no_cache"] if no_cache is None else no_cache:
         return None
-    return odom_cache.cache_root(odom_cache._viewer_settings["cache_dir"]) / "viewer-runs"
+    return odom_cache.cache_root(cache_dir if cache_dir is not None else settings["cache_dir"]) / "viewer-runs"
 
 
 def code_version() -> str:
@@ -48,7 +49,7 @@ def code_version() -> str:
     h = hashlib.blake2b(digest_size=16)
     h.update(odom_cache.code_version().encode())
     files = sorted((root / "estimator").rglob("*.py")) + sorted((root / "logio").glob("*.py"))
-    files += [root / "viewer" / n for n in ("replay.py", "state.py", "runstore.py")]
+    files += [root / "viewer" / n for n in ("replay.py", "state.py", "runstore.py", "run_entry.py")]
     files += [root / n for n in ("odom_cache.py", "vio_worker.py", "config.py", "odometry_sources.py")]
     for f in files:
         if f.exists():
@@ -57,9 +58,9 @@ def code_version() -> str:
     return h.hexdigest()
 
 
-def run_key(files: list[Path], config_json: str) -> str | None:
+def run_key(files: list[Path], config_json: str, cache_dir: str | Path | None = None) -> str | None:
     """The stored run's key for a log and an effective configuration (None: the log cannot be hashed)."""
-    cache = odom_cache.OdomCache(odom_cache._viewer_settings["cache_dir"])
+    cache = odom_cache.OdomCache(cache_dir if cache_dir is not None else odom_cache._viewer_settings["cache_dir"])
     try:
         content = odom_cache.content_hash(list(files), cache)
     except OSError:
