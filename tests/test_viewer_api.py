@@ -7,6 +7,7 @@ exercise the scene updater concurrently with the API.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import shutil
@@ -77,10 +78,17 @@ def _run_to_end(client, timeout: float = 60.0) -> dict:
     raise AssertionError("replay did not reach the end")
 
 
-def _seek(client, t_s: float) -> dict:
+def _seek(client, t_s: float, timeout: float = 60.0) -> dict:
+    """Seek and wait until it is shown (the request answers after at most a second, the seek
+    still in progress then: ``status.seek``)."""
     r = client.post("/api/playback", json={"action": "seek", "t_s": t_s})
     assert r.status_code == 200, r.text
-    return r.json()
+    s, t0 = r.json(), time.monotonic()
+    while s["seek"] is not None:
+        assert time.monotonic() - t0 < timeout, "the seek was not shown"
+        time.sleep(0.05)
+        s = _status(client)
+    return s
 
 
 def _reset(client) -> None:
@@ -134,7 +142,7 @@ def test_viewer_reexpresses_estimator_poses_in_the_log_enu_frame():
     a = (49.0069, 8.4037, 115.0)
     b = (49.00691, 8.40384, 116.1)
     rec = ViewerRecorder.__new__(ViewerRecorder)
-    rec.data = SimpleNamespace(enu_origin_lla=b)
+    rec.log_origin = b
     rec.global_estimator = SimpleNamespace(enu_origin_lla=a)
     rec.est_origin, rec._R_log_est = None, None
     rec._note_origin()
@@ -144,7 +152,7 @@ def test_viewer_reexpresses_estimator_poses_in_the_log_enu_frame():
     T_b = rec.to_log_enu(T)
     assert np.allclose(T_b[:3, 3], pymap3d.geodetic2enu(lat, lon, alt, *b), atol=1e-6)
     assert np.allclose(T_b[:3, :3].T @ T_b[:3, :3], np.eye(3), atol=1e-9)
-    rec.data = SimpleNamespace(enu_origin_lla=a)
+    rec.log_origin = a
     rec.est_origin, rec._R_log_est = None, None
     rec._note_origin()
     assert rec.to_log_enu(T) is T
@@ -469,21 +477,12 @@ def test_websocket_proxy_and_disconnect_keeps_replay(client, viewer):
     """A browser-like websocket client through the proxy (real uvicorn), then it disconnects."""
     import asyncio
 
-    import uvicorn
     import websockets
-
-    from gvio.app.viewer.server import free_port
+    from conftest import serving
 
     _reset(client)
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(viewer.app, host="127.0.0.1", port=port, log_level="warning"))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    try:
-        t0 = time.monotonic()
-        while not server.started:
-            assert time.monotonic() - t0 < 20
-            time.sleep(0.05)
+    with serving(viewer, close=False) as base, _paused_after(client):
+        port = int(base.rsplit(":", 1)[1])
         client.post("/api/playback", json={"action": "speed", "speed": 1.0})
         client.post("/api/playback", json={"action": "play"})
 
@@ -509,10 +508,14 @@ def test_websocket_proxy_and_disconnect_keeps_replay(client, viewer):
 
         asyncio.run(no_protocol())
         assert _status(client)["playing"]
+
+
+@contextlib.contextmanager
+def _paused_after(client):
+    try:
+        yield
     finally:
         client.post("/api/playback", json={"action": "pause"})
-        server.should_exit = True
-        th.join(10)
 
 
 def test_logs_listing_open_and_traversal(client, logs):
@@ -582,3 +585,42 @@ def test_log_without_odometry_opens_gnss_only_and_one_with_nothing_is_refused(cl
     )
     assert r.status_code == 200, r.text
     assert _status(client)["log"].endswith("gnss_only.mcap")
+
+
+def test_seek_beyond_the_computed_run_answers_at_once_and_lands(logs):
+    """A seek the run has not reached (an estimator slowed to ~4 s for the log): the request
+    answers within about a second with the seek in progress (target, how far computed), the API
+    answers meanwhile, the page says how far it is, and the playhead lands on the target."""
+    from gvio.app.viewer.replay import default_pipeline_factory
+    from gvio.app.viewer.scene import status_html
+    from gvio.app.viewer.server import ViewerApp
+
+    def slow_pipeline(cfg, calibration, odom_source):
+        p = default_pipeline_factory(cfg, calibration, odom_source)
+        feed = p.feed
+
+        def slow_feed(m):
+            time.sleep(0.001)
+            return feed(m)
+
+        p.feed = slow_feed
+        return p
+
+    v = ViewerApp(logs / "clean.mcap", pipeline_factory=slow_pipeline, with_scene=False)
+    try:
+        with TestClient(v.app) as c:
+            target = 0.9 * _status(c)["duration_s"]
+            t0 = time.monotonic()
+            r = c.post("/api/playback", json={"action": "seek", "t_s": target})
+            assert r.status_code == 200 and time.monotonic() - t0 < 2.5
+            s = r.json()
+            assert s["seek"] is not None and s["seek"]["target_s"] == pytest.approx(target)
+            assert s["seek"]["computed_s"] < target
+            assert "computing the run to" in status_html(s)
+            t1 = time.monotonic()
+            assert _status(c)["seek"] is not None and time.monotonic() - t1 < 0.5
+            s = _seek(c, target)  # waits until it is shown
+            assert s["seek"] is None and target - 0.5 <= s["t_s"] <= target
+            assert s["figures"]["global_poses"] > 0 and "computing the run" not in status_html(s)
+    finally:
+        v.close()

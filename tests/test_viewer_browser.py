@@ -8,16 +8,15 @@ printed; ``GVIO_TEST_ARTIFACTS`` chooses the directory).
 
 from __future__ import annotations
 
-import contextlib
 import os
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+from conftest import serving
 
 CHROMIUM = Path("/usr/bin/chromium")
 FLAGS = [
@@ -49,30 +48,6 @@ def served(tmp_path_factory):
     viewer = ViewerApp(d / "clean.mcap", speed=2.0)
     with serving(viewer) as base:
         yield viewer, base
-
-
-@contextlib.contextmanager
-def serving(viewer):
-    """``viewer``'s app on a free local port (uvicorn on a thread) for the test's duration; its
-    base URL. The viewer is closed afterwards."""
-    import uvicorn
-
-    from gvio.app.viewer.server import free_port
-
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(viewer.app, host="127.0.0.1", port=port, log_level="warning"))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    t0 = time.monotonic()
-    while not server.started:
-        assert time.monotonic() - t0 < 20, "uvicorn did not start"
-        time.sleep(0.05)
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        th.join(10)
-        viewer.close()
 
 
 def _artifacts() -> Path:

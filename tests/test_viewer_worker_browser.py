@@ -11,7 +11,8 @@ import tempfile
 
 import httpx
 import pytest
-from test_viewer_browser import CHROMIUM, FLAGS, _artifacts, _wait, pytestmark, serving  # noqa: F401 (pytestmark: the same marks)
+from conftest import serving
+from test_viewer_browser import CHROMIUM, FLAGS, _artifacts, _wait, pytestmark  # noqa: F401 (pytestmark: the same marks)
 
 
 @pytest.fixture(scope="module")

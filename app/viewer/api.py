@@ -17,6 +17,8 @@ from gvio.app.viewer.exports import FORMATS, TRAJECTORIES, export_trajectory
 from gvio.app.viewer.state import GatingParams
 from gvio.estimator.types import NS_PER_S
 
+SEEK_ANSWER_S = 1.0  # a seek request answers once done, or after this long with the seek in progress
+
 
 def _clean(v):
     """NaN/inf -> None, recursively (JSON has no NaN)."""
@@ -73,6 +75,11 @@ class Status(BaseModel):
     refuse: dict | None = Field(
         None,
         description="the re-fuse: running, and progress {phase, run, runs, done, total} (measurements fed)",
+    )
+    seek: dict | None = Field(
+        None,
+        description="a seek beyond the computed run, while the run is computed up to it: target_s and "
+        "computed_s (log seconds since the start); null when none is pending",
     )
     figures: Figures
     gnss_calibration: dict | None = Field(
@@ -214,7 +221,8 @@ def build_router(viewer) -> APIRouter:
         elif req.action == "seek":
             if req.t_s is None:
                 raise HTTPException(422, "seek needs t_s (seconds since the start of the log)")
-            s.seek(req.t_s)
+            s.seek(req.t_s, wait=False)  # never blocks the server: a seek beyond the computed run
+            s.wait_for_seek(SEEK_ANSWER_S)  # goes on; the status says how far ("seek")
         elif req.action == "speed":
             if req.speed is None:
                 raise HTTPException(422, "speed needs speed (0.25 .. 64 or 'max')")

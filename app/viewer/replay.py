@@ -857,6 +857,8 @@ class ReplaySession:
         self.shown = 0  # measurements of the computed run shown (the playhead)
         self._display_gen = 0
         self._hold: tuple[int, bool] | None = None  # (playhead t_ns, same results) while a re-run catches up
+        self._seeking: int | None = None  # the target (t_ns) of a seek beyond the computed run, while pending
+        self._seeks_pending = 0  # seeks submitted and not yet done
         self.reruns = 0
         self.engine = ReplayEngine(self.state, data, self.config, pipeline_factory)
         with self.state.lock:
@@ -913,6 +915,14 @@ class ReplaySession:
         if not math.isfinite(t_s) or t_s < 0 or t_s > info.duration_s + 1e-9:
             raise UserError(f"seek to {t_s} s: outside the log (0 .. {info.duration_s:.3f} s)")
         self._submit(_Command("seek", info.start_ns + round(t_s * NS_PER_S)), wait=wait, timeout=timeout)
+
+    def wait_for_seek(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the seeks submitted to be shown; False: still computing."""
+        t_end = time.monotonic() + timeout_s
+        with self.state.lock:
+            while self._seeks_pending and time.monotonic() < t_end:
+                self.state.changed.wait(min(0.05, max(t_end - time.monotonic(), 0.0)))
+            return not self._seeks_pending
 
     def restart(self, wait: bool = True) -> None:
         self._submit(_Command("seek", self.data.info.start_ns), wait=wait)
@@ -995,12 +1005,13 @@ class ReplaySession:
             rate = res.fixes_accepted / res.fixes_received if res.fixes_received else math.nan
             comp = self.engine.computed
             computed_ns = comp.last_t_ns() or info.start_ns
+            computed_s = (computed_ns - info.start_ns) / NS_PER_S
             return {
                 "log": info.name,
                 "t_s": (t_ns - info.start_ns) / NS_PER_S,
                 "t_ns": int(t_ns),
                 "duration_s": info.duration_s,
-                "computed_s": (computed_ns - info.start_ns) / NS_PER_S,
+                "computed_s": computed_s,
                 "playing": st.playing,
                 "speed": st.speed,
                 "finished": res.finished,
@@ -1012,6 +1023,9 @@ class ReplaySession:
                 "vio_status": res.vio_status,
                 "odometry": self._odometry_status(),
                 "refuse": {"running": st.refuse_running, "progress": st.refuse_progress},
+                "seek": None
+                if self._seeking is None
+                else {"target_s": (self._seeking - info.start_ns) / NS_PER_S, "computed_s": computed_s},
                 "figures": {
                     "global_error_now_m": res.err_global_m[-1] if n_err else math.nan,
                     "global_rmse_m": res.global_rmse_m,
@@ -1040,7 +1054,7 @@ class ReplaySession:
         running in this process (its rate against real time), or the log. Under the state lock."""
         data, eng = self.data, self.engine
         if data.odom_source != "vio":
-            return {"source": data.odom_source}
+            return {"source": data.odom_source, "preview": dict(self.preview)}
         if eng.cache_entry is not None:
             return {"source": "cache", "entry": eng.cache_entry.name, "preview": dict(self.preview)}
         st = self.state
@@ -1094,7 +1108,7 @@ class ReplaySession:
         with self.state.lock:
             self._hold = None
             self.preview_trajectory = []
-            whole = eng.cache_entry is not None or eng.feed is not None
+            whole = eng.cache_entry is not None or eng.feed is not None or self.data.odom_source != "vio"
             self.preview = {"state": "running", "serial": eng.data.serial} if whole else {"state": "none"}
             self._reveal(0, new_generation=True)
         if eng.stored is not None:
@@ -1210,7 +1224,13 @@ class ReplaySession:
                 poses.append((int(gp.t_ns[i]), T))
             self.preview_trajectory = poses
             wall = time.perf_counter() - self._opened_wall
-            self.preview = {"state": "ready", "serial": self.data.serial, "poses": len(poses), "wall_s": wall}
+            self.preview = {
+                "state": "ready",
+                "serial": self.data.serial,
+                "poses": len(poses),
+                "wall_s": wall,
+                "stored": self.engine.stored is not None,
+            }
             self.state.revision += 1
         log.info("viewer: whole run computed: %d global poses, %.2f s after the open", len(poses), wall)
         st = self.state
@@ -1319,6 +1339,7 @@ class ReplaySession:
     def _submit(self, cmd: _Command, wait: bool, timeout: float = 30.0) -> None:
         with self.state.lock:
             self._commands.append(cmd)
+            self._seeks_pending += cmd.kind == "seek"
             self.state.changed.notify_all()
         if wait and threading.current_thread() is not self._thread:
             if not cmd.done.wait(timeout):
@@ -1383,7 +1404,13 @@ class ReplaySession:
 
     def _handle(self, cmd: _Command) -> None:
         if cmd.kind == "seek":
-            self._seek(int(cmd.arg))
+            try:
+                self._seek(int(cmd.arg))
+            finally:
+                with self.state.lock:
+                    self._seeks_pending = max(self._seeks_pending - 1, 0)
+                    self._seeking = None
+                    self.state.changed.notify_all()
         elif cmd.kind == "step":
             self._step()
         elif cmd.kind == "open":
@@ -1411,6 +1438,8 @@ class ReplaySession:
         start = self.data.info.start_ns
         t_ns = start if t_ns <= start else t_ns
         last_show = time.perf_counter()
+        with self.state.lock:
+            self._seeking = t_ns  # (the status shows how far the run is computed towards it)
         while self._hold is not None or (not comp.finished and (not comp.n or comp.last_t_ns() <= t_ns)):
             if self._stop.is_set() or self._commands:
                 break

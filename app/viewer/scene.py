@@ -590,25 +590,45 @@ def status_html(s: dict) -> str:
     return (
         f'<div id="gvio-status" style="font-size:12.5px;padding:0 8px">'
         f"<b>{html.escape(s['log'])}</b><br>t = <b>{s['t_s']:.1f}</b> / {s['duration_s']:.1f} s &middot; "
-        f"{state} &middot; {speed}{odometry_html(s.get('odometry'))}</div>"
+        f"{state} &middot; {speed}"
+        f"{odometry_html(s.get('odometry'), s.get('computed_s'), s['duration_s'])}{seek_html(s.get('seek'))}</div>"
     )
 
 
-def odometry_html(o: dict | None) -> str:
-    """Where the odometry comes from: the cache, or the VIO (in its worker process: how far it is
-    ahead of the playhead, a death and its restart in red; in this process: its rate)."""
-    if not o or o.get("source") not in ("cache", "vio-live", "vio-worker"):
+def seek_html(sk: dict | None) -> str:
+    """A seek beyond the computed run: how far the run is computed towards its target, over a bar."""
+    if not sk:
+        return ""
+    target, done = sk["target_s"], min(sk["computed_s"], sk["target_s"])
+    pct = 100.0 * done / target if target > 0 else 100.0
+    return (
+        f'<div id="gvio-seek" style="font-size:12.5px">computing the run to {target:.1f} s: <b>{pct:.0f} %</b> '
+        f'(at {done:.1f} s)<div style="height:4px;background:#ddd"><div style="height:4px;width:{pct:.0f}%;'
+        'background:#2b6fd6"></div></div></div>'
+    )
+
+
+def odometry_html(o: dict | None, computed_s: float | None = None, duration_s: float | None = None) -> str:
+    """Where the odometry comes from: the cache or the log (and the whole run: being computed, how
+    far; shown), or the VIO (in its worker process: how far it is ahead of the playhead, a death
+    and its restart in red; in this process: its rate)."""
+    if not o or o.get("source") not in ("cache", "log", "vio-live", "vio-worker"):
         return ""
     note = o.get("note") or ""
     extra = f'<br><span style="color:#777">{html.escape(note)}</span>' if note else ""
-    if o["source"] == "cache":
-        pv = o.get("preview", {})
+    if o["source"] in ("cache", "log"):
+        pv = o.get("preview") or {}
+        if pv.get("state") not in ("running", "ready", "failed"):
+            return ""
+        pct = f" ({100.0 * computed_s / duration_s:.0f} %)" if computed_s is not None and duration_s else ""
         what = {
-            "running": "whole run being computed...",
-            "ready": f"whole run shown ({pv.get('wall_s', math.nan):.1f} s)",
+            "running": f"whole run being computed{pct}...",
+            "ready": "whole run shown"
+            + (" (stored)" if pv.get("stored") else f" ({pv.get('wall_s', math.nan):.1f} s)"),
             "failed": "whole run unavailable",
-        }.get(pv.get("state"), "")
-        return f'<br><span id="gvio-odometry">odometry cached &middot; {html.escape(what)}</span>'
+        }[pv["state"]]
+        source = "odometry cached" if o["source"] == "cache" else "log odometry"
+        return f'<br><span id="gvio-odometry">{source} &middot; {html.escape(what)}</span>'
     if o["source"] == "vio-worker":
         w = o.get("worker", {})
         state = w.get("state", "")
