@@ -489,3 +489,33 @@ def test_gvio_run_stores_the_viewers_whole_run(cached_drive, tmp_path, odom_sour
     finally:
         stored.close()
         computed.close()
+
+
+def test_full_cache_folder_gives_the_result_and_says_so(cached_drive, straight, tmp_path, monkeypatch):
+    """A full cache folder: the odometry entry is larger than the folder's size bound (the worker
+    process reads the bound), and the disk is full when the whole run is stored. The replay is
+    right, the page says what was not kept and why, and nothing is left behind."""
+    import errno
+
+    log, _ = cached_drive
+    cache = tmp_path / "cache"
+    monkeypatch.setenv(odom_cache.ENV_MAX_MB, "0.001")
+
+    def disk_full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", disk_full)
+    sess = _cold_session(log, cache)
+    try:
+        _wait(lambda: _computed(sess) and not sess.engine.feed.alive, what="the cold run")
+        _wait(lambda: "store_note" in sess.preview, 60, "the stored run's note")
+        sess.seek(sess.data.info.duration_s)
+        assert np.array_equal(_global(sess)[1], straight[1])
+        o = sess.status()["odometry"]
+    finally:
+        sess.close()
+    assert "larger than the bound" in o["worker"]["cache"] and "not cached" in o["worker"]["cache"]
+    assert "No space left on device" in o["preview"]["store_note"]
+    page = odometry_html(o)
+    assert "not cached" in page and "whole run not stored" in page and "No space left" in page
+    assert not list(cache.rglob("*.mcap")) and not list(cache.rglob("*.npz")) and not list(cache.rglob("*.tmp"))

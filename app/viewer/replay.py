@@ -1071,6 +1071,7 @@ class ReplaySession:
                 "ahead_s": max(ahead_to_s - playhead_s, 0.0),
                 "processed_s": playhead_s,
                 "note": eng.cache_note,
+                "preview": dict(self.preview),
             }
         return {
             "source": "vio-live",
@@ -1135,7 +1136,12 @@ class ReplaySession:
         try:
             runstore.save(path, comp, local, smoothed)
         except Exception as e:  # noqa: BLE001 - a folder that cannot take it costs nothing but the speed-up
-            log.warning("viewer: the whole run is not stored in %s (%s: %s)", path.parent, type(e).__name__, e)
+            why = getattr(e, "strerror", None) or f"{type(e).__name__}: {e}"
+            note = f"whole run not stored in {path.parent} ({why}): the next open computes it again"
+            log.warning("viewer: %s", note)
+            with self.state.lock:
+                self.preview = {**self.preview, "store_note": note}
+                self.state.revision += 1
             return
         log.info("viewer: whole run stored: %s (%.2f s)", path, time.perf_counter() - t0)
 

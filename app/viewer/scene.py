@@ -628,7 +628,9 @@ def odometry_html(o: dict | None, computed_s: float | None = None, duration_s: f
             "failed": "whole run unavailable",
         }[pv["state"]]
         source = "odometry cached" if o["source"] == "cache" else "log odometry"
-        return f'<br><span id="gvio-odometry">{source} &middot; {html.escape(what)}</span>'
+        store = pv.get("store_note") or ""
+        store_line = f'<br><span style="color:#a05a00">{html.escape(store)}</span>' if store else ""
+        return f'<br><span id="gvio-odometry">{source} &middot; {html.escape(what)}</span>{store_line}'
     if o["source"] == "vio-worker":
         w = o.get("worker", {})
         state = w.get("state", "")
@@ -643,7 +645,7 @@ def odometry_html(o: dict | None, computed_s: float | None = None, duration_s: f
         if msg:
             colour = "#c0392b" if state in ("restarting", "failed") else "#a05a00"
             alarm = f'<br><span id="gvio-worker-alarm" style="color:{colour};font-weight:600">{html.escape(msg)}</span>'
-        cache = w.get("cache") or ""
+        cache = "; ".join(x for x in (w.get("cache"), (o.get("preview") or {}).get("store_note")) if x)
         cache_line = f'<br><span style="color:#777">{html.escape(cache)}</span>' if cache else ""
         return f'<br><span id="gvio-odometry">{html.escape(line)}</span>{alarm}{cache_line}{extra}'
     rate = o.get("rate_x")
