@@ -620,11 +620,11 @@ def odometry_html(o: dict | None, computed_s: float | None = None, duration_s: f
         pv = o.get("preview") or {}
         if pv.get("state") not in ("running", "ready", "failed"):
             return ""
-        pct = f" ({100.0 * computed_s / duration_s:.0f} %)" if computed_s is not None and duration_s else ""
+        pct = f": {100.0 * computed_s / duration_s:.0f} % of the log" if computed_s is not None and duration_s else ""
         what = {
-            "running": f"whole run being computed{pct}...",
+            "running": f"whole run being computed{pct}",
             "ready": "whole run shown"
-            + (" (stored)" if pv.get("stored") else f" ({pv.get('wall_s', math.nan):.1f} s)"),
+            + (" (stored)" if pv.get("stored") else f" (computed in {pv.get('wall_s', math.nan):.1f} s)"),
             "failed": "whole run unavailable",
         }[pv["state"]]
         source = "odometry cached" if o["source"] == "cache" else "log odometry"
