@@ -101,7 +101,7 @@ def main(args: argparse.Namespace) -> int:
     if cache:
         cache.close()  # odometry cache: store the entry after a cold run
     if viewer_run:
-        viewer_run.store(result)
+        viewer_run.store(result, cache)
     return 0
 
 

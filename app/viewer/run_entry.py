@@ -60,9 +60,10 @@ class ViewerRun:
         recorder = ViewerRecorder(_NoLock(), pipeline, ComputedRun(), reader.enu_origin)
         return cls(folder / f"{key}.npz", recorder)
 
-    def store(self, result) -> Path | None:
+    def store(self, result, odometry_session=None) -> Path | None:
         """Finish the recording with the run's result and write it; None when the folder cannot
-        take it (a warning: the run's own outputs are unaffected)."""
+        take it (a warning, unless the run's odometry cache session already warned about the
+        folder: one message for one folder; the run's own outputs are unaffected)."""
         t0 = time.perf_counter()
         rec = self.recorder
         comp = rec.computed
@@ -80,8 +81,12 @@ class ViewerRun:
         try:
             runstore.save(self.path, comp, list(rec.local), smoothed)
         except OSError as e:
-            log.warning(
-                "viewer run not stored in %s (%s): gvio serve will compute it", self.path.parent, e.strerror or e
+            warned = getattr(getattr(odometry_session, "cache", None), "warning", None)
+            log.log(
+                logging.INFO if warned else logging.WARNING,
+                "viewer run not stored in %s (%s): gvio serve will compute it",
+                self.path.parent,
+                e.strerror or e,
             )
             return None
         log.info("viewer run stored: %s (%.2f s)", self.path, time.perf_counter() - t0)
