@@ -519,3 +519,32 @@ def test_full_cache_folder_gives_the_result_and_says_so(cached_drive, straight, 
     page = odometry_html(o)
     assert "not cached" in page and "whole run not stored" in page and "No space left" in page
     assert not list(cache.rglob("*.mcap")) and not list(cache.rglob("*.npz")) and not list(cache.rglob("*.tmp"))
+
+
+def test_a_failing_viewer_recording_leaves_gvio_runs_own(caplog):
+    """The viewer's recorder in ``gvio run``: when its part fails, it stops and says so when the
+    run ends; the run's own recording (fixes fed, stamps) goes on."""
+    import logging
+
+    from gvio.app.viewer.run_entry import ViewerRun, _NoLock, _RunRecorder
+    from gvio.app.viewer.state import ComputedRun
+    from gvio.estimator.pipeline import StepOutput
+    from gvio.estimator.types import GnssFix
+
+    class _Estimator:
+        enu_origin_lla, collapses, calibration_estimate = None, 0, None
+
+    pipeline = type("P", (), {"global_estimator": _Estimator()})()
+    rec = _RunRecorder(_NoLock(), pipeline, ComputedRun(), None)
+
+    def broken(*a):
+        raise ValueError("a broken step")
+
+    rec._draw = broken
+    for t in (1, 2, 3):
+        rec.add(GnssFix(t, 49.0, 8.4, 115.0, np.eye(3)), StepOutput())
+    assert rec.failed == "ValueError: a broken step"
+    assert (rec.fixes_fed, rec.first_t_ns, rec.last_t_ns) == (3, 1, 3)
+    with caplog.at_level(logging.WARNING, logger="gvio.app.viewer.run_entry"):
+        assert ViewerRun(Path("/nonexistent/run.npz"), rec).store(None) is None
+    assert "its recording failed: ValueError: a broken step" in caplog.text

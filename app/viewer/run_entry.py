@@ -22,6 +22,7 @@ from gvio.app.viewer import runstore
 from gvio.app.viewer.replay import GroundTruthTrack, ViewerRecorder
 from gvio.app.viewer.state import ComputedRun, GatingParams
 from gvio.estimator.geometry import reexpress_enu
+from gvio.estimator.run import Recorder
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +58,7 @@ class ViewerRun:
         key = runstore.run_key(list(reader.files), config_json, cache_dir)
         if key is None:
             return None
-        recorder = ViewerRecorder(_NoLock(), pipeline, ComputedRun(), reader.enu_origin)
+        recorder = _RunRecorder(_NoLock(), pipeline, ComputedRun(), reader.enu_origin)
         return cls(folder / f"{key}.npz", recorder)
 
     def store(self, result, odometry_session=None) -> Path | None:
@@ -66,6 +67,9 @@ class ViewerRun:
         folder: one message for one folder; the run's own outputs are unaffected)."""
         t0 = time.perf_counter()
         rec = self.recorder
+        if rec.failed is not None:
+            log.warning("viewer run not stored (its recording failed: %s): gvio serve will compute it", rec.failed)
+            return None
         comp = rec.computed
         comp.finished = True
         rec.fill_fix_positions()
@@ -91,6 +95,22 @@ class ViewerRun:
             return None
         log.info("viewer run stored: %s (%.2f s)", self.path, time.perf_counter() - t0)
         return self.path
+
+
+class _RunRecorder(ViewerRecorder):
+    """The viewer's recorder in ``gvio run``: a failure of the viewer's part stops it and leaves
+    the run's own recording (``Recorder``, which ``ViewerRecorder.add`` does first) going on."""
+
+    failed: str | None = None
+
+    def add(self, m, step) -> None:
+        if self.failed is not None:
+            Recorder.add(self, m, step)
+            return
+        try:
+            super().add(m, step)
+        except Exception as e:  # noqa: BLE001 - the stored run is an optimisation; the run goes on
+            self.failed = f"{type(e).__name__}: {e}"
 
 
 class _NoLock:
