@@ -1443,7 +1443,7 @@ class ReplaySession:
         comp = self.engine.computed
         start = self.data.info.start_ns
         t_ns = start if t_ns <= start else t_ns
-        last_show = time.perf_counter()
+        last_show = -math.inf  # the part computed already is shown at once, then every 0.5 s
         with self.state.lock:
             self._seeking = t_ns  # (the status shows how far the run is computed towards it)
         while self._hold is not None or (not comp.finished and (not comp.n or comp.last_t_ns() <= t_ns)):
@@ -1452,8 +1452,8 @@ class ReplaySession:
             if not self._compute(SLICE_WALL_S) and not comp.finished:
                 self._wait_for_worker()
             comp = self.engine.computed
-            if self._hold is None and time.perf_counter() - last_show > 0.5:  # a long way to go: show progress
-                last_show = time.perf_counter()
+            if self._hold is None and time.perf_counter() - last_show > 0.5:  # on the way: show the progress
+                last_show = -math.inf  # the part computed already is shown at once, then every 0.5 s
                 k = comp.count_until(t_ns)
                 if k > self.shown:
                     self._reveal(k)
