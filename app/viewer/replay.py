@@ -5,7 +5,7 @@
   odometry and GNSS fixes that "re-fuse from start" needs.
 * ``ReplayEngine`` feeds the log's measurements, in log-time order, through the run loop of
   ``estimator.run`` (``Run``: the real ``Pipeline``); its ``ViewerRecorder`` records the outputs
-  in a ``ComputedRun``, with the state of every result after each measurement. With a cold
+  in a ``ComputedRun``, each result with the measurement it came after. With a cold
   odometry cache the VIO runs in a worker process (``app.vio_worker.ViewerFeed``).
 * ``ReplaySession`` is the controller the GUI and the API share: every control is a method;
   the work happens on one worker thread, so a browser that disconnects changes nothing. The
