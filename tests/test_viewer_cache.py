@@ -377,7 +377,7 @@ def test_stored_whole_run_is_the_computed_one_and_seeks_at_once(cached_drive, st
         assert second.engine.stored is not None and second.engine.computed.finished
         assert second.preview["state"] == "ready"
         comp_b = second.engine.computed
-        assert comp_a.t_ns == comp_b.t_ns
+        assert np.array_equal(comp_a.t_ns, comp_b.t_ns)
         n = len(comp_a)
         for k in sorted({0, 1, n // 7, n // 3, n // 2, (3 * n) // 4, n - 1, n}):
             _same_results(comp_a.prefix(k, 5, 0), comp_b.prefix(k, 5, 0))
@@ -422,3 +422,129 @@ def test_unusable_stored_run_is_recomputed(cached_drive, straight, tmp_path, cap
         assert np.array_equal(_global(sess)[1], straight[1])
     finally:
         sess.close()
+
+
+def _tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    rows = np.loadtxt(path, ndmin=2)
+    return rows[:, 0], rows[:, 1:4]
+
+
+def _stored_and_computed(log: Path, cache: Path, odom_source: str) -> tuple[ReplaySession, ReplaySession]:
+    """A session opened on the run ``gvio run`` stored in ``cache``, and one computing it (no stored run)."""
+    odom_cache.configure_viewer(False, str(cache))
+    try:
+        stored = ReplaySession(log, load_config(None, []), odom_source=odom_source)
+        shutil.rmtree(cache / "viewer-runs")
+        computed = ReplaySession(log, load_config(None, []), odom_source=odom_source)
+    finally:
+        odom_cache.configure_viewer(False, None)
+    return stored, computed
+
+
+@pytest.mark.parametrize("odom_source", ["vio", "log"])
+def test_gvio_run_stores_the_viewers_whole_run(cached_drive, tmp_path, odom_source):
+    """``gvio run`` stores the viewer's whole run: the next ``gvio serve`` of the log opens with it
+    (a seek anywhere at once) and it holds what the viewer computes itself at every sampled
+    measurement, and the run's own global trajectories (global.tum, global_smoothed.tum)."""
+    from gvio.estimator.geometry import reexpress_enu
+
+    log, cache = cached_drive
+    mine = tmp_path / "cache"
+    shutil.copytree(cache / "odometry", mine / "odometry")  # the odometry entry, no stored run
+    if odom_source == "log":
+        log = tmp_path / "odom.mcap"
+        sim = ["simulate", "--scenario", "urban_loop", "--seed", "3", "--duration", "30", "--no-images"]
+        assert cli([*sim, "--no-progress", "--out", str(log)]) == 0
+    out = tmp_path / "run"
+    assert cli(["run", str(log), "--odom-source", odom_source, "--out", str(out), "--cache-dir", str(mine)]) == 0
+    assert len(list((mine / "viewer-runs").glob("*.npz"))) == 1
+    stored, computed = _stored_and_computed(log, mine, odom_source)
+    try:
+        assert stored.engine.stored is not None and stored.preview["state"] == "ready"
+        t0 = time.perf_counter()
+        stored.seek(0.8 * stored.data.info.duration_s)
+        assert time.perf_counter() - t0 < 1.0
+        assert computed.engine.stored is None
+        _wait(lambda: _computed(computed), what="the whole run")
+        a, b = stored.engine.computed, computed.engine.computed
+        assert np.array_equal(a.t_ns, b.t_ns)
+        n = len(a)
+        for k in sorted({0, 1, n // 7, n // 3, n // 2, (3 * n) // 4, n - 1, n}):
+            _same_results(a.prefix(k, 5, 0), b.prefix(k, 5, 0))
+        sm_a, sm_b = stored.engine.smoothed_trajectory(), computed.engine.smoothed_trajectory()
+        assert [t for t, _ in sm_a] == [t for t, _ in sm_b]
+        assert all(np.array_equal(x[1], y[1]) for x, y in zip(sm_a, sm_b))
+        metrics = __import__("json").loads((out / "metrics.json").read_text())
+        est, log_origin = tuple(metrics["enu_origin_lla"]), stored.data.enu_origin_lla
+        g = a.results.global_poses
+        for name, (t_v, p_v) in {
+            "global.tum": (g.t_ns[: g.n], g.p[: g.n]),
+            "global_smoothed.tum": (np.array([t for t, _ in sm_a]), np.array([T[:3, 3] for _, T in sm_a])),
+        }.items():
+            t_run, p_run = _tum(out / name)
+            assert len(t_run) == len(t_v) and np.abs(t_run - t_v * 1e-9).max() < 1e-6, name
+            poses = [(int(t), np.block([[np.eye(3), p[:, None]], [np.zeros((1, 3)), 1]])) for t, p in zip(t_v, p_run)]
+            p_log = np.array([T[:3, 3] for _, T in reexpress_enu(poses, est, log_origin)])
+            assert np.abs(p_log - p_v).max() < 1e-6, name
+    finally:
+        stored.close()
+        computed.close()
+
+
+def test_full_cache_folder_gives_the_result_and_says_so(cached_drive, straight, tmp_path, monkeypatch):
+    """A full cache folder: the odometry entry is larger than the folder's size bound (the worker
+    process reads the bound), and the disk is full when the whole run is stored. The replay is
+    right, the page says what was not kept and why, and nothing is left behind."""
+    import errno
+
+    log, _ = cached_drive
+    cache = tmp_path / "cache"
+    monkeypatch.setenv(odom_cache.ENV_MAX_MB, "0.001")
+
+    def disk_full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", disk_full)
+    sess = _cold_session(log, cache)
+    try:
+        _wait(lambda: _computed(sess) and not sess.engine.feed.alive, what="the cold run")
+        _wait(lambda: "store_note" in sess.preview, 60, "the stored run's note")
+        sess.seek(sess.data.info.duration_s)
+        assert np.array_equal(_global(sess)[1], straight[1])
+        o = sess.status()["odometry"]
+    finally:
+        sess.close()
+    assert "larger than the bound" in o["worker"]["cache"] and "not cached" in o["worker"]["cache"]
+    assert "No space left on device" in o["preview"]["store_note"]
+    page = odometry_html(o)
+    assert "not cached" in page and "whole run not stored" in page and "No space left" in page
+    assert not list(cache.rglob("*.mcap")) and not list(cache.rglob("*.npz")) and not list(cache.rglob("*.tmp"))
+
+
+def test_a_failing_viewer_recording_leaves_gvio_runs_own(caplog):
+    """The viewer's recorder in ``gvio run``: when its part fails, it stops and says so when the
+    run ends; the run's own recording (fixes fed, stamps) goes on."""
+    import logging
+
+    from gvio.app.viewer.run_entry import ViewerRun, _NoLock, _RunRecorder
+    from gvio.app.viewer.state import ComputedRun
+    from gvio.estimator.pipeline import StepOutput
+    from gvio.estimator.types import GnssFix
+
+    class _Estimator:
+        enu_origin_lla, collapses, calibration_estimate = None, 0, None
+
+    pipeline = type("P", (), {"global_estimator": _Estimator()})()
+    rec = _RunRecorder(_NoLock(), pipeline, ComputedRun(), None)
+
+    def broken(*a):
+        raise ValueError("a broken step")
+
+    rec._draw = broken
+    for t in (1, 2, 3):
+        rec.add(GnssFix(t, 49.0, 8.4, 115.0, np.eye(3)), StepOutput())
+    assert rec.failed == "ValueError: a broken step"
+    assert (rec.fixes_fed, rec.first_t_ns, rec.last_t_ns) == (3, 1, 3)
+    with caplog.at_level(logging.WARNING, logger="gvio.app.viewer.run_entry"):
+        assert ViewerRun(Path("/nonexistent/run.npz"), rec).store(None) is None
+    assert "its recording failed: ValueError: a broken step" in caplog.text
