@@ -121,7 +121,10 @@ class GlobalFusionConfig(_Section):
     scale the configured ``odom_sigma_*`` online from the GNSS innovations
     (``global_fusion.odom_noise``; adaptive and batch fusion)."""
     odom_noise_scale_bounds: tuple[float, float] = (1.0, 4.0)
-    """Bounds of that scale (a factor on the sigmas): by default the configured sigmas are a floor."""
+    """Bounds of that scale (a factor on the sigmas); it moves from 1 only as far as the first
+    fixes after gaps (outages, refused bursts) show the odometry's real drift. By default the
+    configured sigmas are a floor (below 1: docs/global-estimator.md, "Odometry covariance as it
+    comes")."""
     odom_noise_memory_fixes: int = Field(500, ge=10)
     """Fixes over which the innovation sums fade (1/e)."""
     keyframe_interval_s: float = Field(0.3, gt=0)

@@ -11,34 +11,76 @@ from gvio.estimator.global_fusion.odom_noise import OdometryNoiseScale
 from gvio.estimator.run import refusion
 
 
-def _feed(n: OdometryNoiseScale, rng, sigma_fix: float, sigma_pred_reported: float, sigma_pred_true: float, k: int):
-    R = np.eye(3) * sigma_fix**2
-    for _ in range(k):
-        # the prediction's reported covariance grows with the scale in use (its factors carry it)
-        P = np.eye(3) * (sigma_pred_reported * n.scale) ** 2
-        r = rng.normal(0.0, 1.0, 3) * np.hypot(sigma_fix, sigma_pred_true)
-        n.observe(r, R, P)
+def _feed(
+    n: OdometryNoiseScale,
+    rng,
+    k_true: float,
+    gaps: int,
+    sigma_fix_reported: float = 1.5,
+    sigma_fix_true: float = 1.5,
+    growth_m2: float = 30.0,
+):
+    """A 5 Hz stream with ``gaps`` 10 s gaps: steady fixes whose prediction is certain (0.3 m),
+    and after each gap one whose prediction grew by ``growth_m2`` per axis at scale 1 (its
+    factors carry the scale in use: the growth reported is ``growth_m2 * scale^2``) while the
+    odometry really grew ``growth_m2 * k_true^2``."""
+    R = np.eye(3) * sigma_fix_reported**2
+    P0 = np.eye(3) * 0.3**2
+    t_ns = 0
+    for _ in range(gaps):
+        for _ in range(50):
+            t_ns += 200_000_000
+            r = rng.normal(0.0, 1.0, 3) * np.sqrt(sigma_fix_true**2 + 0.3**2)
+            n.observe(r, R, P0, t_ns, 0)
+        t_ns += 10_000_000_000
+        P = P0 + np.eye(3) * growth_m2 * n.scale**2
+        r = rng.normal(0.0, 1.0, 3) * np.sqrt(sigma_fix_true**2 + 0.3**2 + growth_m2 * k_true**2)
+        n.observe(r, R, P, t_ns, 0)
 
 
-def test_noise_scale_finds_how_much_the_configured_sigmas_are_too_tight():
-    cfg = GlobalFusionConfig()
-    n = OdometryNoiseScale(cfg, enabled=True)
-    # the odometry is 2.5x worse than configured: the prediction says 0.4 m, it errs by 1 m
-    _feed(n, np.random.default_rng(1), 0.5, 0.4, 1.0, 3000)
-    assert 2.1 < n.scale < 2.9
+def test_noise_scale_finds_how_far_the_configured_sigmas_are_off():
+    cfg = GlobalFusionConfig(odom_noise_scale_bounds=(0.25, 4.0))
+    for k_true in (2.5, 0.5):
+        n = OdometryNoiseScale(cfg, enabled=True)
+        _feed(n, np.random.default_rng(1), k_true, 200)
+        assert 0.8 * k_true < n.scale < 1.25 * k_true, (k_true, n.scale)
+        assert n.gaps == 200
+
+
+def test_noise_scale_stays_at_one_without_gaps():
+    """A steady stream says nothing about the odometry's drift (the prediction is far more
+    certain than the fix), whatever its innovations: the scale stays 1."""
+    n = OdometryNoiseScale(GlobalFusionConfig(), enabled=True)
+    rng = np.random.default_rng(5)
+    for i in range(3000):
+        n.observe(rng.normal(0.0, 3.0, 3), np.eye(3), np.eye(3) * 0.1, (i + 1) * 200_000_000, 0)
+    assert n.scale == 1.0 and n.gaps == 0
+
+
+def test_a_pessimistic_receiver_does_not_read_as_precise_odometry():
+    """The receiver reports twice its real variance: the steady fixes say so (``a`` near 0.5)
+    and the gaps' scale stays that of the odometry."""
+    n = OdometryNoiseScale(GlobalFusionConfig(), enabled=True)
+    _feed(n, np.random.default_rng(6), 1.0, 200, sigma_fix_reported=3.0, sigma_fix_true=3.0 / np.sqrt(2.0))
+    assert 0.4 < n.receiver_variance_scale < 0.6
+    assert 0.8 < n.scale < 1.25
 
 
 def test_noise_scale_is_bounded():
     cfg = GlobalFusionConfig()
     lo, hi = cfg.odom_noise_scale_bounds
     worse = OdometryNoiseScale(cfg, enabled=True)
-    _feed(worse, np.random.default_rng(2), 0.5, 0.1, 3.0, 3000)  # 30x worse than configured
+    _feed(worse, np.random.default_rng(2), 30.0, 100)  # 30x worse than configured
     assert worse.scale == hi
     better = OdometryNoiseScale(cfg, enabled=True)
-    _feed(better, np.random.default_rng(3), 0.5, 1.0, 0.1, 3000)  # 10x better: the configured sigmas are a floor
+    _feed(better, np.random.default_rng(3), 0.1, 100)  # 10x better: the configured sigmas are a floor
     assert better.scale == lo == 1.0
+    lower = GlobalFusionConfig(odom_noise_scale_bounds=(0.25, 4.0))
+    better = OdometryNoiseScale(lower, enabled=True)
+    _feed(better, np.random.default_rng(3), 0.02, 100)  # 50x better
+    assert better.scale == 0.25
     off = OdometryNoiseScale(cfg, enabled=False)
-    _feed(off, np.random.default_rng(4), 0.5, 0.1, 3.0, 300)
+    _feed(off, np.random.default_rng(4), 3.0, 20)
     assert off.scale == 1.0 and off.fixes == 0
 
 
@@ -46,6 +88,7 @@ def test_noise_scale_ignores_bad_input():
     n = OdometryNoiseScale(GlobalFusionConfig(), enabled=True)
     n.observe(np.array([np.nan, 0.0, 0.0]), np.eye(3), np.eye(3))
     n.observe(np.zeros(3), np.eye(3), np.zeros((3, 3)))  # no predicted variance: nothing to learn
+    n.observe(np.zeros(3), np.zeros((3, 3)), np.eye(3))  # a receiver that reports zero sigma
     assert n.fixes == 0 and n.scale == 1.0
 
 

@@ -192,7 +192,10 @@ class GraphWriter:
     def observe_innovation(self, fix: CheckedFix, pred: AntennaPrediction) -> None:
         """An accepted fix against the odometry's prediction, for the odometry noise scale."""
         if pred.T_odom_body is not None and self.last_cov is not None:
-            self.odom_noise.observe(fix.p_enu_m - pred.p_enu_m, fix.cov_enu_m2, pred.cov_enu_m2)
+            piece = self._odom.piece
+            self.odom_noise.observe(
+                fix.p_enu_m - pred.p_enu_m, fix.cov_enu_m2, pred.cov_enu_m2, fix.t_ns, piece.id if piece else None
+            )
 
     def odometry_model(self) -> dict:
         """What the odometry factors used: their covariance forms, the noise scale, the tilt prior."""
