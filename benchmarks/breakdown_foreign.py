@@ -24,8 +24,10 @@ errors of that part alone were the batch's (how much of the ratio the part makes
 For each outage also ``DR bound``: the RMSE of dead reckoning on the odometry (``local.tum``)
 from the true pose at the outage's start, yaw and position exact and the odometry's true scale
 error (the log's ``odom_segments``) removed: what a causal estimate that entered the outage
-perfectly would make. The last line per seed, ``bound``, is the ratio the causal estimate would
-have if it matched the batch everywhere but in the outages, and there the DR bound.
+perfectly would make; the same over the 30 s of the biased stretch (for an estimate that refuses
+its fixes). The last line per seed, ``bound``, is the ratio the causal estimate would have if it
+matched the batch everywhere but in the outages, and there the DR bound; then the same with the
+biased stretch's 30 s dead-reckoned too.
 
 usage: python benchmarks/breakdown_foreign.py --work DIR [--seeds 1 2 3 4 5] [--after-s 20]
 """
@@ -140,6 +142,17 @@ def breakdown(work: Path, seed: int, scenario: str, after_s: float) -> list[dict
             d2 = dead_reckoning_sq(run_c, meta, a, b, tc[sel], t_gt, p_gt, R_gt)
             dr[f"outage {k}"] = float(np.sqrt(d2.mean()))
             s_bound[sel] = d2
+    # and in the biased stretch, for a causal estimate that refuses its fixes (its stamps inside
+    # the stretch dead-reckoned, the 20 s after it at the batch's errors)
+    s_bound_refused = s_bound.copy()
+    for f in faults:
+        if f["params"].get("source") == "gnss.optimistic":
+            a, b = f["t_start_ns"] / NS, f["t_end_ns"] / NS
+            sel = (lab == "biased") & (tc >= a) & (tc < b)
+            if sel.any():
+                d2 = dead_reckoning_sq(run_c, meta, a, b, tc[sel], t_gt, p_gt, R_gt)
+                dr["biased"] = float(np.sqrt(d2.mean()))
+                s_bound_refused[sel] = d2
     names = [x for x in ORDER if x in set(lab)] + sorted(set(lab) - set(ORDER))
     for name in names + ["all"]:
         sel = np.ones(n, dtype=bool) if name == "all" else lab == name
@@ -161,7 +174,14 @@ def breakdown(work: Path, seed: int, scenario: str, after_s: float) -> list[dict
                 "dr_bound_m": dr.get(name, float("nan")),
             }
         )
-    rows.append({"seed": seed, "part": "bound", "ratio_bound": float(np.sqrt(s_bound.mean())) / rmse_b})
+    rows.append(
+        {
+            "seed": seed,
+            "part": "bound",
+            "ratio_bound": float(np.sqrt(s_bound.mean())) / rmse_b,
+            "ratio_bound_refused": float(np.sqrt(s_bound_refused.mean())) / rmse_b,
+        }
+    )
     return rows
 
 
@@ -181,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         if r["part"] == "bound":
             print(
-                f"{r['seed']:>4}  bound: ratio {r['ratio_bound']:.2f} (the batch's errors, the DR bound in the outages)"
+                f"{r['seed']:>4}  bound: ratio {r['ratio_bound']:.2f} (the batch's errors, DR in the outages), "
+                f"{r['ratio_bound_refused']:.2f} (and in the refused biased stretch)"
             )
             continue
         dr = f"{r['dr_bound_m']:>8.2f}" if np.isfinite(r["dr_bound_m"]) else ""
@@ -203,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     bound = [r["ratio_bound"] for r in rows if r["part"] == "bound"]
     print(f"   -  bound: ratio {' / '.join(f'{b:.2f}' for b in bound)} (mean {np.mean(bound):.2f})")
+    bound = [r["ratio_bound_refused"] for r in rows if r["part"] == "bound"]
+    print(f"   -  bound, stretch refused: ratio {' / '.join(f'{b:.2f}' for b in bound)} (mean {np.mean(bound):.2f})")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0
