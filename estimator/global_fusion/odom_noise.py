@@ -15,12 +15,14 @@ accepted at least ``GAP_S`` after the previous accepted one, on the same odometr
 measures it (as ``consistency.DriftConsistency`` does for the reported covariance): its
 prediction's covariance is ``P_ref + G``, ``P_ref`` the prediction's at the previous accepted
 fix and ``G`` what the odometry factors added since, built with the scale ``s`` in use, so
-``r^T r - a tr R - tr P_ref`` over ``tr G`` estimates ``(true / configured)^2 / s^2``. The ratio of
-the sums of ``s^2 (r^T r - a tr R - tr P_ref)`` and of ``tr G`` over such fixes, each ``r^T r``
-clipped at 4x what the fix and the prediction explain (one multipath fix after an outage cannot
-blow it up), from a prior ``s = 1`` worth ``PRIOR_GROWTH_M2`` of growth and fading over
-``GAP_MEMORY`` gaps, is the squared scale, bounded by ``odom_noise_scale_bounds``. Only the first
-fix after a gap counts: the fixes after it share its prediction's error.
+``s^2 (r^T r - a tr R - tr P_ref) / tr G`` is that gap's estimate of the squared scale
+``(true / configured)^2``. The squared scale is their mean weighted by ``(tr G / tr S)^2``, ``S``
+the innovation's covariance (a gap whose growth is small against the fix noise says little; one
+r^T r of three degrees of freedom is a noisy measure even so), from a prior ``s = 1`` worth
+``PRIOR_GAPS`` gaps of full weight, fading over ``GAP_MEMORY`` gaps, each ``r^T r`` clipped at 4x
+what the fix and the prediction explain (one multipath fix after an outage cannot blow it up),
+and bounded by ``odom_noise_scale_bounds``. Only the first fix after a gap counts: the fixes
+after it share its prediction's error.
 
 ``a`` is how far the receiver's reported variances are off (not applied; it keeps a pessimistic
 receiver, the common case, from reading as precise odometry, and an optimistic one as noisy
