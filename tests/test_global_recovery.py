@@ -115,3 +115,34 @@ def test_clean_fixes_against_healthy_odometry_start_no_episode():
     for _, _, fix in _drive(rng, np.zeros(3), 0.0, 0.0, 600.0):
         refusals.observe(fix, np.eye(3))
         assert refusals.episode is None
+
+
+def _hold(rng: np.random.Generator, offset_m: np.ndarray) -> tuple[float, float, int]:
+    """Share of the biased and of the clean fixes refused on a 70 s drive with a 30 s offset
+    from 20 s, and the episodes started."""
+    refusals = RefusedFixes(GlobalFusionConfig(), writer=None, drift=DriftConsistency())
+    refused = {True: 0, False: 0}
+    n = {True: 0, False: 0}
+    for _, biased, fix in _drive(rng, offset_m, 20.0, 50.0, 70.0):
+        refusals.observe(fix, np.eye(3))
+        why = refusals.episode_refusal(
+            fix.t_ns, fix.innovation_m, fix.cov_enu_m2 + fix.cov_pred_m2, SimpleNamespace(id=0)
+        )
+        n[biased] += 1
+        refused[biased] += int(why is not None)
+    return refused[True] / n[True], refused[False] / n[False], refusals.steps_seen
+
+
+def test_a_step_seen_against_the_odometry_holds_for_the_whole_offset_whatever_the_noise():
+    """The step is placed where it splits the fixes best and a step back must be as sure as the
+    step: over 20 noise draws and offsets across and along the track, no episode ends before
+    the offset does (a step measured short by its first fixes' noise, or a level lifted by the
+    noise of its last seconds, ended one after 11 of 30 s)."""
+    for seed in range(20):
+        rng = np.random.default_rng(100 + seed)
+        angle = rng.uniform(-np.pi, np.pi)
+        offset = 5.0 * np.array([np.cos(angle), np.sin(angle), 0.0])
+        biased, clean, steps = _hold(rng, offset)
+        assert biased >= 0.9, (seed, biased)  # all but the step's first ~2 s
+        assert clean <= 0.05, (seed, clean)  # the ~2 s of fixes stepping back at its end
+        assert steps == 1, seed

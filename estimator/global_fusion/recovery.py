@@ -37,19 +37,27 @@ current rotation) is constant, up to the fixes' noise, while the fixes and a hea
 agree. When the mean ``d`` of the last ``ONSET_S`` (rigid: spread within twice the fixes'
 sigma, its two halves agreeing) differs from that of the ``BEFORE_S`` before it beyond their noise (at
 ``STEP_CONFIDENCE``) and beyond what the prediction's covariance at the step explains (at the
-gate's confidence), an episode starts (``BiasEpisode.step_m`` the step). Its fixes, passed or
-not, are then judged against the odometry over a short baseline: a fix is the receiver's while
-``d`` stays at the level of the episode's recent fixes rather than stepping back by ``step_m``;
-``END_FIXES`` in a row stepping back end it. The step is measured again at each fix, the
-level's mean against the clean fixes before the step, for ``CLEAN_REF_S`` after them (the first
-test may see it while the onset still holds a few fixes from before it). The fixes of the step fused before it was seen
-stay fused (the graph keeps no way to remove a factor); the following ones are refused.
+gate's confidence), an episode starts. The test fires as soon as enough of the onset is past
+the step, so the step is then placed where it splits the window best (one shift of the mean,
+largest likelihood ratio) and measured between the ``STEP_REF_S`` of fixes on each side of that
+place (``BiasEpisode.step_m``; a longer baseline would add the odometry's drift); once measured
+fully it must still be beyond the fixes' noise, or the episode ends (the detector's look was
+chance). Its fixes, passed or not, are then judged against the odometry over a short baseline:
+a fix is the receiver's while ``d`` stays at the level of the episode's recent fixes rather than
+stepping back by the step. It ends when ``END_ODOM_FIXES`` fixes or more in a row step back and
+their mean has moved from that level as surely as a step that starts an episode
+(``STEP_CONFIDENCE``): nearer the level less the step alone is not enough, as the step measured
+from a few seconds of fixes can be short by a metre and the level lifted by the noise of its own
+last seconds. The episode's run of refusals is its own (no onset test, no re-anchoring before
+``reanchor_max_s``), and its refusals from the step on are not kept for the hindsight test (once
+the estimate has drifted towards the receiver's offset they would pass it). The fixes of the
+step fused before it was seen stay fused (the graph keeps no way to remove a factor).
 """
 
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -67,8 +75,9 @@ TRACK_MIN_FIXES = 5  # recent refusals needed to track an episode's offset as th
 END_FIXES = 3  # fixes in a row stepping back by the offset that end an episode
 STEP_CONFIDENCE = 1.0 - 1e-6  # a step of the fixes against the odometry: tested at every fix, rarely by chance
 STEP_MIN_FIXES = 5  # fixes needed on each side of a step
+STEP_SIDE_MIN_FIXES = 3  # fixes on each side of the place a step is put at
 END_ODOM_FIXES = 5  # fixes in a row stepping back against the odometry that end an episode seen there
-CLEAN_REF_S = 10.0  # the clean fixes before a step measure it this long (the odometry's drift grows)
+STEP_REF_S = 3.0  # a step is measured between the fixes this long on each side of it (the odometry drifts)
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,6 +105,22 @@ def _rigid_within_noise(values_m: np.ndarray, fixes) -> bool:
     about their mean at most twice the fixes' RMS sigma (from ``cov_enu_m2``)."""
     spread = float(np.sqrt(np.mean(np.sum((values_m - values_m.mean(axis=0)) ** 2, axis=1))))
     return not spread > 2.0 * float(np.sqrt(np.mean([np.trace(f.cov_enu_m2) for f in fixes])))
+
+
+def _split_at_step(d_m: np.ndarray, fixes) -> int:
+    """Where a step splits ``d_m`` (one level per fix, m) best: the index of the first fix after
+    it, maximising ``n1 n2 / n |mean_after - mean_before|^2`` in the fixes' mean covariance (the
+    likelihood ratio of one shift of the mean), at least ``STEP_SIDE_MIN_FIXES`` on each side."""
+    n = len(d_m)
+    R_inv = np.linalg.inv(np.mean([f.cov_enu_m2 for f in fixes], axis=0))
+    csum = np.cumsum(d_m, axis=0)
+    best, best_k = -1.0, n // 2
+    for k in range(STEP_SIDE_MIN_FIXES, n - STEP_SIDE_MIN_FIXES + 1):
+        delta = (csum[-1] - csum[k - 1]) / (n - k) - csum[k - 1] / k
+        stat = k * (n - k) / n * float(delta @ R_inv @ delta)
+        if stat > best:
+            best, best_k = stat, k
+    return best_k
 
 
 def _mean_offset(fixes) -> tuple[np.ndarray, np.ndarray]:
@@ -139,8 +164,10 @@ class RefusedFixes:
         self._seq: deque[OdomFix] = deque()  # all fixes tested against the odometry, the last ONSET_S + BEFORE_S
         self._level: deque[OdomFix] = deque()  # an episode's recent fixes judged the receiver's (its level)
         self._level_back: list[OdomFix] = []  # fixes in a row stepping back from that level
-        self._clean: list[OdomFix] = []  # the clean fixes before the episode's step
-        self._step_now: np.ndarray | None = None  # the step, last measured against them
+        self._clean: list[OdomFix] = []  # the clean fixes before the episode's step (STEP_REF_S)
+        self._after: list[OdomFix] = []  # its fixes judged the receiver's, the first STEP_REF_S
+        self._step_now: np.ndarray | None = None  # the step, measured between them
+        self._step_confirmed = False  # the step measured over STEP_REF_S after it, and still beyond the noise
         # a step seen while a run of refusals was in progress, its onset test not yet made
         self._pending: tuple[BiasEpisode, list[OdomFix], list[OdomFix]] | None = None
         self._last: tuple[OdomFix, np.ndarray] | None = None  # the fix just observed and the rotation
@@ -160,11 +187,11 @@ class RefusedFixes:
             return
         if self._pending is not None and not self.run:
             # the run in progress when the step was seen ended before its onset test: start it
-            ep, level, clean = self._pending
+            ep, window = self._pending
             self._pending = None
-            if seconds(fix.t_ns - level[-1].t_ns) <= BEFORE_S:
-                later = [f for f in self._seq if f.t_ns > level[-1].t_ns and f.t_ns != fix.t_ns]
-                self._start_seen_on_odometry(ep, [*level, *later], clean)
+            if seconds(fix.t_ns - window[-1].t_ns) <= BEFORE_S:
+                later = [f for f in self._seq if f.t_ns > window[-1].t_ns and f.t_ns != fix.t_ns]
+                self._start_seen_on_odometry(ep, [*window, *later], R_enu_odom)
                 return
         onset = [f for f in self._seq if seconds(fix.t_ns - f.t_ns) < ONSET_S]
         before = [f for f in self._seq if seconds(fix.t_ns - f.t_ns) >= ONSET_S]
@@ -193,21 +220,32 @@ class RefusedFixes:
         tail = [f for f in onset if seconds(fix.t_ns - f.t_ns) < 1.0]
         m, S_m = _mean_offset(tail)  # the offset as the estimate sees it now (partly absorbed)
         ep = BiasEpisode(onset[0].t_ns, fix.piece_id, m, S_m, step)
-        level = onset[half:]  # the onset's first half may still hold fixes from before the step
+        window = [*before, *onset[:-1]]  # the fix observed now is judged next, as the episode's
         if self.run and self._step is None:
-            self._pending = (ep, level, before)  # a run in progress: its own onset test first
+            self._pending = (ep, window)  # a run in progress: its own onset test first
             return
-        self._start_seen_on_odometry(ep, level, before)
+        self._start_seen_on_odometry(ep, window, R_enu_odom)
 
-    def _start_seen_on_odometry(self, ep: BiasEpisode, level: list[OdomFix], clean: list[OdomFix]) -> None:
-        self.episode = ep
-        self._level = deque(level)
-        self._clean = clean
-        self._step_now = None
+    def _start_seen_on_odometry(self, ep: BiasEpisode, window: list[OdomFix], R_enu_odom: np.ndarray) -> None:
+        """Start the episode of a step seen in ``window`` (the fixes before and after it): the
+        step is placed where it splits the window best (the test fires as soon as enough of the
+        onset is past the step, so the onset's first fixes may still be from before it), and
+        measured between the ``STEP_REF_S`` of fixes on each side of that place."""
+        k = _split_at_step(_odom_levels(window, R_enu_odom), window)
+        t_step = window[k].t_ns
+        self._clean = [f for f in window[:k] if seconds(t_step - f.t_ns) <= STEP_REF_S]
+        self._after = list(window[k:])
+        d = _odom_levels([*self._clean, *self._after], R_enu_odom)
+        self._step_now = d[len(self._clean) :].mean(axis=0) - d[: len(self._clean)].mean(axis=0)
+        self.episode = replace(ep, t0_ns=t_step, step_m=self._step_now)
+        self._level = deque(self._after)
         self._level_back = []
+        self._step_confirmed = False
         self._step = True
         self.held += 1
         self.steps_seen += 1
+        # the refusals from the step on are the receiver's: no hindsight test passes them later
+        self._hindsight = deque(h for h in self._hindsight if h.t_ns < t_step)
 
     def _judge_seen_on_odometry(self, t_ns: int, innovation_m: np.ndarray) -> tuple[float, float] | None:
         """A fix while an episode seen against the odometry holds: the step is measured again
@@ -224,7 +262,7 @@ class RefusedFixes:
             return odom
         self._level_back = []  # the vote against the estimate decides
         d_bias, d_clean, ended = self._vote_back(t_ns, innovation_m, tracked, self._step_now)
-        if ended and len(self._back) >= END_ODOM_FIXES:
+        if ended and len(self._back) >= END_ODOM_FIXES and self._stepped_back(self._back_shift(tracked)):
             self._end_episode(t_ns)
             return None
         return d_bias, d_clean
@@ -239,13 +277,10 @@ class RefusedFixes:
             return None
         fix, R = self._last
         back = [*self._level_back, fix]
-        clean = self._clean if self._clean and seconds(t_ns - self._clean[-1].t_ns) <= CLEAN_REF_S else []
-        d = _odom_levels([*clean, *self._level, *back], R)
-        nc, nl = len(clean), len(self._level)
-        level = d[nc : nc + nl].mean(axis=0)
-        r = d[nc + nl :].mean(axis=0)
-        if clean:
-            self._step_now = level - d[:nc].mean(axis=0)
+        d = _odom_levels([*self._level, *back], R)
+        nl = len(self._level)
+        level = d[:nl].mean(axis=0)
+        r = d[nl:].mean(axis=0)
         step = ep.step_m if self._step_now is None else self._step_now
         R_fix = np.mean([f.cov_enu_m2 for f in back], axis=0) / len(back)
         S = R_fix + np.mean([f.cov_enu_m2 for f in self._level], axis=0) / len(self._level) + 1e-9 * np.eye(3)
@@ -256,12 +291,52 @@ class RefusedFixes:
             self._level.extend(back)
             while self._level and seconds(t_ns - self._level[0].t_ns) > BEFORE_S:
                 self._level.popleft()
+            if not self._measure_step(back, R):
+                self._end_episode(t_ns)  # measured fully, the step is within the fixes' noise
+                return None
             return d_bias, d_clean
         self._level_back = back
-        if len(back) >= END_ODOM_FIXES:
+        if len(back) >= END_ODOM_FIXES and self._stepped_back((r - level, S)):
             self._end_episode(t_ns)
             return None
         return d_bias, d_clean
+
+    def _stepped_back(self, shift: tuple[np.ndarray, np.ndarray]) -> bool:
+        """Whether the fixes stepping back (their mean shift from the episode's level and its
+        covariance from the fixes' noise) moved beyond that noise as surely as a step that starts
+        an episode (``STEP_CONFIDENCE``): nearer the level less the step is not enough when the
+        step is underestimated (its fixes' noise) or the level is off by the noise of its own
+        last seconds."""
+        m, S = shift
+        return mahalanobis_sq(m, S + 1e-9 * np.eye(3)) > chi2_threshold(STEP_CONFIDENCE, 3)
+
+    def _back_shift(self, tracked: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """The fixes stepping back against the recent estimate: their mean innovation less the
+        tracked offset, and its covariance from the fixes' noise."""
+        m, S, R = tracked
+        n = len(self._back)
+        return np.mean([b[1] for b in self._back], axis=0) - m, R / n + S
+
+    def _measure_step(self, judged: list[OdomFix], R_enu_odom: np.ndarray) -> bool:
+        """Fixes judged the receiver's in the first ``STEP_REF_S`` of the episode measure its
+        step; the first one after them confirms it: returns False when the step, measured
+        fully, is no longer beyond the fixes' noise (at ``STEP_CONFIDENCE``: the detector's
+        first look, a few fixes after it, was chance)."""
+        ep = self.episode
+        assert ep is not None, "only called while an episode holds"
+        if self._step_confirmed or not self._clean:
+            return True
+        new = [f for f in judged if seconds(f.t_ns - ep.t0_ns) <= STEP_REF_S]
+        self._after.extend(new)
+        d = _odom_levels([*self._clean, *self._after], R_enu_odom)
+        nc = len(self._clean)
+        self._step_now = d[nc:].mean(axis=0) - d[:nc].mean(axis=0)
+        if len(new) == len(judged):
+            return True
+        self._step_confirmed = True
+        S = np.mean([f.cov_enu_m2 for f in self._clean], axis=0) / nc
+        S = S + np.mean([f.cov_enu_m2 for f in self._after], axis=0) / len(self._after)
+        return mahalanobis_sq(self._step_now, S + 1e-9 * np.eye(3)) > chi2_threshold(STEP_CONFIDENCE, 3)
 
     def passed_test(self, fix: PassedFix) -> None:
         """A fix passed the chi-square test against the odometry's prediction."""
@@ -273,6 +348,7 @@ class RefusedFixes:
         """A chi-square refusal; ``keep``: also keep it for the hindsight test."""
         ep = self.episode
         if ep is not None and ep.step_m is not None:
+            keep = None  # the receiver's (or, once the episode ends, no test passes it later)
             if self._last is not None and self._last[0].t_ns == fix.t_ns and self._last_judged != fix.t_ns:
                 self._last_judged = fix.t_ns
                 if self._judge_seen_on_odometry(fix.t_ns, fix.innovation_m) is None and self.episode is None:
@@ -286,7 +362,8 @@ class RefusedFixes:
                 self.run.clear()
         if not self.run:
             self._run_before = [b for b in self._before if seconds(fix.t_ns - b.t_ns) <= BEFORE_S]
-            self._step = None
+            # the first refusal of an episode seen against the odometry: the run is the episode's
+            self._step = True if ep is not None and ep.step_m is not None and self.episode is ep else None
         self.run.append(fix)
         self._accepted_run = 0
         if keep is not None:
