@@ -146,3 +146,23 @@ def test_a_step_seen_against_the_odometry_holds_for_the_whole_offset_whatever_th
         assert biased >= 0.9, (seed, biased)  # all but the step's first ~2 s
         assert clean <= 0.05, (seed, clean)  # the ~2 s of fixes stepping back at its end
         assert steps == 1, seed
+
+
+def test_a_step_across_the_last_episodes_offset_is_a_new_offset_not_its_return():
+    """After a 36 m burst's episode, a step back along the burst's offset is its end (seen from
+    an estimate pulled towards it), but a 5 m step across it a few seconds later is a new
+    receiver offset (once: a new offset mostly across a burst's offset was taken for its return
+    because its dot product with it was negative, and re-anchored onto)."""
+    from gvio.estimator.global_fusion.recovery import BiasEpisode
+
+    refusals = RefusedFixes(GlobalFusionConfig(), writer=None, drift=DriftConsistency())
+    burst = np.array([20.9, -29.3, 3.6])
+    refusals._ended = (0, BiasEpisode(-4 * 10**9, 0, burst, R / 10), False)
+    S = R / 10 + R / 15
+    assert refusals._returns_from_episode(-0.3 * burst, S, 10**9, 0)  # back along it, partly
+    assert refusals._returns_from_episode(-burst + np.array([0.5, -0.5, 1.0]), S, 10**9, 0)
+    across = np.array([2.7, 3.0, 0.0])  # 4 m, slightly against the burst's offset
+    assert float(across @ burst) < 0.0
+    assert not refusals._returns_from_episode(across, S, 10**9, 0)
+    assert not refusals._returns_from_episode(0.3 * burst, S, 10**9, 0)  # further along it
+    assert not refusals._returns_from_episode(-0.3 * burst, S, 10**9, 1)  # another piece

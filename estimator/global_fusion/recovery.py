@@ -156,7 +156,8 @@ class RefusedFixes:
         self.held = 0  # runs that began with a step of the fixes
         self.episode: BiasEpisode | None = None
         self._back: list[tuple[int, np.ndarray]] = []  # (t_ns, innovation) of the fixes in a row stepping back
-        self._ended: tuple[int, BiasEpisode] | None = None  # (when, the episode) of the last one to end
+        # (when, the episode, whether the estimate was re-anchored onto its fixes) of the last one to end
+        self._ended: tuple[int, BiasEpisode, bool] | None = None
         self.episode_refused = 0  # fixes that passed the test but were refused as the episode's
         self._hindsight: deque[RefusedFix] = deque()
         self._accepted_run = 0  # fixes accepted since the last chi-square refusal
@@ -215,7 +216,7 @@ class RefusedFixes:
             return
         if mahalanobis_sq(step, S + onset[0].cov_pred_m2) <= self._threshold():
             return  # the prediction's uncertainty at the step explains it
-        if self._returns_from_episode(step, onset[0].t_ns, fix.piece_id):
+        if self._returns_from_episode(step, S + onset[0].cov_pred_m2, onset[0].t_ns, fix.piece_id):
             return
         tail = [f for f in onset if seconds(fix.t_ns - f.t_ns) < 1.0]
         m, S_m = _mean_offset(tail)  # the offset as the estimate sees it now (partly absorbed)
@@ -415,15 +416,15 @@ class RefusedFixes:
             or duration_s >= c.reanchor_max_s
             or (not seen_on_odometry and (not self._rigid(recent_fixes) or self._drift_explains(recent_fixes)))
         ):
-            self._end_episode(run[-1].t_ns)
+            self._end_episode(run[-1].t_ns, reanchored=True)
             return True
         return False
 
-    def _end_episode(self, t_ns: int) -> None:
+    def _end_episode(self, t_ns: int, reanchored: bool = False) -> None:
         self._back = []
         self._level_back = []
         if self.episode is not None:
-            self._ended = (t_ns, self.episode)
+            self._ended = (t_ns, self.episode, reanchored)
         self.episode = None
 
     def _rigid(self, recent: list[RejectedFix]) -> bool:
@@ -539,28 +540,37 @@ class RefusedFixes:
             return False  # nothing to compare with (after an outage, a new piece): not a step
         m_on, S_on = _mean_offset(onset)
         m_be, S_be = _mean_offset(before)
-        if self._returns_from_episode(m_on - m_be, run[0].t_ns, piece.id if piece is not None else None):
-            return False
         growth = self._drift.growth(before[-1].cov_pred_m2, run[0].cov_pred_m2)
+        S_step = S_on + S_be + growth + 1e-9 * np.eye(3)
+        if self._returns_from_episode(m_on - m_be, S_step, run[0].t_ns, piece.id if piece is not None else None):
+            return False
         thr = self._threshold()
-        jumped = mahalanobis_sq(m_on - m_be, S_on + S_be + growth + 1e-9 * np.eye(3)) > thr
+        jumped = mahalanobis_sq(m_on - m_be, S_step) > thr
         unexplained = mahalanobis_sq(m_on, S_on + run[0].cov_pred_m2) > thr
         return bool(jumped and unexplained)
 
-    def _returns_from_episode(self, step_m: np.ndarray, t_ns: int, piece_id: int | None) -> bool:
-        """Whether a step goes back against the last episode's offset, on its piece and within
-        ``reanchor_max_s`` of its end: the receiver's offset ending, seen from an estimate that
-        drifted (or was pulled) towards it meanwhile. Not a new episode: the run re-anchors as
-        any other."""
+    def _returns_from_episode(self, step_m: np.ndarray, cov_m2: np.ndarray, t_ns: int, piece_id: int | None) -> bool:
+        """Whether a step (``cov_m2`` its covariance) goes back along the last episode's offset, on
+        its piece (or the piece its re-anchoring started) and within ``reanchor_max_s`` of its
+        end: some positive multiple of the offset taken off explains it within that covariance
+        and the offset's (gate's confidence). That is the receiver's offset ending, seen from an
+        estimate that drifted (or was pulled, or re-anchored) towards it meanwhile: not a new
+        episode, the run re-anchors as any other. A step across the offset (a new receiver
+        offset a few seconds after a burst's end) is not one."""
         if self._ended is None or piece_id is None:
             return False
-        t_end, ep = self._ended
-        if ep.piece_id != piece_id or seconds(t_ns - t_end) > self.config.reanchor_max_s:
+        t_end, ep, reanchored = self._ended
+        same_piece = piece_id == ep.piece_id or (reanchored and piece_id > ep.piece_id)
+        if not same_piece or seconds(t_ns - t_end) > self.config.reanchor_max_s:
             return False
-        if ep.step_m is None:
-            return float(step_m @ ep.offset_m) < 0.0
-        # in the fixes' metric: their vertical noise does not decide the direction
-        return float(step_m @ np.linalg.solve(ep.offset_cov_m2, ep.step_m)) < 0.0
+        v = ep.offset_m if ep.step_m is None else ep.step_m
+        W = np.linalg.inv(cov_m2 + ep.offset_cov_m2 + 1e-9 * np.eye(3))
+        vWv = float(v @ W @ v)
+        alpha = -float(v @ W @ step_m) / vWv if vWv > 0.0 else 0.0
+        if not alpha > 0.0:
+            return False
+        r = step_m + alpha * v
+        return float(r @ W @ r) <= self._threshold()
 
     def _drift_explains(self, recent: list[RejectedFix]) -> bool:
         """Whether the estimate's uncertainty now, its growth since the run began scaled by the
