@@ -225,6 +225,8 @@ class RefusedFixes:
         if self.run and self._step is None:
             self._pending = (ep, window)  # a run in progress: its own onset test first
             return
+        if self.run and self._step is False:
+            return  # the run in progress was judged not a step: re-anchoring decides it
         self._start_seen_on_odometry(ep, window, R_enu_odom)
 
     def _start_seen_on_odometry(self, ep: BiasEpisode, window: list[OdomFix], R_enu_odom: np.ndarray) -> None:
