@@ -351,7 +351,7 @@ class RefusedFixes:
         """A chi-square refusal; ``keep``: also keep it for the hindsight test."""
         ep = self.episode
         if ep is not None and ep.step_m is not None:
-            keep = None  # the receiver's (or, once the episode ends, no test passes it later)
+            keep = None  # the receiver's: not kept for the hindsight test
             if self._last is not None and self._last[0].t_ns == fix.t_ns and self._last_judged != fix.t_ns:
                 self._last_judged = fix.t_ns
                 if self._judge_seen_on_odometry(fix.t_ns, fix.innovation_m) is None and self.episode is None:
