@@ -91,11 +91,11 @@ def _odom_levels(fixes, R_enu_odom: np.ndarray) -> np.ndarray:
     return (p - p[0]) - (a - a[0]) @ R_enu_odom.T
 
 
-def _rigid_within_noise(values_m: np.ndarray, fixes) -> bool:
+def _rigid_within_noise(values_m: np.ndarray, cov_m2: np.ndarray) -> bool:
     """Whether the rows of ``values_m`` (one 3-vector per fix, m) keep together: their RMS spread
-    about their mean at most twice the fixes' RMS sigma (from ``cov_enu_m2``)."""
+    about their mean at most twice the fixes' RMS sigma (``cov_m2``: their covariances stacked, n x 3 x 3)."""
     spread = float(np.sqrt(np.mean(np.sum((values_m - values_m.mean(axis=0)) ** 2, axis=1))))
-    return not spread > 2.0 * float(np.sqrt(np.mean([np.trace(f.cov_enu_m2) for f in fixes])))
+    return not spread > 2.0 * float(np.sqrt(np.mean(np.trace(cov_m2, axis1=1, axis2=2))))
 
 
 def _mean_offset(fixes) -> tuple[np.ndarray, np.ndarray]:
@@ -166,24 +166,28 @@ class RefusedFixes:
                 later = [f for f in self._seq if f.t_ns > level[-1].t_ns and f.t_ns != fix.t_ns]
                 self._start_seen_on_odometry(ep, [*level, *later], clean)
                 return
-        onset = [f for f in self._seq if seconds(fix.t_ns - f.t_ns) < ONSET_S]
-        before = [f for f in self._seq if seconds(fix.t_ns - f.t_ns) >= ONSET_S]
+        age_s = [seconds(fix.t_ns - f.t_ns) for f in self._seq]
+        onset = [f for f, a in zip(self._seq, age_s) if a < ONSET_S]
+        before = [f for f, a in zip(self._seq, age_s) if a >= ONSET_S]
         if len(onset) < STEP_MIN_FIXES or len(before) < STEP_MIN_FIXES:
             return
         if seconds(onset[-1].t_ns - onset[0].t_ns) < 0.8 * ONSET_S:
             return
-        d = _odom_levels([*before, *onset], R_enu_odom)
-        d_be, d_on = d[: len(before)], d[len(before) :]
-        if not (_rigid_within_noise(d_be, before) and _rigid_within_noise(d_on, onset)):
+        both = [*before, *onset]
+        d = _odom_levels(both, R_enu_odom)
+        C = np.array([f.cov_enu_m2 for f in both])  # tested at every fix: the covariances stacked once
+        nb = len(before)
+        d_be, d_on, C_be, C_on = d[:nb], d[nb:], C[:nb], C[nb:]
+        if not (_rigid_within_noise(d_be, C_be) and _rigid_within_noise(d_on, C_on)):
             return  # not rigid on one side (a burst, a turn the odometry gets wrong)
         half = len(onset) // 2  # the onset all after the step: its halves agree
-        R_on = np.mean([f.cov_enu_m2 for f in onset], axis=0)
+        R_on = C_on.mean(axis=0)
         S_h = R_on * (1.0 / half + 1.0 / (len(onset) - half))
         if mahalanobis_sq(d_on[:half].mean(axis=0) - d_on[half:].mean(axis=0), S_h) > self._threshold():
             return
         step = d_on.mean(axis=0) - d_be.mean(axis=0)
         S = R_on / len(onset)
-        S = S + np.mean([f.cov_enu_m2 for f in before], axis=0) / len(before) + 1e-9 * np.eye(3)
+        S = S + C_be.mean(axis=0) / len(before) + 1e-9 * np.eye(3)
         if mahalanobis_sq(step, S) <= chi2_threshold(STEP_CONFIDENCE, 3):
             return
         if mahalanobis_sq(step, S + onset[0].cov_pred_m2) <= self._threshold():
@@ -443,7 +447,9 @@ class RefusedFixes:
         recent = [f for f in self.recent() if f.t_ns not in pending] if self.run else []
         if len(recent) < TRACK_MIN_FIXES:
             return None
-        if not _rigid_within_noise(np.array([f.innovation_m for f in recent]), recent):
+        if not _rigid_within_noise(
+            np.array([f.innovation_m for f in recent]), np.array([f.cov_enu_m2 for f in recent])
+        ):
             return None
         m, S = _mean_offset(recent)
         return m, S, S * len(recent)
