@@ -178,17 +178,18 @@ class RefusedFixes:
         C = np.array([f.cov_enu_m2 for f in both])  # tested at every fix: the covariances stacked once
         nb = len(before)
         d_be, d_on, C_be, C_on = d[:nb], d[nb:], C[:nb], C[nb:]
-        if not (_rigid_within_noise(d_be, C_be) and _rigid_within_noise(d_on, C_on)):
-            return  # not rigid on one side (a burst, a turn the odometry gets wrong)
-        half = len(onset) // 2  # the onset all after the step: its halves agree
         R_on = C_on.mean(axis=0)
-        S_h = R_on * (1.0 / half + 1.0 / (len(onset) - half))
-        if mahalanobis_sq(d_on[:half].mean(axis=0) - d_on[half:].mean(axis=0), S_h) > self._threshold():
-            return
         step = d_on.mean(axis=0) - d_be.mean(axis=0)
         S = R_on / len(onset)
         S = S + C_be.mean(axis=0) / len(before) + 1e-9 * np.eye(3)
+        # every test below can end it; the one that ends it at most fixes (no step) comes first
         if mahalanobis_sq(step, S) <= chi2_threshold(STEP_CONFIDENCE, 3):
+            return
+        if not (_rigid_within_noise(d_be, C_be) and _rigid_within_noise(d_on, C_on)):
+            return  # not rigid on one side (a burst, a turn the odometry gets wrong)
+        half = len(onset) // 2  # the onset all after the step: its halves agree
+        S_h = R_on * (1.0 / half + 1.0 / (len(onset) - half))
+        if mahalanobis_sq(d_on[:half].mean(axis=0) - d_on[half:].mean(axis=0), S_h) > self._threshold():
             return
         if mahalanobis_sq(step, S + onset[0].cov_pred_m2) <= self._threshold():
             return  # the prediction's uncertainty at the step explains it
