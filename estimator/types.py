@@ -19,8 +19,10 @@ must not mutate them after construction.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum, IntEnum
+from typing import Any
 
 import numpy as np
 
@@ -187,20 +189,48 @@ class FusionMode(str, Enum):
     GNSS_ONLY = "GNSS_ONLY"  # Phi = 0, Psi = 1
 
 
+class DeferredCovariance:
+    """A covariance computed when it is first read (``value()``): ``fn(*args)``, then kept.
+
+    For a result produced at a high rate that most callers never read (the covariance of every
+    global pose, in a re-fusion). ``fn`` is a pure module-level function, so that the object
+    pickles and gives the same bytes whenever it is read."""
+
+    __slots__ = ("_fn", "_args", "_value")
+
+    def __init__(self, fn: Callable[..., np.ndarray], *args: Any) -> None:
+        self._fn: Callable[..., np.ndarray] | None = fn
+        self._args: tuple = args
+        self._value: np.ndarray | None = None
+
+    def value(self) -> np.ndarray:
+        if self._fn is not None:
+            self._value = self._fn(*self._args)
+            self._fn, self._args = None, ()
+        assert self._value is not None
+        return self._value
+
+
 @dataclass(frozen=True, slots=True)
 class GlobalPose:
     """Causal global pose of the body in ENU, published at odometry rate.
 
     ``cov_tangent`` is the 6x6 marginal covariance in gtsam Pose3 order (rot, trans; body frame)
-    or None before the solver has one.
+    or None before the solver has one; it is held in ``cov``, as a matrix or as a
+    ``DeferredCovariance`` computed when ``cov_tangent`` is first read.
     """
 
     t_ns: int
     T_enu_body: np.ndarray
     mode: FusionMode
     segment_id: int = 0
-    cov_tangent: np.ndarray | None = None
+    cov: np.ndarray | DeferredCovariance | None = None
     orientation_degraded: bool = False
+
+    @property
+    def cov_tangent(self) -> np.ndarray | None:
+        c = self.cov
+        return c.value() if isinstance(c, DeferredCovariance) else c
 
 
 @dataclass(frozen=True, slots=True)

@@ -34,6 +34,16 @@ def _psd_part(M: np.ndarray) -> np.ndarray:
     return (V * np.clip(w, 0.0, None)) @ V.T
 
 
+def drift_scaled(k: float, P_ref: np.ndarray, P_now: np.ndarray) -> np.ndarray:
+    """``P_now`` with its growth since ``P_ref`` scaled by ``k``: for ``k <= 1`` the convex mix
+    ``(1 - k) P_ref + k P_now`` (positive definite whenever both are), above it ``P_now`` plus
+    ``k - 1`` times the positive part of the growth."""
+    P_ref, P_now = np.asarray(P_ref, dtype=float), np.asarray(P_now, dtype=float)
+    if k <= 1.0:
+        return (1.0 - k) * P_ref + k * P_now
+    return P_now + (k - 1.0) * _psd_part(P_now - P_ref)
+
+
 class DriftConsistency:
     """The measured scale ``k`` of the prediction's covariance growth between fixes."""
 
@@ -60,14 +70,8 @@ class DriftConsistency:
         return _psd_part(np.asarray(P_now, dtype=float) - np.asarray(P_ref, dtype=float))
 
     def honest(self, P_ref: np.ndarray, P_now: np.ndarray) -> np.ndarray:
-        """``P_now`` with its growth since ``P_ref`` scaled by ``k``: for ``k <= 1`` the convex mix
-        ``(1 - k) P_ref + k P_now`` (positive definite whenever both are), above it ``P_now``
-        plus ``k - 1`` times the positive part of the growth."""
-        k = self.k
-        P_ref, P_now = np.asarray(P_ref, dtype=float), np.asarray(P_now, dtype=float)
-        if k <= 1.0:
-            return (1.0 - k) * P_ref + k * P_now
-        return P_now + (k - 1.0) * self.growth(P_ref, P_now)
+        """``P_now`` with its growth since ``P_ref`` scaled by ``k`` (``drift_scaled``)."""
+        return drift_scaled(self.k, P_ref, P_now)
 
     def accepted(
         self, t_ns: int, piece_id: int | None, innovation_m: np.ndarray, cov_fix_m2: np.ndarray, cov_pred_m2: np.ndarray

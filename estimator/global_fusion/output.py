@@ -16,18 +16,29 @@ import numpy as np
 from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.geometry import inv_T, level_with_yaw
 from gvio.estimator.global_fusion.anchoring import EnuAnchoring
-from gvio.estimator.global_fusion.consistency import DriftConsistency
+from gvio.estimator.global_fusion.consistency import DriftConsistency, drift_scaled
 from gvio.estimator.global_fusion.odometry import OdometryTrack
 from gvio.estimator.global_fusion.prediction import GnssTrack
 from gvio.estimator.global_fusion.records import LastFused
 from gvio.estimator.global_fusion.strategy import FusionStrategy
 from gvio.estimator.global_fusion.writer import GraphWriter
-from gvio.estimator.types import FusionMode, GlobalPose, OdometrySample, seconds
+from gvio.estimator.types import DeferredCovariance, FusionMode, GlobalPose, OdometrySample, seconds
 
 _MISSING = object()
 _TILT_SIGMA_RAD = 0.05  # roll and pitch of a land vehicle taken as level
 _YAW_UNKNOWN_SIGMA_RAD = math.pi / math.sqrt(3.0)  # a heading uniform on the circle
 _YAW_LINEAR_RAD = 0.5  # above this yaw sigma the lever-arm term is not linearised
+
+
+def _drift_scaled_cov(
+    k: float, T_enu_body: np.ndarray, T_enu_ref: np.ndarray, cov_ref: np.ndarray, cov: np.ndarray
+) -> np.ndarray:
+    """``drift_scaled(k, C_ref, C)`` with ``C_ref`` (the covariance at ``T_enu_ref``) moved into
+    the body frame of ``T_enu_body``."""
+    R_rel = T_enu_body[:3, :3].T @ T_enu_ref[:3, :3]  # reference body -> current body
+    A = np.zeros((6, 6))
+    A[:3, :3] = A[3:, 3:] = R_rel
+    return drift_scaled(k, A @ cov_ref @ A.T, cov)
 
 
 class OutputTrajectory:
@@ -69,10 +80,13 @@ class OutputTrajectory:
         """A fix was fused on ``piece_id``: the next pose's covariance is the new reference."""
         self._fix_fused_piece = piece_id
 
-    def _honest_cov(self, piece_id: int, T_enu_body: np.ndarray, cov: np.ndarray | None) -> np.ndarray | None:
+    def _honest_cov(
+        self, piece_id: int, T_enu_body: np.ndarray, cov: np.ndarray | None
+    ) -> np.ndarray | DeferredCovariance | None:
         """The graph's marginal with its growth since the last fused fix scaled by the drift
         measured after gaps (``consistency.DriftConsistency``): ``(1 - k) C_ref + k C``, ``C_ref``
-        the covariance when the last fix was fused, moved into the current body frame."""
+        the covariance when the last fix was fused, moved into the current body frame. Computed
+        when read (``_drift_scaled_cov``; most re-fusions read none), with the ``k`` of now."""
         if cov is None:
             return None
         if self._fix_fused_piece is not None:
@@ -82,10 +96,7 @@ class OutputTrajectory:
         ref = self._fused_ref
         if ref is None or ref[0] != piece_id:
             return cov
-        R_rel = T_enu_body[:3, :3].T @ ref[1][:3, :3]  # reference body -> current body
-        A = np.zeros((6, 6))
-        A[:3, :3] = A[3:, 3:] = R_rel
-        return self._drift.honest(A @ ref[2] @ A.T, cov)
+        return DeferredCovariance(_drift_scaled_cov, self._drift.k, T_enu_body, ref[1], ref[2], cov)
 
     def note_first(self, t_ns: int) -> None:
         """Stamp of the first valid input (for ``time_to_first_pose_ns``)."""
@@ -175,7 +186,7 @@ class OutputTrajectory:
         self._out_kf.append(k)
         self._out_T.append(T)
 
-    def _gnss_only_pose(self, t_ns: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    def _gnss_only_pose(self, t_ns: int) -> tuple[np.ndarray | None, np.ndarray | DeferredCovariance | None]:
         """GNSS_ONLY: position from the GNSS track, heading from its course (orientation degraded).
 
         The covariance says what is known: the last fix's own covariance, moved on with the
@@ -187,7 +198,7 @@ class OutputTrajectory:
         if not self._track or not self._strategy.fuses_gnss_once_aligned:
             if last is None:
                 return None, None
-            return last.T_enu_body.copy(), last.cov_tangent
+            return last.T_enu_body.copy(), last.cov
         c = self.config
         fix = self._track.last
         dt = max(seconds(t_ns - fix.t_ns), 0.0)
