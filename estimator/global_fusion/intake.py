@@ -47,6 +47,7 @@ class GnssIntake:
         self.gate = GnssGate(config.gating)
         self.enu_origin_lla: tuple[float, float, float] | None = None
         self._last_fix_t: int | None = None
+        self._origin_ecef: tuple[float, float, float] | None = None  # of ``enu_origin_lla``
 
     def set_config(self, config: GlobalFusionConfig) -> None:
         self.config = config
@@ -71,7 +72,12 @@ class GnssIntake:
             if gate_reason is not None:
                 return refusal(t, gate_reason, sigma_rms_m=chk.sigma_rms_m)
             self.enu_origin_lla = (float(fix.lat_deg), float(fix.lon_deg), float(fix.alt_m))
-        e, n, u = pymap3d.geodetic2enu(fix.lat_deg, fix.lon_deg, fix.alt_m, *self.enu_origin_lla)
+        if self._origin_ecef is None:
+            self._origin_ecef = pymap3d.geodetic2ecef(*self.enu_origin_lla)
+        # pymap3d.geodetic2enu's own steps, with the origin's ECEF position computed once
+        x, y, z = pymap3d.geodetic2ecef(fix.lat_deg, fix.lon_deg, fix.alt_m)
+        x0, y0, z0 = self._origin_ecef
+        e, n, u = pymap3d.uvw2enu(x - x0, y - y0, z - z0, *self.enu_origin_lla[:2])
         p_enu = np.array([e, n, u], dtype=float)
         if gate_reason is not None:
             return refusal(t, gate_reason, p_enu, chk.sigma_rms_m)

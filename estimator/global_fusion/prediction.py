@@ -111,15 +111,17 @@ class AntennaPredictor:
         if T_local is None:
             return None
         T = p.T_enu_odom @ T_local
-        L = w.lever_now()
-        p_ant = T[:3, :3] @ L + T[:3, 3]
-        P = w.antenna_cov(T[:3, :3], L)
-        P = np.eye(3) * 25.0 if P is None else P
         R = T[:3, :3]
-        if w.lever_arm_sigma_m is not None:
-            P = P + (R * w.lever_arm_sigma_m**2) @ R.T  # R diag(sigma^2) R^T
-        if w.time_offset_sigma_s is not None:
+        L = w.lever_now()
+        p_ant = R @ L + T[:3, 3]
+        P = w.antenna_cov(R, L)
+        P = np.eye(3) * 25.0 if P is None else P
+        sigma_lever_m = w.lever_arm_sigma_m
+        if sigma_lever_m is not None:
+            P = P + (R * sigma_lever_m**2) @ R.T  # R diag(sigma^2) R^T
+        sigma_offset_s = w.time_offset_sigma_s
+        if sigma_offset_s is not None:
             v_b, w_b = self._odom.body_rates(p, t_true, T_local)
             j = R @ (v_b + cross3(w_b, L))
-            P = P + np.outer(j, j) * w.time_offset_sigma_s**2
+            P = P + j[:, None] * j * sigma_offset_s**2  # np.outer(j, j), without its overhead
         return AntennaPrediction(p_ant, P, T_local)
