@@ -3,6 +3,7 @@
     python benchmarks/bench_refusion.py --log /tmp/cmp/logs/urban_loop_odom.mcap --repeats 5
     python benchmarks/bench_refusion.py --log LOG --set global_fusion.calibration.estimate_odom_scale=false
     python benchmarks/bench_refusion.py --log LOG --profile /tmp/refusion.prof --repeats 1
+    python benchmarks/bench_refusion.py --log LOG --read-covariances
 
 Reads the log's odometry (its ``/odom``) and fixes once, then runs ``estimator.run.refusion``
 ``--repeats`` times with the default configuration (online GNSS calibration on) plus any
@@ -11,7 +12,9 @@ time. Before and after, in the same process, it times the fixed reference worklo
 ``benchmarks/reference_workload.py`` and gives the median re-fusion CPU time in reference units,
 so that a figure from a busy machine can be set beside one from an idle one. The target: a 300 s
 log re-fused in <= 2 s CPU. ``--profile FILE`` writes a cProfile of the first re-fusion
-(``python -m pstats FILE``) and prints its top functions.
+(``python -m pstats FILE``) and prints its top functions. A pose's drift-scaled covariance is
+computed when it is first read (``types.DeferredCovariance``); the viewer's re-fusion reads none,
+``gvio run`` reads them all: ``--read-covariances`` reads every pose's inside the timed re-fusion.
 """
 
 from __future__ import annotations
@@ -45,6 +48,9 @@ def main() -> int:
     ap.add_argument("--profile", type=Path, help="write a cProfile of the first re-fusion here")
     ap.add_argument("--no-reference", action="store_true", help="skip the reference workload")
     ap.add_argument("--json", type=Path, help="write the figures to this file")
+    ap.add_argument(
+        "--read-covariances", action="store_true", help="read every pose's covariance inside the timed re-fusion"
+    )
     a = ap.parse_args()
 
     streams, _reader = load_streams(a.log, kinds=("odom", "gnss"))
@@ -66,6 +72,9 @@ def main() -> int:
         if prof is not None:
             prof.enable()
         result = refusion(cfg, streams.odometry, streams.fixes, cal)
+        if a.read_covariances:
+            for p in result.poses:
+                _ = p.cov_tangent
         if prof is not None:
             prof.disable()
         cpu.append(time.process_time() - c0)
@@ -83,6 +92,7 @@ def main() -> int:
         "log": str(a.log),
         "log_s": span_s,
         "overrides": a.set,
+        "read_covariances": a.read_covariances,
         "refusion_cpu_s": timed_cpu,
         "refusion_wall_s": timed_wall,
         "median_cpu_s": med_cpu,
