@@ -194,19 +194,21 @@ class DeferredCovariance:
 
     For a result produced at a high rate that most callers never read (the covariance of every
     global pose, in a re-fusion). ``fn`` is a pure module-level function, so that the object
-    pickles and gives the same bytes whenever it is read."""
+    pickles and gives the same bytes whenever it is read. Two threads reading it at once may
+    both compute it (the same value); the function and its arguments are one attribute, so
+    neither sees one without the other."""
 
-    __slots__ = ("_fn", "_args", "_value")
+    __slots__ = ("_job", "_value")
 
     def __init__(self, fn: Callable[..., np.ndarray], *args: Any) -> None:
-        self._fn: Callable[..., np.ndarray] | None = fn
-        self._args: tuple = args
+        self._job: tuple[Callable[..., np.ndarray], tuple] | None = (fn, args)
         self._value: np.ndarray | None = None
 
     def value(self) -> np.ndarray:
-        if self._fn is not None:
-            self._value = self._fn(*self._args)
-            self._fn, self._args = None, ()
+        job = self._job
+        if job is not None:
+            self._value = job[0](*job[1])
+            self._job = None  # after the value: whoever sees no job sees the value
         assert self._value is not None
         return self._value
 
