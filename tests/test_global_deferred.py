@@ -1,6 +1,7 @@
 """The re-fusion's shortcuts give the same numbers as the work they skip or batch.
 
-``types.DeferredCovariance`` (a pose's drift-scaled covariance computed when read).
+``types.DeferredCovariance`` (a pose's drift-scaled covariance computed when read) and
+``recovery._FixWindow`` (the step test's window kept as arrays beside its fixes).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import numpy as np
 from gvio.estimator.geometry import roll_pitch_yaw_T
 from gvio.estimator.global_fusion.consistency import DriftConsistency, drift_scaled
 from gvio.estimator.global_fusion.output import _drift_scaled_cov
+from gvio.estimator.global_fusion.recovery import OdomFix, _FixWindow, _levels, _odom_levels, _rigid_within_noise
 from gvio.estimator.types import DeferredCovariance, FusionMode, GlobalPose
 
 
@@ -45,3 +47,44 @@ def test_drift_consistency_honest_uses_its_k():
     d = DriftConsistency()
     P_ref, P_now = _spd(rng, 3), _spd(rng, 3)
     assert np.array_equal(d.honest(P_ref, P_now), drift_scaled(d.k, P_ref, P_now))
+
+
+def test_fix_window_arrays_follow_the_fixes_through_wraps_and_growth():
+    rng = np.random.default_rng(5)
+    R = roll_pitch_yaw_T(0.0, 0.0, 0.4, np.zeros(3))[:3, :3]
+    w = _FixWindow(capacity=8)
+    kept: list[OdomFix] = []
+    for i in range(200):
+        f = OdomFix(i * 100, 0, rng.normal(size=3), rng.normal(size=3), rng.normal(size=3), _spd(rng, 3), _spd(rng, 3))
+        w.append(f)
+        kept.append(f)
+        while len(kept) > (3 + i % 13):  # the window shrinks and grows (and outgrows 8 rows)
+            w.popleft()
+            kept.pop(0)
+        if i == 120:
+            w.clear()
+            kept.clear()
+            continue
+        t, p, a, C = w.arrays()
+        assert len(w) == len(kept)
+        assert list(w.fixes) == kept
+        assert list(t) == [f.t_ns for f in kept]
+        assert np.array_equal(p, np.array([f.p_enu_m for f in kept]))
+        assert np.array_equal(a, np.array([f.a_odom_m for f in kept]))
+        assert np.array_equal(C, np.array([f.cov_enu_m2 for f in kept]))
+        assert np.array_equal(_levels(p, a, R), _odom_levels(kept, R))
+
+
+def test_rigid_within_noise_on_stacked_covariances_is_the_per_fix_one():
+    rng = np.random.default_rng(8)
+    seen = set()
+    for n in (5, 12, 50):
+        covs = [_spd(rng, 3) for _ in range(n)]
+        sigma = float(np.sqrt(np.mean([np.trace(c) for c in covs])))
+        for scale in (0.5 * sigma, 4.0 * sigma):  # within twice the fixes' sigma, and beyond it
+            v = rng.normal(size=(n, 3)) * scale / np.sqrt(3.0)
+            spread = float(np.sqrt(np.mean(np.sum((v - v.mean(axis=0)) ** 2, axis=1))))
+            rigid = _rigid_within_noise(v, np.array(covs))
+            assert rigid == (not spread > 2.0 * sigma)
+            seen.add(rigid)
+    assert seen == {True, False}

@@ -58,6 +58,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, replace
+from itertools import islice
 
 import numpy as np
 
@@ -67,7 +68,7 @@ from gvio.estimator.global_fusion.gating import chi2_threshold, mahalanobis_sq
 from gvio.estimator.global_fusion.odometry import OdomPiece
 from gvio.estimator.global_fusion.records import HindsightPass, PassedFix, RefusedFix, RejectedFix
 from gvio.estimator.global_fusion.writer import GraphWriter
-from gvio.estimator.types import seconds
+from gvio.estimator.types import NS_PER_S, seconds
 
 ONSET_S = 2.0  # the first refusals of a run, tested for a step of the fixes
 BEFORE_S = 3.0  # the fixes that passed the test this long before a run
@@ -95,16 +96,69 @@ class OdomFix:
 
 def _odom_levels(fixes, R_enu_odom: np.ndarray) -> np.ndarray:
     """``p_fix - R_enu_odom a_odom`` of each fix, relative to the first one (ENU, m)."""
-    p = np.array([f.p_enu_m for f in fixes])
-    a = np.array([f.a_odom_m for f in fixes])
+    return _levels(np.array([f.p_enu_m for f in fixes]), np.array([f.a_odom_m for f in fixes]), R_enu_odom)
+
+
+def _levels(p: np.ndarray, a: np.ndarray, R_enu_odom: np.ndarray) -> np.ndarray:
+    """``_odom_levels`` of the fixes' positions ``p`` and antennas in the odometry frame ``a`` (n x 3)."""
     return (p - p[0]) - (a - a[0]) @ R_enu_odom.T
 
 
-def _rigid_within_noise(values_m: np.ndarray, fixes) -> bool:
+class _FixWindow:
+    """The fixes of the step test's window (``RefusedFixes.observe``), oldest first, and beside
+    them, one row a fix, their stamps, positions, antennas in the odometry frame and covariances:
+    the test at every fix reads them as arrays instead of stacking its ~50 fixes again."""
+
+    def __init__(self, capacity: int = 256) -> None:
+        self.fixes: deque[OdomFix] = deque()
+        self._t_ns = np.empty(capacity, dtype=np.int64)
+        self._rows = np.empty((capacity, 15))  # p_enu_m (3), a_odom_m (3), cov_enu_m2 (9)
+        self._i0 = 0  # the row of fixes[0]
+
+    def __len__(self) -> int:
+        return len(self.fixes)
+
+    def append(self, fix: OdomFix) -> None:
+        n = len(self.fixes)
+        i = self._i0 + n
+        if i == len(self._t_ns):  # at the end of the rows: the window moves to their start
+            if 2 * n > len(self._t_ns):
+                self._t_ns = np.concatenate([self._t_ns, np.empty_like(self._t_ns)])
+                self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
+            self._t_ns[:n] = self._t_ns[self._i0 : i].copy()
+            self._rows[:n] = self._rows[self._i0 : i].copy()
+            self._i0, i = 0, n
+        self._t_ns[i] = fix.t_ns
+        row = self._rows[i]
+        row[0:3] = fix.p_enu_m
+        row[3:6] = fix.a_odom_m
+        row[6:15] = np.asarray(fix.cov_enu_m2).reshape(9)
+        self.fixes.append(fix)
+
+    def popleft(self) -> None:
+        self.fixes.popleft()
+        self._i0 += 1
+
+    def clear(self) -> None:
+        self.fixes.clear()
+        self._i0 = 0
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Stamps (ns), positions, antennas in the odometry frame (n x 3) and covariances (n x 3 x 3)."""
+        rows = self._rows[self._i0 : self._i0 + len(self.fixes)]
+        return (
+            self._t_ns[self._i0 : self._i0 + len(self.fixes)],
+            rows[:, 0:3],
+            rows[:, 3:6],
+            rows[:, 6:].reshape(-1, 3, 3),
+        )
+
+
+def _rigid_within_noise(values_m: np.ndarray, cov_m2: np.ndarray) -> bool:
     """Whether the rows of ``values_m`` (one 3-vector per fix, m) keep together: their RMS spread
-    about their mean at most twice the fixes' RMS sigma (from ``cov_enu_m2``)."""
+    about their mean at most twice the fixes' RMS sigma (``cov_m2``: their covariances stacked, n x 3 x 3)."""
     spread = float(np.sqrt(np.mean(np.sum((values_m - values_m.mean(axis=0)) ** 2, axis=1))))
-    return not spread > 2.0 * float(np.sqrt(np.mean([np.trace(f.cov_enu_m2) for f in fixes])))
+    return not spread > 2.0 * float(np.sqrt(np.mean(np.trace(cov_m2, axis1=1, axis2=2))))
 
 
 def _split_at_step(d_m: np.ndarray, fixes) -> int:
@@ -162,7 +216,7 @@ class RefusedFixes:
         self._hindsight: deque[RefusedFix] = deque()
         self._accepted_run = 0  # fixes accepted since the last chi-square refusal
         self.hindsight_accepted = 0
-        self._seq: deque[OdomFix] = deque()  # all fixes tested against the odometry, the last ONSET_S + BEFORE_S
+        self._seq = _FixWindow()  # all fixes tested against the odometry, the last ONSET_S + BEFORE_S
         self._level: deque[OdomFix] = deque()  # an episode's recent fixes judged the receiver's (its level)
         self._level_back: list[OdomFix] = []  # fixes in a row stepping back from that level
         self._clean: list[OdomFix] = []  # the clean fixes before the episode's step (STEP_REF_S)
@@ -179,11 +233,12 @@ class RefusedFixes:
         """Every fix tested against the odometry's prediction, before its decision: looks for a
         step of the fixes against the odometry (module docstring) and starts an episode."""
         self._last = (fix, R_enu_odom)
-        if self._seq and self._seq[-1].piece_id != fix.piece_id:
-            self._seq.clear()
-        self._seq.append(fix)
-        while self._seq and seconds(fix.t_ns - self._seq[0].t_ns) > ONSET_S + BEFORE_S:
-            self._seq.popleft()
+        seq = self._seq
+        if seq.fixes and seq.fixes[-1].piece_id != fix.piece_id:
+            seq.clear()
+        seq.append(fix)
+        while seq.fixes and seconds(fix.t_ns - seq.fixes[0].t_ns) > ONSET_S + BEFORE_S:
+            seq.popleft()
         if self.episode is not None:
             return
         if self._pending is not None and not self.run:
@@ -191,29 +246,34 @@ class RefusedFixes:
             ep, window = self._pending
             self._pending = None
             if seconds(fix.t_ns - window[-1].t_ns) <= BEFORE_S:
-                later = [f for f in self._seq if f.t_ns > window[-1].t_ns and f.t_ns != fix.t_ns]
+                later = [f for f in seq.fixes if f.t_ns > window[-1].t_ns and f.t_ns != fix.t_ns]
                 self._start_seen_on_odometry(ep, [*window, *later], R_enu_odom)
                 return
-        onset = [f for f in self._seq if seconds(fix.t_ns - f.t_ns) < ONSET_S]
-        before = [f for f in self._seq if seconds(fix.t_ns - f.t_ns) >= ONSET_S]
-        if len(onset) < STEP_MIN_FIXES or len(before) < STEP_MIN_FIXES:
+        # the fixes' stamps increase (``intake``): those before the onset come first
+        t_ns, p, a, C = seq.arrays()
+        nb = int(np.count_nonzero((fix.t_ns - t_ns) / NS_PER_S >= ONSET_S))  # ``seconds`` of each age
+        n_on = len(seq) - nb
+        if n_on < STEP_MIN_FIXES or nb < STEP_MIN_FIXES:
             return
-        if seconds(onset[-1].t_ns - onset[0].t_ns) < 0.8 * ONSET_S:
+        if seconds(fix.t_ns - seq.fixes[nb].t_ns) < 0.8 * ONSET_S:
             return
-        d = _odom_levels([*before, *onset], R_enu_odom)
-        d_be, d_on = d[: len(before)], d[len(before) :]
-        if not (_rigid_within_noise(d_be, before) and _rigid_within_noise(d_on, onset)):
-            return  # not rigid on one side (a burst, a turn the odometry gets wrong)
-        half = len(onset) // 2  # the onset all after the step: its halves agree
-        R_on = np.mean([f.cov_enu_m2 for f in onset], axis=0)
-        S_h = R_on * (1.0 / half + 1.0 / (len(onset) - half))
-        if mahalanobis_sq(d_on[:half].mean(axis=0) - d_on[half:].mean(axis=0), S_h) > self._threshold():
-            return
+        d = _levels(p, a, R_enu_odom)
+        d_be, d_on, C_be, C_on = d[:nb], d[nb:], C[:nb], C[nb:]
+        R_on = C_on.mean(axis=0)
         step = d_on.mean(axis=0) - d_be.mean(axis=0)
-        S = R_on / len(onset)
-        S = S + np.mean([f.cov_enu_m2 for f in before], axis=0) / len(before) + 1e-9 * np.eye(3)
+        S = R_on / n_on
+        S = S + C_be.mean(axis=0) / nb + 1e-9 * np.eye(3)
+        # every test below can end it, without side effects; the one that ends it at most fixes
+        # (no step) comes first
         if mahalanobis_sq(step, S) <= chi2_threshold(STEP_CONFIDENCE, 3):
             return
+        if not (_rigid_within_noise(d_be, C_be) and _rigid_within_noise(d_on, C_on)):
+            return  # not rigid on one side (a burst, a turn the odometry gets wrong)
+        half = n_on // 2  # the onset all after the step: its halves agree
+        S_h = R_on * (1.0 / half + 1.0 / (n_on - half))
+        if mahalanobis_sq(d_on[:half].mean(axis=0) - d_on[half:].mean(axis=0), S_h) > self._threshold():
+            return
+        before, onset = list(islice(seq.fixes, nb)), list(islice(seq.fixes, nb, None))
         if mahalanobis_sq(step, S + onset[0].cov_pred_m2) <= self._threshold():
             return  # the prediction's uncertainty at the step explains it
         if self._returns_from_episode(step, S + onset[0].cov_pred_m2, onset[0].t_ns, fix.piece_id):
@@ -523,7 +583,9 @@ class RefusedFixes:
         recent = [f for f in self.recent() if f.t_ns not in pending] if self.run else []
         if len(recent) < TRACK_MIN_FIXES:
             return None
-        if not _rigid_within_noise(np.array([f.innovation_m for f in recent]), recent):
+        if not _rigid_within_noise(
+            np.array([f.innovation_m for f in recent]), np.array([f.cov_enu_m2 for f in recent])
+        ):
             return None
         m, S = _mean_offset(recent)
         return m, S, S * len(recent)
