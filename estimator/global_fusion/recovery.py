@@ -79,6 +79,7 @@ STEP_MIN_FIXES = 5  # fixes needed on each side of a step
 STEP_SIDE_MIN_FIXES = 3  # fixes on each side of the place a step is put at
 END_ODOM_FIXES = 5  # fixes in a row stepping back against the odometry that end an episode seen there
 STEP_REF_S = 3.0  # a step is measured between the fixes this long on each side of it (the odometry drifts)
+_EPS_I3 = 1e-9 * np.eye(3)  # keeps a sum of covariances invertible
 
 
 @dataclass(frozen=True, slots=True)
@@ -259,10 +260,11 @@ class RefusedFixes:
             return
         d = _levels(p, a, R_enu_odom)
         d_be, d_on, C_be, C_on = d[:nb], d[nb:], C[:nb], C[nb:]
-        R_on = C_on.mean(axis=0)
-        step = d_on.mean(axis=0) - d_be.mean(axis=0)
+        # means as sums over the count: ``ndarray.mean``'s own steps, without its call overhead
+        R_on = C_on.sum(axis=0) / n_on
+        step = d_on.sum(axis=0) / n_on - d_be.sum(axis=0) / nb
         S = R_on / n_on
-        S = S + C_be.mean(axis=0) / nb + 1e-9 * np.eye(3)
+        S = S + C_be.sum(axis=0) / nb / nb + _EPS_I3
         # every test below can end it, without side effects; the one that ends it at most fixes
         # (no step) comes first
         if mahalanobis_sq(step, S) <= chi2_threshold(STEP_CONFIDENCE, 3):
