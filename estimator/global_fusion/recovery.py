@@ -225,7 +225,7 @@ class RefusedFixes:
         self._step_now: np.ndarray | None = None  # the step, measured between them
         self._step_confirmed = False  # the step measured over STEP_REF_S after it, and still beyond the noise
         # a step seen while a run of refusals was in progress, its onset test not yet made
-        self._pending: tuple[BiasEpisode, list[OdomFix], list[OdomFix]] | None = None
+        self._pending: tuple[BiasEpisode, list[OdomFix]] | None = None
         self._last: tuple[OdomFix, np.ndarray] | None = None  # the fix just observed and the rotation
         self._last_judged: int | None = None  # the fix last judged against an episode's level
         self.steps_seen = 0  # episodes started from all fixes (``observe``)
