@@ -587,26 +587,36 @@ def test_log_without_odometry_opens_gnss_only_and_one_with_nothing_is_refused(cl
     assert _status(client)["log"].endswith("gnss_only.mcap")
 
 
-def test_seek_beyond_the_computed_run_answers_at_once_and_lands(logs):
-    """A seek the run has not reached (an estimator slowed to ~4 s for the log): the request
-    answers within about a second with the seek in progress (target, how far computed), the API
-    answers meanwhile, the page says how far it is, and the playhead lands on the target."""
+def test_seek_beyond_the_computed_run_answers_at_once_and_lands(logs, tmp_path, monkeypatch):
+    """A seek the run has not reached (the estimator slowed to ~50 measurements a second from
+    2 s into the log until the test lets it go; no stored run of the log, whose whole run another
+    test may have stored): the request answers within about a second with the seek in progress
+    (target, how far computed), the API answers meanwhile, the page says how far it is, and once
+    the estimator goes at full speed the playhead lands on the target."""
+    import threading
+
     from gvio.app.viewer.replay import default_pipeline_factory
     from gvio.app.viewer.scene import status_html
     from gvio.app.viewer.server import ViewerApp
 
-    def slow_pipeline(cfg, calibration, odom_source):
+    release = threading.Event()
+    first_t_ns: list[int] = []
+
+    def held_pipeline(cfg, calibration, odom_source):
         p = default_pipeline_factory(cfg, calibration, odom_source)
         feed = p.feed
 
-        def slow_feed(m):
-            time.sleep(0.001)
+        def held_feed(m):
+            first_t_ns[:1] = first_t_ns[:1] or [m.t_ns]
+            if m.t_ns - first_t_ns[0] > 2 * 10**9 and not release.is_set():
+                time.sleep(0.02)  # between measurements the engine's thread still serves commands
             return feed(m)
 
-        p.feed = slow_feed
+        p.feed = held_feed
         return p
 
-    v = ViewerApp(logs / "clean.mcap", pipeline_factory=slow_pipeline, with_scene=False)
+    monkeypatch.setenv("GVIO_CACHE_DIR", str(tmp_path / "cache"))
+    v = ViewerApp(logs / "clean.mcap", pipeline_factory=held_pipeline, with_scene=False)
     try:
         with TestClient(v.app) as c:
             target = 0.9 * _status(c)["duration_s"]
@@ -619,8 +629,10 @@ def test_seek_beyond_the_computed_run_answers_at_once_and_lands(logs):
             assert "computing the run to" in status_html(s)
             t1 = time.monotonic()
             assert _status(c)["seek"] is not None and time.monotonic() - t1 < 0.5
+            release.set()
             s = _seek(c, target)  # waits until it is shown
             assert s["seek"] is None and target - 0.5 <= s["t_s"] <= target
             assert s["figures"]["global_poses"] > 0 and "computing the run" not in status_html(s)
     finally:
+        release.set()
         v.close()
