@@ -38,6 +38,18 @@ pytestmark = [
 ]
 
 
+def launch_chromium(playwright, **options):
+    """Debian's headless chromium with a fresh profile and a 1600x1000 page (``options`` added)."""
+    return playwright.chromium.launch_persistent_context(
+        tempfile.mkdtemp(prefix="gvio-chromium-"),
+        executable_path=str(CHROMIUM),
+        headless=True,
+        args=FLAGS,
+        viewport={"width": 1600, "height": 1000},
+        **options,
+    )
+
+
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
     from gvio.app.sim.simulate import simulate
@@ -78,14 +90,7 @@ def test_viewer_end_to_end(served):
     api = httpx.Client(base_url=base, timeout=30)
     art = _artifacts()
     with sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(
-            tempfile.mkdtemp(prefix="gvio-chromium-"),
-            executable_path=str(CHROMIUM),
-            headless=True,
-            args=FLAGS,
-            viewport={"width": 1600, "height": 1000},
-            accept_downloads=True,
-        )
+        ctx = launch_chromium(p, accept_downloads=True)
         try:
             page = ctx.new_page()
             page.goto(base + "/")

@@ -7,12 +7,11 @@ from __future__ import annotations
 
 import os
 import signal
-import tempfile
 
 import httpx
 import pytest
 from conftest import serving
-from test_viewer_browser import CHROMIUM, FLAGS, _artifacts, _wait, pytestmark  # noqa: F401 (pytestmark: the same marks)
+from test_viewer_browser import _artifacts, _wait, launch_chromium, pytestmark  # noqa: F401 (pytestmark: the same marks)
 
 
 @pytest.fixture(scope="module")
@@ -48,13 +47,7 @@ def test_dead_worker_is_shown_and_the_replay_recovers(served_cold):
     api = httpx.Client(base_url=base, timeout=30)
     assert api.get("/api/status").json()["odometry"]["source"] == "vio-worker"
     with sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(
-            tempfile.mkdtemp(prefix="gvio-chromium-"),
-            executable_path=str(CHROMIUM),
-            headless=True,
-            args=FLAGS,
-            viewport={"width": 1600, "height": 1000},
-        )
+        ctx = launch_chromium(p)
         try:
             page = ctx.new_page()
             page.goto(base + "/")
