@@ -441,6 +441,29 @@ def _stored_and_computed(log: Path, cache: Path, odom_source: str) -> tuple[Repl
     return stored, computed
 
 
+def test_gvio_run_does_not_record_a_stored_run_again(cached_drive, tmp_path, monkeypatch):
+    """A second ``gvio run`` of the same log, configuration and code finds the viewer's run stored:
+    it neither records nor writes it again, marks it used (the folder keeps the newest), and its
+    own outputs are those of the first run."""
+    import os
+
+    from gvio.app.viewer import runstore
+
+    log, cache = cached_drive
+    mine = tmp_path / "cache"
+    shutil.copytree(cache / "odometry", mine / "odometry")
+    args = ["run", str(log), "--odom-source", "vio", "--no-progress", "--cache-dir", str(mine)]
+    assert cli([*args, "--out", str(tmp_path / "a")]) == 0
+    (stored,) = list((mine / "viewer-runs").glob("*.npz"))
+    os.utime(stored, (1.0e9, 1.0e9))
+    saves = []
+    monkeypatch.setattr(runstore, "save", lambda *a, **k: saves.append(a))
+    assert cli([*args, "--out", str(tmp_path / "b")]) == 0
+    assert saves == [] and list((mine / "viewer-runs").glob("*.npz")) == [stored]
+    assert stored.stat().st_mtime > 1.0e9
+    assert (tmp_path / "a" / "global.tum").read_bytes() == (tmp_path / "b" / "global.tum").read_bytes()
+
+
 @pytest.mark.parametrize("odom_source", ["vio", "log"])
 def test_gvio_run_stores_the_viewers_whole_run(cached_drive, tmp_path, odom_source):
     """``gvio run`` stores the viewer's whole run: the next ``gvio serve`` of the log opens with it

@@ -11,7 +11,9 @@ viewer knows before the run, are taken from the stream and placed at the end, th
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -45,7 +47,7 @@ class ViewerRun:
     @classmethod
     def begin(cls, args, config, effective, reader, odom_source: str, pipeline) -> ViewerRun | None:
         """The recorder for the run (None: ``--no-cache``, a configuration the viewer would not
-        open with, or a log that cannot be hashed). ``config``: the run's configuration before
+        open with, a log that cannot be hashed, or its run stored already). ``config``: the run's configuration before
         ``effective_config``; ``effective``: the one it runs with."""
         cache_dir = getattr(args, "cache_dir", None)
         folder = runstore.runs_dir(cache_dir, no_cache=bool(getattr(args, "no_cache", False)))
@@ -58,8 +60,14 @@ class ViewerRun:
         key = runstore.run_key(list(reader.files), config_json, cache_dir)
         if key is None:
             return None
+        path = folder / f"{key}.npz"
+        if path.is_file():  # stored by an earlier run of the same log, configuration and code
+            with contextlib.suppress(OSError):
+                os.utime(path)  # most recently used (the folder keeps the newest MAX_RUNS)
+            log.info("viewer run already stored: %s", path)
+            return None
         recorder = _RunRecorder(_NoLock(), pipeline, ComputedRun(), reader.enu_origin)
-        return cls(folder / f"{key}.npz", recorder)
+        return cls(path, recorder)
 
     def store(self, result, odometry_session=None) -> Path | None:
         """Finish the recording with the run's result and write it; None when the folder cannot
