@@ -201,12 +201,27 @@ class GlobalFusionConfig(_Section):
     GNSS_ONLY instead of INITIALIZING); fixes with no odometry near them are then used for those
     poses instead of being refused. Not with odom-only."""
     gnss_only_accel_sigma_mps2: float = Field(2.0, gt=0)
-    """Unmodelled acceleration while a GNSS-only pose is extrapolated from the last fix."""
+    """Horizontal acceleration of the GNSS-only poses' track filter (``gnss_track``): white, of
+    spectral density sigma^2 per axis (m^2/s^3, i.e. this sigma over 1 s); also the unmodelled
+    acceleration while a pose is held after ``gnss_only_extrapolate_s``."""
+    gnss_only_vertical_accel_sigma_mps2: float = Field(0.1, gt=0)
+    """Vertical acceleration of the track filter, as above: a land vehicle hardly climbs fast, so
+    the height averages many fixes."""
     gnss_only_extrapolate_s: float = Field(5.0, ge=0)
-    """A GNSS-only pose moves on from the last fix with the track's velocity this long, then holds."""
+    """A GNSS-only pose is the track filter's prediction this long after the last fix, then held;
+    after a longer gap the filter starts again at the next fix."""
     gnss_only_max_speed_mps: float = Field(10.0, gt=0)
-    """Speed assumed for the position uncertainty of a GNSS-only pose while the GNSS track has no
-    velocity yet (fewer than two fixes 1.5-4 s apart)."""
+    """Horizontal velocity sigma (per axis) of the track filter when it starts at a fix (velocity
+    zero); also the speed bound of a held pose's growth while the velocity is not known."""
+    gnss_only_max_climb_mps: float = Field(1.0, gt=0)
+    """Vertical velocity sigma of the track filter when it starts at a fix."""
+    gnss_only_reset_chi2: float = Field(30.0, gt=0)
+    """The track filter starts again at an accepted fix whose innovation's chi-square (3 DOF)
+    exceeds this (30: p = 1e-6 for a consistent fix): a jump the gate let through."""
+    gnss_only_fix_correlation_s: float = Field(0.0, ge=0)
+    """Time over which the receiver's errors are correlated (0: independent, as its reported
+    covariance means them). Above 0 each fix counts ``1 + 2 tau / dt`` times its covariance in
+    the track filter, so that averaging fixes does not claim more than they carry."""
     gnss_only_heading_floor_rad: float = Field(0.1, gt=0)
     """Least yaw sigma of a heading taken from the GNSS course (sideslip, the course's lag in turns)."""
     gnss_only_yaw_growth_radps: float = Field(0.05, ge=0)

@@ -17,6 +17,7 @@ from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.geometry import inv_T, level_with_yaw
 from gvio.estimator.global_fusion.anchoring import EnuAnchoring
 from gvio.estimator.global_fusion.consistency import DriftConsistency, drift_scaled
+from gvio.estimator.global_fusion.gnss_track import GnssTrackFilter
 from gvio.estimator.global_fusion.odometry import OdometryTrack
 from gvio.estimator.global_fusion.prediction import GnssTrack
 from gvio.estimator.global_fusion.records import LastFused
@@ -28,6 +29,7 @@ _MISSING = object()
 _TILT_SIGMA_RAD = 0.05  # roll and pitch of a land vehicle taken as level
 _YAW_UNKNOWN_SIGMA_RAD = math.pi / math.sqrt(3.0)  # a heading uniform on the circle
 _YAW_LINEAR_RAD = 0.5  # above this yaw sigma the lever-arm term is not linearised
+_COURSE_MAX_SIGMA_RAD = 0.3  # a course less certain than this gives no heading
 
 
 def _drift_scaled_cov(
@@ -61,6 +63,7 @@ class OutputTrajectory:
         self._writer = writer
         self._track = track
         self._anchoring = anchoring
+        self._filter = GnssTrackFilter(config)  # the GNSS-only poses' antenna track
         # samples for the smoothed trajectory: (t_ns, keyframe index or -1, T_odom_body or T_enu_body)
         self._out_t: list[int] = []
         self._out_kf: list[int] = []
@@ -187,12 +190,14 @@ class OutputTrajectory:
         self._out_T.append(T)
 
     def _gnss_only_pose(self, t_ns: int) -> tuple[np.ndarray | None, np.ndarray | DeferredCovariance | None]:
-        """GNSS_ONLY: position from the GNSS track, heading from its course (orientation degraded).
+        """GNSS_ONLY: position from the track filter over the accepted fixes (``gnss_track``),
+        heading from its velocity's course (orientation degraded).
 
-        The covariance says what is known: the last fix's own covariance, moved on with the
-        track's velocity (whose error comes from the same fixes) and an unmodelled acceleration;
-        the heading's sigma from the velocity's, or grown since the last known heading, or, with
-        none, that of a heading uniform on the circle (its lever-arm term too).
+        The covariance says what is known: the filter's position covariance, predicted to ``t_ns``
+        for at most ``gnss_only_extrapolate_s`` after the last fix, then held with a growth of
+        the speed (plus its sigma) and ``gnss_only_accel_sigma_mps2`` per second; the heading's
+        sigma from the velocity's, or grown since the last known heading, or, with none, that of
+        a heading uniform on the circle (its lever-arm term too).
         """
         last = self._last_out
         if not self._track or not self._strategy.fuses_gnss_once_aligned:
@@ -200,26 +205,20 @@ class OutputTrajectory:
                 return None, None
             return last.T_enu_body.copy(), last.cov
         c = self.config
-        fix = self._track.last
-        dt = max(seconds(t_ns - fix.t_ns), 0.0)
-        dt_x = min(dt, c.gnss_only_extrapolate_s)  # extrapolated this long, then held
-        P = np.asarray(fix.cov_enu_m2, dtype=float)
-        pair = self._track.velocity_pair()
-        if pair is not None:
-            f0, f1 = pair
-            span = seconds(f1.t_ns - f0.t_ns)
-            v = (f1.p_enu_m - f0.p_enu_m) / span
-            k = dt_x / span
-            P = (1.0 + k) ** 2 * P + k * k * np.asarray(f0.cov_enu_m2, dtype=float)
-            speed = float(np.linalg.norm(v[:2]))
-            p_ant = fix.p_enu_m + v * dt_x
-        else:
-            v, speed, span = None, c.gnss_only_max_speed_mps, 0.0
-            p_ant = fix.p_enu_m.copy()
-            dt_x = 0.0
-        s_acc = 0.5 * c.gnss_only_accel_sigma_mps2 * dt_x * dt_x + (speed + c.gnss_only_accel_sigma_mps2) * (dt - dt_x)
-        P = P + np.eye(3) * s_acc * s_acc
-        R, sigma_yaw = self._heading(t_ns, pair, v, span)
+        f = self._filter
+        f.sync(self._track.fixes)
+        assert f.t_ns is not None
+        dt = max(seconds(t_ns - f.t_ns), 0.0)
+        dt_x = min(dt, c.gnss_only_extrapolate_s)  # predicted this long, then held
+        x, P_x = f.predict(dt_x)
+        p_ant, v = x[:3], x[3:]
+        P = P_x[:3, :3].copy()
+        Pv = P_x[3:5, 3:5]
+        if dt > dt_x:
+            speed = float(np.linalg.norm(v[:2])) + math.sqrt(max(float(np.trace(Pv)), 0.0))
+            s_hold = (speed + c.gnss_only_accel_sigma_mps2) * (dt - dt_x)
+            P = P + np.eye(3) * s_hold * s_hold
+        R, sigma_yaw = self._heading(t_ns, v if dt <= dt_x else None, Pv)
         lever = self._writer.lever_now()
         Rl = R @ lever
         if sigma_yaw < _YAW_LINEAR_RAD:
@@ -235,20 +234,25 @@ class OutputTrajectory:
         cov[3:, 3:] = R.T @ P @ R  # tangent translation is in the body frame
         return T, cov
 
-    def _heading(self, t_ns: int, pair: tuple | None, v: np.ndarray | None, span_s: float) -> tuple[np.ndarray, float]:
-        """Orientation and yaw sigma of a GNSS-only pose."""
+    def _heading(self, t_ns: int, v: np.ndarray | None, Pv: np.ndarray) -> tuple[np.ndarray, float]:
+        """Orientation and yaw sigma of a GNSS-only pose: the best of the course of the track
+        filter's velocity ``v`` (horizontal covariance ``Pv``; when fast and certain enough), a
+        static initialisation's heading and the last pose's, each of these grown since. The last
+        pose's heading competes with a course only when it did not come from one (a GNSS-only
+        pose's heading is an older course: it would hold the heading still)."""
         c = self.config
         last = self._last_out
         R = last.T_enu_body[:3, :3] if last is not None else np.eye(3)
-        course = self._track.course()
-        if course is not None and pair is not None and v is not None:
-            f0, f1 = pair
-            Pv = (np.asarray(f0.cov_enu_m2)[:2, :2] + np.asarray(f1.cov_enu_m2)[:2, :2]) / span_s**2
-            n = np.array([-math.sin(course), math.cos(course)])  # across the track
-            var = float(n @ Pv @ n) / float(v[:2] @ v[:2])
-            return level_with_yaw(R, course), math.sqrt(var + c.gnss_only_heading_floor_rad**2)
-        known = []  # (sigma grown since, orientation): the last pose's heading, a static initialisation's
-        if last is not None and last.cov_tangent is not None:
+        known = []  # (sigma, orientation)
+        if v is not None:
+            speed2 = float(v[:2] @ v[:2])
+            if speed2 >= c.min_course_speed_mps**2 and speed2 > 0.0:
+                course = math.atan2(float(v[1]), float(v[0]))
+                n = np.array([-math.sin(course), math.cos(course)])  # across the track
+                var = float(n @ Pv @ n) / speed2
+                if var <= _COURSE_MAX_SIGMA_RAD**2:
+                    known.append((math.sqrt(var + c.gnss_only_heading_floor_rad**2), level_with_yaw(R, course)))
+        if last is not None and last.cov_tangent is not None and not (known and last.orientation_degraded):
             sigma0 = math.sqrt(max(float(np.asarray(last.cov_tangent)[2, 2]), 0.0))
             known.append((sigma0 + c.gnss_only_yaw_growth_radps * max(seconds(t_ns - last.t_ns), 0.0), R))
         if self.initial_heading is not None:
