@@ -200,7 +200,7 @@ class GlobalFusionConfig(_Section):
     """Publish GNSS-only poses from the first accepted fix until the odometry is aligned (mode
     GNSS_ONLY instead of INITIALIZING); fixes with no odometry near them are then used for those
     poses instead of being refused. Not with odom-only."""
-    gnss_only_accel_sigma_mps2: float = Field(2.0, gt=0)
+    gnss_only_accel_sigma_mps2: float = Field(1.5, gt=0)
     """Horizontal acceleration of the GNSS-only poses' track filter (``gnss_track``): white, of
     spectral density sigma^2 per axis (m^2/s^3, i.e. this sigma over 1 s); also the unmodelled
     acceleration while a pose is held after ``gnss_only_extrapolate_s``."""

@@ -100,10 +100,10 @@ def test_mode_timeline_says_why_and_hand_over_is_within_the_covariance(late_odom
     i = next(k for k, p in enumerate(res.poses) if p.mode == FusionMode.FUSED)
     before, after = res.poses[i - 1], res.poses[i]
     assert before.mode == FusionMode.GNSS_ONLY
-    jump = after.T_enu_body[:3, 3] - before.T_enu_body[:3, 3]
-    v = 8.0 * (after.t_ns - before.t_ns) / S  # what the drive itself moved
-    P = position_cov_enu(before) + np.eye(3) * v * v
-    assert float(jump @ np.linalg.solve(P, jump)) < CHI2_3_99
+    truth = truth_in_estimator_enu(d, res.enu_origin_lla)
+    # the jump beyond what the drive itself moved, against the GNSS-only pose's covariance alone
+    jump = after.T_enu_body[:3, 3] - before.T_enu_body[:3, 3] - (truth[after.t_ns] - truth[before.t_ns])
+    assert float(jump @ np.linalg.solve(position_cov_enu(before), jump)) < CHI2_3_99
 
 
 def test_fixes_after_the_odometry_start():
@@ -223,3 +223,121 @@ def test_pipeline_passes_the_static_initialisation_heading_once():
     pipe.vio = SimpleNamespace(static=SimpleNamespace(last_completed=res_none))
     pipe._pass_static_heading()  # yaw not observable: nothing passed
     assert pipe.global_estimator._out.initial_heading is None
+
+
+def _straight(seed: int, static_s: float = 10.0, duration_s: float = 40.0):
+    """A standstill, then a straight drive at 8 m/s; fixes 5 Hz with 1.5 m horizontal and 2.25 m
+    vertical sigma."""
+    return make_drive(duration_s=duration_s, seed=seed, gnss_sigma_m=1.5, static_s=static_s, yaw_rate=lambda t: 0.0)
+
+
+def test_gnss_only_height_and_position_average_the_fixes():
+    """The track filter's height error over a standstill and a straight drive is well under the
+    fixes' own vertical noise (2.25 m), its horizontal error under theirs, and its covariance
+    consistent (NEES)."""
+    for seed in (11, 12):
+        d = _straight(seed)
+        res = refusion(GlobalFusionConfig(fusion="gnss-only"), [], d.fixes, d.calibration)
+        truth = truth_in_estimator_enu(d, res.enu_origin_lla)
+        keys = np.array(sorted(truth))
+        late = [p for p in res.poses if p.t_ns > 3 * S]
+        e = []
+        for p in late:
+            k = int(keys[np.argmin(np.abs(keys - p.t_ns))])
+            e.append(p.T_enu_body[:3, 3] - truth[k])
+        e = np.array(e)
+        assert len(e) > 150
+        assert float(np.sqrt(np.mean(e[:, 2] ** 2))) < 0.5 * 2.25
+        assert float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1)))) < 1.5
+        n = nees(late, truth)
+        assert 1.5 < float(np.mean(n)) < 4.5
+        assert float(np.mean(n <= 7.815)) >= 0.9
+
+
+def test_heading_from_the_filtered_course_and_hand_over_on_a_straight_start():
+    """A standstill then a straight drive, odometry from t = 15 s: no course while standing (an
+    unknown heading), the course's heading once moving, then a hand-over within the covariance."""
+    d = _straight(13, static_s=6.0, duration_s=45.0)
+    odo = [o for o in d.odometry if o.t_ns >= 15 * S]
+    res = refusion(GlobalFusionConfig(), odo, d.fixes, d.calibration)
+    standing = [p for p in res.poses if p.t_ns < 5 * S]
+    assert standing and all(math.sqrt(p.cov_tangent[2, 2]) > 1.5 for p in standing)
+    moving = [p for p in res.poses if 9 * S < p.t_ns < 14 * S]
+    assert moving
+    for p in moving:
+        sy = math.sqrt(p.cov_tangent[2, 2])
+        yaw = math.atan2(p.T_enu_body[1, 0], p.T_enu_body[0, 0])
+        err = (yaw - 0.3 + math.pi) % (2 * math.pi) - math.pi  # heading0 of the drive
+        assert sy < 0.3 and abs(err) < 3 * sy
+    i = next(k for k, p in enumerate(res.poses) if p.mode == FusionMode.FUSED)
+    before, after = res.poses[i - 1], res.poses[i]
+    truth = truth_in_estimator_enu(d, res.enu_origin_lla)
+    jump = after.T_enu_body[:3, 3] - before.T_enu_body[:3, 3] - (truth[after.t_ns] - truth[before.t_ns])
+    assert float(jump @ np.linalg.solve(position_cov_enu(before), jump)) < CHI2_3_99
+
+
+def test_coasting_follows_the_filter_then_holds():
+    """Without fixes the GNSS-only pose is the filter's prediction (moving on with its velocity)
+    for gnss_only_extrapolate_s, then held with a growing covariance."""
+    from gvio.estimator.global_fusion.estimator import GlobalEstimator
+
+    d = _straight(14, static_s=0.0, duration_s=30.0)
+    cfg = GlobalFusionConfig(fusion="gnss-only")
+    ge = GlobalEstimator(cfg, d.calibration)
+    fixes = [f for f in d.fixes if f.t_ns < 20 * S]
+    for f in fixes:
+        ge.feed_gnss(f)
+        p_last = ge.coast(f.t_ns)
+    t_last = fixes[-1].t_ns
+    truth = truth_in_estimator_enu(d, ge.enu_origin_lla)
+    keys = np.array(sorted(truth))
+    p2 = ge.coast(t_last + 2 * S)
+    k = int(keys[np.argmin(np.abs(keys - p2.t_ns))])
+    e = p2.T_enu_body[:3, 3] - truth[k]
+    assert float(e @ np.linalg.solve(position_cov_enu(p2), e)) < CHI2_3_99  # moved on ~16 m, within its sigma
+    assert 12.0 < np.linalg.norm(p2.T_enu_body[:2, 3] - p_last.T_enu_body[:2, 3]) < 20.0
+    p5 = ge.coast(t_last + int(cfg.gnss_only_extrapolate_s * S))
+    p9 = ge.coast(t_last + 9 * S)
+    assert np.allclose(p9.T_enu_body[:3, 3], p5.T_enu_body[:3, 3])  # held
+    s5, s9 = (np.trace(position_cov_enu(p)) for p in (p5, p9))
+    assert s9 > s5 + 3 * (8.0 * 4.0) ** 2  # grows with the speed (8 m/s) over the 4 s held
+
+
+def test_track_filter_restarts_at_a_jump_and_after_a_gap():
+    from gvio.estimator.global_fusion.gnss_track import GnssTrackFilter
+    from gvio.estimator.global_fusion.records import TrackedFix
+
+    rng = np.random.default_rng(5)
+    cov = np.diag([1.5**2, 1.5**2, 3.0**2])
+    f = GnssTrackFilter(GlobalFusionConfig())
+    fixes = []
+    for i in range(50):
+        t = i * S // 5
+        fixes.append(TrackedFix(t, np.array([8.0 * t / S, 0.0, 0.0]) + rng.normal(0, 1, 3) * [1.5, 1.5, 3.0], 2.1, cov))
+    f.sync(fixes)
+    f.sync(fixes)  # the same fixes again: taken in once
+    assert f.starts == 1 and f.t_ns == fixes[-1].t_ns
+    assert abs(f.x[3] - 8.0) < 1.0 and f.P[0, 0] < 1.5**2
+    t = fixes[-1].t_ns + S // 5
+    jump = TrackedFix(t, np.array([8.0 * t / S + 40.0, 0.0, 0.0]), 2.1, cov)
+    f.update(jump)
+    assert f.starts == 2 and f.jump_restarts == 1
+    assert np.allclose(f.x[:3], jump.p_enu_m) and np.allclose(f.x[3:], 0.0)
+    later = TrackedFix(t + 6 * S, jump.p_enu_m + [48.0, 0.0, 0.0], 2.1, cov)  # after a gap > 5 s
+    f.update(later)
+    assert f.starts == 3 and f.jump_restarts == 1 and np.allclose(f.P[:3, :3], cov)
+
+
+def test_correlated_fix_errors_average_less():
+    from gvio.estimator.global_fusion.gnss_track import GnssTrackFilter
+    from gvio.estimator.global_fusion.records import TrackedFix
+
+    cov = np.diag([1.5**2, 1.5**2, 3.0**2])
+    fixes = [TrackedFix(i * S // 5, np.zeros(3), 2.1, cov) for i in range(100)]
+    white, corr = (
+        GnssTrackFilter(GlobalFusionConfig()),
+        GnssTrackFilter(GlobalFusionConfig(gnss_only_fix_correlation_s=2.0)),
+    )
+    white.sync(fixes)
+    corr.sync(fixes)
+    assert corr.P[2, 2] > 2.0 * white.P[2, 2]
