@@ -201,12 +201,16 @@ class GlobalFusionConfig(_Section):
     GNSS_ONLY instead of INITIALIZING); fixes with no odometry near them are then used for those
     poses instead of being refused. Not with odom-only."""
     gnss_only_accel_sigma_mps2: float = Field(1.5, gt=0)
-    """Horizontal acceleration of the GNSS-only poses' track filter (``gnss_track``): white, of
-    spectral density sigma^2 per axis (m^2/s^3, i.e. this sigma over 1 s); also the unmodelled
-    acceleration while a pose is held after ``gnss_only_extrapolate_s``."""
+    """Horizontal acceleration sigma of the GNSS-only poses' track filter (``gnss_track``) when it
+    starts at a fix (acceleration zero); also the unmodelled acceleration while a pose is held
+    after ``gnss_only_extrapolate_s``."""
+    gnss_only_jerk_sigma_mps3: float = Field(0.7, gt=0)
+    """Horizontal jerk of the track filter (constant acceleration model): white, of spectral
+    density sigma^2 per axis (m^2/s^5, i.e. this sigma over 1 s)."""
     gnss_only_vertical_accel_sigma_mps2: float = Field(0.1, gt=0)
-    """Vertical acceleration of the track filter, as above: a land vehicle hardly climbs fast, so
-    the height averages many fixes."""
+    """Vertical acceleration of the track filter (constant velocity model): white, of spectral
+    density sigma^2 (m^2/s^3): a land vehicle hardly climbs fast, so the height averages many
+    fixes."""
     gnss_only_extrapolate_s: float = Field(5.0, ge=0)
     """A GNSS-only pose is the track filter's prediction this long after the last fix, then held;
     after a longer gap the filter starts again at the next fix."""

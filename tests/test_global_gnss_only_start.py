@@ -294,8 +294,8 @@ def test_coasting_follows_the_filter_then_holds():
     p2 = ge.coast(t_last + 2 * S)
     k = int(keys[np.argmin(np.abs(keys - p2.t_ns))])
     e = p2.T_enu_body[:3, 3] - truth[k]
-    assert float(e @ np.linalg.solve(position_cov_enu(p2), e)) < CHI2_3_99  # moved on ~16 m, within its sigma
-    assert 12.0 < np.linalg.norm(p2.T_enu_body[:2, 3] - p_last.T_enu_body[:2, 3]) < 20.0
+    assert float(e @ np.linalg.solve(position_cov_enu(p2), e)) < CHI2_3_99  # truly ~16 m on, within its sigma
+    assert 10.0 < np.linalg.norm(p2.T_enu_body[:2, 3] - p_last.T_enu_body[:2, 3]) < 24.0  # moved on
     p5 = ge.coast(t_last + int(cfg.gnss_only_extrapolate_s * S))
     p9 = ge.coast(t_last + 9 * S)
     assert np.allclose(p9.T_enu_body[:3, 3], p5.T_enu_body[:3, 3])  # held

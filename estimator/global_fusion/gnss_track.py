@@ -1,12 +1,16 @@
-"""A constant-velocity Kalman filter over the accepted fixes: the GNSS-only poses' antenna track.
+"""A Kalman filter over the accepted fixes: the GNSS-only poses' antenna track.
 
-State: the antenna's ENU position and velocity. Between fixes a white acceleration drives it
-(spectral density ``sigma^2`` per axis: ``gnss_only_accel_sigma_mps2`` horizontally,
-``gnss_only_vertical_accel_sigma_mps2`` vertically, since a land vehicle hardly climbs fast);
-each fix is a measurement of the position with its own reported 3x3 covariance (times
+State: the antenna's ENU position, velocity and acceleration. Horizontally the acceleration is
+driven by a white jerk (constant acceleration model; spectral density ``sigma^2``,
+``gnss_only_jerk_sigma_mps3``), so that a vehicle speeding up or turning is followed without a
+velocity lag and a prediction across a gap in the fixes goes on accelerating; vertically the
+model is constant velocity with a white acceleration (``gnss_only_vertical_accel_sigma_mps2``:
+a land vehicle hardly climbs fast), the acceleration state held at zero. Each fix is a
+measurement of the position with its own reported 3x3 covariance (times
 ``1 + 2 gnss_only_fix_correlation_s / dt`` when the receiver's errors are said to be correlated
-over time). The filter starts at a fix with that fix's covariance and a velocity of zero, sigma
-``gnss_only_max_speed_mps`` horizontally and ``gnss_only_max_climb_mps`` vertically; it starts
+over time). The filter starts at a fix with that fix's covariance, a velocity of zero (sigma
+``gnss_only_max_speed_mps`` horizontally, ``gnss_only_max_climb_mps`` vertically) and an
+acceleration of zero (sigma ``gnss_only_accel_sigma_mps2`` horizontally); it starts
 again at a fix after a gap longer than ``gnss_only_extrapolate_s`` and at a fix whose innovation
 fails its chi-square test by more than ``gnss_only_reset_chi2`` (a jump the gate let through).
 It reads the fixes from the accepted-fix track (``prediction.GnssTrack``) when asked, so it is
@@ -23,22 +27,23 @@ from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.global_fusion.records import TrackedFix
 from gvio.estimator.types import seconds
 
-_H = np.hstack([np.eye(3), np.zeros((3, 3))])  # the fix measures the position
+_H = np.hstack([np.eye(3), np.zeros((3, 6))])  # the fix measures the position
+_P, _V, _A = np.arange(3), np.arange(3, 6), np.arange(6, 9)  # state: position, velocity, acceleration
 
 
 class GnssTrackFilter:
-    """Constant-velocity Kalman filter (ENU antenna position and velocity) over accepted fixes."""
+    """Kalman filter (ENU antenna position, velocity, acceleration) over accepted fixes."""
 
     def __init__(self, config: GlobalFusionConfig) -> None:
         self.config = config
         c = config
-        self._q = np.array(
-            [c.gnss_only_accel_sigma_mps2**2] * 2 + [c.gnss_only_vertical_accel_sigma_mps2**2]
-        )  # acceleration spectral density per axis (m^2/s^3)
+        self._q_jerk = np.array([c.gnss_only_jerk_sigma_mps3**2] * 2 + [0.0])  # per axis (m^2/s^5)
+        self._q_acc = np.array([0.0, 0.0, c.gnss_only_vertical_accel_sigma_mps2**2])  # per axis (m^2/s^3)
         self._v0_var = np.array([c.gnss_only_max_speed_mps**2] * 2 + [c.gnss_only_max_climb_mps**2])
+        self._a0_var = np.array([c.gnss_only_accel_sigma_mps2**2] * 2 + [0.0])
         self.t_ns: int | None = None  # stamp of the last fix taken in
-        self.x = np.zeros(6)
-        self.P = np.zeros((6, 6))
+        self.x = np.zeros(9)
+        self.P = np.zeros((9, 9))
         self.starts = 0  # how often the filter (re)started at a fix
         self.jump_restarts = 0  # of which at a fix that failed its innovation test
 
@@ -74,7 +79,7 @@ class GnssTrackFilter:
             self._start(fix.t_ns, z, np.asarray(fix.cov_enu_m2, dtype=float))
             return
         K = np.linalg.solve(S, _H @ P).T  # P H^T S^-1 (S, P symmetric)
-        IKH = np.eye(6) - K @ _H
+        IKH = np.eye(9) - K @ _H
         self.x = x + K @ r
         self.P = _sym(IKH @ P @ IKH.T + K @ R @ K.T)  # Joseph form
         self.t_ns = fix.t_ns
@@ -86,19 +91,24 @@ class GnssTrackFilter:
     def _start(self, t_ns: int, z: np.ndarray, R: np.ndarray) -> None:
         self.starts += 1
         self.t_ns = t_ns
-        self.x = np.concatenate([z, np.zeros(3)])
-        self.P = np.zeros((6, 6))
+        self.x = np.concatenate([z, np.zeros(6)])
+        self.P = np.zeros((9, 9))
         self.P[:3, :3] = _sym(R)
-        self.P[3:, 3:] = np.diag(self._v0_var)
+        self.P[_V, _V] = self._v0_var
+        self.P[_A, _A] = self._a0_var
 
     def _predicted(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        F = np.eye(6)
-        F[:3, 3:] = np.eye(3) * dt
-        Q = np.zeros((6, 6))
-        i = np.arange(3)
-        Q[i, i] = self._q * dt**3 / 3.0
-        Q[i, i + 3] = Q[i + 3, i] = self._q * dt**2 / 2.0
-        Q[i + 3, i + 3] = self._q * dt
+        F = np.eye(9)
+        F[_P, _V] = F[_V, _A] = dt
+        F[_P, _A] = 0.5 * dt * dt
+        Q = np.zeros((9, 9))
+        qj, qa = self._q_jerk, self._q_acc
+        Q[_P, _P] = qj * dt**5 / 20.0 + qa * dt**3 / 3.0
+        Q[_P, _V] = Q[_V, _P] = qj * dt**4 / 8.0 + qa * dt**2 / 2.0
+        Q[_V, _V] = qj * dt**3 / 3.0 + qa * dt
+        Q[_P, _A] = Q[_A, _P] = qj * dt**3 / 6.0
+        Q[_V, _A] = Q[_A, _V] = qj * dt**2 / 2.0
+        Q[_A, _A] = qj * dt
         return F @ self.x, _sym(F @ self.P @ F.T + Q)
 
 

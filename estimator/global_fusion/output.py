@@ -211,7 +211,7 @@ class OutputTrajectory:
         dt = max(seconds(t_ns - f.t_ns), 0.0)
         dt_x = min(dt, c.gnss_only_extrapolate_s)  # predicted this long, then held
         x, P_x = f.predict(dt_x)
-        p_ant, v = x[:3], x[3:]
+        p_ant, v = x[:3], x[3:6]
         P = P_x[:3, :3].copy()
         Pv = P_x[3:5, 3:5]
         if dt > dt_x:
