@@ -24,6 +24,7 @@ from typing import Any
 from gvio.estimator.config import EstimatorConfig, GlobalFusionConfig
 from gvio.estimator.geometry import yaw_of
 from gvio.estimator.global_fusion.estimator import GlobalEstimator
+from gvio.estimator.global_fusion.prepared import PreparedInputs
 from gvio.estimator.types import (
     Calibration,
     CameraFrame,
@@ -153,13 +154,19 @@ class Pipeline:
     ``config`` is the effective config (``effective_config``) it runs with.
     """
 
-    def __init__(self, config: EstimatorConfig, calibration: Calibration, odom_source: str = "log") -> None:
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        calibration: Calibration,
+        odom_source: str = "log",
+        prepared: PreparedInputs | None = None,
+    ) -> None:
         if odom_source not in ODOM_SOURCES:
             raise OdometrySourceUnavailable(f"unknown odometry source {odom_source!r} (expected one of {ODOM_SOURCES})")
         self.config = effective_config(config, odom_source)
         self.odom_source = odom_source
         self.vio = _make_vio(self.config, calibration) if odom_source == "vio" else None
-        self.global_estimator = GlobalEstimator(self.config.global_fusion, calibration)
+        self.global_estimator = GlobalEstimator(self.config.global_fusion, calibration, prepared)
         self._static_passed: Any = None  # the static initialisation whose heading was passed on
 
     def feed(self, m: Measurement) -> StepOutput:

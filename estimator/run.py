@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from gvio.estimator.config import EstimatorConfig, GlobalFusionConfig
+from gvio.estimator.global_fusion.prepared import PreparedInputs
 from gvio.estimator.pipeline import Pipeline, StepOutput, effective_config
 from gvio.estimator.types import (
     Calibration,
@@ -230,15 +231,18 @@ def refusion(
     imu: Iterable[ImuSample] | None = None,
     odom_source: str = "log",
     on_step: Callable[[Any, StepOutput | None], None] | None = None,
+    prepared: PreparedInputs | None = None,
 ) -> RunResult:
     """The global fusion again over cached odometry and fixes (deterministic; no VIO re-run).
 
     The streams are merged by stamp (``merge_streams``) and fed through ``run``. ``odom_source``
     says where the cached odometry came from (``log`` or ``vio``), which sets the effective
-    fusion config (``effective_config``).
+    fusion config (``effective_config``). ``prepared``: what the fusion derives from each
+    measurement alone, kept across the re-fusions of one log (``global_fusion.prepared``; the
+    caller keeps one per log and passes it to each): the same result, computed once.
     """
     cfg = config if isinstance(config, EstimatorConfig) else EstimatorConfig(global_fusion=config)
-    pipeline = Pipeline(effective_config(cfg, odom_source), calibration, odom_source="log")
+    pipeline = Pipeline(effective_config(cfg, odom_source), calibration, odom_source="log", prepared=prepared)
     streams: list[Iterable[Measurement]] = [odometry, fixes]
     if imu is not None:
         streams.append(imu)

@@ -39,6 +39,7 @@ from gvio.estimator.global_fusion.modes import ModeLogic
 from gvio.estimator.global_fusion.odometry import Keyframe, OdometryTrack
 from gvio.estimator.global_fusion.output import OutputTrajectory
 from gvio.estimator.global_fusion.prediction import AntennaPredictor, GnssTrack
+from gvio.estimator.global_fusion.prepared import PreparedInputs
 from gvio.estimator.global_fusion.records import (
     AntennaPrediction,
     CheckedFix,
@@ -76,17 +77,20 @@ class GlobalEstimator:
     (wall time of every graph update).
     """
 
-    def __init__(self, config: GlobalFusionConfig, calibration: Calibration) -> None:
+    def __init__(
+        self, config: GlobalFusionConfig, calibration: Calibration, prepared: PreparedInputs | None = None
+    ) -> None:
+        """``prepared``: per-measurement results kept across re-fusions of one log (``prepared``)."""
         self.config = config
         self.calibration = calibration
         self.strategy = FusionStrategy(config.fusion)
         s = self.strategy
         self.skipped: Counter[str] = Counter()
         lever_m = np.asarray(calibration.p_body_gnss_m, dtype=float).reshape(3)
-        self._odom = OdometryTrack(config, self.skipped)
+        self._odom = OdometryTrack(config, self.skipped, prepared)
         self._writer = GraphWriter(config, s, lever_m, self._odom, self.skipped)
         self._graph = self._writer.graph  # for benchmarks that read the update stamps
-        self._intake = GnssIntake(config, s, self.skipped)
+        self._intake = GnssIntake(config, s, self.skipped, prepared)
         self._track = GnssTrack(config)
         self._predictor = AntennaPredictor(s, self._odom, self._writer, self._track)
         self._modes = ModeLogic(config, s)

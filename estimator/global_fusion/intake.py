@@ -17,6 +17,7 @@ import pymap3d
 
 from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.global_fusion.gating import GnssGate, mahalanobis_sq, sanitize_covariance
+from gvio.estimator.global_fusion.prepared import PreparedInputs
 from gvio.estimator.global_fusion.records import AntennaPrediction, CheckedFix
 from gvio.estimator.global_fusion.strategy import FusionStrategy
 from gvio.estimator.types import GnssDecision, GnssFix
@@ -37,11 +38,27 @@ def refusal(
     return GnssDecision(t_ns, p, sigma_rms_m, chi2_stat, chi2_threshold, False, reason)
 
 
+def enu_of(fix: GnssFix, origin_lla: tuple[float, float, float], origin_ecef: tuple[float, float, float]) -> np.ndarray:
+    """The fix's ENU position (m) about ``origin_lla`` (ECEF ``origin_ecef``): pymap3d.geodetic2enu's
+    own steps, with the origin's ECEF position computed once."""
+    x, y, z = pymap3d.geodetic2ecef(fix.lat_deg, fix.lon_deg, fix.alt_m)
+    x0, y0, z0 = origin_ecef
+    e, n, u = pymap3d.uvw2enu(x - x0, y - y0, z - z0, *origin_lla[:2])
+    return np.array([e, n, u], dtype=float)
+
+
 class GnssIntake:
     """Stateful checks of each fix (stamp order, ENU origin, chi-square window)."""
 
-    def __init__(self, config: GlobalFusionConfig, strategy: FusionStrategy, skipped: Counter[str]) -> None:
+    def __init__(
+        self,
+        config: GlobalFusionConfig,
+        strategy: FusionStrategy,
+        skipped: Counter[str],
+        prepared: PreparedInputs | None = None,
+    ) -> None:
         self.config = config
+        self.prepared = prepared  # per-fix results kept across re-fusions (``prepared``)
         self._strategy = strategy
         self._skipped = skipped
         self.gate = GnssGate(config.gating)
@@ -61,7 +78,9 @@ class GnssIntake:
         if self._last_fix_t is not None and t <= self._last_fix_t:
             return self.counted(refusal(t, "duplicate stamp" if t == self._last_fix_t else "backwards stamp"))
         self._last_fix_t = t
-        chk = sanitize_covariance(fix, self.config.gating.default_sigma_m)
+        pp = self.prepared
+        default_sigma_m = self.config.gating.default_sigma_m
+        chk = sanitize_covariance(fix, default_sigma_m) if pp is None else pp.fix_covariance(fix, default_sigma_m)
         if chk.replaced_reason:
             self._skipped[f"gnss: {chk.replaced_reason}: default covariance used"] += 1
         if self._strategy.gates_status_and_sigma:
@@ -74,11 +93,11 @@ class GnssIntake:
             self.enu_origin_lla = (float(fix.lat_deg), float(fix.lon_deg), float(fix.alt_m))
         if self._origin_ecef is None:
             self._origin_ecef = pymap3d.geodetic2ecef(*self.enu_origin_lla)
-        # pymap3d.geodetic2enu's own steps, with the origin's ECEF position computed once
-        x, y, z = pymap3d.geodetic2ecef(fix.lat_deg, fix.lon_deg, fix.alt_m)
-        x0, y0, z0 = self._origin_ecef
-        e, n, u = pymap3d.uvw2enu(x - x0, y - y0, z - z0, *self.enu_origin_lla[:2])
-        p_enu = np.array([e, n, u], dtype=float)
+        origin, origin_ecef = self.enu_origin_lla, self._origin_ecef
+        if pp is None:
+            p_enu = enu_of(fix, origin, origin_ecef)
+        else:
+            p_enu = pp.fix_enu(fix, origin, lambda: enu_of(fix, origin, origin_ecef))
         if gate_reason is not None:
             return refusal(t, gate_reason, p_enu, chk.sigma_rms_m)
         return CheckedFix(t, p_enu, chk.cov_enu_m2, chk.sigma_rms_m)

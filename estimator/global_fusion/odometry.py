@@ -30,6 +30,7 @@ from gvio.estimator.geometry import (
     rotation_angle_between_rad,
     twist_T,
 )
+from gvio.estimator.global_fusion.prepared import PreparedInputs
 from gvio.estimator.global_fusion.records import AlignPair, CheckedFix, ScalePair
 from gvio.estimator.types import OdometrySample, seconds
 
@@ -62,6 +63,7 @@ class OdomPiece:
     # twists between neighbouring samples, by (stamp of the older, raw): a fix's gate, attachment
     # and body rates interpolate within the same few pairs
     _twists: dict[tuple[int, bool], np.ndarray] = field(default_factory=dict, repr=False)
+    prepared: PreparedInputs | None = field(default=None, repr=False)  # twists kept across re-fusions
 
     def add_cov(self, cov: np.ndarray | None) -> None:
         if cov is None or not np.isfinite(cov).all():
@@ -125,7 +127,12 @@ class OdomPiece:
             if len(self._twists) >= 64:
                 self._twists.clear()
             Ts = self.samples_raw if raw else self.samples_T
-            xi = self._twists[key] = twist_T(Ts[i - 1], Ts[i])
+            Ta, Tb, pp = Ts[i - 1], Ts[i], self.prepared
+            # kept across re-fusions for the poses as fed only (scaled ones are new every run)
+            if pp is not None and (raw or (Ta is self.samples_raw[i - 1] and Tb is self.samples_raw[i])):
+                xi = self._twists[key] = pp.twist(Ta, Tb)
+            else:
+                xi = self._twists[key] = twist_T(Ta, Tb)
         return xi
 
 
@@ -136,6 +143,42 @@ def _gershgorin_psd(C: np.ndarray, A: np.ndarray) -> bool:
     necessary (False says nothing): the per-sample check's cheap path before the eigenvalues."""
     d = C.diagonal()
     return bool((2.0 * d - 0.5 * (A.sum(axis=0) + A.sum(axis=1))).min() >= 0.0)
+
+
+_COV_NONE, _COV_ZERO, _COV_OK = "none", "all zero", "usable"  # covariance_problem's verdicts besides a reason
+
+
+def pose_problem(o: OdometrySample) -> str | None:
+    """What is wrong with a sample's pose (None: a finite 4x4 with an orthonormal rotation)."""
+    T = np.asarray(o.T_odom_body)
+    if T.shape != (4, 4) or not math.isfinite(float(T.sum())):
+        return "non-finite or malformed pose"
+    R = T[:3, :3]
+    if float(np.abs(R.T @ R - _I3).max()) > 1e-3:
+        return "rotation not orthonormal"
+    return None
+
+
+def covariance_problem(cov: np.ndarray | None) -> str:
+    """The verdict on a sample's covariance: ``_COV_NONE`` (none given), ``_COV_ZERO`` (all zero:
+    none either), ``_COV_OK``, or why it is unusable (malformed, NaN or infinite, a negative
+    variance, not positive semi-definite)."""
+    if cov is None:
+        return _COV_NONE
+    C = np.asarray(cov, dtype=float)
+    A = np.abs(C) if C.shape == (6, 6) else None
+    c_max = float(A.max()) if A is not None else 0.0  # NaN or inf where any entry is
+    if A is None:
+        return "malformed"
+    if not math.isfinite(c_max):
+        return "NaN or infinite"
+    if c_max == 0.0:
+        return _COV_ZERO
+    if float(C.diagonal().min()) < 0.0:
+        return "with a negative variance"
+    if not _gershgorin_psd(C, A) and np.linalg.eigvalsh(0.5 * (C + C.T))[0] < -1e-9 * max(1.0, c_max):
+        return "not positive semi-definite"
+    return _COV_OK
 
 
 @dataclass
@@ -156,9 +199,12 @@ class Keyframe:
 class OdometryTrack:
     """Every piece and keyframe so far, the current piece, and the newest valid sample."""
 
-    def __init__(self, config: GlobalFusionConfig, skipped: Counter[str]) -> None:
+    def __init__(
+        self, config: GlobalFusionConfig, skipped: Counter[str], prepared: PreparedInputs | None = None
+    ) -> None:
         self.config = config
         self._skipped = skipped
+        self.prepared = prepared  # per-sample results kept across re-fusions (``prepared``)
         self.pieces: list[OdomPiece] = []
         self.piece: OdomPiece | None = None  # the current piece (None while the odometry is down)
         self.kfs: list[Keyframe] = []
@@ -182,13 +228,10 @@ class OdometryTrack:
     # ------------------------------------------------------------------ samples
     def valid(self, o: OdometrySample) -> bool:
         """Whether ``o`` is usable (else counted in ``skipped`` by reason)."""
-        T = np.asarray(o.T_odom_body)
-        if T.shape != (4, 4) or not math.isfinite(float(T.sum())):
-            self._skipped["odometry: non-finite or malformed pose"] += 1
-            return False
-        R = T[:3, :3]
-        if float(np.abs(R.T @ R - _I3).max()) > 1e-3:
-            self._skipped["odometry: rotation not orthonormal"] += 1
+        pp = self.prepared
+        why = pose_problem(o) if pp is None else pp.pose_problem(o, pose_problem)
+        if why is not None:
+            self._skipped[f"odometry: {why}"] += 1
             return False
         if self.last is not None and o.t_ns <= self.last.t_ns:
             what = "duplicate" if o.t_ns == self.last.t_ns else "backwards"
@@ -200,34 +243,23 @@ class OdometryTrack:
         """``o`` with an unusable covariance taken out (its keyframe step then carries the configured
         sigmas), counted in ``skipped`` by reason: NaN or infinite, a negative variance, not positive
         semi-definite, or missing where the stream had one. An all-zero covariance means none."""
-        cov = o.cov_pose
-        if cov is None:
+        pp = self.prepared
+        why = covariance_problem(o.cov_pose) if pp is None else pp.covariance_problem(o, covariance_problem)
+        if why is _COV_NONE:
             if self._had_cov and not o.failed:
                 self._skipped[f"odometry: covariance missing in part of the stream: {_SIGMAS}"] += 1
             return o
-        C = np.asarray(cov, dtype=float)
-        A = np.abs(C) if C.shape == (6, 6) else None
-        c_max = float(A.max()) if A is not None else 0.0  # NaN or inf where any entry is
-        if A is None:
-            why = "malformed"
-        elif not math.isfinite(c_max):
-            why = "NaN or infinite"
-        elif c_max == 0.0:
+        if why is _COV_ZERO:
             return dataclasses.replace(o, cov_pose=None)
-        elif float(C.diagonal().min()) < 0.0:
-            why = "with a negative variance"
-        elif not _gershgorin_psd(C, A) and np.linalg.eigvalsh(0.5 * (C + C.T))[0] < -1e-9 * max(1.0, c_max):
-            why = "not positive semi-definite"
-        else:
-            self._had_cov = True
-            return o
         self._had_cov = True
+        if why is _COV_OK:
+            return o
         self._skipped[f"odometry: covariance {why}: {_SIGMAS}"] += 1
         return dataclasses.replace(o, cov_pose=None)
 
     def start_piece(self, o: OdometrySample) -> OdomPiece:
         """A new current piece from its first sample."""
-        p = OdomPiece(len(self.pieces), o.segment_id, o.t_ns)
+        p = OdomPiece(len(self.pieces), o.segment_id, o.t_ns, prepared=self.prepared)
         p.raw_last = o.T_odom_body
         p.add_sample(o.t_ns, o.T_odom_body, self.config.smoother_lag_s + 5.0)
         self.pieces.append(p)
@@ -239,7 +271,7 @@ class OdometryTrack:
         old = self.piece
         assert old is not None, "split_piece needs a current piece"
         i0 = max(bisect.bisect_left(old.samples_t, t_from_ns) - 1, 0)
-        p = OdomPiece(len(self.pieces), old.source_segment, old.samples_t[i0])
+        p = OdomPiece(len(self.pieces), old.source_segment, old.samples_t[i0], prepared=self.prepared)
         p.samples_t = old.samples_t[i0:]
         p.samples_T = old.samples_T[i0:]
         p.samples_raw = old.samples_raw[i0:]
