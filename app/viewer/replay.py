@@ -51,6 +51,7 @@ from gvio.app.viewer.state import (
 )
 from gvio.app.vio_worker import WAIT, ViewerFeed
 from gvio.estimator.geometry import enu_rotation, reexpress_enu, reexpress_enu_points
+from gvio.estimator.global_fusion.prepared import PreparedInputs
 from gvio.estimator.pipeline import Pipeline, StepOutput
 from gvio.estimator.run import Recorder, Run, Streams, refusion
 from gvio.estimator.types import (
@@ -851,6 +852,8 @@ class ReplaySession:
         self._rtf_window: collections.deque[tuple[float, int]] = collections.deque(maxlen=200)
         self._last_local_metrics = 0.0
         self._refuse_lock = threading.Lock()
+        # what the re-fusion derives from each measurement alone, kept across re-fusions of this log
+        self._refuse_prepared: tuple[Any, PreparedInputs] | None = None
         self.refused_trajectory: list[tuple[int, np.ndarray]] = []
         self.preview: dict = {"state": "none"}  # the whole run's trajectory, once computed
         self.preview_trajectory: list[tuple[int, np.ndarray]] = []
@@ -1266,6 +1269,8 @@ class ReplaySession:
                 outages = self.state.outage_intervals()
                 previous = self.state.refuse
             data = self.data
+            if self._refuse_prepared is None or self._refuse_prepared[0] is not data:
+                self._refuse_prepared = (data, PreparedInputs())
             odometry = self.engine.odometry_for_refuse()
             if not odometry:
                 raise UserError("nothing to re-fuse yet: no odometry (play the replay first)")
@@ -1321,8 +1326,15 @@ class ReplaySession:
                     st.refuse_progress = {"phase": phase, "run": run_i, "runs": runs, "done": count[0], "total": total}
 
         t0 = time.perf_counter()
+        prepared = self._refuse_prepared[1] if self._refuse_prepared is not None else None
         result = refusion(
-            cfg, odometry, fixes, self.data.calibration, odom_source=self.data.odom_source, on_step=on_step
+            cfg,
+            odometry,
+            fixes,
+            self.data.calibration,
+            odom_source=self.data.odom_source,
+            on_step=on_step,
+            prepared=prepared,
         )
         wall = time.perf_counter() - t0
         gt = self.data.ground_truth

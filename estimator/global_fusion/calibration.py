@@ -86,6 +86,7 @@ class OnlineCalibration:
         self._have_marginal = False
         self._next_report_s = -math.inf
         self._aux = 0  # per-fix effective-lever-arm keys issued
+        self._noise_models: dict[tuple[bytes, float | None], gtsam.noiseModel.Base] = {}  # ``_fix_noise``
         self._motion: deque[tuple[float, float, float]] = deque()  # (t_s, speed, heading) of fused fixes
         self.history: list[GnssCalibrationEstimate] = []
         self._latest: GnssCalibrationEstimate | None = None
@@ -206,9 +207,7 @@ class OnlineCalibration:
         a per-fix effective-lever-arm Point3 (stamped ``t_s``, marginalised with its keyframe),
         ``GPSFactorArmCalib`` with the fix covariance and Huber kernel, and the linear equality to
         the current epoch's offset / lever-arm keys."""
-        model = gaussian(cov)
-        if huber_k is not None:
-            model = huber(huber_k, model)
+        model = self._fix_noise(cov, huber_k)
         self._aux += 1
         e_key = gtsam.symbol("e", self._aux)
         factors, e0 = native_gnss_calib_factors(
@@ -228,6 +227,21 @@ class OnlineCalibration:
         self._graph.add_aux_point(e_key, t_s, e0)
         for f in factors:
             self._graph.add_factor(f)
+
+    def _fix_noise(self, cov: np.ndarray, huber_k: float | None) -> gtsam.noiseModel.Base:
+        """The fix's noise model (Gaussian of ``cov``, under a Huber kernel when ``huber_k``); one
+        model per distinct covariance (a receiver reports a few), shared by its factors."""
+        c = np.ascontiguousarray(cov, dtype=float)
+        key = (c.tobytes(), huber_k)
+        model = self._noise_models.get(key)
+        if model is None:
+            model = gaussian(c)
+            if huber_k is not None:
+                model = huber(huber_k, model)
+            if len(self._noise_models) >= 256:
+                self._noise_models.clear()
+            self._noise_models[key] = model
+        return model
 
     def add_between(self, i: int, j: int, piece: int, t_s: float, T_i_j: np.ndarray, cov: np.ndarray) -> None:
         """The odometry factor between keyframes ``i`` and ``j`` of ``piece`` with the piece's scale error.

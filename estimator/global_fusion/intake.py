@@ -97,7 +97,7 @@ class GnssIntake:
         if pp is None:
             p_enu = enu_of(fix, origin, origin_ecef)
         else:
-            p_enu = pp.fix_enu(fix, origin, lambda: enu_of(fix, origin, origin_ecef))
+            p_enu = pp.fix_enu(fix, origin, lambda f: enu_of(f, origin, origin_ecef))
         if gate_reason is not None:
             return refusal(t, gate_reason, p_enu, chk.sigma_rms_m)
         return CheckedFix(t, p_enu, chk.cov_enu_m2, chk.sigma_rms_m)

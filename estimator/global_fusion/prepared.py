@@ -31,26 +31,10 @@ from gvio.estimator.types import GnssFix, OdometrySample
 _MAX_ENTRIES = 1_000_000
 
 
-class _Memo:
-    """Results by the objects they were computed from (and an extra key), used only for the
-    very same objects: an entry holds references to them, so their ids are not reused meanwhile."""
-
-    def __init__(self) -> None:
-        self._d: dict[tuple, tuple[tuple, Any]] = {}
-
-    def get(self, objs: tuple, extra: Any, compute: Callable[[], Any]) -> Any:
-        k = (*map(id, objs), extra)
-        hit = self._d.get(k)
-        if hit is not None and all(a is b for a, b in zip(hit[0], objs)):
-            return hit[1]
-        v = compute()
-        if len(self._d) >= _MAX_ENTRIES:
-            self._d.clear()
-        self._d[k] = (objs, v)
-        return v
-
-    def __len__(self) -> int:
-        return len(self._d)
+def _store(d: dict, key: int, entry: tuple) -> None:
+    if len(d) >= _MAX_ENTRIES:
+        d.clear()
+    d[key] = entry
 
 
 class PreparedInputs:
@@ -59,36 +43,67 @@ class PreparedInputs:
     Pass the same instance to every re-fusion of one log (``estimator.run.refusion``); a fresh
     one costs nothing but the first computation of each result. The measurements are values:
     they must not be modified in place while an instance that has seen them is in use.
+
+    Each table maps ``id(object)`` to ``(object, ..., result)``; an entry is used only when its
+    object *is* the one asked about (it holds a reference, so the id is not reused meanwhile).
     """
 
     def __init__(self) -> None:
-        self._pose = _Memo()
-        self._cov = _Memo()
-        self._fix_cov = _Memo()
-        self._enu = _Memo()
-        self._twist = _Memo()
+        self._pose: dict[int, tuple[OdometrySample, str | None]] = {}
+        self._cov: dict[int, tuple[OdometrySample, str]] = {}
+        self._fix_cov: dict[float, dict[int, tuple[GnssFix, CheckedCovariance]]] = {}  # by default_sigma_m
+        self._enu: dict[tuple[float, float, float], dict[int, tuple[GnssFix, np.ndarray]]] = {}  # by origin
+        self._twist: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # by id(T_a)
 
     def __len__(self) -> int:
-        return len(self._pose) + len(self._cov) + len(self._fix_cov) + len(self._enu) + len(self._twist)
+        n = len(self._pose) + len(self._cov) + len(self._twist)
+        return n + sum(map(len, self._fix_cov.values())) + sum(map(len, self._enu.values()))
 
     def pose_problem(self, o: OdometrySample, compute: Callable[[OdometrySample], str | None]) -> str | None:
         """``compute(o)``: what is wrong with the sample's pose (None: a rigid transform)."""
-        return self._pose.get((o,), None, lambda: compute(o))
+        hit = self._pose.get(id(o))
+        if hit is not None and hit[0] is o:
+            return hit[1]
+        why = compute(o)
+        _store(self._pose, id(o), (o, why))
+        return why
 
     def covariance_problem(self, o: OdometrySample, compute: Callable[[Any], str]) -> str:
         """``compute(o.cov_pose)``: the verdict on the sample's covariance."""
-        return self._cov.get((o,), None, lambda: compute(o.cov_pose))
+        hit = self._cov.get(id(o))
+        if hit is not None and hit[0] is o:
+            return hit[1]
+        why = compute(o.cov_pose)
+        _store(self._cov, id(o), (o, why))
+        return why
 
     def fix_covariance(self, fix: GnssFix, default_sigma_m: float) -> CheckedCovariance:
         """``gating.sanitize_covariance(fix, default_sigma_m)``."""
-        return self._fix_cov.get((fix,), default_sigma_m, lambda: sanitize_covariance(fix, default_sigma_m))
+        d = self._fix_cov.setdefault(default_sigma_m, {})
+        hit = d.get(id(fix))
+        if hit is not None and hit[0] is fix:
+            return hit[1]
+        chk = sanitize_covariance(fix, default_sigma_m)
+        _store(d, id(fix), (fix, chk))
+        return chk
 
     def fix_enu(
-        self, fix: GnssFix, origin_lla: tuple[float, float, float], compute: Callable[[], np.ndarray]
+        self, fix: GnssFix, origin_lla: tuple[float, float, float], compute: Callable[[GnssFix], np.ndarray]
     ) -> np.ndarray:
-        """``compute()``: the fix's ENU position about ``origin_lla`` (not to be modified)."""
-        return self._enu.get((fix,), origin_lla, compute)
+        """``compute(fix)``: the fix's ENU position about ``origin_lla`` (not to be modified)."""
+        d = self._enu.setdefault(origin_lla, {})
+        hit = d.get(id(fix))
+        if hit is not None and hit[0] is fix:
+            return hit[1]
+        p = compute(fix)
+        _store(d, id(fix), (fix, p))
+        return p
 
     def twist(self, T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
         """``geometry.twist_T(T_a, T_b)`` for two poses as they were fed (not copies)."""
-        return self._twist.get((T_a, T_b), None, lambda: twist_T(T_a, T_b))
+        hit = self._twist.get(id(T_a))
+        if hit is not None and hit[0] is T_a and hit[1] is T_b:
+            return hit[2]
+        xi = twist_T(T_a, T_b)
+        _store(self._twist, id(T_a), (T_a, T_b, xi))
+        return xi
