@@ -180,20 +180,24 @@ def native_gnss_calib_factors(
     factors: list[gtsam.NonlinearFactor] = [
         gtsam.GPSFactorArmCalib(pose_key, e_key, np.asarray(z_enu_m, dtype=float), noise)
     ]
-    keys, blocks, lin = [e_key], [_I3], gtsam.Values()
+    lin = gtsam.Values()
     lin.insertPoint3(e_key, e0)
+    # A delta = 0: the equality holds exactly at the linearisation point (e0, t_0, L_0); the
+    # stubs' overloads take 1-3 (key, block) pairs positionally
+    noise_eq = _equality_noise(equality_sigma_m)
     if offset_key is not None:
-        keys.append(offset_key)
-        blocks.append((R_r @ rate).reshape(3, 1))
         lin.insert(offset_key, np.array([float(offset_origin_s)]))
-    if lever_key is not None:
-        keys.append(lever_key)
-        blocks.append(-R_r)
+        b_d = (R_r @ rate).reshape(3, 1)
+        if lever_key is not None:
+            lin.insert(lever_key, L0.copy())
+            jf = gtsam.JacobianFactor(e_key, _I3, offset_key, b_d, lever_key, -R_r, _ZERO3, noise_eq)
+        else:
+            jf = gtsam.JacobianFactor(e_key, _I3, offset_key, b_d, _ZERO3, noise_eq)
+    elif lever_key is not None:
         lin.insert(lever_key, L0.copy())
-    # A delta = 0: the equality holds exactly at the linearisation point (e0, t_0, L_0)
-    args = [a for kb in zip(keys, blocks) for a in kb]
-    # the stubs' overloads take 1-3 (key, block) pairs positionally, not unpacked from a list
-    jf = gtsam.JacobianFactor(*args, _ZERO3, _equality_noise(equality_sigma_m))  # type: ignore[call-overload]
+        jf = gtsam.JacobianFactor(e_key, _I3, lever_key, -R_r, _ZERO3, noise_eq)
+    else:
+        jf = gtsam.JacobianFactor(e_key, _I3, _ZERO3, noise_eq)
     factors.append(gtsam.LinearContainerFactor(jf, lin))
     return factors, e0
 
@@ -202,11 +206,13 @@ def _scaled_between_error(
     R_m: gtsam.Rot3,
     d_m: np.ndarray,
     c_m: np.ndarray,
+    keys: tuple[int, int, int],
     this: gtsam.CustomFactor,
     values: gtsam.Values,
     H: list[np.ndarray] | None,
 ) -> np.ndarray:
-    keys = this.keys()
+    # called at every (re)linearisation: the keys come with the partial (``this.keys()`` converts
+    # a KeyVector each time)
     Xi, Xj = values.atPose3(keys[0]), values.atPose3(keys[1])
     ds = float(values.atVector(keys[2])[0])
     hx = Xi.between(Xj)
@@ -236,8 +242,9 @@ def scaled_between_factor(
     T = np.asarray(T_i_j, dtype=float)
     R_m = gtsam.Rot3(T[:3, :3])
     d_m = np.ascontiguousarray(T[:3, 3])
-    fn = partial(_scaled_between_error, R_m, d_m, np.ascontiguousarray(T[:3, :3].T @ d_m))
-    return gtsam.CustomFactor(noise, [key_i, key_j, scale_key], fn)
+    keys = (key_i, key_j, scale_key)
+    fn = partial(_scaled_between_error, R_m, d_m, np.ascontiguousarray(T[:3, :3].T @ d_m), keys)
+    return gtsam.CustomFactor(noise, list(keys), fn)
 
 
 @dataclass(frozen=True)

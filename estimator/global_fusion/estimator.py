@@ -94,6 +94,7 @@ class GlobalEstimator:
         self._track = GnssTrack(config)
         self._predictor = AntennaPredictor(s, self._odom, self._writer, self._track)
         self._modes = ModeLogic(config, s)
+        self._modes.failures.prepared = prepared
         self._decisions = DecisionLog()
         self._anchor = EnuAnchoring(
             config,

@@ -14,6 +14,7 @@ from enum import Enum
 
 from gvio.estimator.config import FailureDetectionConfig
 from gvio.estimator.geometry import rotation_angle_between_rad
+from gvio.estimator.global_fusion.prepared import PreparedInputs
 from gvio.estimator.types import OdometrySample, seconds
 
 
@@ -30,11 +31,21 @@ class OdomCheck:
     reason: str
 
 
+def step_between(last: OdometrySample, o: OdometrySample) -> tuple[float, float, float, float]:
+    """The step from ``last`` to ``o`` the jump tests look at: (distance m, |vertical| m, rotation
+    deg, time s, at least 1 ns)."""
+    dp = o.T_odom_body[:3, 3] - last.T_odom_body[:3, 3]
+    dist = math.sqrt(float(dp @ dp))
+    ang = math.degrees(rotation_angle_between_rad(last.T_odom_body[:3, :3], o.T_odom_body[:3, :3]))
+    return dist, abs(float(dp[2])), ang, max(seconds(o.t_ns - last.t_ns), 1e-9)
+
+
 class FailureDetector:
     """Classifies each odometry sample; counts collapses (healthy -> failed/break transitions)."""
 
     def __init__(self, config: FailureDetectionConfig) -> None:
         self.config = config
+        self.prepared: PreparedInputs | None = None  # steps kept across re-fusions (``prepared``)
         self._last: OdometrySample | None = None
         self._in_failure = False
         self.collapses = 0
@@ -57,20 +68,17 @@ class FailureDetector:
         if o.segment_id != last.segment_id:
             self.collapses += 1
             return OdomCheck(OdomEvent.BREAK, f"odometry reset (segment {last.segment_id} -> {o.segment_id})")
-        dp = o.T_odom_body[:3, 3] - last.T_odom_body[:3, 3]
-        dist = math.sqrt(float(dp @ dp))
-        dt = max(seconds(o.t_ns - last.t_ns), 1e-9)
+        pp = self.prepared
+        dist, dz, ang, dt = step_between(last, o) if pp is None else pp.step(last, o, step_between)
         reason = None
         if dist > c.max_translation_jump_m:
             reason = f"translation jump {dist:.2f} m > {c.max_translation_jump_m:.2f} m"
-        elif abs(dp[2]) > c.max_vertical_jump_m:
-            reason = f"vertical jump {abs(dp[2]):.2f} m > {c.max_vertical_jump_m:.2f} m"
-        else:
-            ang = math.degrees(rotation_angle_between_rad(last.T_odom_body[:3, :3], o.T_odom_body[:3, :3]))
-            if ang > c.max_rotation_jump_deg:
-                reason = f"rotation jump {ang:.1f} deg > {c.max_rotation_jump_deg:.1f} deg"
-            elif dist / dt > c.max_speed_mps and dist > 0.5:
-                reason = f"implied speed {dist / dt:.1f} m/s > {c.max_speed_mps:.1f} m/s"
+        elif dz > c.max_vertical_jump_m:
+            reason = f"vertical jump {dz:.2f} m > {c.max_vertical_jump_m:.2f} m"
+        elif ang > c.max_rotation_jump_deg:
+            reason = f"rotation jump {ang:.1f} deg > {c.max_rotation_jump_deg:.1f} deg"
+        elif dist / dt > c.max_speed_mps and dist > 0.5:
+            reason = f"implied speed {dist / dt:.1f} m/s > {c.max_speed_mps:.1f} m/s"
         if reason is not None:
             self.collapses += 1
             return OdomCheck(OdomEvent.BREAK, reason)

@@ -249,13 +249,12 @@ class OdometryTrack:
             if self._had_cov and not o.failed:
                 self._skipped[f"odometry: covariance missing in part of the stream: {_SIGMAS}"] += 1
             return o
-        if why is _COV_ZERO:
-            return dataclasses.replace(o, cov_pose=None)
-        self._had_cov = True
-        if why is _COV_OK:
-            return o
-        self._skipped[f"odometry: covariance {why}: {_SIGMAS}"] += 1
-        return dataclasses.replace(o, cov_pose=None)
+        if why is not _COV_ZERO:
+            self._had_cov = True
+            if why is _COV_OK:
+                return o
+            self._skipped[f"odometry: covariance {why}: {_SIGMAS}"] += 1
+        return dataclasses.replace(o, cov_pose=None) if pp is None else pp.without_covariance(o)
 
     def start_piece(self, o: OdometrySample) -> OdomPiece:
         """A new current piece from its first sample."""

@@ -4,7 +4,8 @@ A re-fusion (the viewer's "re-fuse" button, a slider that moved) feeds the same 
 and fixes again with other thresholds. Part of the work per measurement does not depend on any
 of them: whether a sample's pose is a rigid transform and its covariance usable, a fix's usable
 covariance (given ``gating.default_sigma_m``), its ENU position (given the ENU origin), the twist
-between two neighbouring odometry poses. ``PreparedInputs`` keeps those results; the estimator
+between two neighbouring odometry poses, the step between two samples that the jump tests
+compare with their thresholds. ``PreparedInputs`` keeps those results; the estimator
 asks it instead of computing them again (``refusion(..., prepared=)``).
 
 Keys, so that a stored result is never used for another input: the measurement *object* itself
@@ -12,12 +13,13 @@ Keys, so that a stored result is never used for another input: the measurement *
 an id is never reused while its entry lives) and every configuration value the result depends
 on. The results are those of the functions that compute them (``odometry.pose_problem``,
 ``odometry.covariance_problem``, ``gating.sanitize_covariance``, ``intake.enu_of``,
-``geometry.twist_T``), so a re-fusion with it gives the same bytes as one without. It holds no
+``geometry.twist_T``, ``failure.step_between``), so a re-fusion with it gives the same bytes as one without. It holds no
 thread, file or clock: a value the caller keeps (one per log) and passes in.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -54,9 +56,11 @@ class PreparedInputs:
         self._fix_cov: dict[float, dict[int, tuple[GnssFix, CheckedCovariance]]] = {}  # by default_sigma_m
         self._enu: dict[tuple[float, float, float], dict[int, tuple[GnssFix, np.ndarray]]] = {}  # by origin
         self._twist: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # by id(T_a)
+        self._step: dict[int, tuple[OdometrySample, OdometrySample, tuple]] = {}  # by id(o)
+        self._no_cov: dict[int, tuple[OdometrySample, OdometrySample]] = {}  # by id(o)
 
     def __len__(self) -> int:
-        n = len(self._pose) + len(self._cov) + len(self._twist)
+        n = len(self._pose) + len(self._cov) + len(self._twist) + len(self._step) + len(self._no_cov)
         return n + sum(map(len, self._fix_cov.values())) + sum(map(len, self._enu.values()))
 
     def pose_problem(self, o: OdometrySample, compute: Callable[[OdometrySample], str | None]) -> str | None:
@@ -107,3 +111,24 @@ class PreparedInputs:
         xi = twist_T(T_a, T_b)
         _store(self._twist, id(T_a), (T_a, T_b, xi))
         return xi
+
+    def step(
+        self, last: OdometrySample, o: OdometrySample, compute: Callable[[OdometrySample, OdometrySample], tuple]
+    ) -> tuple:
+        """``compute(last, o)``: what the jump tests measure between two samples."""
+        hit = self._step.get(id(o))
+        if hit is not None and hit[0] is last and hit[1] is o:
+            return hit[2]
+        out = compute(last, o)
+        _store(self._step, id(o), (last, o, out))
+        return out
+
+    def without_covariance(self, o: OdometrySample) -> OdometrySample:
+        """``o`` with its covariance taken out: one object per sample across re-fusions (what is
+        kept for the samples after it refers to it)."""
+        hit = self._no_cov.get(id(o))
+        if hit is not None and hit[0] is o:
+            return hit[1]
+        out = dataclasses.replace(o, cov_pose=None)
+        _store(self._no_cov, id(o), (o, out))
+        return out
