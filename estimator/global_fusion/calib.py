@@ -182,22 +182,22 @@ def native_gnss_calib_factors(
     ]
     lin = gtsam.Values()
     lin.insertPoint3(e_key, e0)
-    # A delta = 0: the equality holds exactly at the linearisation point (e0, t_0, L_0); the
-    # stubs' overloads take 1-3 (key, block) pairs positionally
+    # A delta = 0: the equality holds exactly at the linearisation point (e0, t_0, L_0); (the
+    # stubs' overloads do not match gtsam's constructors of 1-3 (key, block) pairs)
     noise_eq = _equality_noise(equality_sigma_m)
     if offset_key is not None:
         lin.insert(offset_key, np.array([float(offset_origin_s)]))
         b_d = (R_r @ rate).reshape(3, 1)
         if lever_key is not None:
             lin.insert(lever_key, L0.copy())
-            jf = gtsam.JacobianFactor(e_key, _I3, offset_key, b_d, lever_key, -R_r, _ZERO3, noise_eq)
+            jf = gtsam.JacobianFactor(e_key, _I3, offset_key, b_d, lever_key, -R_r, _ZERO3, noise_eq)  # type: ignore[call-overload]
         else:
-            jf = gtsam.JacobianFactor(e_key, _I3, offset_key, b_d, _ZERO3, noise_eq)
+            jf = gtsam.JacobianFactor(e_key, _I3, offset_key, b_d, _ZERO3, noise_eq)  # type: ignore[call-overload]
     elif lever_key is not None:
         lin.insert(lever_key, L0.copy())
-        jf = gtsam.JacobianFactor(e_key, _I3, lever_key, -R_r, _ZERO3, noise_eq)
+        jf = gtsam.JacobianFactor(e_key, _I3, lever_key, -R_r, _ZERO3, noise_eq)  # type: ignore[call-overload]
     else:
-        jf = gtsam.JacobianFactor(e_key, _I3, _ZERO3, noise_eq)
+        jf = gtsam.JacobianFactor(e_key, _I3, _ZERO3, noise_eq)  # type: ignore[call-overload]
     factors.append(gtsam.LinearContainerFactor(jf, lin))
     return factors, e0
 
