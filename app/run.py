@@ -279,7 +279,7 @@ def run_metrics(result, reader, *, log_path: str, fusion: str, odom_source: str,
 
     origin = result.enu_origin_lla
     causal, smoothed, local = result.causal, result.smoothed, result.local
-    n_acc = sum(d.accepted for d in result.decisions)
+    n_acc = sum(d.accepted for d in result.fix_decisions)  # the latest word on each fix: what was finally fused
     fixes = result.fixes_fed
     m: dict = {
         "log": log_path,

@@ -201,11 +201,13 @@ class OnlineCalibration:
         v_body_mps: np.ndarray,
         omega_body_radps: np.ndarray,
         offset_origin_s: float,
+        tag: int | None = None,
     ) -> None:
         """Add the fix on keyframe ``index`` with C++ factors only (``calib.native_gnss_calib_factors``):
         a per-fix effective-lever-arm Point3 (stamped ``t_s``, marginalised with its keyframe),
         ``GPSFactorArmCalib`` with the fix covariance and Huber kernel, and the linear equality to
-        the current epoch's offset / lever-arm keys."""
+        the current epoch's offset / lever-arm keys. With ``tag`` the measurement factor (the first)
+        can be removed later (``PoseGraph.remove_tagged``); the equality keeps the Point3 determined."""
         model = gaussian(cov)
         if huber_k is not None:
             model = huber(huber_k, model)
@@ -226,8 +228,8 @@ class OnlineCalibration:
             equality_sigma_m=self.config.effective_lever_sigma_m,
         )
         self._graph.add_aux_point(e_key, t_s, e0)
-        for f in factors:
-            self._graph.add_factor(f)
+        for j, f in enumerate(factors):
+            self._graph.add_factor(f, tag if j == 0 else None, index)
 
     def add_between(self, i: int, j: int, piece: int, t_s: float, T_i_j: np.ndarray, cov: np.ndarray) -> None:
         """The odometry factor between keyframes ``i`` and ``j`` of ``piece`` with the piece's scale error.

@@ -2,10 +2,11 @@
 
 A decision is final once returned. When the estimator changes its mind about a fix later (the
 first alignment judges the fixes it was fitted to; a refused fix passes the chi-square test in
-hindsight), it appends a *revision*: a new ``GnssDecision`` with ``revises_t_ns`` naming the fix
-and its own reason. The history holds both, in the order they were made, so summing
-``accepted`` over it counts the fixes finally fused (a fix kept for the first alignment is not
-accepted until the alignment's revision says so).
+hindsight; a fused fix turns out to be the first of a receiver's offset step and its factor is
+taken out of the graph), it appends a *revision*: a new ``GnssDecision`` with ``revises_t_ns`` naming the fix
+and its own reason. The history holds both, in the order they were made; the latest word on
+each fix (``latest``) says whether it was finally fused (a fix kept for the first alignment is
+not accepted until the alignment's revision says so; a fused fix refused in hindsight is not).
 """
 
 from __future__ import annotations
@@ -59,6 +60,18 @@ class DecisionLog:
         was = self._latest[index].reason
         reason = f"accepted in hindsight: chi2 {chi2_stat:.1f} <= {chi2_threshold:.1f} (was {was})"
         self._revise(index, t_ns, True, reason, chi2_stat, chi2_threshold)
+
+    def refused_in_hindsight(self, t_fix_ns: int, t_ns: int, reason: str) -> bool:
+        """The fix stamped ``t_fix_ns``, fused, is taken out of the graph at ``t_ns`` for ``reason``
+        (the most recent fix of that stamp); False when there is no such fused fix."""
+        for index in range(len(self._fix_t) - 1, -1, -1):
+            if self._fix_t[index] == t_fix_ns:
+                if not self._latest[index].accepted:
+                    return False
+                was = self._latest[index].reason
+                self._revise(index, t_ns, False, f"{reason} (was {was})", _NAN, _NAN)
+                return True
+        return False
 
     def _revise(self, index: int, t_ns: int, accepted: bool, reason: str, stat: float, thr: float) -> None:
         d = self._latest[index]

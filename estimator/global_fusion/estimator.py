@@ -47,7 +47,7 @@ from gvio.estimator.global_fusion.records import (
     RejectedFix,
     TrackedFix,
 )
-from gvio.estimator.global_fusion.recovery import OdomFix, RefusedFixes
+from gvio.estimator.global_fusion.recovery import EpisodeOnset, OdomFix, RefusedFixes
 from gvio.estimator.global_fusion.strategy import FusionStrategy
 from gvio.estimator.global_fusion.writer import GraphWriter
 from gvio.estimator.types import (
@@ -59,6 +59,7 @@ from gvio.estimator.types import (
     ImuSample,
     ModeChange,
     OdometrySample,
+    seconds,
 )
 
 log = logging.getLogger(__name__)
@@ -242,6 +243,9 @@ class GlobalEstimator:
         self._decisions.append(d)
         if self._anchor.holds_for_alignment(fix.t_ns):
             self._anchor.try_align(fix.t_ns)  # its verdict on this fix is a revision (drain_gnss_revisions)
+        onset = self._refusals.take_onset()
+        if onset is not None:
+            self._unfuse_onset(onset, fix.t_ns)
         return d
 
     def set_initial_heading(self, t_ns: int, yaw_enu_rad: float, sigma_rad: float) -> None:
@@ -431,6 +435,19 @@ class GlobalEstimator:
         self._track.append(TrackedFix(fix.t_ns, fix.p_enu_m, fix.sigma_rms_m, fix.cov_enu_m2))
         self._modes.fix(fix.t_ns, True, GNSS_ONLY_START, self._anchor.aligned)
         return GnssDecision(fix.t_ns, fix.p_enu_m, fix.sigma_rms_m, stat, thr, True, GNSS_ONLY_START)
+
+    def _unfuse_onset(self, onset: EpisodeOnset, t_ns: int) -> None:
+        """A receiver-offset episode started: the fixes of its step fused before the step was seen
+        leave the graph (and the batch's factor set); each one's decision is revised."""
+        removed, lost = self._writer.unfuse(list(onset.fix_t_ns))
+        if lost:
+            self.skipped["gnss: fix of a receiver-offset step not taken out (keyframe marginalised)"] += lost
+        why = (
+            f"refused in hindsight: after the receiver-offset step at {seconds(onset.t_step_ns):.1f} s "
+            f"({float(np.linalg.norm(onset.step_m)):.1f} m)"
+        )
+        for t in removed:
+            self._decisions.refused_in_hindsight(t, t_ns, why)
 
     def _refused(self, d: GnssDecision) -> GnssDecision:
         """Psi and the mode after a refusal."""

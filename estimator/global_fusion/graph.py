@@ -29,6 +29,7 @@ def key_of(index: int) -> int:
 
 
 _ENU_UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
+_NO_WEIGHT_3 = gtsam.noiseModel.Isotropic.Sigma(3, 1e6)  # a factor that keeps a link and weighs nothing
 
 
 @lru_cache(maxsize=8)
@@ -99,6 +100,16 @@ class PoseGraph:
         self.batch_vectors: dict[int, np.ndarray] = {}  # vector variables of the last batch solve
         self._aux_t: dict[int, float] = {}  # auxiliary Point3 variables (per-fix effective lever arms)
         self.aux_values: dict[int, np.ndarray] = {}  # their initial values (batch solve only)
+        # removable factors (a fix's GNSS factor), by tag: the tags of those added since the last
+        # update with their node and position in it; then the smoother's index of each and its
+        # position in ``all_factors``, while its node is in the window
+        # (tag, node, position in the update, in ``all_factors``, the factor's keys)
+        self._tag_new: list[tuple[int, int, int, int, list[int]]] = []
+        # tag -> (node, smoother index, position in ``all_factors``, keys)
+        self._tag_slots: dict[int, tuple[int, int, int, list[int]]] = {}
+        self._tags_of: dict[int, list[int]] = {}  # node -> its tags in ``_tag_slots``
+        self._to_remove: list[int] = []  # smoother indices removed at the next update
+        self.batch_removed: set[int] = set()  # positions in ``all_factors`` the batch leaves out
 
     def _relinearize_thresholds(self) -> float | gtsam.ISAM2ThresholdMap:
         """ISAM2's relinearisation thresholds: one for every variable, or with
@@ -162,10 +173,36 @@ class PoseGraph:
         if self.all_values is not None:
             self.all_values.insert(k, pose3(T_enu_body))
 
-    def _add(self, f) -> None:
+    def _add(self, f, tag: int | None = None, node: int | None = None) -> None:
+        """Queue ``f`` for the next update; with ``tag`` (and the ``node`` it is on) it can be
+        removed later (``remove_tagged``)."""
+        if tag is not None:
+            assert node is not None, "a removable factor names its node"
+            n_all = self.all_factors.size() if self.all_factors is not None else -1
+            self._tag_new.append((tag, node, self._factors.size(), n_all, list(f.keys())))
         self._factors.add(f)
         if self.all_factors is not None:
             self.all_factors.add(f)
+
+    def remove_tagged(self, tag: int) -> bool:
+        """Remove the factor added with ``tag`` from the smoother (at the next update) and from the
+        batch's factor set; False when it is not in the smoother (not updated yet, its node
+        marginalised, a rebuild)."""
+        slot = self._tag_slots.pop(tag, None)
+        if slot is None:
+            return False
+        node, index, pos_all, keys = slot
+        self._tags_of[node].remove(tag)
+        self._to_remove.append(index)
+        if len(keys) == 2:
+            # a calibrated fix's measurement (pose, per-fix lever arm): the smoother keeps the
+            # pair linked by a factor of no weight. Removed outright, the marginalisation of that
+            # Point3 later fails in gtsam ("Asking to remove variables from the variable index
+            # that are not unused").
+            self._factors.add(gtsam.GPSFactorArmCalib(keys[0], keys[1], np.zeros(3), _NO_WEIGHT_3))
+        if pos_all >= 0:
+            self.batch_removed.add(pos_all)
+        return True
 
     def add_prior(self, index: int, T_enu_body: np.ndarray, cov_tangent: np.ndarray) -> None:
         self._add(gtsam.PriorFactorPose3(key_of(index), pose3(T_enu_body), gaussian(cov_tangent)))
@@ -219,9 +256,10 @@ class PoseGraph:
         """Whether a vector variable can still take factors."""
         return key in self._vec_t
 
-    def add_factor(self, f) -> None:
-        """Any factor (its keys must be in the window or added in this update)."""
-        self._add(f)
+    def add_factor(self, f, tag: int | None = None, node: int | None = None) -> None:
+        """Any factor (its keys must be in the window or added in this update); with ``tag``
+        removable later (``remove_tagged``), ``node`` the keyframe whose marginalisation ends that."""
+        self._add(f, tag, node)
 
     def vector_estimate(self, key: int) -> np.ndarray:
         """Current estimate of a vector variable (the last one read when unavailable)."""
@@ -246,19 +284,23 @@ class PoseGraph:
         lever_body_m: np.ndarray,
         cov_enu_m2: np.ndarray,
         huber_k: float | None,
+        tag: int | None = None,
     ) -> None:
-        """GNSS antenna position at node ``index`` with lever arm (in that node's body frame)."""
+        """GNSS antenna position at node ``index`` with lever arm (in that node's body frame);
+        with ``tag`` removable later (``remove_tagged``)."""
         model = gaussian(cov_enu_m2)
         if huber_k is not None:
             model = huber(huber_k, model)
         self._add(
-            gtsam.GPSFactorArm(key_of(index), np.asarray(p_enu_antenna, float), np.asarray(lever_body_m, float), model)
+            gtsam.GPSFactorArm(key_of(index), np.asarray(p_enu_antenna, float), np.asarray(lever_body_m, float), model),
+            tag,
+            index,
         )
 
     # ------------------------------------------------------------------ solving
     def update(self, t_now_s: float) -> float:
         """Solve with everything added since the last call; returns the wall time (s)."""
-        if self._factors.size() == 0 and self._values.size() == 0:
+        if self._factors.size() == 0 and self._values.size() == 0 and not self._to_remove:
             return 0.0
         self.latest_t_s = max(self.latest_t_s, t_now_s)
         # the smoother's rule on the stamps it was given: newest stamp - lag; while it stays the
@@ -290,16 +332,24 @@ class PoseGraph:
             self._next_read_s = self.latest_t_s + 0.5 * self.READ_AHEAD_S
         t0 = time.perf_counter()
         try:
-            self._smoother.update(self._factors, self._values, self._stamps)
+            if self._to_remove:
+                self._smoother.update(self._factors, self._values, self._stamps, self._to_remove)
+            else:
+                self._smoother.update(self._factors, self._values, self._stamps)
+            self._note_tagged()
         except RuntimeError as e:  # IndeterminantLinearSystem etc.: the smoother state is unusable
             self.failures += 1
             log.warning("pose-graph update failed (%s); rebuilding from the latest estimates", e)
             self._rebuild()
+        self._tag_new = []
+        self._to_remove = []
         dt = time.perf_counter() - t0
         self.update_times_s.append(dt)
         self.update_stamps_s.append(t_now_s)
         for i in leaving:
             self._t_s.pop(i, None)
+            for tag in self._tags_of.pop(i, ()):  # marginalised with its node: its index is reused
+                self._tag_slots.pop(tag, None)
         for k in leaving_vec:
             self._vec_t.pop(k, None)
         for k in leaving_aux:
@@ -309,9 +359,21 @@ class PoseGraph:
         self._stamps = gtsam.FixedLagSmootherKeyTimestampMap()
         return dt
 
+    def _note_tagged(self) -> None:
+        """After an update: the smoother's index of each removable factor it added (indices of
+        factors still in the smoother stay put; a marginalised factor's slot is reused)."""
+        if not self._tag_new:
+            return
+        new = self._smoother.getISAM2Result().getNewFactorsIndices()
+        for tag, node, pos, pos_all, keys in self._tag_new:
+            if node in self._t_s:
+                self._tag_slots[tag] = (node, int(new[pos]), pos_all, keys)
+                self._tags_of.setdefault(node, []).append(tag)
+
     def _rebuild(self) -> None:
         """Fresh smoother holding the newest node of the window under a loose prior."""
         self._smoother = self._make()
+        self._tag_slots, self._tags_of = {}, {}  # their factors are gone with the old smoother
         self._aux_t = {}  # per-fix auxiliaries: their factors are gone with the old smoother
         if not self._t_s:
             return
@@ -377,9 +439,15 @@ class PoseGraph:
                 init.insert(k, x)
         for k, x in self.aux_values.items():
             init.insertPoint3(k, x)
+        factors = self.all_factors
+        if self.batch_removed:  # the factors removed from the smoother are left out here too
+            factors = gtsam.NonlinearFactorGraph()
+            for i in range(self.all_factors.size()):
+                if i not in self.batch_removed:
+                    factors.add(self.all_factors.at(i))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(50)
-        result = gtsam.LevenbergMarquardtOptimizer(self.all_factors, init, params).optimize()
+        result = gtsam.LevenbergMarquardtOptimizer(factors, init, params).optimize()
         out = {}
         for i in self.estimates:
             k = key_of(i)

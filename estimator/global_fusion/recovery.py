@@ -51,7 +51,11 @@ from a few seconds of fixes can be short by a metre and the level lifted by the 
 last seconds. The episode's run of refusals is its own (no onset test, no re-anchoring before
 ``reanchor_max_s``), and its refusals from the step on are not kept for the hindsight test (once
 the estimate has drifted towards the receiver's offset they would pass it). The fixes of the
-step fused before it was seen stay fused (the graph keeps no way to remove a factor).
+step fused before it was seen are named (``take_onset``) so that the estimator takes their
+factors out of the graph and revises their decisions. A run's onset test places its step too,
+on the same fixes against the odometry: a fix fused just before the run's first refusal is the
+step's when the step is placed at or before it and the fix's level is nearer the onset's than
+the one before.
 """
 
 from __future__ import annotations
@@ -178,12 +182,34 @@ def _split_at_step(d_m: np.ndarray, fixes) -> int:
     return best_k
 
 
+def _nearer_after(after, d_after_m: np.ndarray, level_before_m: np.ndarray) -> tuple[int, ...]:
+    """The stamps of the fixes ``after`` a step (their levels ``d_after_m``) whose level is nearer
+    the mean level after it than ``level_before_m``, each in its own covariance: the placed step
+    may still have a fix or two of the clean side after it."""
+    level_after = d_after_m.mean(axis=0)
+    out = []
+    for f, d_f in zip(after, d_after_m, strict=True):
+        W = f.cov_enu_m2 + _EPS_I3
+        if mahalanobis_sq(d_f - level_after, W) < mahalanobis_sq(d_f - level_before_m, W):
+            out.append(f.t_ns)
+    return tuple(out)
+
+
 def _mean_offset(fixes) -> tuple[np.ndarray, np.ndarray]:
     """Mean innovation of ``fixes`` and its covariance from their own noise (R / n)."""
     n = len(fixes)
     m = np.mean([f.innovation_m for f in fixes], axis=0)
     R = np.mean([f.cov_enu_m2 for f in fixes], axis=0)
     return m, R / n
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeOnset:
+    """Where an episode's step was placed, and the fixes observed from there on before it was seen."""
+
+    t_step_ns: int
+    step_m: np.ndarray  # the step (ENU, m)
+    fix_t_ns: tuple[int, ...]  # the stamps of the fixes at or after the step, observed before the detection
 
 
 @dataclass(frozen=True, slots=True)
@@ -229,6 +255,13 @@ class RefusedFixes:
         self._last: tuple[OdomFix, np.ndarray] | None = None  # the fix just observed and the rotation
         self._last_judged: int | None = None  # the fix last judged against an episode's level
         self.steps_seen = 0  # episodes started from all fixes (``observe``)
+        self._onset: EpisodeOnset | None = None  # an episode just started: its step's fixes (``take_onset``)
+
+    def take_onset(self) -> EpisodeOnset | None:
+        """The onset of the episode started since the last call (its fixes fused before the
+        step was seen are to be taken out of the graph), or None."""
+        out, self._onset = self._onset, None
+        return out
 
     def observe(self, fix: OdomFix, R_enu_odom: np.ndarray) -> None:
         """Every fix tested against the odometry's prediction, before its decision: looks for a
@@ -306,6 +339,8 @@ class RefusedFixes:
         self._level = deque(self._after)
         self._level_back = []
         self._step_confirmed = False
+        d_w = _odom_levels(window, R_enu_odom)
+        self._onset = EpisodeOnset(t_step, self._step_now, _nearer_after(window[k:], d_w[k:], d_w[:k].mean(axis=0)))
         self._step = True
         self.held += 1
         self.steps_seen += 1
@@ -459,6 +494,7 @@ class RefusedFixes:
             if self._step and piece is not None:
                 m, S = _mean_offset([r for r in run if seconds(r.t_ns - run[0].t_ns) <= ONSET_S])
                 self.episode = BiasEpisode(run[0].t_ns, piece.id, m, S)
+                self._onset = self._place_run_step(run[0].t_ns)
         duration_s = seconds(run[-1].t_ns - run[0].t_ns) if run else 0.0
         if not run or duration_s < c.reanchor_after_s or len(run) < 10:
             return False
@@ -483,6 +519,26 @@ class RefusedFixes:
             self._end_episode(run[-1].t_ns, reanchored=True)
             return True
         return False
+
+    def _place_run_step(self, t_run_ns: int) -> EpisodeOnset | None:
+        """A run judged a step by its onset test: the step placed on the fixes against the
+        odometry (``_split_at_step`` over the window of ``observe``); the fixes that passed the
+        gate between that place and the run's first refusal are the step's when each one's
+        level is nearer the mean level of the fixes after the place than that of those before
+        (with its own covariance). None when the step is placed at the run (nothing before it)."""
+        window = list(self._seq.fixes)
+        if self._last is None or len(window) < 2 * STEP_SIDE_MIN_FIXES:
+            return None
+        R = self._last[1]
+        d = _odom_levels(window, R)
+        k = _split_at_step(d, window)
+        if window[k].t_ns >= t_run_ns:
+            return None
+        n_pre = sum(f.t_ns < t_run_ns for f in window[k:])  # those after the place, before the run
+        stamps = _nearer_after(window[k:], d[k:], d[:k].mean(axis=0))
+        stamps = tuple(t for t in stamps if t < t_run_ns) if n_pre else ()
+        step = d[k:].mean(axis=0) - d[:k].mean(axis=0)
+        return EpisodeOnset(window[k].t_ns, step, stamps) if stamps else None
 
     def _end_episode(self, t_ns: int, reanchored: bool = False) -> None:
         self._back = []

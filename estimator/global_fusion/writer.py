@@ -77,6 +77,7 @@ class GraphWriter:
         self.odom_noise = OdometryNoiseScale(config, config.odom_noise_adaptive and strategy.calibrates_online)
         self.covariance_forms: Counter[str] = Counter()  # odometry factors by the covariance they used
         self._pending: list[PendingGnss] = []
+        self._fused: dict[int, int] = {}  # stamp (ns) -> keyframe of the fixes whose factor went into the graph
         self.last_cov: np.ndarray | None = None  # newest keyframe's marginal covariance (Pose3 tangent)
         self._kf_since_cov = 0
         self._kf_unsolved = 0  # keyframes added to the graph since the last solve
@@ -170,7 +171,7 @@ class GraphWriter:
         T_rel = tie.T_kf_fix
         if self._calib is None:
             lever_k = T_rel[:3, :3] @ self.lever_configured_m + T_rel[:3, 3]
-            self._pending.append(PendingGnss(tie.keyframe, p_enu, lever_k, cov))
+            self._pending.append(PendingGnss(tie.keyframe, p_enu, lever_k, cov, t_ns=t_ns))
             return True
         v_b, w_b = self._odom.body_rates(self._odom.current, tie.t_true_ns, tie.T_odom_fix)
         lever_k = T_rel[:3, :3] @ self.lever_now() + T_rel[:3, 3]
@@ -183,7 +184,7 @@ class GraphWriter:
             j = R @ (v_b + cross3(w_b, self.lever_now()))
             cov = cov + np.outer(j, j) * self._calib.time_offset_sigma_s**2
         self._pending.append(
-            PendingGnss(tie.keyframe, p_enu, lever_k, cov, CalibratedTie(T_rel, v_b, w_b, tie.t_offset_s))
+            PendingGnss(tie.keyframe, p_enu, lever_k, cov, CalibratedTie(T_rel, v_b, w_b, tie.t_offset_s), t_ns)
         )
         if note_motion:
             self._calib.note_motion(seconds(t_ns), float(np.linalg.norm(v_b)), yaw_of(tie.T_odom_fix[:3, :3]))
@@ -215,6 +216,30 @@ class GraphWriter:
     def drop_pending(self) -> None:
         """Forget the queued GNSS factors (a new piece starts)."""
         self._pending.clear()
+
+    def _note_fused(self, g: PendingGnss) -> None:
+        if g.t_ns is None:
+            return
+        self._fused[g.t_ns] = g.keyframe
+        if len(self._fused) > 4096:  # forget those whose keyframe left the window
+            self._fused = {t: k for t, k in self._fused.items() if self.graph.in_window(k)}
+
+    def unfuse(self, stamps: list[int]) -> tuple[list[int], int]:
+        """Take the GNSS factors of the fixes stamped ``stamps`` out of the graph (the smoother at
+        its next update, and the batch's factor set), queued ones included. Returns the stamps of
+        those taken out and the number that could not be (their keyframe already marginalised);
+        a stamp with no factor (a fix not fused) is neither."""
+        want = set(stamps)
+        out = [g.t_ns for g in self._pending if g.t_ns in want]
+        self._pending = [g for g in self._pending if g.t_ns not in want]
+        lost = 0
+        for t in sorted(want.intersection(self._fused)):
+            self._fused.pop(t)
+            if self.graph.remove_tagged(t):
+                out.append(t)
+            else:
+                lost += 1
+        return sorted(out), lost
 
     # ------------------------------------------------------------------ solving and readout
     def keyframe_added(self, t_ns: int) -> None:
@@ -248,9 +273,12 @@ class GraphWriter:
                     c.v_body_mps,
                     c.omega_body_radps,
                     c.t_offset_s,
+                    g.t_ns,
                 )
+                self._note_fused(g)
             else:
-                self.graph.add_gnss(g.keyframe, g.p_enu_m, g.lever_kf_m, g.cov_enu_m2, self.config.huber_k)
+                self.graph.add_gnss(g.keyframe, g.p_enu_m, g.lever_kf_m, g.cov_enu_m2, self.config.huber_k, g.t_ns)
+                self._note_fused(g)
         self._pending.clear()
         self._kf_unsolved = 0
         self.graph.update(seconds(t_ns))
