@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter
+from dataclasses import replace
 
 import numpy as np
 
@@ -34,6 +35,7 @@ from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
 from gvio.estimator.global_fusion.consistency import DriftConsistency
 from gvio.estimator.global_fusion.decisions import PROVISIONAL, DecisionLog
 from gvio.estimator.global_fusion.failure import OdomEvent
+from gvio.estimator.global_fusion.gating import chi2_threshold, mahalanobis_sq
 from gvio.estimator.global_fusion.intake import GnssIntake, refusal
 from gvio.estimator.global_fusion.modes import ModeLogic
 from gvio.estimator.global_fusion.odometry import Keyframe, OdometryTrack
@@ -65,6 +67,13 @@ from gvio.estimator.types import (
 log = logging.getLogger(__name__)
 
 GNSS_ONLY_START = "accepted for GNSS-only poses (no odometry near the fix time yet)"
+# a fix of a receiver-offset episode: not used as a position fix, but fused through the episode's
+# offset state (antenna + offset = fix), so it still carries the heading and distance travelled
+THROUGH_OFFSET = "fused through the receiver-offset state"
+# a fix goes in through the offset state only when twice its log-likelihood ratio, with the
+# offset against without (the prediction alone), is above this (odds of e^2 for the offset)
+OFFSET_LR_MARGIN = 4.0
+OFFSET_PRIOR_SIGMA_M = 10.0  # the receiver-offset state's prior about the step measured at the onset (m, per axis)
 
 
 class GlobalEstimator:
@@ -246,6 +255,8 @@ class GlobalEstimator:
         onset = self._refusals.take_onset()
         if onset is not None:
             self._unfuse_onset(onset, fix.t_ns)
+        elif self._writer.offset_key is not None and self._refusals.episode is None:
+            self._writer.end_offset()  # the episode ended: its offset state takes no more fixes
         return d
 
     def set_initial_heading(self, t_ns: int, yaw_enu_rad: float, sigma_rad: float) -> None:
@@ -322,13 +333,13 @@ class GlobalEstimator:
             self._observe(checked, pred)
             if not ok and self.strategy.refuses_on_chi2:
                 self._chi2_refused(checked, pred)
-                return self._refused(
-                    refusal(checked.t_ns, f"chi2 {E:.1f} > {thr:.1f}", checked.p_enu_m, checked.sigma_rms_m, E, thr)
-                )
+                d = refusal(checked.t_ns, f"chi2 {E:.1f} > {thr:.1f}", checked.p_enu_m, checked.sigma_rms_m, E, thr)
+                return self._refused(self._through_offset(checked, pred, d))
             stat = E
             why = self._episode_refusal(checked, pred)
             if why is not None:
-                return self._refused(refusal(checked.t_ns, why, checked.p_enu_m, checked.sigma_rms_m, E, thr))
+                d = refusal(checked.t_ns, why, checked.p_enu_m, checked.sigma_rms_m, E, thr)
+                return self._refused(self._through_offset(checked, pred, d))
             self._writer.observe_innovation(checked, pred)
             self._passed_test(checked, pred)
         self._refusals.passed()
@@ -446,8 +457,59 @@ class GlobalEstimator:
             f"refused in hindsight: after the receiver-offset step at {seconds(onset.t_step_ns):.1f} s "
             f"({float(np.linalg.norm(onset.step_m)):.1f} m)"
         )
+        self._writer.end_offset()
+        piece = self._odom.piece
+        through = self._refusals.episode is not None and piece is not None and piece.in_graph
+        if through:
+            # the episode's fixes are fused through an offset state, from the step as measured
+            # under a weak prior: the graph measures it from the fixes before the step and the
+            # odometry since, the same fixes the step was measured from (a prior as tight as
+            # that measurement would count them twice)
+            cov = OFFSET_PRIOR_SIGMA_M**2 * np.eye(3)
+            self._writer.start_offset(onset.t_step_ns, onset.step_m, cov)
+        at = {f.t_ns: f for f in onset.fixes}
         for t in removed:
-            self._decisions.refused_in_hindsight(t, t_ns, why)
+            f = at[t]
+            again = through and self._writer.attach_offset(t, f.p_enu_m, f.cov_enu_m2)
+            self._decisions.refused_in_hindsight(t, t_ns, f"{why}; {THROUGH_OFFSET}" if again else why)
+
+    def _through_offset(self, fix: CheckedFix, pred: AntennaPrediction, d: GnssDecision) -> GnssDecision:
+        """A fix refused while a receiver-offset episode holds: fused through the episode's offset
+        state when it agrees with the prediction moved by the offset (the gate's test, 3 dof,
+        with the covariance of antenna + offset) clearly better than with the prediction alone
+        (``OFFSET_LR_MARGIN``); not as a plain fix, so still refused."""
+        piece = self._odom.piece
+        if self._writer.offset_key is None or self._refusals.episode is None or pred.T_odom_body is None:
+            return d
+        if self._refusals.stepping_back:
+            return d  # perhaps the offset's end: not the receiver's until the vote says so
+        if not (self._modes.phi.phi and piece is not None and piece.in_graph):
+            return d
+        est = self._writer.offset_estimate()
+        if est is None:
+            return d
+        o, P_o, C_ao = est
+        # the covariance of antenna + offset: the two are correlated (the fixes tie their sum)
+        w, V = np.linalg.eigh(pred.cov_enu_m2 + P_o + C_ao + C_ao.T)
+        S = fix.cov_enu_m2 + (V * np.maximum(w, 0.0)) @ V.T  # clipped at PSD (the blocks come apart)
+        stat = mahalanobis_sq(fix.p_enu_m - pred.p_enu_m - o, S)
+        thr = chi2_threshold(self.config.gating.chi2_confidence, 3)
+        if stat > thr:
+            return d
+        S_plain = fix.cov_enu_m2 + pred.cov_enu_m2
+        lr = mahalanobis_sq(fix.p_enu_m - pred.p_enu_m, S_plain) - stat
+        lr += float(np.linalg.slogdet(S_plain)[1] - np.linalg.slogdet(S)[1])
+        if lr <= OFFSET_LR_MARGIN:
+            # not clearly nearer the offset than the prediction alone (perhaps a clean fix at the
+            # offset's end): fused through the offset it would pull the estimate by the offset,
+            # and the fixes after it would look like the receiver's
+            return d
+        if not self._writer.attach_offset(fix.t_ns, fix.p_enu_m, fix.cov_enu_m2):
+            return d
+        self._out.fix_fused(fix.t_ns, piece.id)
+        self._refusals.offset_fits(fix.t_ns)
+        o_m = float(np.linalg.norm(o))
+        return replace(d, reason=f"{d.reason}; {THROUGH_OFFSET} ({o_m:.1f} m; chi2 {stat:.1f})")
 
     def _refused(self, d: GnssDecision) -> GnssDecision:
         """Psi and the mode after a refusal."""

@@ -5,7 +5,10 @@ between consecutive keyframes of one odometry piece (Eq. 24), ``GPSFactorArm`` w
 arm under a Huber kernel and a full-covariance Gaussian (Eq. 25), and loose priors that anchor
 the first keyframe of a piece. Keyframes older than ``lag_s`` are marginalised, so an update
 costs the same after an hour as after a minute; their last estimate is kept for the smoothed
-trajectory.
+trajectory. A GNSS factor added with a tag can be removed again while its keyframe is in the
+window (``remove_tagged``: from the smoother and from the batch's factor set); the fixes of a
+receiver-offset episode are fused through an offset state (``add_offset_state``,
+``add_offset_gnss``: antenna + offset = fix).
 """
 
 from __future__ import annotations
@@ -128,6 +131,7 @@ class PoseGraph:
         m = gtsam.ISAM2ThresholdMap()
         m.insert(("x", np.array([r, r, r, t, t, t])))  # Pose3 tangent: rotation, translation
         m.insert(("e", np.full(3, t)))  # per-fix effective lever arms (Point3, m)
+        m.insert(("o", np.full(3, t)))  # receiver offsets of an episode (ENU, m)
         for c, dim in (("d", 1), ("l", 3), ("s", 1)):  # time offset, lever arm, odometry scale
             m.insert((c, np.full(dim, r)))
         return m
@@ -296,6 +300,45 @@ class PoseGraph:
             tag,
             index,
         )
+
+    def add_offset_state(self, n: int, t_s: float, offset_m: np.ndarray, cov_m2: np.ndarray) -> int:
+        """Receiver-offset state ``n`` (ENU, m; a vector variable stamped ``t_s``) under a prior
+        ``offset_m`` with covariance ``cov_m2``; returns its key."""
+        key = gtsam.symbol("o", n)
+        value = np.asarray(offset_m, dtype=float).reshape(3)
+        self.add_vector(key, t_s, value, np.sqrt(np.diag(cov_m2)))
+        self._add(gtsam.PriorFactorVector(key, value, gaussian(cov_m2)))
+        return key
+
+    def add_offset_gnss(
+        self,
+        index: int,
+        p_enu_antenna: np.ndarray,
+        lever_body_m: np.ndarray,
+        cov_enu_m2: np.ndarray,
+        huber_k: float | None,
+        offset_key: int,
+    ) -> None:
+        """A fix that errs by a receiver offset (the vector variable ``offset_key``, ENU, m):
+        ``p_enu_body + R_enu_body lever + offset = fix``. Only the fixes of a receiver-offset
+        episode take it (a Python factor: gtsam has no built-in one of this form)."""
+        model = gaussian(cov_enu_m2)
+        if huber_k is not None:
+            model = huber(huber_k, model)
+        z = np.asarray(p_enu_antenna, dtype=float).reshape(3)
+        lever = np.asarray(lever_body_m, dtype=float).reshape(3)
+        lever_x = np.array([[0.0, -lever[2], lever[1]], [lever[2], 0.0, -lever[0]], [-lever[1], lever[0], 0.0]])
+        pose_key = key_of(index)
+
+        def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+            T = v.atPose3(pose_key)
+            R = T.rotation().matrix()
+            if H is not None:
+                H[0] = np.hstack([-R @ lever_x, R])  # Pose3 tangent: rotation, then translation (body)
+                H[1] = np.eye(3)
+            return T.translation() + R @ lever + v.atVector(offset_key) - z
+
+        self._add(gtsam.CustomFactor(model, gtsam.KeyVector([pose_key, offset_key]), error))
 
     # ------------------------------------------------------------------ solving
     def update(self, t_now_s: float) -> float:

@@ -95,7 +95,8 @@ class PendingGnss:
     lever_kf_m: np.ndarray  # lever arm moved into the keyframe's body frame
     cov_enu_m2: np.ndarray
     calibrated: CalibratedTie | None = None
-    t_ns: int | None = None  # the fix's stamp: its factor can be removed later (``GraphWriter.unfuse_since``)
+    t_ns: int | None = None  # the fix's stamp: its factor can be removed later (``GraphWriter.unfuse``)
+    offset_key: int | None = None  # fused through a receiver-offset state (``GraphWriter.attach_offset``)
 
 
 @dataclass(frozen=True, slots=True)

@@ -50,12 +50,16 @@ their mean has moved from that level as surely as a step that starts an episode
 from a few seconds of fixes can be short by a metre and the level lifted by the noise of its own
 last seconds. The episode's run of refusals is its own (no onset test, no re-anchoring before
 ``reanchor_max_s``), and its refusals from the step on are not kept for the hindsight test (once
-the estimate has drifted towards the receiver's offset they would pass it). The fixes of the
-step fused before it was seen are named (``take_onset``) so that the estimator takes their
-factors out of the graph and revises their decisions. A run's onset test places its step too,
-on the same fixes against the odometry: a fix fused just before the run's first refusal is the
+the estimate has drifted towards the receiver's offset they would pass it). An episode's onset
+(``take_onset``) gives where its step was placed, the step as measured there, and the fixes of
+the step fused before it was seen: the estimator takes their factors out of the graph, revises
+their decisions, and fuses them and the episode's later fixes through an offset state started
+from that step (``estimator``). A run's onset test places and measures its step too, on the
+same fixes against the odometry (their levels do not carry the prediction's error at the
+onset, the run's innovations do): a fix fused just before the run's first refusal is the
 step's when the step is placed at or before it and the fix's level is nearer the onset's than
-the one before.
+the one before. ``stepping_back`` says when the episode's end is being voted on (those fixes
+are not the receiver's until the vote says so).
 """
 
 from __future__ import annotations
@@ -182,8 +186,8 @@ def _split_at_step(d_m: np.ndarray, fixes) -> int:
     return best_k
 
 
-def _nearer_after(after, d_after_m: np.ndarray, level_before_m: np.ndarray) -> tuple[int, ...]:
-    """The stamps of the fixes ``after`` a step (their levels ``d_after_m``) whose level is nearer
+def _nearer_after(after, d_after_m: np.ndarray, level_before_m: np.ndarray) -> tuple[OdomFix, ...]:
+    """The fixes ``after`` a step (their levels ``d_after_m``) whose level is nearer
     the mean level after it than ``level_before_m``, each in its own covariance: the placed step
     may still have a fix or two of the clean side after it."""
     level_after = d_after_m.mean(axis=0)
@@ -191,7 +195,7 @@ def _nearer_after(after, d_after_m: np.ndarray, level_before_m: np.ndarray) -> t
     for f, d_f in zip(after, d_after_m, strict=True):
         W = f.cov_enu_m2 + _EPS_I3
         if mahalanobis_sq(d_f - level_after, W) < mahalanobis_sq(d_f - level_before_m, W):
-            out.append(f.t_ns)
+            out.append(f)
     return tuple(out)
 
 
@@ -208,8 +212,12 @@ class EpisodeOnset:
     """Where an episode's step was placed, and the fixes observed from there on before it was seen."""
 
     t_step_ns: int
-    step_m: np.ndarray  # the step (ENU, m)
-    fix_t_ns: tuple[int, ...]  # the stamps of the fixes at or after the step, observed before the detection
+    step_m: np.ndarray  # the step (ENU, m): the receiver's offset as measured at the onset
+    fixes: tuple[OdomFix, ...]  # the fixes at or after the step observed before the detection
+
+    @property
+    def fix_t_ns(self) -> tuple[int, ...]:
+        return tuple(f.t_ns for f in self.fixes)
 
 
 @dataclass(frozen=True, slots=True)
@@ -256,6 +264,16 @@ class RefusedFixes:
         self._last_judged: int | None = None  # the fix last judged against an episode's level
         self.steps_seen = 0  # episodes started from all fixes (``observe``)
         self._onset: EpisodeOnset | None = None  # an episode just started: its step's fixes (``take_onset``)
+        self._offset_fit_ns: int | None = None  # the last fix of the episode fused through its offset state
+
+    def offset_fits(self, t_ns: int) -> None:
+        """The fix stamped ``t_ns`` was fused through the episode's offset state (it fits it)."""
+        self._offset_fit_ns = t_ns
+
+    @property
+    def stepping_back(self) -> bool:
+        """Whether the fixes of the episode that holds have begun to step back (its end's vote is on)."""
+        return bool(self._back or self._level_back)
 
     def take_onset(self) -> EpisodeOnset | None:
         """The onset of the episode started since the last call (its fixes fused before the
@@ -340,7 +358,8 @@ class RefusedFixes:
         self._level_back = []
         self._step_confirmed = False
         d_w = _odom_levels(window, R_enu_odom)
-        self._onset = EpisodeOnset(t_step, self._step_now, _nearer_after(window[k:], d_w[k:], d_w[:k].mean(axis=0)))
+        named = _nearer_after(window[k:], d_w[k:], d_w[:k].mean(axis=0))
+        self._onset = EpisodeOnset(t_step, self._step_now, named)
         self._step = True
         self.held += 1
         self.steps_seen += 1
@@ -494,7 +513,7 @@ class RefusedFixes:
             if self._step and piece is not None:
                 m, S = _mean_offset([r for r in run if seconds(r.t_ns - run[0].t_ns) <= ONSET_S])
                 self.episode = BiasEpisode(run[0].t_ns, piece.id, m, S)
-                self._onset = self._place_run_step(run[0].t_ns)
+                self._onset = self._place_run_step(run[0].t_ns) or EpisodeOnset(run[0].t_ns, m, ())
         duration_s = seconds(run[-1].t_ns - run[0].t_ns) if run else 0.0
         if not run or duration_s < c.reanchor_after_s or len(run) < 10:
             return False
@@ -502,6 +521,12 @@ class RefusedFixes:
             return False
         if self._back:
             return False  # fixes are stepping back by the episode's offset: wait for their vote
+        fits = self._offset_fit_ns
+        if self.episode is not None and fits is not None and fits >= self.episode.t0_ns:
+            # the episode's fixes fit its offset state (the receiver's offset is rigid, the
+            # estimate holds to the odometry): not re-anchored onto them unless held too long
+            if seconds(run[-1].t_ns - fits) <= BEFORE_S and duration_s < c.reanchor_max_s:
+                return False
         recent = np.array([r.innovation_m for r in run if seconds(run[-1].t_ns - r.t_ns) <= 3.0])
         spread = float(np.sqrt(np.mean(np.sum((recent - recent.mean(axis=0)) ** 2, axis=1))))
         sigma = float(np.sqrt(np.mean([np.trace(r.cov_enu_m2) for r in run[-len(recent) :]])))
@@ -521,24 +546,26 @@ class RefusedFixes:
         return False
 
     def _place_run_step(self, t_run_ns: int) -> EpisodeOnset | None:
-        """A run judged a step by its onset test: the step placed on the fixes against the
-        odometry (``_split_at_step`` over the window of ``observe``); the fixes that passed the
-        gate between that place and the run's first refusal are the step's when each one's
-        level is nearer the mean level of the fixes after the place than that of those before
-        (with its own covariance). None when the step is placed at the run (nothing before it)."""
+        """A run judged a step by its onset test: the step placed and measured on the fixes
+        against the odometry (``_split_at_step`` over the window of ``observe``: unlike the run's
+        innovations, those levels do not carry the prediction's error at the onset); the fixes
+        that passed the gate between that place and the run's first refusal are the step's when
+        each one's level is nearer the mean level of the fixes after the place than that of
+        those before (with its own covariance). None when the window is too short or the step
+        is placed away from the run's start (more than ``BEFORE_S`` before it or ``ONSET_S`` after)."""
         window = list(self._seq.fixes)
         if self._last is None or len(window) < 2 * STEP_SIDE_MIN_FIXES:
             return None
         R = self._last[1]
         d = _odom_levels(window, R)
         k = _split_at_step(d, window)
-        if window[k].t_ns >= t_run_ns:
+        t_step = window[k].t_ns
+        if not -BEFORE_S <= seconds(t_step - t_run_ns) <= ONSET_S:
             return None
-        n_pre = sum(f.t_ns < t_run_ns for f in window[k:])  # those after the place, before the run
-        stamps = _nearer_after(window[k:], d[k:], d[:k].mean(axis=0))
-        stamps = tuple(t for t in stamps if t < t_run_ns) if n_pre else ()
+        named = _nearer_after(window[k:], d[k:], d[:k].mean(axis=0))
+        named = tuple(f for f in named if f.t_ns < t_run_ns)
         step = d[k:].mean(axis=0) - d[:k].mean(axis=0)
-        return EpisodeOnset(window[k].t_ns, step, stamps) if stamps else None
+        return EpisodeOnset(t_step, step, named)
 
     def _end_episode(self, t_ns: int, reanchored: bool = False) -> None:
         self._back = []

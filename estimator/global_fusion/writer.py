@@ -3,7 +3,8 @@
 Everything that goes into the fixed-lag graph passes here: keyframe nodes and their anchoring
 priors, odometry factors (with the piece's scale error when the scale is a state), GNSS factors
 (queued by ``attach`` and added at the next ``solve``; with the online time offset and lever
-arm when those are states), and the solve itself, after which the current piece's alignment
+arm when those are states; taken out again by ``unfuse``; a receiver-offset episode's through
+its offset state, ``start_offset`` / ``attach_offset``), and the solve itself, after which the current piece's alignment
 ``T_enu_odom`` and the newest keyframe's marginal covariance are read back. The calibration
 variables (``OnlineCalibration``) belong to the writer and are reached through it only.
 """
@@ -18,7 +19,7 @@ from gvio.estimator.config import GlobalFusionConfig
 from gvio.estimator.geometry import antenna_jacobian, cross3, yaw_of
 from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate
 from gvio.estimator.global_fusion.calibration import OnlineCalibration
-from gvio.estimator.global_fusion.graph import PoseGraph
+from gvio.estimator.global_fusion.graph import PoseGraph, key_of
 from gvio.estimator.global_fusion.odom_noise import OdometryNoiseScale
 from gvio.estimator.global_fusion.odometry import OdometryTrack, OdomPiece, between_cov
 from gvio.estimator.global_fusion.records import AntennaPrediction, CalibratedTie, CheckedFix, FixTie, PendingGnss
@@ -78,6 +79,9 @@ class GraphWriter:
         self.covariance_forms: Counter[str] = Counter()  # odometry factors by the covariance they used
         self._pending: list[PendingGnss] = []
         self._fused: dict[int, int] = {}  # stamp (ns) -> keyframe of the fixes whose factor went into the graph
+        self._offsets = 0  # receiver-offset states made
+        self.offset_key: int | None = None  # the current one (an episode holds), else None
+        self.offset_fused = 0  # fixes fused through a receiver-offset state
         self.last_cov: np.ndarray | None = None  # newest keyframe's marginal covariance (Pose3 tangent)
         self._kf_since_cov = 0
         self._kf_unsolved = 0  # keyframes added to the graph since the last solve
@@ -190,6 +194,44 @@ class GraphWriter:
             self._calib.note_motion(seconds(t_ns), float(np.linalg.norm(v_b)), yaw_of(tie.T_odom_fix[:3, :3]))
         return True
 
+    def start_offset(self, t_ns: int, offset_m: np.ndarray, cov_m2: np.ndarray) -> None:
+        """A receiver-offset state (ENU, m) for the episode starting now: a vector variable under
+        a prior ``offset_m`` with covariance ``cov_m2``, constant while the episode holds; its
+        fixes are fused through it (``attach_offset``)."""
+        self._offsets += 1
+        self.offset_key = self.graph.add_offset_state(self._offsets, seconds(t_ns), offset_m, cov_m2)
+
+    def end_offset(self) -> None:
+        """The episode ended: its offset state takes no more fixes (and leaves with the window)."""
+        self.offset_key = None
+
+    def offset_estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The current offset state's estimate, its covariance and its cross-covariance with the
+        newest keyframe's antenna (ENU, m / m^2: ``Cov(antenna, offset)``; strongly negative while
+        the episode's fixes tie their sum); None without one."""
+        key = self.offset_key
+        p = self._odom.current
+        if key is None or not self.graph.has_vector(key) or p is None or not p.kfs:
+            return None
+        newest = p.kfs[-1]
+        o = self.graph.vector_estimate(key)
+        M = self.graph.joint_marginal_covariance([key_of(newest), key]) if self.graph.in_window(newest) else None
+        if M is None:
+            return o, np.diag(self.graph.vec_sigmas[key] ** 2), np.zeros((3, 3))
+        R = self.graph.estimates[newest][:3, :3]
+        return o, M[6:, 6:], antenna_jacobian(R, self.lever_now()) @ M[:6, 6:]
+
+    def attach_offset(self, t_ns: int, p_enu: np.ndarray, cov: np.ndarray) -> bool:
+        """Queue a fix of the current receiver-offset episode: antenna + offset = fix, on the
+        nearest earlier keyframe (the lever arm as currently estimated, moved to it)."""
+        tie = self.fix_tie(t_ns)
+        if tie is None or self.offset_key is None:
+            return False
+        T_rel = tie.T_kf_fix
+        lever_k = T_rel[:3, :3] @ self.lever_now() + T_rel[:3, 3]
+        self._pending.append(PendingGnss(tie.keyframe, p_enu, lever_k, cov, t_ns=t_ns, offset_key=self.offset_key))
+        return True
+
     def observe_innovation(self, fix: CheckedFix, pred: AntennaPrediction) -> None:
         """An accepted fix against the odometry's prediction, for the odometry noise scale."""
         if pred.T_odom_body is not None and self.last_cov is not None:
@@ -260,6 +302,16 @@ class GraphWriter:
         for g in self._pending:
             if not self.graph.in_window(g.keyframe):
                 self._skipped["gnss: keyframe already marginalised"] += 1
+            elif g.offset_key is not None:
+                if self.graph.has_vector(g.offset_key):
+                    t_kf_s = seconds(kfs[g.keyframe].t_ns)
+                    self.graph.add_offset_gnss(
+                        g.keyframe, g.p_enu_m, g.lever_kf_m, g.cov_enu_m2, self.config.huber_k, g.offset_key
+                    )
+                    self.graph.touch_vector(g.offset_key, t_kf_s)
+                    self.offset_fused += 1
+                else:
+                    self._skipped["gnss: receiver-offset state already marginalised"] += 1
             elif g.calibrated is not None:
                 assert self._calib is not None  # a calibrated tie is made with the calibration states only
                 c = g.calibrated
