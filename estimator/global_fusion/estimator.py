@@ -253,7 +253,7 @@ class GlobalEstimator:
         if self._anchor.holds_for_alignment(fix.t_ns):
             self._anchor.try_align(fix.t_ns)  # its verdict on this fix is a revision (drain_gnss_revisions)
         onset = self._refusals.take_onset()
-        if onset is not None:
+        if onset is not None and self.strategy.refuses_on_chi2:  # (not the 'always' baseline: it refuses none)
             self._unfuse_onset(onset, fix.t_ns)
         elif self._writer.offset_key is not None and self._refusals.episode is None:
             self._writer.end_offset()  # the episode ended: its offset state takes no more fixes
