@@ -60,6 +60,8 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 FORMAT = 2
+DECODED_FORMAT = 1
+DECODED_DIR = "decoded"
 ENV_DIR = "GVIO_CACHE_DIR"
 ENV_MAX_MB = "GVIO_CACHE_MAX_MB"
 DEFAULT_MAX_MB = 4096
@@ -145,6 +147,7 @@ class OdomCache:
     def __init__(self, root: str | Path | None = None, limit_bytes: int | None = None) -> None:
         self.root = cache_root(root)
         self.dir = self.root / "odometry"
+        self.decoded_dir = self.root / DECODED_DIR  # decoded logs (``decoded_log``), under the same bound
         self.limit_bytes = max_bytes() if limit_bytes is None else int(limit_bytes)
         self._warned = False
         self.warning: str | None = None  # the line ``warn_once`` logged, for a viewer to show
@@ -181,7 +184,8 @@ class OdomCache:
         """Delete every entry, the viewer's stored runs and leftover temporary files:
         (files removed, bytes freed)."""
         n = freed = 0
-        files = [p for d in (self.dir, self.root / "viewer-runs") if d.is_dir() for p in d.iterdir()]
+        folders = (self.dir, self.decoded_dir, self.root / "viewer-runs")
+        files = [p for d in folders if d.is_dir() for p in d.iterdir()]
         for p in files:
             if p.suffix in (".mcap", ".tmp", ".npz") or p.name.startswith("."):
                 try:
@@ -195,9 +199,10 @@ class OdomCache:
         return n, freed
 
     def evict(self, keep: Path | None = None) -> list[Path]:
-        """Remove the least recently used entries until the folder is within ``limit_bytes``."""
+        """Remove the least recently used entries (odometry entries and decoded logs together)
+        until the folder is within ``limit_bytes``."""
         items = []
-        for p in self.dir.glob("*.mcap"):
+        for p in [*self.dir.glob("*.mcap"), *self.decoded_dir.glob("*.npz")]:
             try:
                 st = p.stat()
             except OSError:
@@ -232,13 +237,16 @@ class OdomCache:
 
         Returns the entry path, or None (with one warning) when the folder cannot take it.
         """
+        return self.store_at(self.entry_path(key), write)
+
+    def store_at(self, final: Path, write) -> Path | None:
+        """``store`` to the file ``final`` in one of the cache's folders."""
         try:
-            self.dir.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{key}.", suffix=".tmp", dir=self.dir)
+            final.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=".tmp", dir=final.parent)
         except OSError as e:
             self.warn_once("cannot be written", e)
             return None
-        final = self.entry_path(key)
         try:
             with os.fdopen(fd, "wb") as f:
                 write(f)
@@ -296,6 +304,7 @@ def content_hash(files: list[Path], cache: OdomCache | None = None) -> str:
     token = _stat_token(files)
     memo_path = cache.root / "content-hashes.json" if cache is not None else None
     memo: dict = {}
+    hit = None
     if memo_path is not None:
         try:
             memo = json.loads(memo_path.read_text())
@@ -305,6 +314,8 @@ def content_hash(files: list[Path], cache: OdomCache | None = None) -> str:
         if isinstance(hit, dict) and hit.get("stat") == token and isinstance(hit.get("hash"), str):
             return hit["hash"]
     digest = _hash_files(files)
+    if isinstance(hit, dict) and isinstance(hit.get("hash"), str) and hit["hash"] != digest:
+        _REPLACED_HASHES[name] = hit["hash"]  # the path's content before (a changed log, see _memoised_hash)
     if memo_path is not None:
         memo = {k: v for k, v in memo.items() if _still_there(k)}
         memo[name] = {"stat": token, "hash": digest}
@@ -317,6 +328,10 @@ def content_hash(files: list[Path], cache: OdomCache | None = None) -> str:
         except OSError:
             pass  # read-only: hash again next time
     return digest
+
+
+#: path -> the content hash it had before this process hashed it again and found other content
+_REPLACED_HASHES: dict[str, str] = {}
 
 
 def _still_there(name: str) -> bool:
@@ -604,11 +619,50 @@ def _stream_from_arrays(a: dict[str, np.ndarray]) -> list:
         ]
     except (KeyError, ValueError) as e:
         raise CacheEntryInvalid(f"measurement arrays inconsistent ({e})") from None
-    by_kind = {1: iter(imu), 2: iter(gnss), 3: iter(gt)}
+    odom = _odometry_from_arrays(a) if "odom_t_ns" in a else []
+    by_kind = {1: iter(imu), 2: iter(gnss), 3: iter(gt), 4: iter(odom)}
     kinds = a["m_kind"]
-    if [int(np.sum(kinds == k)) for k in (1, 2, 3)] != [len(imu), len(gnss), len(gt)]:
+    if [int(np.sum(kinds == k)) for k in (1, 2, 3, 4)] != [len(imu), len(gnss), len(gt), len(odom)]:
         raise CacheEntryInvalid("measurement kinds and arrays disagree")
     return [next(by_kind[int(k)]) for k in kinds]
+
+
+def _odometry_arrays(odom: list[OdometrySample]) -> dict[str, np.ndarray]:
+    f64 = np.float64
+    return {
+        "odom_t_ns": np.asarray([m.t_ns for m in odom], np.int64),
+        "odom_T_odom_body": np.asarray([m.T_odom_body for m in odom], f64).reshape(-1, 4, 4),
+        "odom_segment_id": np.asarray([m.segment_id for m in odom], np.int64),
+        "odom_has_cov": np.asarray([m.cov_pose is not None for m in odom], bool),
+        "odom_cov_pose": np.asarray(
+            [np.zeros((6, 6)) if m.cov_pose is None else m.cov_pose for m in odom], f64
+        ).reshape(-1, 6, 6),
+        "odom_has_v": np.asarray([m.v_odom_mps is not None for m in odom], bool),
+        "odom_v_odom_mps": np.asarray(
+            [np.zeros(3) if m.v_odom_mps is None else m.v_odom_mps for m in odom], f64
+        ).reshape(-1, 3),
+        "odom_failed": np.asarray([m.failed for m in odom], bool),
+    }
+
+
+def _odometry_from_arrays(a: dict[str, np.ndarray]) -> list[OdometrySample]:
+    try:
+        return [
+            OdometrySample(int(t), T.copy(), int(seg), cov.copy() if hc else None, v.copy() if hv else None, bool(f))
+            for t, T, seg, hc, cov, hv, v, f in zip(
+                a["odom_t_ns"],
+                a["odom_T_odom_body"],
+                a["odom_segment_id"],
+                a["odom_has_cov"],
+                a["odom_cov_pose"],
+                a["odom_has_v"],
+                a["odom_v_odom_mps"],
+                a["odom_failed"],
+                strict=True,
+            )
+        ]
+    except (KeyError, ValueError) as e:
+        raise CacheEntryInvalid(f"odometry arrays inconsistent ({e})") from None
 
 
 # ---------------------------------------------------------------------------------- reading an entry
@@ -1051,9 +1105,12 @@ class ViewerLookup:
 
 
 def _memoised_hash(cache: OdomCache, files: list[Path]) -> str | None:
-    """The content hash last memoised for this path, whatever its file's stat is now."""
+    """The content hash last memoised for this path, whatever its file's stat is now (or the one it
+    had before, when this process has hashed it again already and found it changed)."""
     files = [Path(f) for f in files]
     name = str(files[0].resolve()) if len(files) == 1 else str(files[0].resolve().parent)
+    if name in _REPLACED_HASHES:
+        return _REPLACED_HASHES[name]
     try:
         hit = json.loads((cache.root / "content-hashes.json").read_text()).get(name)
     except (OSError, ValueError, AttributeError):
@@ -1145,3 +1202,206 @@ def session_for_viewer(cfg, reader, pipe) -> LiveReplay | None:
     if found.arrays is None:
         return None
     return LiveReplay(found.path, found.arrays, reader, pipe)
+
+
+# ---------------------------------------------------------------------------------- decoded logs
+# A log's non-image measurements and calibration as the reader decodes them, kept beside the
+# odometry entries (``<cache>/decoded/<key>.npz``) so that an open of the log in the viewer does
+# not decode its MCAP again (2.1 s for the 69,000 messages of a 300 s drive; 0.2 s from here).
+
+#: every measurement kind but the images (the viewer decodes those when it shows them)
+DECODED_KINDS = ("imu", "gnss", "odom", "ground_truth")
+#: what the decoded measurements depend on: the reader and the types it builds
+_DECODED_CODE_GLOBS = (
+    ("app", "logio/*.py"),
+    ("estimator", "types.py"),
+    ("estimator", "geometry.py"),
+    ("app", "config.py"),
+)
+_DECODED_META = "decoded_meta_json"
+
+
+class DecodedInvalid(CacheEntryInvalid):
+    """A decoded log that cannot be used (truncated, corrupt, another key or format)."""
+
+
+@dataclass
+class DecodedLog:
+    """A log's non-image measurements (in the reader's log-time order), calibration and the
+    reader's counted problems; ``path`` is its file in the cache (None: not kept), ``hit`` whether
+    it was read from there, ``note`` the cache's problem for the user ("" when none)."""
+
+    measurements: list
+    calibration: Any
+    problems: Counter
+    path: Path | None = None
+    hit: bool = False
+    note: str = ""
+
+
+def decoded_code_version() -> str:
+    """Hash of the sources and libraries the decoded measurements depend on."""
+    import gvio
+
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"decoded format {DECODED_FORMAT}; gvio {gvio.__version__}".encode())
+    here = Path(__file__).resolve().parent
+    roots = {"app": here, "estimator": Path(__import__("gvio.estimator").estimator.__file__).resolve().parent}
+    for root, pattern in _DECODED_CODE_GLOBS:
+        for f in sorted(roots[root].glob(pattern)):
+            h.update(f"{root}/{f.relative_to(roots[root])}\0".encode())
+            h.update(f.read_bytes())
+    for dist in ("numpy", "mcap", "mcap-ros2-support", "rosbags"):
+        h.update(f"{dist}={_dist_version(dist)};".encode())
+    return h.hexdigest()
+
+
+def _settings_json(x) -> Any:
+    if hasattr(x, "model_dump"):
+        return x.model_dump(mode="json")
+    return {k: _settings_json(v) for k, v in vars(x).items()} if hasattr(x, "__dict__") else x
+
+
+def decoded_key(content: str, reader) -> str:
+    """BLAKE2b(log content, the reader's topics and settings, the reader's code)."""
+    st = reader.settings
+    settings = {
+        "topics": _settings_json(reader.configured_topics),
+        "frames": _settings_json(st.frames),
+        "calibration_defaults": _settings_json(st.calibration_defaults),
+        "find_topics_by_type": bool(st.find_topics_by_type),
+    }
+    h = hashlib.blake2b(digest_size=16)
+    h.update(content.encode() + b"\0")
+    h.update(json.dumps(settings, sort_keys=True).encode() + b"\0")
+    h.update(decoded_code_version().encode())
+    return h.hexdigest()
+
+
+def _calibration_to_json(c) -> dict:
+    cam = c.camera
+    return {
+        "T_body_camera": np.asarray(c.T_body_camera, float).tolist(),
+        "p_body_gnss_m": np.asarray(c.p_body_gnss_m, float).tolist(),
+        "camera": None
+        if cam is None
+        else {
+            "width_px": int(cam.width_px),
+            "height_px": int(cam.height_px),
+            "fx_px": float(cam.fx_px),
+            "fy_px": float(cam.fy_px),
+            "cx_px": float(cam.cx_px),
+            "cy_px": float(cam.cy_px),
+            "distortion_model": cam.distortion_model,
+            "distortion": [float(x) for x in cam.distortion],
+        },
+        "imu_noise": {k: float(getattr(c.imu_noise, k)) for k in c.imu_noise.__dataclass_fields__},
+        "imu_rate_hz": None if c.imu_rate_hz is None else float(c.imu_rate_hz),
+        "gravity_mps2": float(c.gravity_mps2),
+    }
+
+
+def _calibration_from_json(d: dict):
+    from gvio.estimator.types import Calibration, CameraIntrinsics, ImuNoise
+
+    cam = d["camera"]
+    return Calibration(
+        T_body_camera=np.array(d["T_body_camera"], float),
+        p_body_gnss_m=np.array(d["p_body_gnss_m"], float),
+        camera=None if cam is None else CameraIntrinsics(**{**cam, "distortion": tuple(cam["distortion"])}),
+        imu_noise=ImuNoise(**d["imu_noise"]),
+        imu_rate_hz=d["imu_rate_hz"],
+        gravity_mps2=d["gravity_mps2"],
+    )
+
+
+def _decoded_arrays(measurements: list, calibration, problems: Counter, meta: dict) -> dict[str, np.ndarray]:
+    stream = _Stream()
+    odom: list[OdometrySample] = []
+    kind: list[int] = []
+    for m in measurements:
+        if isinstance(m, OdometrySample):
+            odom.append(m)
+            kind.append(_KIND_CODE[OdometrySample])
+            continue
+        stream.add(m)
+        if stream.unsupported is not None:
+            raise ValueError(f"a decoded log holds no {stream.unsupported}")
+        kind.append(stream.kind[-1])
+    arrays = {**stream.to_arrays(), **_odometry_arrays(odom)}
+    arrays["m_kind"] = np.asarray(kind, np.int8)
+    text = {
+        **meta,
+        "measurements": len(measurements),
+        "calibration": _calibration_to_json(calibration),
+        "problems": [[topic, reason, n] for (topic, reason), n in problems.items()],
+    }
+    arrays[_DECODED_META] = np.array(json.dumps(text, sort_keys=True))
+    return arrays
+
+
+def load_decoded(path: Path, key: str) -> DecodedLog:
+    """The decoded log at ``path`` for ``key``; DecodedInvalid when it cannot be used (the
+    archive's CRC-32s catch a changed byte, a missing end a truncated file)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(str(arrays.pop(_DECODED_META)))
+    except (OSError, ValueError, KeyError, EOFError) as e:
+        raise DecodedInvalid(f"unreadable ({type(e).__name__}: {str(e)[:100]})") from None
+    except Exception as e:  # noqa: BLE001 - zipfile.BadZipFile and friends: a damaged file
+        raise DecodedInvalid(f"unreadable ({type(e).__name__}: {str(e)[:100]})") from None
+    if meta.get("key") != key or meta.get("format") != DECODED_FORMAT:
+        raise DecodedInvalid(f"it is for key {meta.get('key')} format {meta.get('format')}")
+    try:
+        measurements = _stream_from_arrays(arrays)
+        calibration = _calibration_from_json(meta["calibration"])
+        problems = Counter({(str(t), str(r)): int(n) for t, r, n in meta["problems"]})
+    except CacheEntryInvalid as e:
+        raise DecodedInvalid(str(e)) from None
+    except (KeyError, TypeError, ValueError) as e:
+        raise DecodedInvalid(f"inconsistent ({type(e).__name__}: {str(e)[:100]})") from None
+    if len(measurements) != meta.get("measurements"):
+        raise DecodedInvalid(f"{len(measurements)} measurements, its record says {meta.get('measurements')}")
+    return DecodedLog(measurements, calibration, problems, path, hit=True)
+
+
+def decoded_log(reader, cache_dir: str | Path | None = None, no_cache: bool | None = None) -> DecodedLog:
+    """The log's non-image measurements and calibration: from the cache when it holds them for
+    this log's content, the reader's settings and code, else decoded (and kept there). A cache
+    problem (unreadable, read-only or full folder, a damaged file) costs the speed-up, never the
+    result. By default ``gvio serve``'s cache settings."""
+    if no_cache if no_cache is not None else _viewer_settings["no_cache"]:
+        return _decode(reader)
+    cache = OdomCache(cache_dir if cache_dir is not None else _viewer_settings["cache_dir"])
+    try:
+        content = content_hash(list(reader.files), cache)
+    except OSError as e:
+        out = _decode(reader)
+        out.note = f"cannot read {reader.path} to hash it ({e.strerror or e}): decoded log not kept"
+        return out
+    key = decoded_key(content, reader)
+    path = cache.decoded_dir / f"{key}.npz"
+    note = ""
+    if path.exists():
+        try:
+            hit = load_decoded(path, key)
+        except DecodedInvalid as e:
+            log.warning("odometry cache: decoded log %s is unusable (%s): decoding the log again", path.name, e)
+            _unlink_quietly(path)
+            note = f"decoded log {path.name} was unusable ({e}): decoded again"
+        else:
+            cache.touch(path)
+            return hit
+    out = _decode(reader)
+    meta = {"format": DECODED_FORMAT, "key": key, "source": str(Path(reader.path).resolve()), "content": content}
+    arrays = _decoded_arrays(out.measurements, out.calibration, out.problems, meta)
+    out.path = cache.store_at(path, lambda f: np.savez(f, **arrays))
+    out.note = note or (cache.warning or "").replace("the result is computed but not cached", "decoded log not kept")
+    return out
+
+
+def _decode(reader) -> DecodedLog:
+    calibration = reader.calibration
+    measurements = list(reader.measurements(kinds=DECODED_KINDS))
+    return DecodedLog(measurements, calibration, Counter(reader.problems))

@@ -70,7 +70,8 @@ class Status(BaseModel):
         "how far it got; ahead_s, how far ahead of the playhead; worker: state starting / running / "
         "restarting / done / failed, pid, frames, restarts, message (a death and its restart), cache "
         "(what became of the cache entry)), 'vio-live' (the VIO in this process; rate_x: its rate "
-        "against real time while playing; processed_s), or the log's; note: why there was no cache entry",
+        "against real time while playing; processed_s), or the log's; note: why there was no cache entry; "
+        "decoded: {cached: the log's measurements came decoded from the cache, note: its folder's problem}",
     )
     refuse: dict | None = Field(
         None,

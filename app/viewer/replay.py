@@ -59,6 +59,7 @@ from gvio.estimator.types import (
     FusionMode,
     GnssFix,
     GroundTruthPose,
+    ImuSample,
     OdometrySample,
 )
 
@@ -126,29 +127,39 @@ class ReplayClock:
 # ----------------------------------------------------------------------------------------------
 # Data read once per log
 # ----------------------------------------------------------------------------------------------
-@dataclass
 class GroundTruthTrack:
-    """Ground-truth poses as arrays, with the distance travelled (for error-vs-distance)."""
+    """Ground-truth poses as arrays, with the distance travelled (for error-vs-distance). The
+    orientations (``wxyz``, for an export) are converted from the rotations when first asked for."""
 
-    t_ns: np.ndarray
-    p_enu_m: np.ndarray
-    wxyz: np.ndarray
-    dist_m: np.ndarray
+    def __init__(
+        self, t_ns: np.ndarray, p_enu_m: np.ndarray, dist_m: np.ndarray, R_enu_body: np.ndarray | None = None
+    ) -> None:
+        self.t_ns, self.p_enu_m, self.dist_m = t_ns, p_enu_m, dist_m
+        self._R_enu_body = R_enu_body  # None: positions only (orientations zero)
+        self._wxyz: np.ndarray | None = None
+
+    @property
+    def wxyz(self) -> np.ndarray:
+        if self._wxyz is None:
+            R = self._R_enu_body
+            self._wxyz = (
+                np.zeros((len(self.t_ns), 4)) if R is None else np.array([wxyz_from_R(r) for r in R]).reshape(-1, 4)
+            )
+        return self._wxyz
 
     @classmethod
     def from_poses(cls, poses: list[GroundTruthPose]) -> GroundTruthTrack:
         if not poses:
-            z = np.zeros(0)
-            return cls(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 4)), z)
+            return cls(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3, 3)))
         t = np.array([g.t_ns for g in poses], dtype=np.int64)
-        p = np.array([g.T_enu_body[:3, 3] for g in poses])
-        q = np.array([wxyz_from_R(g.T_enu_body[:3, :3]) for g in poses])
-        return cls(t, p, q, cls._distance(p))
+        T = np.array([g.T_enu_body for g in poses])
+        p = T[:, :3, 3].copy()
+        return cls(t, p, cls._distance(p), T[:, :3, :3].copy())
 
     @classmethod
     def from_arrays(cls, t_ns: np.ndarray, p_enu_m: np.ndarray) -> GroundTruthTrack:
         """Positions only (the orientations left zero): for the errors of a run."""
-        return cls(t_ns, p_enu_m, np.zeros((len(t_ns), 4)), cls._distance(p_enu_m))
+        return cls(t_ns, p_enu_m, cls._distance(p_enu_m))
 
     @staticmethod
     def _distance(p: np.ndarray) -> np.ndarray:
@@ -195,6 +206,9 @@ class LogData:
     metadata: dict = field(default_factory=dict)  # the log's metadata (its odometry covariance convention)
     gnss_only: bool = False  # no odometry and no usable VIO: GNSS-only global poses, as ``gvio run``
     serial: int = field(default_factory=lambda: next(_LOG_SERIAL))  # unique per load (export cache key)
+    decoded: list = field(default_factory=list, repr=False)  # every non-image measurement, in log-time order
+    decoded_note: str = ""  # the decoded-log cache's problem, for the panel
+    decoded_hit: bool = False  # the measurements came from the cache (the log was not decoded)
 
     def config_for(self, config: GvioConfig) -> GvioConfig:
         """The config a run of this log uses (``odometry_sources.effective_config``), as ``gvio run``."""
@@ -203,6 +217,18 @@ class LogData:
             cfg = cfg.model_copy(deep=True)
             cfg.global_fusion.fusion = "gnss-only"
         return cfg
+
+    def stream(self, kinds: tuple[str, ...]) -> list | None:
+        """The measurements of ``kinds`` in log-time order, from the decoded log (the reader
+        yields a kind's measurements in the same order whatever else it is asked for); None when
+        ``kinds`` holds the images (streamed from the log)."""
+        if "image" in kinds:
+            return None
+        types = tuple(_KIND_TYPES[k] for k in kinds if k in _KIND_TYPES)
+        memo = self.__dict__.setdefault("_streams", {})
+        if kinds not in memo:
+            memo[kinds] = [m for m in self.decoded if isinstance(m, types)]
+        return memo[kinds]
 
     def fix_enu(self, fix: GnssFix) -> np.ndarray:
         """The fix in the log's ENU frame (the log's fixes converted once, together)."""
@@ -216,6 +242,9 @@ class LogData:
             return hit.copy()
         lat0, lon0, h0 = self.enu_origin_lla
         return np.array(pymap3d.geodetic2enu(fix.lat_deg, fix.lon_deg, fix.alt_m, lat0, lon0, h0))
+
+
+_KIND_TYPES = {"imu": ImuSample, "gnss": GnssFix, "odom": OdometrySample, "ground_truth": GroundTruthPose}
 
 
 def _mcap_time_span(path: Path) -> tuple[int, int] | None:
@@ -248,8 +277,9 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
 
     path = Path(path)
     reader = open_log(path, config.topics, ReaderSettings.from_config(config))
-    calibration = reader.calibration
-    streams = Streams.split(reader.measurements(kinds=("gnss", "odom", "ground_truth")))
+    decoded = odom_cache.decoded_log(reader)  # the cache's copy, else decoded (and kept) now
+    calibration = decoded.calibration
+    streams = Streams.split(decoded.measurements)
     odometry, fixes, gt = streams.odometry, streams.fixes, streams.ground_truth
     has_images = reader.has("image")
     vio_missing = reader.missing_for_vio() if has_images else []
@@ -293,7 +323,7 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
     s = reader.summary()
     summary = {
         "topics": {t.topic: {"type": t.msgtype, "count": t.count} for t in s.topics},
-        "problems": {f"{k[0]}: {k[1]}": n for k, n in reader.problems.items()},
+        "problems": {f"{k[0]}: {k[1]}": n for k, n in decoded.problems.items()},
         "metadata": reader.metadata,
     }
     info = LogInfo(
@@ -318,6 +348,9 @@ def load_log(path: str | Path, config: GvioConfig, name: str | None = None, odom
         odom_source,
         dict(reader.metadata),
         gnss_only=gnss_only,
+        decoded=decoded.measurements,
+        decoded_note=decoded.note,
+        decoded_hit=decoded.hit,
     )
 
 
@@ -585,6 +618,8 @@ class ReplayEngine:
             self._it = _entry_stream(a)
         elif has_vio and self.feed is not None:
             self._it, self.pipeline.vio = self.feed.stream()
+        elif (decoded := self.data.stream(self.data.kinds)) is not None:
+            self._it = iter(decoded)  # nothing decoded again
         else:
             reader = open_log(self.data.path, self.config.topics, ReaderSettings.from_config(self.config))
             self._it = reader.measurements(kinds=self.data.kinds)
@@ -854,6 +889,7 @@ class ReplaySession:
         self.refused_trajectory: list[tuple[int, np.ndarray]] = []
         self.preview: dict = {"state": "none"}  # the whole run's trajectory, once computed
         self.preview_trajectory: list[tuple[int, np.ndarray]] = []
+        self.preview_run: ComputedRun | None = None  # the computed run the whole-run trajectory is of
         self.shown = 0  # measurements of the computed run shown (the playhead)
         self._display_gen = 0
         self._hold: tuple[int, bool] | None = None  # (playhead t_ns, same results) while a re-run catches up
@@ -873,6 +909,15 @@ class ReplaySession:
     @property
     def data(self) -> LogData:
         return self.engine.data
+
+    def computed_positions(self, start: int, run: object = None) -> tuple[ComputedRun, np.ndarray]:
+        """The run being computed and its global positions (log ENU, m) from pose ``start`` on
+        (from the first when ``run`` is not that run): the whole run as far as it is known."""
+        with self.state.lock:
+            comp = self.engine.computed
+            gp = comp.results.global_poses
+            start = start if comp is run else 0
+            return comp, gp.p[start : gp.n].copy()
 
     def now_ns(self) -> int:
         """The playhead: the log time of the last measurement shown."""
@@ -1051,7 +1096,13 @@ class ReplaySession:
     def _odometry_status(self) -> dict:
         """Where the odometry comes from, for the user: the cache (and the whole-run trajectory),
         the VIO in its worker process (how far ahead it is, a death and its restart), the VIO
-        running in this process (its rate against real time), or the log. Under the state lock."""
+        running in this process (its rate against real time), or the log; and whether the log's
+        measurements came decoded from the cache (``decoded``). Under the state lock."""
+        out = self._odometry_source()
+        out["decoded"] = {"cached": self.data.decoded_hit, "note": self.data.decoded_note}
+        return out
+
+    def _odometry_source(self) -> dict:
         data, eng = self.data, self.engine
         if data.odom_source != "vio":
             return {"source": data.odom_source, "preview": dict(self.preview)}
@@ -1109,6 +1160,7 @@ class ReplaySession:
         with self.state.lock:
             self._hold = None
             self.preview_trajectory = []
+            self.preview_run = None
             whole = eng.cache_entry is not None or eng.feed is not None or self.data.odom_source != "vio"
             self.preview = {"state": "running", "serial": eng.data.serial} if whole else {"state": "none"}
             self._reveal(0, new_generation=True)
@@ -1229,6 +1281,7 @@ class ReplaySession:
                 T[:3, 3] = gp.p[i]
                 poses.append((int(gp.t_ns[i]), T))
             self.preview_trajectory = poses
+            self.preview_run = comp
             wall = time.perf_counter() - self._opened_wall
             self.preview = {
                 "state": "ready",
@@ -1453,7 +1506,7 @@ class ReplaySession:
                 self._wait_for_worker()
             comp = self.engine.computed
             if self._hold is None and time.perf_counter() - last_show > 0.5:  # on the way: show the progress
-                last_show = -math.inf  # the part computed already is shown at once, then every 0.5 s
+                last_show = time.perf_counter()
                 k = comp.count_until(t_ns)
                 if k > self.shown:
                     self._reveal(k)

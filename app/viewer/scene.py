@@ -49,6 +49,7 @@ RGB_FIX_TRACK = (175, 175, 195)  # the log's raw GNSS fixes, drawn at open when 
 RGB_LOCAL = (150, 70, 200)
 RGB_REFUSED = (220, 0, 160)
 RGB_PREVIEW = (130, 170, 235)  # the whole run from the odometry cache, under the replay
+PREVIEW_HZ = 2.0  # the whole run's pale line grows at most this often while it is computed
 RGB_ACCEPTED = (0, 190, 200)
 RGB_REJECTED = (230, 25, 75)
 RGB_CUT = (160, 160, 160)
@@ -628,7 +629,7 @@ def odometry_html(o: dict | None, computed_s: float | None = None, duration_s: f
             "failed": "whole run unavailable",
         }[pv["state"]]
         source = "odometry cached" if o["source"] == "cache" else "log odometry"
-        store = pv.get("store_note") or ""
+        store = "; ".join(x for x in (pv.get("store_note"), (o.get("decoded") or {}).get("note")) if x)
         store_line = f'<br><span style="color:#a05a00">{html.escape(store)}</span>' if store else ""
         return f'<br><span id="gvio-odometry">{source} &middot; {html.escape(what)}</span>{store_line}'
     if o["source"] == "vio-worker":
@@ -724,6 +725,13 @@ class ViewerScene:
             self.speed = gui.add_dropdown("Speed", list(SPEEDS), initial_value=_speed_label(st.speed))
             info = s.data.info
             self.time_slider = gui.add_slider("Time (s)", 0.0, max(info.duration_s, 0.1), 0.1, 0.0)
+
+        with gui.add_folder("Camera"):
+            # The frame shown, readable from any view: in the scene the image is a vertical plane
+            # on the frustum, seen edge-on or from behind (a dark sliver) from the framing view.
+            self.camera_image = gui.add_image(
+                np.full((2, 2, 3), 128, np.uint8), label=None, format="jpeg", jpeg_quality=70, visible=False
+            )
 
         with gui.add_folder("Mode and figures"):
             self.timeline = gui.add_html("")
@@ -994,6 +1002,9 @@ class ViewerScene:
             track.flush()
         self.preview_line: ChunkedPolyline | None = None
         self._preview_drawn = None
+        self._preview_run: object = None  # the computed run the pale line is drawn from while it is computed
+        self._preview_n = 0  # its global poses drawn
+        self._preview_wall = -math.inf
         self.global_line = ChunkedPolyline(sc, "/global", thickness=4.0)
         self.refused_line: ChunkedPolyline | None = None
         self.local_frames: dict[int, object] = {}
@@ -1005,6 +1016,7 @@ class ViewerScene:
         )  # shown with the first global pose
         cal = data.calibration
         self.frustum = None
+        self.camera_image.visible = False  # until this log's first frame is shown
         if info.has_images and cal.camera is not None:
             cam = cal.camera
             T = cal.T_body_camera
@@ -1094,11 +1106,18 @@ class ViewerScene:
                 if self.follow.value and status.get("playing"):
                     self._follow(last_T[:3, 3])
             if img is not None and self.frustum is not None and now - self._last_image_wall >= 1.0 / IMAGE_HZ:
-                self.frustum.image = self._render_image(img, tracks)
+                shown = self._render_image(img, tracks)
+                self.frustum.image = shown
+                self.camera_image.image = shown
+                if not self.camera_image.visible:
+                    self.camera_image.visible = True
                 self._last_image_t = img_t
                 self._last_image_wall = now
             if s.preview.get("state") == "ready" and s.preview is not self._preview_drawn:
                 self._draw_preview()
+            elif s.preview.get("state") == "running" and now - self._preview_wall >= 1.0 / PREVIEW_HZ:
+                self._preview_wall = now
+                self._extend_preview()
             if refuse_rep is not self._refuse_drawn:
                 self._draw_refused()
                 self._refuse_drawn = refuse_rep
@@ -1156,13 +1175,32 @@ class ViewerScene:
         self.fix_points.flush()
         self.cov.flush()
 
+    def _extend_preview(self) -> None:
+        """While the whole run is computed: its global trajectory as far as it is known, pale under
+        the replay and growing ahead of the playhead (the part after a restart drawn afresh)."""
+        run, p = self.session.computed_positions(self._preview_n, self._preview_run)
+        if run is not self._preview_run:
+            if self.preview_line is not None:
+                self.preview_line.clear()
+            self.preview_line = ChunkedPolyline(self.scene, "/preview", thickness=3.0, chunk=2000)
+            self._preview_run, self._preview_n = run, 0
+        if len(p) and self.preview_line is not None:
+            self.preview_line.extend(p, np.tile(RGB_PREVIEW, (len(p), 1)))
+            self.preview_line.flush()
+            self._preview_n += len(p)
+
     def _draw_preview(self) -> None:
         """The whole run's global trajectory (odometry cache), thin and pale under the replay."""
         with self.session.state.lock:
             poses = list(self.session.preview_trajectory)
             self._preview_drawn = self.session.preview
+            run = self.session.preview_run
+        if run is not None and run is self._preview_run:
+            self._extend_preview()  # drawn as it was computed: only its end is left to send
+            return
         if self.preview_line is not None:
             self.preview_line.clear()
+        self._preview_run, self._preview_n = None, 0
         if not poses:
             return
         p = np.array([T[:3, 3] for _, T in poses])
