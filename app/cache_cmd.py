@@ -35,6 +35,10 @@ def main(args: argparse.Namespace) -> int:
                 f"{e.meta.get('frames', '?')} frames  {e.meta.get('source', '?')}" if e.meta else "INCOMPLETE/CORRUPT"
             )
             print(f"  {e.path.stem[:12]}  {e.size_bytes / 2**20:7.1f} MB  used {used}  {what}")
+        decoded = sorted(cache.decoded_dir.glob("*.npz")) if cache.decoded_dir.is_dir() else []
+        if decoded:
+            size = sum(p.stat().st_size for p in decoded if p.exists())
+            print(f"{cache.decoded_dir}: {len(decoded)} decoded logs (the viewer's open), {size / 2**20:.1f} MB")
         return 0
     if not args.entry:
         raise UserError("gvio cache info: give an entry (file or key prefix; see `gvio cache list`)")

@@ -262,7 +262,17 @@ def bench_first_open(log: Path, cache_dir: Path, runs: int, after_run: bool) -> 
 
     from gvio.app import odom_cache
 
-    out: dict = {"shown_s": [], "call_s": [], "preview_s": [], "open_s": [], "run_s": [], "stored": []}
+    out: dict = {
+        "shown_s": [],
+        "call_s": [],
+        "preview_s": [],
+        "open_s": [],
+        "run_s": [],
+        "stored": [],
+        "cpu_open_s": [],
+        "cpu_shown_s": [],
+        "decoded": [],
+    }
     for _ in range(runs):
         shutil.rmtree(cache_dir / "viewer-runs", ignore_errors=True)
         if after_run:
@@ -272,11 +282,13 @@ def bench_first_open(log: Path, cache_dir: Path, runs: int, after_run: bool) -> 
                 subprocess.run([*cmd, "--no-progress"], check=True, capture_output=True)
                 out["run_s"].append(time.perf_counter() - t0)
         odom_cache.configure_viewer(no_cache=False, cache_dir=str(cache_dir))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         s = Served(log)
         try:
             sess = s.viewer.session
             out["open_s"].append(time.perf_counter() - t0)
+            out["cpu_open_s"].append(time.process_time() - c0)
+            out["decoded"].append(bool(getattr(sess.data, "decoded_hit", False)))
             out["stored"].append(sess.engine.stored is not None)
             target = 0.8 * sess.data.info.duration_s
             t1 = time.perf_counter()
@@ -284,6 +296,7 @@ def bench_first_open(log: Path, cache_dir: Path, runs: int, after_run: bool) -> 
             out["call_s"].append(time.perf_counter() - t1)
             _wait(lambda sess=sess, target=target: sess.status()["t_s"] >= target - 0.5, 600.0)
             out["shown_s"].append(time.perf_counter() - t1)
+            out["cpu_shown_s"].append(time.process_time() - c0)
             _wait(lambda sess=sess: sess.preview.get("state") != "running", 600.0)
             ready = sess.preview.get("state") == "ready"
             out["preview_s"].append(time.perf_counter() - t0 if ready else float("nan"))
@@ -492,13 +505,16 @@ def main() -> int:
         cache_f = args.cache_dir or Path(tempfile.mkdtemp(prefix="gvio-bench-cache-"))
         for after_run in [c == "after-run" for c in args.first_open_cases.split(",")]:
             f = bench_first_open(log_f, cache_f, args.runs, after_run)
-            med = {k: statistics.median(v) for k, v in f.items() if v and k != "stored"}
+            med = {k: statistics.median(v) for k, v in f.items() if v and k not in ("stored", "decoded")}
             print(
                 f"F first open of {log_f.name}{' after gvio run' if after_run else ''} (odometry cached, "
                 f"{args.runs} runs, stored run {f['stored']}): seek to 80% right after the open: shown after "
                 f"median {med['shown_s']:.2f} s (each {', '.join(f'{x:.2f}' for x in f['shown_s'])}; target < 1 s), "
                 f"the call returned in {med['call_s'] * 1e3:.0f} ms; whole run drawn {med['preview_s']:.2f} s after "
-                f"the open began (session open {med['open_s']:.2f} s)"
+                f"the open began (session open {med['open_s']:.2f} s; each "
+                f"{', '.join(f'{x:.2f}' for x in f['open_s'])}); "
+                f"process CPU from the open to the seek shown: median {med['cpu_shown_s']:.2f} s (of which the open "
+                f"{med['cpu_open_s']:.2f} s); decoded log from the cache {f['decoded']}"
                 + (f"; gvio run {med['run_s']:.2f} s" if after_run else "")
             )
     if "D" not in sec:

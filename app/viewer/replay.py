@@ -732,7 +732,7 @@ class ReplayEngine:
         if len(gt) < 2:
             return
         with st.lock:
-            t, p, _, seg = st.results.local_poses.view()
+            t, p, _, seg = st.results.local_poses.view(wxyz=False)
             gen = st.results.generation
         ok = (t >= gt.t_ns[0]) & (t <= gt.t_ns[-1])
         t, p, seg = t[ok], p[ok], seg[ok]
@@ -1228,13 +1228,14 @@ class ReplaySession:
             fed = True
             if time.perf_counter() > t_end:
                 break
+        waiting = eng.waiting  # a look at the next measurement: it may find the end of the log
         if fed:
             eng.settle()
-        if eng.computed.finished:
+        if eng.computed.finished:  # (also when the end was found just now: the whole run is shown)
             self._note_whole_run()
         if self._hold is not None:
             self._release_hold()
-        return fed and not eng.computed.finished and not eng.waiting
+        return fed and not eng.computed.finished and not waiting
 
     def _release_hold(self) -> None:
         """After a re-run: show it once it has passed the playhead."""

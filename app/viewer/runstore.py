@@ -200,16 +200,7 @@ def _evict(folder: Path, keep: Path) -> None:
 
 # ---------------------------------------------------------------------------------------------- load
 def _buffer(a, prefix: str) -> PoseBuffer:
-    t = a[f"{prefix}_t_ns"]
-    b = PoseBuffer(max(len(t), 1))
-    b.n = len(t)
-    b.t_ns[: b.n], b.p[: b.n], b.wxyz[: b.n], b.tag[: b.n] = (
-        t,
-        a[f"{prefix}_p"],
-        a[f"{prefix}_wxyz"],
-        a[f"{prefix}_tag"],
-    )
-    return b
+    return PoseBuffer.from_arrays(a[f"{prefix}_t_ns"], a[f"{prefix}_p"], a[f"{prefix}_wxyz"], a[f"{prefix}_tag"])
 
 
 def load(path: Path, comp: ComputedRun) -> tuple[list[OdometrySample], list]:

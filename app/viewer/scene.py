@@ -1078,8 +1078,8 @@ class ViewerScene:
             self._clear_run()
         with st.lock:
             res = st.results
-            g = res.global_poses.view(self._global_seen)
-            loc = res.local_poses.view(self._local_seen)
+            g = res.global_poses.view(self._global_seen, wxyz=False)  # lines: positions only
+            loc = res.local_poses.view(self._local_seen, wxyz=False)
             recs = res.gnss[self._gnss_seen :]
             self._global_seen += len(g[0])
             self._local_seen += len(loc[0])

@@ -139,18 +139,40 @@ class Outage:
 # Append-only result buffers
 # ----------------------------------------------------------------------------------------------
 class PoseBuffer:
-    """Append-only columnar pose store (times, positions, quaternions wxyz, an int tag)."""
+    """Append-only columnar pose store (times, positions, quaternions wxyz, an int tag).
+
+    The rotations are kept as appended and converted to quaternions when first asked for
+    (``wxyz``: an export, a stored run), so recording a run costs no conversion and drawing its
+    positions (``view(..., wxyz=False)``) none either; a row converts to the same quaternion
+    whenever it is converted."""
 
     def __init__(self, capacity: int = 1024) -> None:
         self.n = 0
         self.t_ns = np.zeros(capacity, dtype=np.int64)
         self.p = np.zeros((capacity, 3))
-        self.wxyz = np.zeros((capacity, 4))
         self.tag = np.zeros(capacity, dtype=np.int32)
+        self._R = np.zeros((capacity, 3, 3))
+        self._q = np.zeros((capacity, 4))
+        self._nq = 0  # rows of ``_q`` converted from ``_R`` (or set)
+
+    @classmethod
+    def from_arrays(cls, t_ns: np.ndarray, p: np.ndarray, wxyz: np.ndarray, tag: np.ndarray) -> PoseBuffer:
+        b = cls(max(len(t_ns), 1))
+        b.n = b._nq = len(t_ns)
+        b.t_ns[: b.n], b.p[: b.n], b._q[: b.n], b.tag[: b.n] = t_ns, p, wxyz, tag
+        return b
+
+    @property
+    def wxyz(self) -> np.ndarray:
+        """The quaternions (rows ``[0, n)`` valid), converted up to ``n`` now."""
+        for i in range(self._nq, self.n):
+            self._q[i] = wxyz_from_R(self._R[i])
+        self._nq = max(self._nq, self.n)
+        return self._q
 
     def _grow(self) -> None:
         cap = 2 * len(self.t_ns)
-        for name in ("t_ns", "p", "wxyz", "tag"):
+        for name in ("t_ns", "p", "tag", "_R", "_q"):
             old = getattr(self, name)
             new = np.zeros((cap,) + old.shape[1:], dtype=old.dtype)
             new[: self.n] = old[: self.n]
@@ -162,30 +184,36 @@ class PoseBuffer:
         i = self.n
         self.t_ns[i] = t_ns
         self.p[i] = T[:3, 3]
-        self.wxyz[i] = wxyz_from_R(T[:3, :3])
+        self._R[i] = T[:3, :3]
         self.tag[i] = tag
         self.n += 1
 
-    def view(self, start: int = 0, stop: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Copies of rows [start, stop)."""
+    def view(
+        self, start: int = 0, stop: int | None = None, wxyz: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of rows [start, stop) (``wxyz=False``: the quaternions left out, an empty array)."""
         stop = self.n if stop is None else min(stop, self.n)
         s = slice(start, stop)
-        return self.t_ns[s].copy(), self.p[s].copy(), self.wxyz[s].copy(), self.tag[s].copy()
+        q = self.wxyz[s].copy() if wxyz else np.zeros((0, 4))
+        return self.t_ns[s].copy(), self.p[s].copy(), q, self.tag[s].copy()
 
     def prefix(self, n: int) -> PoseBuffer:
         """A copy of the first ``n`` rows (the part of a computed run the viewer shows)."""
         b = PoseBuffer(max(n, 1))
         b.n = min(n, self.n)
-        for name in ("t_ns", "p", "wxyz", "tag"):
+        b._nq = min(b.n, self._nq)
+        for name in ("t_ns", "p", "tag", "_R"):
             getattr(b, name)[: b.n] = getattr(self, name)[: b.n]
+        b._q[: b._nq] = self._q[: b._nq]
         return b
 
     def last_T(self) -> np.ndarray | None:
         if self.n == 0:
             return None
+        i = self.n - 1
         T = np.eye(4)
-        T[:3, :3] = R_from_wxyz(self.wxyz[self.n - 1])
-        T[:3, 3] = self.p[self.n - 1]
+        T[:3, :3] = R_from_wxyz(self._q[i] if i < self._nq else wxyz_from_R(self._R[i]))
+        T[:3, 3] = self.p[i]
         return T
 
 
