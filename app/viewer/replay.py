@@ -1293,6 +1293,7 @@ class ReplaySession:
             }
             self.state.revision += 1
         log.info("viewer: whole run computed: %d global poses, %.2f s after the open", len(poses), wall)
+        _ = self.data.ground_truth.wxyz  # its orientations for an export, now that the run is done
         st = self.state
         with st.lock:
             pristine = self.reruns == 0 and not st.param_schedule and not st.outages
