@@ -250,6 +250,10 @@ class ChunkedSegments(_FrozenChunks):
         self._items = []
 
 
+_RING_ANGLES = np.linspace(0, 2 * np.pi, ELLIPSE_SIDES + 1)
+_RING_COS, _RING_SIN = np.cos(_RING_ANGLES), np.sin(_RING_ANGLES)  # the unit circle, computed once
+
+
 def ellipse_segments(center: np.ndarray, cov_enu_m2: np.ndarray, rgb) -> tuple[np.ndarray, np.ndarray] | None:
     """1-sigma horizontal covariance ellipse plus a +-1 sigma vertical bar, as segments."""
     c2 = np.asarray(cov_enu_m2, float)[:2, :2]
@@ -257,9 +261,8 @@ def ellipse_segments(center: np.ndarray, cov_enu_m2: np.ndarray, rgb) -> tuple[n
         return None
     w, V = np.linalg.eigh(0.5 * (c2 + c2.T))
     w = np.sqrt(np.clip(w, 0.0, None)) * ELLIPSE_SCALE
-    a = np.linspace(0, 2 * np.pi, ELLIPSE_SIDES + 1)
-    xy = (V @ (np.stack([np.cos(a) * w[0], np.sin(a) * w[1]]))).T
-    ring = np.column_stack([xy + center[:2], np.full(len(a), center[2])])
+    xy = (V @ (np.stack([_RING_COS * w[0], _RING_SIN * w[1]]))).T
+    ring = np.column_stack([xy + center[:2], np.full(len(_RING_COS), center[2])])
     seg = np.stack([ring[:-1], ring[1:]], axis=1)
     su = math.sqrt(max(float(cov_enu_m2[2, 2]), 0.0)) if np.isfinite(cov_enu_m2[2, 2]) else 0.0
     if su > 0:
