@@ -1293,7 +1293,8 @@ class ReplaySession:
             }
             self.state.revision += 1
         log.info("viewer: whole run computed: %d global poses, %.2f s after the open", len(poses), wall)
-        _ = self.data.ground_truth.wxyz  # its orientations for an export, now that the run is done
+        gt = self.data.ground_truth  # its orientations for an export, converted aside now that the run is done
+        threading.Thread(target=lambda: gt.wxyz, name="gvio-gt-orientations", daemon=True).start()
         st = self.state
         with st.lock:
             pristine = self.reruns == 0 and not st.param_schedule and not st.outages
