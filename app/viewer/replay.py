@@ -1398,7 +1398,7 @@ class ReplaySession:
         causal, smoothed = result.causal, result.smoothed
         if origin is not None and log_origin is not None:
             causal, smoothed = reexpress_enu(causal, origin, log_origin), reexpress_enu(smoothed, origin, log_origin)
-        n_acc = sum(1 for d in result.fix_decisions if d.accepted)  # the latest word on each fix: what was finally fused
+        n_acc = sum(1 for d in result.fix_decisions if d.accepted)  # the latest decision per fix
         n_fixes = sum(1 for d in result.decisions if not d.is_revision)
         return {
             "result": result,
