@@ -127,6 +127,26 @@ class GlobalFusionConfig(_Section):
     comes")."""
     odom_noise_memory_fixes: int = Field(500, ge=10)
     """Fixes over which the innovation sums fade (1/e)."""
+    odom_yaw_rate_estimate: bool = True
+    """Estimate the odometry's yaw-rate bias against ENU from the fused fixes and turn the
+    odometry's heading by it (``global_fusion.yaw_rate``; adaptive and batch fusion): in a GNSS
+    gap the heading then keeps turning at the measured rate."""
+    odom_yaw_rate_window_s: float = Field(240.0, gt=0)
+    """Window of fused time over which the rate is fitted (a slowly varying bias)."""
+    odom_yaw_rate_chunk_s: float = Field(10.0, gt=0)
+    """Duration of the chunks of fused fixes that each give one heading offset."""
+    odom_yaw_rate_min_sigmas: float = Field(3.0, ge=0)
+    """The rate is used only when it is this many standard errors from zero."""
+    odom_yaw_rate_max_rad_s: float = Field(2.0e-3, gt=0)
+    """Bound of the rate used (rad/s)."""
+    odom_yaw_rate_horizon_s: float = Field(60.0, gt=0)
+    """The rate's variance enters each odometry factor as ``sigma_r^2 dt horizon``: over a gap
+    of this length the factors carry the rate's error ``sigma_r T``."""
+    odom_yaw_noise_measured: bool = False
+    """Without a source covariance, give the odometry factors the rotation sigma of the heading
+    random walk measured from the fused fixes (``yaw_rate``) instead of the configured one."""
+    odom_yaw_noise_bounds: tuple[float, float] = (0.25, 4.0)
+    """Bounds of that sigma as factors on the configured rotation sigma of the same step."""
     keyframe_interval_s: float = Field(0.3, gt=0)
     keyframe_distance_m: float = Field(3.0, gt=0)
     keyframe_rotation_deg: float = Field(10.0, gt=0)

@@ -128,3 +128,56 @@ def test_metadata_says_whether_the_odometry_is_gravity_aligned():
     assert effective_config(cfg, "log", {"odom_gravity_aligned": "true"}).global_fusion.odom_gravity_aligned == "yes"
     assert effective_config(cfg, "vio", {"odom_gravity_aligned": "false"}).global_fusion.odom_gravity_aligned == "auto"
     assert effective_config(cfg, "log", {"odom_gravity_aligned": "maybe"}) is cfg
+
+
+def test_a_constant_yaw_rate_bias_is_measured_and_carried_through_a_gnss_gap():
+    """Odometry whose heading drifts at a constant 0.5 mrad/s against ENU (a gyro bias) with
+    little random walk, and a 40 s gap in the fixes: the rate is measured from the fused fixes
+    before the gap, and with it the heading error stays what it was at the gap's start instead
+    of growing by the bias times 40 s (1.1 deg)."""
+    from gvio.estimator.geometry import yaw_of
+
+    d = make_drive(duration_s=300.0, seed=4, odom_yaw_drift_radps=5e-4)
+    t0, t1 = 230 * 10**9, 270 * 10**9
+    fixes = [f for f in d.fixes if not (t0 <= f.t_ns < t1)]
+    truth_R = {g.t_ns: g.T_enu_body[:3, :3] for g in d.truth}
+    out = {}
+    for on in (True, False):
+        r = refusion(GlobalFusionConfig(odom_yaw_rate_estimate=on), d.odometry, fixes, d.calibration)
+        gap = [p for p in r.poses if t0 <= p.t_ns < t1 and p.t_ns in truth_R]
+        e = [yaw_of(p.T_enu_body[:3, :3]) - yaw_of(truth_R[p.t_ns]) for p in (gap[0], gap[-1])]
+        out[on] = (abs(float(np.remainder(e[1] - e[0] + np.pi, 2 * np.pi) - np.pi)), r.odometry_model["heading_drift"])
+    hd = out[True][1]
+    assert -6.5e-4 < hd["applied_rad_s"] < -3.5e-4, hd  # the odometry turns faster than the vehicle
+    assert out[False][1]["applied_rad_s"] == 0.0
+    assert out[False][0] > 0.015, out  # without: the bias over the gap
+    assert out[True][0] < 0.3 * out[False][0], out
+
+
+def test_heading_drift_does_not_take_a_random_walk_for_a_rate():
+    """Chunk offsets that only wander (a random walk of 2 mrad per sqrt(m), no bias): the rate
+    stays unused, and the random walk is measured."""
+    from gvio.estimator.global_fusion.yaw_rate import HeadingDrift
+
+    cfg = GlobalFusionConfig()
+    used = 0
+    walks = []
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        h = HeadingDrift(cfg)
+        offset, p_odom, p_enu = 0.3, np.array([200.0, 0.0, 0.0]), np.zeros(3)
+        for k in range(1, 300 * 5):  # 300 s of 5 Hz fixes at 10 m/s on a circle of 200 m radius
+            t_s = k * 0.2
+            offset += rng.normal(0.0, 2e-3 * np.sqrt(2.0))  # 2 m per fix
+            ang = t_s * 10.0 / 200.0
+            step = 200.0 * np.array([np.cos(ang), np.sin(ang), 0.0]) - p_odom
+            p_odom = p_odom + step
+            c, s = np.cos(offset), np.sin(offset)
+            p_enu = p_enu + np.array([c * step[0] - s * step[1], s * step[0] + c * step[1], 0.0])
+            h.add_fix(0, t_s, 10.0 * t_s, p_odom, p_enu + rng.normal(0.0, 1.0, 3), 1.0)
+        used += h.applied_rad_s != 0.0
+        q = h.measured_q
+        assert q is not None and 5e-4 < np.sqrt(q) < 5e-3, q
+        walks.append(np.sqrt(q))
+    assert used <= 2, used
+    assert 1.2e-3 < np.median(walks) < 3.5e-3, walks

@@ -176,6 +176,7 @@ class GlobalEstimator:
             "receiver_offset_episodes": self._refusals.held,
             "receiver_offset_refused": self._refusals.episode_refused,
             "receiver_offset_steps_seen": self._refusals.steps_seen,
+            "heading_drift": self._odom.heading.summary(),
         }
 
     @property
@@ -413,6 +414,8 @@ class GlobalEstimator:
                     self._decisions.accepted_in_hindsight(r.fix.decision, t, r.chi2_stat, r.chi2_threshold)
             if self.config.estimate_odom_scale and self.strategy.corrects_scale and not self._writer.scale_in_graph:
                 self._odom.add_scale_fix(piece, fix, self._writer.true_time_ns(t), self._writer.lever_now())
+            if self.strategy.calibrates_online:
+                self._odom.add_heading_fix(piece, fix, self._writer.true_time_ns(t), self._writer.lever_now())
         self._track.append(TrackedFix(t, fix.p_enu_m, fix.sigma_rms_m, fix.cov_enu_m2))
         if not self.strategy.uses_odometry and not self._anchor.aligned:
             self._anchor.aligned = True

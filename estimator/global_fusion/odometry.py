@@ -6,6 +6,11 @@ fix can be tied to the trajectory at its own stamp (interpolated between samples
 extrapolated a little past the newest one). Keyframes, every ``keyframe_interval_s`` /
 ``keyframe_distance_m`` / ``keyframe_rotation_deg`` of the odometry, are the nodes of the pose
 graph; ``between_cov`` is the covariance of the odometry factor between two of them.
+
+Two corrections are applied to each increment of the source before it enters a piece: the
+piece's scale correction (translation) and the yaw-rate bias measured by ``yaw_rate.HeadingDrift``
+(the rotation turned about the odometry frame's up by the rate times the step's duration, so that
+in a GNSS gap the heading keeps turning at the measured rate and the later translations with it).
 """
 
 from __future__ import annotations
@@ -27,10 +32,12 @@ from gvio.estimator.geometry import (
     is_pd,
     relative_T,
     ros_to_tangent_cov,
+    rot_z,
     rotation_angle_between_rad,
     twist_T,
 )
 from gvio.estimator.global_fusion.records import AlignPair, CheckedFix, ScalePair
+from gvio.estimator.global_fusion.yaw_rate import HeadingDrift
 from gvio.estimator.types import OdometrySample, seconds
 
 _I3 = np.eye(3)
@@ -146,6 +153,12 @@ class Keyframe:
     cov_ros: np.ndarray | None  # the source's covariance of this sample
     cov_sum_ros: np.ndarray | None = None  # sum of the per-sample covariances since the previous keyframe
     fixed_T_enu: np.ndarray | None = None  # for keyframes that never entered the graph
+    # variance (rad^2) about the odometry's up that the yaw-rate correction's uncertainty adds to
+    # the step from the piece's previous keyframe (``OdometryTrack.add_keyframe``)
+    yaw_rate_var_rad2: float = 0.0
+    # the rotation sigma of that step from the measured heading random walk (rad), used in
+    # place of the configured one when the source gives no covariance; None: not measured
+    rotation_sigma_rad: float | None = None
 
     @functools.cached_property
     def T_body_odom(self) -> np.ndarray:
@@ -166,6 +179,7 @@ class OdometryTrack:
         self._rates_cache: tuple | None = None
         self._had_cov = False  # a sample with a usable covariance was seen
         self._pose_cache: tuple | None = None
+        self.heading = HeadingDrift(config)
 
     @property
     def current(self) -> OdomPiece:
@@ -262,12 +276,16 @@ class OdometryTrack:
     def _scaled(self, p: OdomPiece, o: OdometrySample) -> OdometrySample:
         """The sample with the piece's scale correction applied to its increment."""
         raw_prev, p.raw_last = p.raw_last, o.T_odom_body
-        if p.scale == 1.0 or raw_prev is None:
-            if p.scale == 1.0 and raw_prev is not None and p.samples_T and p.samples_T[-1] is raw_prev:
-                return o
+        rate = self.heading.applied_rad_s
+        if p.scale == 1.0 and rate == 0.0 and raw_prev is not None and p.samples_T and p.samples_T[-1] is raw_prev:
+            return o
         inc = relative_T(raw_prev, o.T_odom_body) if raw_prev is not None else np.eye(4)
         inc[:3, 3] *= p.scale
-        return dataclasses.replace(o, T_odom_body=p.samples_T[-1] @ inc)
+        T = p.samples_T[-1] @ inc
+        if rate != 0.0 and p.samples_t:
+            # the heading turned by the bias since the previous sample, about the frame's up
+            T[:3, :3] = rot_z(rate * seconds(o.t_ns - p.samples_t[-1])) @ T[:3, :3]
+        return dataclasses.replace(o, T_odom_body=T)
 
     def local_pose_at(self, p: OdomPiece, t_ns: int, raw: bool = False) -> np.ndarray | None:
         """Pose of piece ``p`` at ``t_ns`` within the configured gap and extrapolation limits
@@ -296,13 +314,39 @@ class OdometryTrack:
         return math.degrees(rotation_angle_between_rad(Ta[:3, :3], Tb[:3, :3])) >= c.keyframe_rotation_deg
 
     def add_keyframe(self, p: OdomPiece, kf: Keyframe) -> int:
-        """Append ``kf`` to piece ``p``; returns its index."""
+        """Append ``kf`` to piece ``p``; returns its index. The step from the piece's previous
+        keyframe gets the yaw variance of the rate correction's uncertainty (its variance times
+        the step's duration times ``odom_yaw_rate_horizon_s``: per step independent, it adds up to
+        the rate's error over a gap of that horizon) and the rotation sigma of the measured heading
+        random walk."""
+        h = self.heading
+        if p.kfs:
+            prev = self.kfs[p.kfs[-1]]
+            dt_s = seconds(kf.t_ns - prev.t_ns)
+            kf.yaw_rate_var_rad2 = h.applied_sigma_rad_s**2 * dt_s * self.config.odom_yaw_rate_horizon_s
+            q = h.measured_q if self.config.odom_yaw_noise_measured else None
+            if q is not None:
+                d = kf.T_odom_body[:3, 3] - prev.T_odom_body[:3, 3]
+                kf.rotation_sigma_rad = math.sqrt(q * math.sqrt(float(d @ d)))
         idx = len(self.kfs)
         self.kfs.append(kf)
         p.kfs.append(idx)
         return idx
 
     # ------------------------------------------------------------------ rates and scale
+    def add_heading_fix(self, p: OdomPiece, fix: CheckedFix, t_true_ns: int, lever_m: np.ndarray) -> None:
+        """A fused fix for the heading drift (``yaw_rate.HeadingDrift``) with the raw odometry
+        antenna position at its true time."""
+        if not self.heading.enabled:
+            return
+        T_loc = self.local_pose_at(p, t_true_ns, raw=True)
+        if T_loc is None:
+            return
+        C = fix.cov_enu_m2
+        var_h = 0.5 * float(C[0, 0] + C[1, 1])
+        p_odom = T_loc[:3, :3] @ lever_m + T_loc[:3, 3]
+        self.heading.add_fix(p.id, seconds(fix.t_ns), p.path_m, p_odom, fix.p_enu_m, var_h)
+
     def speed_change_mps(self, p: OdomPiece | None) -> float:
         """Change of speed over the piece's kept samples (up to ``calibration.excitation_window_s``):
         the range between the 10th and 90th percentiles of the speeds over 0.2 s steps (m/s)."""
@@ -391,8 +435,11 @@ def between_cov(
 
     From the source's covariance when it has one (``odom_covariance``), plus the per-metre
     terms ``odom_sigma_*_per_m`` for what sources do not report (scale error); otherwise the
-    configured sigmas plus the per-metre terms, times ``noise_scale`` (``odom_noise``). The form
-    used is counted in ``forms`` ("absolute", "per-step", "configured sigmas"). While the
+    configured sigmas plus the per-metre terms, times ``noise_scale`` (``odom_noise``); there the
+    rotation sigma is the measured heading random walk's when ``b`` carries one
+    (``Keyframe.rotation_sigma_rad``), within ``odom_yaw_noise_bounds`` of the configured one. In
+    every form the yaw-rate correction's variance (``Keyframe.yaw_rate_var_rad2``) is added about
+    the odometry's up. The form used is counted in ``forms`` ("absolute", "per-step", "configured sigmas"). While the
     odometry scale is a state of the graph (``calibration.estimate_odom_scale``) the translation
     per-metre term is left out of the source's covariance: it stood for that scale error, and
     counted twice it lets the track bend to the fixes.
@@ -405,6 +452,10 @@ def between_cov(
     ft, fr = c.odom_min_sigma_translation_m, c.odom_min_sigma_rotation_rad
     st_src = 0.0 if scale_in_graph else st_m  # on a source covariance
     extra = np.diag([sr_m * sr_m + fr * fr] * 3 + [st_src * st_src + ft * ft] * 3)
+    if b.yaw_rate_var_rad2 > 0.0:
+        up_a = a.T_odom_body[2, :3]  # the odometry frame's up in body a
+        yaw_rate = b.yaw_rate_var_rad2 * np.outer(up_a, up_a)
+        extra[:3, :3] += yaw_rate
     mode = c.odom_covariance
     if mode in ("auto", "absolute") and a.cov_ros is not None and b.cov_ros is not None:
         # a growing (dead-reckoning) covariance: the increment's covariance is the difference,
@@ -428,8 +479,15 @@ def between_cov(
             return d + extra
     _count(forms, "configured sigmas")
     st = noise_scale * math.hypot(c.odom_sigma_translation_m, st_m)
-    sr = noise_scale * math.hypot(c.odom_sigma_rotation_rad, sr_m)
-    return np.diag([sr * sr] * 3 + [st * st] * 3)
+    sr_conf = math.hypot(c.odom_sigma_rotation_rad, sr_m)
+    if b.rotation_sigma_rad is not None:
+        lo, hi = c.odom_yaw_noise_bounds
+        sr_conf = min(max(math.hypot(b.rotation_sigma_rad, fr), lo * sr_conf), hi * sr_conf)
+    sr = noise_scale * sr_conf
+    out = np.diag([sr * sr] * 3 + [st * st] * 3)
+    if b.yaw_rate_var_rad2 > 0.0:
+        out[:3, :3] += yaw_rate
+    return out
 
 
 def _count(forms: Counter[str] | None, form: str) -> None:
