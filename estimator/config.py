@@ -135,8 +135,9 @@ class GlobalFusionConfig(_Section):
     """Window of fused time over which the rate is fitted (a slowly varying bias)."""
     odom_yaw_rate_chunk_s: float = Field(10.0, gt=0)
     """Duration of the chunks of fused fixes that each give one heading offset."""
-    odom_yaw_rate_min_sigmas: float = Field(3.0, ge=0)
-    """The rate is used only when it is this many standard errors from zero."""
+    odom_yaw_rate_min_sigmas: float = Field(4.0, ge=0)
+    """The rate is used only when it is this many standard errors from zero (and kept until it
+    falls below one fewer)."""
     odom_yaw_rate_max_rad_s: float = Field(2.0e-3, gt=0)
     """Bound of the rate used (rad/s)."""
     odom_yaw_rate_horizon_s: float = Field(60.0, gt=0)

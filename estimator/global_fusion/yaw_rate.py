@@ -26,8 +26,10 @@ chunks, fading like the walk's sums: chunk angles noisier than their variance sa
 honest one: where the random walk dwarfs the bias the rate stays uncertain (a plain
 regression of the offsets on time would take the walk for a rate with an error bar several times
 too small). The rate used (``applied_rad_s``) is the filter's bounded by ``max_rad_s``, and 0
-unless it is ``min_sigmas`` standard errors from zero with at least ``MIN_CHUNKS`` chunks over
-``MIN_SPAN_S`` (once used, until it falls below ``min_sigmas - 1``).
+unless it is ``min_sigmas`` standard errors from zero with at least ``MIN_CHUNKS`` chunks and
+``MIN_FUSED_S`` of fused time between consecutive chunks (the time across a GNSS gap does not
+count: a heading change across an outage, where turns and unmodelled jumps hide, must not decide
+the rate alone) (once used, until it falls below ``min_sigmas - 1``).
 
 Random walk. Over three consecutive chunks ``a, b, c`` of a piece the second difference of the
 offsets is free of the rate: ``E[(theta_c - 2 theta_b + theta_a)^2] = q ds / 2 + v_a + 4 v_b +
@@ -67,7 +69,7 @@ class HeadingDrift:
     MAX_FIX_GAP_S = 2.0  # a longer gap between fused fixes closes a chunk
     MIN_SPREAD_M = 10.0  # rms spread of a chunk's fixes below this: no heading from it
     MIN_CHUNKS = 6  # chunks in the window before a rate is used
-    MIN_SPAN_S = 60.0  # and the time they span
+    MIN_FUSED_S = 120.0  # and the fused time between consecutive chunks (gaps not counted)
     MIN_PAIRS = 5  # chunk pairs before the random walk is measured
     PRIOR_M = 10.0  # weight of the random walk's prior, as metres driven
     PRIOR_NIS = 5.0  # weight of the prior normalised innovation squared 1, as chunks
@@ -93,7 +95,7 @@ class HeadingDrift:
         self._P = np.diag([1e4, self._max_rad_s**2])
         self._q_rate = (0.1 * self._max_rad_s) ** 2 / self._window_s  # the rate's own drift, per s
         self._n = 0
-        self._t_first = math.inf
+        self._fused_s = 0.0  # time between consecutive chunks without a gap between them
         self._nis_num = self._nis_den = self.PRIOR_NIS  # faded sums of the normalised innovations
         self.rate_rad_s = 0.0  # the filter's rate
         self.rate_sigma_rad_s = math.inf  # its standard error
@@ -172,11 +174,12 @@ class HeadingDrift:
             x = x + K * nu
             P = P - np.outer(K, P[0, :])
             self._n += 1
+            if dt <= 2.5 * self._chunk_s:
+                self._fused_s += dt
         self._x, self._P = x, 0.5 * (P + P.T)
         nis = max(1.0, self._nis_num / self._nis_den)  # the innovations larger than the model says
         self.rate_rad_s, self.rate_sigma_rad_s = float(x[1]), math.sqrt(max(float(P[1, 1]), 0.0) * nis)
-        self._t_first = min(self._t_first, chunk.t_s)
-        enough = self._n + 1 >= self.MIN_CHUNKS and chunk.t_s - self._t_first >= self.MIN_SPAN_S
+        enough = self._n + 1 >= self.MIN_CHUNKS and self._fused_s >= self.MIN_FUSED_S
         r, se = self.rate_rad_s, self.rate_sigma_rad_s
         need = self._min_sigmas - (1.0 if self.applied_rad_s != 0.0 else 0.0)  # one sigma of hysteresis
         if self._use_rate and enough and abs(r) >= need * se:
