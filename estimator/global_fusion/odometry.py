@@ -336,16 +336,29 @@ class OdometryTrack:
     # ------------------------------------------------------------------ rates and scale
     def add_heading_fix(self, p: OdomPiece, fix: CheckedFix, t_true_ns: int, lever_m: np.ndarray) -> None:
         """A fused fix for the heading drift (``yaw_rate.HeadingDrift``) with the raw odometry
-        antenna position at its true time."""
+                antenna position at its true time (positions interpolated linearly, or extrapolated as far as
+        ``local_pose_at`` would, the lever arm turned
+                by the nearer sample's rotation: centimetres against the fix's metres, at a fraction of
+                ``local_pose_at``'s cost)."""
         if not self.heading.enabled:
             return
-        T_loc = self.local_pose_at(p, t_true_ns, raw=True)
-        if T_loc is None:
+        ts, Ts = p.samples_t, p.samples_raw
+        i = bisect.bisect_left(ts, t_true_ns)
+        if i == len(ts):  # past the newest sample: extrapolated from the last two, a little
+            if seconds(t_true_ns - ts[-1]) > self.config.max_extrapolation_s:
+                return
+            i -= 1
+        if i == 0 or len(Ts) != len(ts):
             return
+        t0, t1 = ts[i - 1], ts[i]
+        if seconds(t1 - t0) > self.config.gating.max_fix_to_odom_gap_s:
+            return
+        u = (t_true_ns - t0) / (t1 - t0)
+        A, B = Ts[i - 1], Ts[i]
+        R = A[:3, :3] if u < 0.5 else B[:3, :3]
+        p_odom = (1.0 - u) * A[:3, 3] + u * B[:3, 3] + R @ lever_m
         C = fix.cov_enu_m2
-        var_h = 0.5 * float(C[0, 0] + C[1, 1])
-        p_odom = T_loc[:3, :3] @ lever_m + T_loc[:3, 3]
-        self.heading.add_fix(p.id, seconds(fix.t_ns), p.path_m, p_odom, fix.p_enu_m, var_h)
+        self.heading.add_fix(p.id, seconds(fix.t_ns), p.path_m, p_odom, fix.p_enu_m, 0.5 * float(C[0, 0] + C[1, 1]))
 
     def speed_change_mps(self, p: OdomPiece | None) -> float:
         """Change of speed over the piece's kept samples (up to ``calibration.excitation_window_s``):
