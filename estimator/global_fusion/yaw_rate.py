@@ -38,7 +38,8 @@ chunk, and the second difference of the means of adjacent windows of length ``L`
 ``q L``). ``q`` (rad^2 per metre) is the ratio of the sums of the excess and of ``ds`` (each
 squared difference clipped at 4x what the model explains), from a prior worth ``PRIOR_M`` metres
 at the configured per-keyframe rotation variance spread over a keyframe distance, fading over
-``MEMORY_PAIRS`` triples; ``measured_q`` is None until ``MIN_PAIRS`` triples have spoken.
+``MEMORY_PAIRS`` triples, at least ``Q_FLOOR`` of the prior (a walk measured as zero would make
+the rate's error bar too small); ``measured_q`` is None until ``MIN_PAIRS`` triples have spoken.
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ class HeadingDrift:
     MIN_CHUNKS = 6  # chunks in the window before a rate is used
     MIN_FUSED_S = 120.0  # and the fused time between consecutive chunks (gaps not counted)
     MIN_PAIRS = 5  # chunk pairs before the random walk is measured
+    Q_FLOOR = 1e-3  # the walk at least this fraction of the prior (its sigma 30x below it)
     PRIOR_M = 10.0  # weight of the random walk's prior, as metres driven
     PRIOR_NIS = 5.0  # weight of the prior normalised innovation squared 1, as chunks
     MEMORY_PAIRS = 30.0  # chunk pairs over which the random walk's sums fade (1/e)
@@ -84,6 +86,7 @@ class HeadingDrift:
         self._use_rate = config.odom_yaw_rate_estimate
         # prior q: the configured rotation variance of a keyframe step spread over its distance
         q0 = (config.odom_sigma_rotation_rad**2) / config.keyframe_distance_m + config.odom_sigma_rotation_rad_per_m**2
+        self._q0 = q0
         self._q_num = self.PRIOR_M * q0
         self._q_den = self.PRIOR_M
         self._fade = 1.0 - 1.0 / self.MEMORY_PAIRS
@@ -105,7 +108,11 @@ class HeadingDrift:
     @property
     def measured_q(self) -> float | None:
         """The odometry's heading random walk (rad^2 per metre), once measured."""
-        return self._q_num / self._q_den if self.pairs >= self.MIN_PAIRS else None
+        return self._q() if self.pairs >= self.MIN_PAIRS else None
+
+    def _q(self) -> float:
+        """The walk's estimate, at least ``Q_FLOOR`` of the prior (the sums can go negative)."""
+        return max(self._q_num / self._q_den, self.Q_FLOOR * self._q0)
 
     def add_fix(
         self, piece: int, t_s: float, path_m: float, p_odom_m: np.ndarray, p_enu_m: np.ndarray, var_h_m2: float
@@ -152,7 +159,7 @@ class HeadingDrift:
 
     def _fit(self, chunk: HeadingChunk, prev: HeadingChunk | None) -> None:
         """One chunk into the Kalman filter on (offset, rate)."""
-        q = self._q_num / self._q_den
+        q = self._q()
         x, P = self._x, self._P
         if prev is None:  # a new piece: a new frame, the same rate
             x = np.array([chunk.angle_rad, x[1]])
@@ -196,9 +203,9 @@ class HeadingDrift:
         rate_left = self.rate_rad_s * ((c.t_s - b.t_s) - (b.t_s - a.t_s))  # unequal spacing
         d2 = c.angle_rad - 2.0 * b.angle_rad + a.angle_rad - rate_left
         v = a.var_rad2 + 4.0 * b.var_rad2 + c.var_rad2
-        q = self._q_num / self._q_den
+        q = self._q()
         excess = 2.0 * (min(d2 * d2, 4.0 * (0.5 * q * ds + v)) - v)
-        self._q_num = max(self._fade * self._q_num + excess, 0.0)
+        self._q_num = self._fade * self._q_num + excess
         self._q_den = self._fade * self._q_den + ds
         self.pairs += 1
 
