@@ -143,7 +143,7 @@ class GlobalFusionConfig(_Section):
     odom_yaw_rate_horizon_s: float = Field(60.0, gt=0)
     """The rate's variance enters each odometry factor as ``sigma_r^2 dt horizon``: over a gap
     of this length the factors carry the rate's error ``sigma_r T``."""
-    odom_yaw_noise_measured: bool = True
+    odom_yaw_noise_measured: bool = False
     """Without a source covariance, give the odometry factors the rotation sigma of the heading
     random walk measured from the fused fixes (``yaw_rate``) instead of the configured one
     (adaptive and batch fusion; bounded by ``odom_yaw_noise_bounds``)."""

@@ -18,10 +18,9 @@ def _episode(rng: np.random.Generator) -> tuple[RefusedFixes, SimpleNamespace, i
     """3 s of clean fixes, then 20 s of fixes 5 m east while the estimate, drifting on the
     odometry alone, moves 3 m towards them; returns the refusals, the piece, the last time and
     the prediction's covariance then."""
-    drift = DriftConsistency()  # earlier 45 s outages measured the odometry 10x better than its sigmas
-    for k in range(30):
-        drift.accepted((60 * k - 1860) * 10**9, 0, np.zeros(3), R, 0.3 * np.eye(3))
-        drift.accepted((60 * k - 1815) * 10**9, 0, np.array([1.0, 0.5, 0.0]), R, 300.0 * np.eye(3))
+    drift = DriftConsistency()  # an earlier 45 s outage measured the odometry 10x better than its sigmas
+    drift.accepted(-60 * 10**9, 0, np.zeros(3), R, 0.3 * np.eye(3))
+    drift.accepted(-15 * 10**9, 0, np.array([1.0, 0.5, 0.0]), R, 300.0 * np.eye(3))
     assert drift.k < 0.05
     refusals = RefusedFixes(GlobalFusionConfig(), writer=None, drift=drift)
     piece = SimpleNamespace(id=0, in_graph=True)

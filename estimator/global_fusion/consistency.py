@@ -11,17 +11,12 @@ covariance a pose reports between fixes (``output``).
 
 The first fix accepted after a gap of at least ``GAP_S`` without one, on the same odometry
 piece, measures it: its innovation ``r`` has ``E[r^T r] = tr R + tr P_ref + k tr G`` with ``R``
-the fix's covariance and ``k`` the scale of the growth, so ``(r^T r - tr R - tr P_ref) / tr G``
-is that gap's estimate of ``k`` (the excess clipped at 4x what its prediction explains: one
-multipath fix after an outage cannot blow it up). ``k`` is their mean weighted by
-``(tr G / tr S)^2``, ``tr S = tr R + tr P_ref + tr G`` (the part of the innovation's variance the
-growth makes: a gap of a few seconds, whose growth is small against the fix noise, says almost
-nothing, and one ``r^T r`` of it, noise of the fix's size, must not cancel an outage), from a
-prior ``k = 1`` worth ``PRIOR_GAPS`` gaps of full weight (a handful of outages are a few degrees
-of freedom: one or two cannot say the odometry is 10x better than configured), bounded to
-``[K_MIN, K_MAX]``. (A plain ratio of the sums, with a prior of 10 m^2 of growth, let three
-3 s gaps, excess -11 m^2 each against 3 m^2 of growth, outweigh an outage and pin ``k`` at its
-floor.)
+the fix's covariance and ``k`` the scale of the growth. ``k`` is the ratio of the sums of
+``r^T r - tr R - tr P_ref`` and of ``tr G`` over such fixes, each fix's excess clipped at 4x
+what its prediction explains (one multipath fix after an outage cannot blow it up), starting
+from a prior of ``k = 1`` worth ``PRIOR_TRACE_M2`` of growth (a short gap, whose ``tr G`` is
+small against the fix noise, moves it little; an outage, whose growth dwarfs the fix noise,
+decides it) and bounded to ``[K_MIN, K_MAX]``.
 """
 
 from __future__ import annotations
@@ -53,13 +48,13 @@ class DriftConsistency:
     """The measured scale ``k`` of the prediction's covariance growth between fixes."""
 
     GAP_S = 3.0  # a fix this long after the previous accepted one measures the growth
-    PRIOR_GAPS = 1.0  # weight of the prior k = 1, as gaps whose growth dwarfs the fix noise
+    PRIOR_TRACE_M2 = 10.0  # weight of the prior k = 1, as growth (m^2)
     K_MIN = 0.01  # the odometry's sigmas at most 10x too loose
     K_MAX = 4.0  # or 2x too tight
 
     def __init__(self) -> None:
-        self._num = self.PRIOR_GAPS
-        self._den = self.PRIOR_GAPS
+        self._num = self.PRIOR_TRACE_M2
+        self._den = self.PRIOR_TRACE_M2
         self.events = 0  # fixes after a gap that measured the growth
         self._last_t_ns: int | None = None
         self._last_piece: int | None = None
@@ -95,9 +90,7 @@ class DriftConsistency:
             tr_ref = float(np.trace(self._last_P))
             e2 = float(innovation_m @ innovation_m)
             if tr_g > 0.0 and all(math.isfinite(x) for x in (tr_g, tr_r, tr_ref, e2)):
-                tr_s = tr_r + tr_ref + tr_g
-                w = (tr_g / tr_s) ** 2
-                self._num += w * (min(e2, 4.0 * tr_s) - tr_r - tr_ref) / tr_g
-                self._den += w
+                self._num += min(e2, 4.0 * (tr_r + tr_ref + tr_g)) - tr_r - tr_ref
+                self._den += tr_g
                 self.events += 1
         self._last_t_ns, self._last_piece, self._last_P = t_ns, piece_id, P
