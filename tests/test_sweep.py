@@ -363,3 +363,24 @@ def test_tpe_search_runs_its_trials_and_resumes(logs, ray_local, tmp_path):
     plan.trials = 5  # resume: the 3 trials are given back to the sampler, 2 more are run
     s2 = run_sweep(plan, db, jobs=2, resume=True, progress=False)
     assert (s2.rows_written, s2.rows_skipped) == (2, 4)
+
+
+def test_a_ctrl_c_swallowed_inside_a_library_callback_still_stops_the_loop():
+    """Ray's waits and DuckDB's statements run Python signal handlers inside C code, which may
+    swallow the KeyboardInterrupt or turn it into their own error: the driver remembers the
+    Ctrl-C and its loop raises it at the next step instead of running the sweep to its end."""
+    from collections import deque
+
+    from gvio.app.sweep.driver import _Driver
+
+    d = _Driver.__new__(_Driver)
+    d.queue, d.inflight, d.interrupted = deque([("s", None)]), {}, False
+    steps = []
+    d._step = lambda logs: steps.append(1) or (len(steps) > 3 and d.queue.clear())
+    try:
+        d._on_sigint(signal.SIGINT, None)
+    except KeyboardInterrupt:
+        pass  # what a C callback swallowing it would do
+    with pytest.raises(KeyboardInterrupt):
+        d._drain([])
+    assert steps == []

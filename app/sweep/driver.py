@@ -12,6 +12,8 @@ from __future__ import annotations
 import logging
 import math
 import os
+import signal
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -165,6 +167,7 @@ class _Driver:
         self.prepared: dict[str, Any] = {}
         self.done: set[tuple[str, str]] = set()
         self.study = None
+        self.interrupted = False  # set by Ctrl-C (``_on_sigint``); the loop raises on it
 
     # -- set-up --
     def run(self) -> SweepSummary:
@@ -201,6 +204,8 @@ class _Driver:
         from tqdm import tqdm
 
         self.bar = tqdm(total=total, unit="run", desc="gvio sweep", disable=not self.progress, mininterval=0.5)
+        on_main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, self._on_sigint) if on_main else None
         try:
             self._search_phase(search_logs)
             if val_logs:
@@ -209,7 +214,14 @@ class _Driver:
         except KeyboardInterrupt:
             self._cancel()
             raise
+        except Exception:
+            if not self.interrupted:
+                raise
+            self._cancel()  # a library turned the Ctrl-C into its own error (DuckDB: "Interrupted")
+            raise KeyboardInterrupt from None
         finally:
+            if on_main:
+                signal.signal(signal.SIGINT, previous)
             self.bar.close()
         self.summary.wall_s = time.perf_counter() - t0
         return self.summary
@@ -283,8 +295,17 @@ class _Driver:
         return [r[0] for r in rows if r[0] in self.settings]
 
     # -- the loop --
+    def _on_sigint(self, signum, frame) -> None:
+        """Ctrl-C: remembered, then raised. A KeyboardInterrupt raised while the interpreter is
+        inside a library's C callback (Ray's waits, DuckDB's statements) can be swallowed or
+        turned into another error there; the flag makes the loop raise it at its next step."""
+        self.interrupted = True
+        raise KeyboardInterrupt
+
     def _drain(self, logs: list[LogSpec]) -> None:
         while self.queue or self.inflight:
+            if self.interrupted:
+                raise KeyboardInterrupt
             self._step(logs)
 
     def _step(self, logs: list[LogSpec]) -> None:
@@ -307,6 +328,8 @@ class _Driver:
             try:
                 result = ray.get(ref)
             except Exception as e:  # noqa: BLE001 - retries exhausted, or the task could not run
+                if self.interrupted:
+                    raise KeyboardInterrupt from None
                 result = {"ok": False, "error": f"task failed after {self.plan.max_retries} retries: {e}"}
             self._record(sid, lg, result, time.perf_counter() - t_submit, logs)
 
