@@ -117,7 +117,7 @@ class GlobalEstimator:
             self._modes,
             self._decisions,
         )
-        self._drift = DriftConsistency()
+        self._drift = DriftConsistency(weighted_report=config.odom_yaw_noise_measured)
         self._refusals = RefusedFixes(config, self._writer, self._drift)
         self._out = OutputTrajectory(config, s, self._odom, self._writer, self._track, self._anchor, self._drift)
 
@@ -187,6 +187,7 @@ class GlobalEstimator:
         return {
             **self._writer.odometry_model(),
             "drift_scale": round(self._drift.k, 4),
+            "drift_scale_reported": round(self._drift.k_reported, 4),
             "drift_scale_gaps": self._drift.events,
             "receiver_offset_episodes": self._refusals.held,
             "receiver_offset_refused": self._refusals.episode_refused,

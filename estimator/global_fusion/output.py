@@ -87,7 +87,7 @@ class OutputTrajectory:
         self, piece_id: int, T_enu_body: np.ndarray, cov: np.ndarray | None
     ) -> np.ndarray | DeferredCovariance | None:
         """The graph's marginal with its growth since the last fused fix scaled by the drift
-        measured after gaps (``consistency.DriftConsistency``): ``(1 - k) C_ref + k C``, ``C_ref``
+        measured after gaps (``consistency.DriftConsistency.k_reported``): ``(1 - k) C_ref + k C``, ``C_ref``
         the covariance when the last fix was fused, moved into the current body frame. Computed
         when read (``_drift_scaled_cov``; most re-fusions read none), with the ``k`` of now."""
         if cov is None:
@@ -99,7 +99,7 @@ class OutputTrajectory:
         ref = self._fused_ref
         if ref is None or ref[0] != piece_id:
             return cov
-        return DeferredCovariance(_drift_scaled_cov, self._drift.k, T_enu_body, ref[1], ref[2], cov)
+        return DeferredCovariance(_drift_scaled_cov, self._drift.k_reported, T_enu_body, ref[1], ref[2], cov)
 
     def note_first(self, t_ns: int) -> None:
         """Stamp of the first valid input (for ``time_to_first_pose_ns``)."""

@@ -71,7 +71,7 @@ class HeadingDrift:
     MIN_SPREAD_M = 10.0  # rms spread of a chunk's fixes below this: no heading from it
     MIN_CHUNKS = 6  # chunks in the window before a rate is used
     MIN_FUSED_S = 120.0  # and the fused time between consecutive chunks (gaps not counted)
-    MIN_PAIRS = 5  # chunk pairs before the random walk is measured
+    MIN_PAIRS = 3  # chunk pairs before the random walk is measured
     Q_FLOOR = 1e-3  # the walk at least this fraction of the prior (its sigma 30x below it)
     PRIOR_M = 10.0  # weight of the random walk's prior, as metres driven
     PRIOR_NIS = 5.0  # weight of the prior normalised innovation squared 1, as chunks
