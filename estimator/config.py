@@ -146,7 +146,9 @@ class GlobalFusionConfig(_Section):
     odom_yaw_noise_measured: bool = False
     """Without a source covariance, give the odometry factors the rotation sigma of the heading
     random walk measured from the fused fixes (``yaw_rate``) instead of the configured one
-    (adaptive and batch fusion; bounded by ``odom_yaw_noise_bounds``)."""
+    (adaptive and batch fusion; bounded by ``odom_yaw_noise_bounds``); the reported covariance's
+    growth between fixes then takes the drift scale weighted gap by gap
+    (``consistency.DriftConsistency.k_reported``)."""
     odom_yaw_noise_bounds: tuple[float, float] = (0.25, 4.0)
     """Bounds of that sigma as factors on the configured rotation sigma of the same step."""
     keyframe_interval_s: float = Field(0.3, gt=0)
