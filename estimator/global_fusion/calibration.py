@@ -39,7 +39,7 @@ import numpy as np
 
 from gvio.estimator.config import GnssCalibrationConfig
 from gvio.estimator.global_fusion.calib import GnssCalibrationEstimate, native_gnss_calib_factors, scaled_between_factor
-from gvio.estimator.global_fusion.graph import PoseGraph, gaussian, huber, key_of
+from gvio.estimator.global_fusion.graph import PoseGraph, fix_noise, gaussian, key_of
 
 
 def offset_key(epoch: int) -> int:
@@ -237,9 +237,7 @@ class OnlineCalibration:
         key = (c.tobytes(), huber_k)
         model = self._noise_models.get(key)
         if model is None:
-            model = gaussian(c)
-            if huber_k is not None:
-                model = huber(huber_k, model)
+            model = fix_noise(c, huber_k)
             if len(self._noise_models) >= 256:
                 self._noise_models.clear()
             self._noise_models[key] = model

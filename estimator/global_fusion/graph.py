@@ -53,6 +53,12 @@ def huber(k: float, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Robust.Create(_huber_estimator(k), base)
 
 
+def fix_noise(cov_enu_m2: np.ndarray, huber_k: float | None) -> gtsam.noiseModel.Base:
+    """A fix's noise model: Gaussian of its covariance, under a Huber kernel when ``huber_k``."""
+    model = gaussian(cov_enu_m2)
+    return model if huber_k is None else huber(huber_k, model)
+
+
 class PoseGraph:
     """Keyframe pose graph; add nodes and factors, then ``update()`` once per keyframe.
 
@@ -292,9 +298,7 @@ class PoseGraph:
     ) -> None:
         """GNSS antenna position at node ``index`` with lever arm (in that node's body frame);
         with ``tag`` removable later (``remove_tagged``)."""
-        model = gaussian(cov_enu_m2)
-        if huber_k is not None:
-            model = huber(huber_k, model)
+        model = fix_noise(cov_enu_m2, huber_k)
         self._add(
             gtsam.GPSFactorArm(key_of(index), np.asarray(p_enu_antenna, float), np.asarray(lever_body_m, float), model),
             tag,
@@ -322,9 +326,7 @@ class PoseGraph:
         """A fix that errs by a receiver offset (the vector variable ``offset_key``, ENU, m):
         ``p_enu_body + R_enu_body lever + offset = fix``. Only the fixes of a receiver-offset
         episode take it (a Python factor: gtsam has no built-in one of this form)."""
-        model = gaussian(cov_enu_m2)
-        if huber_k is not None:
-            model = huber(huber_k, model)
+        model = fix_noise(cov_enu_m2, huber_k)
         z = np.asarray(p_enu_antenna, dtype=float).reshape(3)
         lever = np.asarray(lever_body_m, dtype=float).reshape(3)
         lever_x = np.array([[0.0, -lever[2], lever[1]], [lever[2], 0.0, -lever[0]], [-lever[1], lever[0], 0.0]])
@@ -375,10 +377,7 @@ class PoseGraph:
             self._next_read_s = self.latest_t_s + 0.5 * self.READ_AHEAD_S
         t0 = time.perf_counter()
         try:
-            if self._to_remove:
-                self._smoother.update(self._factors, self._values, self._stamps, self._to_remove)
-            else:
-                self._smoother.update(self._factors, self._values, self._stamps)
+            self._smoother.update(self._factors, self._values, self._stamps, self._to_remove)
             self._note_tagged()
         except RuntimeError as e:  # IndeterminantLinearSystem etc.: the smoother state is unusable
             self.failures += 1
