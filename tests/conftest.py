@@ -1,5 +1,6 @@
 """Test-wide setup: the odometry cache goes to a temporary folder, never the user's. And
-``serving``, the viewer's app behind a real uvicorn for the tests that need one."""
+``serving``, the viewer's app behind a real uvicorn for the tests that need one, and
+``simulate_urban_loop``, the short simulated drive with images the viewer and cache tests use."""
 
 from __future__ import annotations
 
@@ -20,6 +21,14 @@ def _private_odometry_cache(tmp_path_factory):
         os.environ.pop("GVIO_CACHE_DIR", None)
     else:
         os.environ["GVIO_CACHE_DIR"] = old
+
+
+def simulate_urban_loop(out, duration_s: float) -> None:
+    """``gvio simulate`` of ``urban_loop`` seed 1, ``duration_s`` long, with images, to ``out``."""
+    from gvio.app.cli import main as cli
+
+    args = ["simulate", "--scenario", "urban_loop", "--seed", "1", "--duration", f"{duration_s:g}", "--no-progress"]
+    assert cli([*args, "--out", str(out)]) == 0
 
 
 @contextlib.contextmanager

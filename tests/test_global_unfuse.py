@@ -18,21 +18,28 @@ from gvio.estimator.types import GnssDecision
 _COV6 = np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])
 
 
+def _add_keyframe(g: PoseGraph, i: int) -> np.ndarray:
+    """Keyframe ``i`` at x = i m (stamp i s): a prior on the first, a 1 m odometry step to the
+    previous one on the others; returns its pose."""
+    T = np.eye(4)
+    T[0, 3] = float(i)
+    g.add_node(i, float(i), T)
+    if i == 0:
+        g.add_prior(0, T, np.eye(6))
+    else:
+        step = np.eye(4)
+        step[0, 3] = 1.0
+        g.add_between(i - 1, i, step, _COV6)
+    return T
+
+
 def _chain(keep_all: bool) -> tuple[PoseGraph, list[float]]:
     """Ten keyframes 1 m apart along x, one GNSS fix each (the fifth 10 m off in y, tagged 5),
     one update per keyframe, lag 100 s; returns the graph and the y of the newest keyframe."""
     g = PoseGraph(lag_s=100.0, relinearize_threshold=0.01, keep_all=keep_all)
     ys = []
     for i in range(10):
-        T = np.eye(4)
-        T[0, 3] = float(i)
-        g.add_node(i, float(i), T)
-        if i == 0:
-            g.add_prior(0, T, np.eye(6))
-        else:
-            step = np.eye(4)
-            step[0, 3] = 1.0
-            g.add_between(i - 1, i, step, _COV6)
+        _add_keyframe(g, i)
         p = np.array([float(i), 10.0 if i == 5 else 0.0, 0.0])
         g.add_gnss(i, p, np.zeros(3), np.eye(3), None, tag=i)
         g.update(float(i))
@@ -54,15 +61,7 @@ def test_a_removed_gnss_factor_leaves_the_smoother_and_the_batch():
 def test_a_factor_whose_node_left_the_window_cannot_be_removed():
     g = PoseGraph(lag_s=2.0, relinearize_threshold=0.01)
     for i in range(8):
-        T = np.eye(4)
-        T[0, 3] = float(i)
-        g.add_node(i, float(i), T)
-        if i == 0:
-            g.add_prior(0, T, np.eye(6))
-        else:
-            step = np.eye(4)
-            step[0, 3] = 1.0
-            g.add_between(i - 1, i, step, _COV6)
+        T = _add_keyframe(g, i)
         g.add_gnss(i, T[:3, 3], np.zeros(3), np.eye(3), None, tag=i)
         g.update(float(i))
     assert not g.in_window(1) and not g.remove_tagged(1)
@@ -75,15 +74,7 @@ def test_a_calibrated_fix_removed_keeps_the_smoother_usable():
     of that lever arm later does not fail."""
     g = PoseGraph(lag_s=2.0, relinearize_threshold=0.01)
     for i in range(12):
-        T = np.eye(4)
-        T[0, 3] = float(i)
-        g.add_node(i, float(i), T)
-        if i == 0:
-            g.add_prior(0, T, np.eye(6))
-        else:
-            step = np.eye(4)
-            step[0, 3] = 1.0
-            g.add_between(i - 1, i, step, _COV6)
+        T = _add_keyframe(g, i)
         e = gtsam.symbol("e", i)
         g.add_aux_point(e, float(i), np.zeros(3))
         g.add_factor(

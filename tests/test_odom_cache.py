@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import simulate_urban_loop
 
 from gvio.app import odom_cache
 from gvio.app.cli import main as cli
@@ -55,8 +56,7 @@ def _leftovers(cache_dir: Path) -> list[Path]:
 def drive(tmp_path_factory):
     d = tmp_path_factory.mktemp("drive")
     log = d / "ul12.mcap"
-    args = ["simulate", "--scenario", "urban_loop", "--seed", "1", "--duration", "12", "--no-progress"]
-    assert cli([*args, "--out", str(log)]) == 0
+    simulate_urban_loop(log, 12)
     ref = d / "ref"
     _run(log, ref, None)
     assert len((ref / "local.tum").read_text().splitlines()) > 50  # the VIO tracked

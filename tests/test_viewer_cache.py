@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import simulate_urban_loop
 
 from gvio.app import odom_cache
 from gvio.app.cli import main as cli
@@ -27,8 +28,7 @@ from gvio.app.viewer.scene import odometry_html
 def cached_drive(tmp_path_factory):
     d = tmp_path_factory.mktemp("drive")
     log = d / "ul12.mcap"
-    args = ["simulate", "--scenario", "urban_loop", "--seed", "1", "--duration", "12", "--no-progress"]
-    assert cli([*args, "--out", str(log)]) == 0
+    simulate_urban_loop(log, 12)
     cache = d / "cache"
     run = ["run", str(log), "--odom-source", "vio", "--out", str(d / "run"), "--no-progress"]
     assert cli([*run, "--cache-dir", str(cache)]) == 0

@@ -13,7 +13,7 @@ import time
 import httpx
 import numpy as np
 import pytest
-from conftest import serving
+from conftest import serving, simulate_urban_loop
 
 from gvio.app import odom_cache
 from gvio.app.viewer.replay import default_pipeline_factory
@@ -22,12 +22,9 @@ from gvio.app.viewer.server import ViewerApp
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
-    from gvio.app.cli import main as cli
-
     d = tmp_path_factory.mktemp("viewer_open")
     log = d / "ul8.mcap"
-    args = ["simulate", "--scenario", "urban_loop", "--seed", "1", "--duration", "8", "--no-progress"]
-    assert cli([*args, "--out", str(log)]) == 0
+    simulate_urban_loop(log, 8)
     return log
 
 

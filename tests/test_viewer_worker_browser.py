@@ -10,21 +10,19 @@ import signal
 
 import httpx
 import pytest
-from conftest import serving
+from conftest import serving, simulate_urban_loop
 from test_viewer_browser import _artifacts, _wait, launch_chromium, pytestmark  # noqa: F401 (pytestmark: the same marks)
 
 
 @pytest.fixture(scope="module")
 def served_cold(tmp_path_factory):
     from gvio.app import odom_cache
-    from gvio.app.cli import main as cli
     from gvio.app.viewer.server import ViewerApp
 
     d = tmp_path_factory.mktemp("viewer_worker")
     # 30 s (600 frames): the worker must still be streaming when the test kills it, on a fast machine too
     log = d / "ul30.mcap"
-    args = ["simulate", "--scenario", "urban_loop", "--seed", "1", "--duration", "30", "--no-progress"]
-    assert cli([*args, "--out", str(log)]) == 0
+    simulate_urban_loop(log, 30)
     odom_cache.configure_viewer(False, str(d / "cache"))
     try:
         viewer = ViewerApp(log, speed=1.0, odom_source="vio")
